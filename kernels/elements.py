@@ -1,0 +1,109 @@
+"""Disk elements from deformed points: one oriented disk per vertex.
+
+Each vertex becomes an element with
+- position: the vertex itself,
+- normal: the normalised, area-weighted sum of the adjacent triangle normals,
+- area: one third of the adjacent triangles' areas.
+
+The vertex-to-triangle adjacency is a CSR table built once from the topology, so every element is a
+gather over its own triangles: no atomics, and the same sum order on every device.
+"""
+
+import numpy as np
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def compute_elements_kernel(
+    points: wp.array(dtype=wp.vec3),
+    triangles: wp.array(dtype=wp.int32),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    vertex_node: wp.array(dtype=wp.int32),
+    node_position: wp.array(dtype=wp.vec3),
+    node_normal: wp.array(dtype=wp.vec3),
+    node_area: wp.array(dtype=wp.float32),
+    node_radius: wp.array(dtype=wp.float32),
+):
+    vertex = wp.tid()
+    normal_sum = wp.vec3(0.0)
+    area_sum = float(0.0)
+    for k in range(vertex_triangle_start[vertex], vertex_triangle_start[vertex + 1]):
+        t = vertex_triangles[k]
+        p0 = points[triangles[3 * t + 0]]
+        p1 = points[triangles[3 * t + 1]]
+        p2 = points[triangles[3 * t + 2]]
+        # |cross| is twice the triangle area, so the cross product itself is the area-weighted normal (x2).
+        c = wp.cross(p1 - p0, p2 - p0)
+        normal_sum += c
+        area_sum += wp.length(c)
+    node = vertex_node[vertex]
+    node_position[node] = points[vertex]
+    length = wp.length(normal_sum)
+    if length > 0.0:
+        node_normal[node] = normal_sum / length
+    else:
+        # Degenerate neighbourhood (zero area, or normals that cancel): no orientation, so no shadow either way.
+        node_normal[node] = wp.vec3(0.0)
+    area = area_sum / 6.0
+    node_area[node] = area
+    node_radius[node] = wp.sqrt(area / wp.pi)
+
+
+def vertex_triangle_table(triangles: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR table of the triangles adjacent to each vertex.
+
+    Args:
+        triangles: Triangle vertex indices, shape [triangle_count, 3].
+        vertex_count: Number of vertices (unreferenced vertices get empty rows).
+
+    Returns:
+        ``(start, triangle_ids)``: int32 arrays of shape [vertex_count + 1] and [3 * triangle_count]; the triangles
+        of vertex ``v`` are ``triangle_ids[start[v]:start[v + 1]]``. A triangle that names a vertex twice is listed
+        once per corner, which is harmless: degenerate triangles have zero area.
+    """
+    flat = np.asarray(triangles, dtype=np.int64).reshape(-1)
+    tri_ids = np.repeat(np.arange(len(flat) // 3, dtype=np.int64), 3)
+    order = np.argsort(flat, kind="stable")
+    counts = np.bincount(flat, minlength=vertex_count)
+    start = np.zeros(vertex_count + 1, dtype=np.int32)
+    np.cumsum(counts, out=start[1:])
+    return start, tri_ids[order].astype(np.int32)
+
+
+def compute_elements(
+    points: wp.array,
+    triangles: wp.array,
+    vertex_triangle_start: wp.array,
+    vertex_triangles: wp.array,
+    vertex_node: wp.array,
+    node_position: wp.array,
+    node_normal: wp.array,
+    node_area: wp.array,
+    node_radius: wp.array,
+    *,
+    device: str = "cpu",
+) -> None:
+    """Write every vertex's disk element into its leaf node of the hierarchy arrays.
+
+    Args:
+        points: World-space vertex positions, vec3, shape [vertex_count].
+        triangles: Flattened triangle vertex indices, int32, shape [3 * triangle_count].
+        vertex_triangle_start: CSR row starts from :func:`vertex_triangle_table`, shape [vertex_count + 1].
+        vertex_triangles: CSR triangle ids, shape [3 * triangle_count].
+        vertex_node: Leaf node index of each vertex, int32, shape [vertex_count].
+        node_position: Output node positions (world units), vec3, shape [node_count].
+        node_normal: Output unit normals (zero for a degenerate element), vec3, shape [node_count].
+        node_area: Output disk areas (world units squared), float32, shape [node_count].
+        node_radius: Output bounding radii, sqrt(area / pi) for a leaf, float32, shape [node_count].
+        device: Warp device.
+    """
+    wp.launch(
+        compute_elements_kernel,
+        dim=points.shape[0],
+        inputs=[points, triangles, vertex_triangle_start, vertex_triangles, vertex_node],
+        outputs=[node_position, node_normal, node_area, node_radius],
+        device=device,
+    )

@@ -1,0 +1,126 @@
+"""Bottom-up refit of the element hierarchy, once per frame.
+
+The hierarchy is stored in depth-first preorder, the threaded ("next"/"child") layout of the seed:
+a node's first child is the next node in memory (``node + 1``) and ``node_skip[node]`` is the node that
+follows its whole subtree (its ``next``). A node is a leaf exactly when ``node_skip[node] == node + 1``.
+The children of an inner node are therefore ``node + 1``, then ``node_skip`` of that, and so on until the
+parent's own skip index. Refit runs level by level, deepest first, so children are done before parents.
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def refit_nodes_kernel(
+    level_nodes: wp.array(dtype=wp.int32),
+    node_skip: wp.array(dtype=wp.int32),
+    node_position: wp.array(dtype=wp.vec3),
+    node_normal: wp.array(dtype=wp.vec3),
+    node_area: wp.array(dtype=wp.float32),
+    node_radius: wp.array(dtype=wp.float32),
+):
+    node = level_nodes[wp.tid()]
+    end = node_skip[node]
+    area = float(0.0)
+    weighted_position = wp.vec3(0.0)
+    mean_position = wp.vec3(0.0)
+    normal_sum = wp.vec3(0.0)
+    count = float(0.0)
+    child = node + 1
+    while child < end:
+        a = node_area[child]
+        area += a
+        weighted_position += a * node_position[child]
+        mean_position += node_position[child]
+        normal_sum += a * node_normal[child]
+        count += 1.0
+        child = node_skip[child]
+    position = mean_position / count
+    if area > 0.0:
+        position = weighted_position / area
+    # Bounding radius: a sphere about the new centre that covers every child's sphere.
+    radius = float(0.0)
+    child = node + 1
+    while child < end:
+        radius = wp.max(radius, wp.length(node_position[child] - position) + node_radius[child])
+        child = node_skip[child]
+    length = wp.length(normal_sum)
+    if length > 0.0:
+        node_normal[node] = normal_sum / length
+    else:
+        node_normal[node] = wp.vec3(0.0)
+    node_position[node] = position
+    node_area[node] = area
+    node_radius[node] = radius
+
+
+@wp.kernel
+def refit_weights_kernel(
+    level_nodes: wp.array(dtype=wp.int32),
+    node_skip: wp.array(dtype=wp.int32),
+    node_area: wp.array(dtype=wp.float32),
+    node_weight: wp.array(dtype=wp.float32),
+):
+    node = level_nodes[wp.tid()]
+    end = node_skip[node]
+    area = float(0.0)
+    weighted = float(0.0)
+    plain = float(0.0)
+    count = float(0.0)
+    child = node + 1
+    while child < end:
+        a = node_area[child]
+        area += a
+        weighted += a * node_weight[child]
+        plain += node_weight[child]
+        count += 1.0
+        child = node_skip[child]
+    if area > 0.0:
+        node_weight[node] = weighted / area
+    else:
+        node_weight[node] = plain / count
+
+
+def refit_nodes(levels, node_skip, node_position, node_normal, node_area, node_radius, *, device="cpu") -> None:
+    """Recompute every inner node from its children, deepest level first.
+
+    Args:
+        levels: Inner-node indices per depth, deepest first, each an int32 ``wp.array``.
+        node_skip: Preorder skip ("next") index per node, int32, shape [node_count].
+        node_position: Area-weighted mean position (world units), vec3, shape [node_count]; inner entries written.
+        node_normal: Normalised area-weighted normal, vec3, shape [node_count]; inner entries written.
+        node_area: Summed area (world units squared), float32, shape [node_count]; inner entries written.
+        node_radius: Radius that covers the children's spheres, float32, shape [node_count]; inner entries written.
+        device: Warp device.
+    """
+    for level in levels:
+        wp.launch(
+            refit_nodes_kernel,
+            dim=level.shape[0],
+            inputs=[level, node_skip],
+            outputs=[node_position, node_normal, node_area, node_radius],
+            device=device,
+        )
+
+
+def refit_weights(levels, node_skip, node_area, node_weight, *, device="cpu") -> None:
+    """Set every inner node's emitter weight to the area-weighted mean of its children's, deepest level first.
+
+    Args:
+        levels: Inner-node indices per depth, deepest first.
+        node_skip: Preorder skip index per node, shape [node_count].
+        node_area: Node areas, shape [node_count].
+        node_weight: Emitter weights (accessibility of the previous pass) in [0, 1], shape [node_count];
+            leaf entries are read, inner entries written.
+        device: Warp device.
+    """
+    for level in levels:
+        wp.launch(
+            refit_weights_kernel,
+            dim=level.shape[0],
+            inputs=[level, node_skip, node_area],
+            outputs=[node_weight],
+            device=device,
+        )

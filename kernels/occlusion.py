@@ -1,0 +1,181 @@
+"""Occlusion passes: each receiver walks the threaded hierarchy and sums element shadow terms.
+
+Conventions: ``v`` is the unit vector from the receiver to the emitter, ``r`` their distance, ``A`` the emitter
+area, ``n_e``/``n_r`` the emitter/receiver normals. An emitter whose normal points away from the receiver
+(``dot(n_e, v) > 0``) shows the receiver its back side, which is what casts shadows in Bunnell's method.
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+SHADOW_LISTING_14_1 = wp.constant(0)
+"""GPU Gems 2 listing 14-1: ``(1 - 1/sqrt(1 + A/(pi r^2))) * sat(dot(n_e, v)) * sat(4 dot(n_r, v))``."""
+SHADOW_FORM_FACTOR = wp.constant(1)
+"""Cosine form factor of a disk: ``A cos_e cos_r / (pi r^2 + A)``."""
+
+SIDE_BACK = wp.constant(0)
+"""The emitter shadows receivers that see its back (Bunnell; right for closed surfaces)."""
+SIDE_FRONT = wp.constant(1)
+"""The emitter shadows receivers that see its front (Hoberock & Jia)."""
+SIDE_BOTH = wp.constant(2)
+"""The emitter shadows from either side (right for open sheets: a ground plane, cloth)."""
+
+
+@wp.func
+def emitter_cosine(side: wp.int32, cos_e: float):
+    if side == SIDE_BACK:
+        return wp.clamp(cos_e, 0.0, 1.0)
+    if side == SIDE_FRONT:
+        return wp.clamp(-cos_e, 0.0, 1.0)
+    return wp.min(wp.abs(cos_e), 1.0)
+
+
+@wp.func
+def shadow_term(shadow: wp.int32, r2: float, cos_e: float, cos_r: float, area: float):
+    """Fraction of the receiver's cosine-weighted hemisphere that one emitter disk blocks (before weighting)."""
+    if shadow == SHADOW_LISTING_14_1:
+        return (1.0 - 1.0 / wp.sqrt(1.0 + area / (wp.pi * r2))) * cos_e * wp.clamp(4.0 * cos_r, 0.0, 1.0)
+    return area * cos_e * wp.clamp(cos_r, 0.0, 1.0) / (wp.pi * r2 + area)
+
+
+@wp.kernel
+def occlusion_pass_kernel(
+    receiver_node: wp.array(dtype=wp.int32),
+    node_skip: wp.array(dtype=wp.int32),
+    node_position: wp.array(dtype=wp.vec3),
+    node_normal: wp.array(dtype=wp.vec3),
+    node_area: wp.array(dtype=wp.float32),
+    node_radius: wp.array(dtype=wp.float32),
+    node_side: wp.array(dtype=wp.int32),
+    node_weight: wp.array(dtype=wp.float32),
+    shadow: wp.int32,
+    refine_squared: float,
+    receiver_offset: wp.int32,
+    accessibility: wp.array(dtype=wp.float32),
+    bent_normal: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid() + receiver_offset
+    me = receiver_node[i]
+    p = node_position[me]
+    n = node_normal[me]
+    node_count = node_skip.shape[0]
+    total = float(0.0)
+    bent = n
+    node = int(0)
+    while node < node_count:
+        d = node_position[node] - p
+        r2 = wp.dot(d, d)
+        skip = node_skip[node]
+        rad = node_radius[node]
+        if skip > node + 1 and r2 < refine_squared * rad * rad:
+            # Too close for the group's single disk: descend into its children (the next node in preorder).
+            node = node + 1
+        else:
+            if node != me and r2 > 0.0:
+                v = d / wp.sqrt(r2)
+                cos_e = emitter_cosine(node_side[node], wp.dot(node_normal[node], v))
+                cos_r = wp.dot(n, v)
+                if cos_e > 0.0 and cos_r > 0.0:
+                    s = shadow_term(shadow, r2, cos_e, cos_r, node_area[node]) * node_weight[node]
+                    total += s
+                    bent -= s * v
+            node = skip
+    accessibility[i] = wp.clamp(1.0 - total, 0.0, 1.0)
+    length = wp.length(bent)
+    if length > 0.0:
+        bent_normal[i] = bent / length
+    else:
+        bent_normal[i] = n
+
+
+@wp.kernel
+def scatter_weights_kernel(
+    receiver_node: wp.array(dtype=wp.int32),
+    accessibility: wp.array(dtype=wp.float32),
+    node_weight: wp.array(dtype=wp.float32),
+):
+    i = wp.tid()
+    node_weight[receiver_node[i]] = accessibility[i]
+
+
+def occlusion_pass(
+    receiver_node,
+    node_skip,
+    node_position,
+    node_normal,
+    node_area,
+    node_radius,
+    node_side,
+    node_weight,
+    accessibility,
+    bent_normal,
+    *,
+    shadow: int,
+    refine: float,
+    receiver_start: int = 0,
+    receiver_count: int | None = None,
+    device: str = "cpu",
+) -> None:
+    """One occlusion pass over a range of receivers.
+
+    Args:
+        receiver_node: Leaf node of each receiver, int32, shape [receiver_count].
+        node_skip: Preorder skip index per node, int32, shape [node_count].
+        node_position: Node positions (world units), vec3, shape [node_count].
+        node_normal: Node unit normals, vec3, shape [node_count].
+        node_area: Node areas (world units squared), float32, shape [node_count].
+        node_radius: Node bounding radii (world units), float32, shape [node_count].
+        node_side: Which side of each node casts shadows (``SIDE_*``), int32, shape [node_count].
+        node_weight: Emitter weight per node (previous pass accessibility; 1 in pass 1), shape [node_count].
+        accessibility: Output per-receiver accessibility in [0, 1], float32, shape [receiver_count].
+        bent_normal: Output per-receiver unit bent normal (world space), vec3, shape [receiver_count].
+        shadow: ``SHADOW_LISTING_14_1`` or ``SHADOW_FORM_FACTOR``.
+        refine: Descend into a group when the receiver is closer than ``refine`` times its bounding radius;
+            ``inf`` always descends (the brute-force all-pairs sum).
+        receiver_start: First receiver of this launch (for sharding one pass across threads).
+        receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
+        device: Warp device.
+    """
+    if receiver_count is None:
+        receiver_count = receiver_node.shape[0] - receiver_start
+    if receiver_count <= 0:
+        return
+    refine_squared = float(min(refine * refine, 3.0e38))
+    wp.launch(
+        occlusion_pass_kernel,
+        dim=receiver_count,
+        inputs=[
+            receiver_node,
+            node_skip,
+            node_position,
+            node_normal,
+            node_area,
+            node_radius,
+            node_side,
+            node_weight,
+            int(shadow),
+            refine_squared,
+            int(receiver_start),
+        ],
+        outputs=[accessibility, bent_normal],
+        device=device,
+    )
+
+
+def scatter_weights(receiver_node, accessibility, node_weight, *, device: str = "cpu") -> None:
+    """Copy per-receiver accessibility into the emitter weights of their leaf nodes.
+
+    Args:
+        receiver_node: Leaf node of each receiver, int32, shape [receiver_count].
+        accessibility: Accessibility per receiver, float32, shape [receiver_count].
+        node_weight: Emitter weight per node, float32, shape [node_count]; leaf entries written.
+        device: Warp device.
+    """
+    wp.launch(
+        scatter_weights_kernel,
+        dim=receiver_node.shape[0],
+        inputs=[receiver_node, accessibility],
+        outputs=[node_weight],
+        device=device,
+    )

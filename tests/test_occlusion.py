@@ -1,0 +1,199 @@
+"""The disk method: shadow terms against closed forms, elements, and the hierarchy against a brute-force sum."""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warp_ao.kernels import occlusion as occlusion_kernels
+from warp_ao.occlusion import DiskOcclusion, DiskSettings
+from warp_ao.scene import triangulate
+from warp_ao.topology import open_vertex_mask, weld_vertices
+
+
+@wp.kernel
+def shadow_term_probe_kernel(
+    shadow: wp.int32,
+    r2: wp.array(dtype=float),
+    area: wp.array(dtype=float),
+    out: wp.array(dtype=float),
+):
+    i = wp.tid()
+    out[i] = occlusion_kernels.shadow_term(shadow, r2[i], 1.0, 1.0, area[i])
+
+
+def _probe(shadow, radius, height):
+    r2 = wp.array(np.square(height), dtype=float)
+    area = wp.array(np.pi * np.square(radius), dtype=float)
+    out = wp.zeros(len(radius), dtype=float)
+    wp.launch(shadow_term_probe_kernel, dim=len(radius), inputs=[int(shadow), r2, area], outputs=[out], device="cpu")
+    return out.numpy()
+
+
+COAXIAL = [(0.1, 1.0), (0.5, 1.0), (1.0, 1.0), (2.0, 0.5), (3.0, 0.1), (0.01, 10.0)]
+
+
+@pytest.mark.parametrize(("radius", "height"), COAXIAL)
+def test_form_factor_matches_coaxial_disk(radius, height):
+    """The cosine form factor of a facing coaxial disk is R^2 / (R^2 + h^2)."""
+    got = _probe(occlusion_kernels.SHADOW_FORM_FACTOR, np.array([radius]), np.array([height]))[0]
+    expected = radius**2 / (radius**2 + height**2)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, err_msg=f"R={radius}, h={height}")
+
+
+@pytest.mark.parametrize(("radius", "height"), COAXIAL)
+def test_listing_14_1_is_solid_angle_fraction(radius, height):
+    """Listing 14-1's first factor on axis is 1 - cos(alpha), the disk's solid angle over 2 pi."""
+    got = _probe(occlusion_kernels.SHADOW_LISTING_14_1, np.array([radius]), np.array([height]))[0]
+    expected = 1.0 - height / math.hypot(radius, height)
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-7, err_msg=f"R={radius}, h={height}")
+
+
+def grid(n, size=2.0, height=0.0):
+    """An open quad grid in the XZ plane with normal +Y: points, counts, indices."""
+    xs = np.linspace(-size / 2, size / 2, n)
+    x, z = np.meshgrid(xs, xs, indexing="ij")
+    points = np.stack([x.ravel(), np.full(n * n, height), z.ravel()], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    quads = np.stack([idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]], axis=-1).reshape(-1, 4)
+    return points.astype(np.float32), np.full(len(quads), 4, np.int32), quads.reshape(-1).astype(np.int32)
+
+
+def sphere(radius=0.5, center=(0.0, 0.0, 0.0), segments=24, rings=12):
+    """A closed UV sphere with outward, right-handed triangles: points, triangles."""
+    import trimesh
+
+    mesh = trimesh.creation.uv_sphere(radius=radius, count=[rings, segments])
+    mesh.merge_vertices()
+    return (np.asarray(mesh.vertices) + center).astype(np.float32), np.asarray(mesh.faces, dtype=np.int32)
+
+
+def sphere_over_plane():
+    sp, st = sphere(0.5, (0.0, 0.6, 0.0))
+    gp, gc, gi = grid(24, size=3.0)
+    gt = triangulate(gc, gi)
+    points = np.concatenate([sp, gp])
+    triangles = np.concatenate([st, gt + len(sp)])
+    return points, triangles, np.array([0, len(sp), len(points)])
+
+
+def test_elements_area_and_normal():
+    """Element areas sum to the surface area; a flat grid's normals are its face normal."""
+    points, counts, indices = grid(9, size=2.0)
+    tris = triangulate(counts, indices)
+    disk = DiskOcclusion(tris, points, workers=1)
+    disk.update(points)
+    _, normal, area = disk.elements()
+    np.testing.assert_allclose(area.sum(), 4.0, rtol=1e-5, err_msg="element areas must sum to the grid area")
+    np.testing.assert_allclose(normal, np.tile([0.0, 1.0, 0.0], (len(points), 1)), atol=1e-6)
+    # A corner vertex touches 1 or 2 triangles of one quad (area 1/16): a third of those.
+    corner_area = area[0]
+    assert corner_area in (pytest.approx(1 / 16 / 2 / 3, rel=1e-5), pytest.approx(1 / 16 / 3, rel=1e-5))
+
+
+def test_left_handed_flips_normals():
+    points, counts, indices = grid(5)
+    right = DiskOcclusion(triangulate(counts, indices), points, workers=1)
+    left = DiskOcclusion(triangulate(counts, indices, left_handed=True), points, workers=1)
+    right.update(points)
+    left.update(points)
+    np.testing.assert_allclose(left.elements()[1], -right.elements()[1], atol=1e-6)
+
+
+def brute_force(points, triangles, *, passes, shadow, side):
+    """All-pairs disk sum in float64 numpy, independent of the kernels (per-vertex elements, no hierarchy)."""
+    p = points.astype(np.float64)
+    tri = triangles
+    cross = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])
+    normal_sum = np.zeros_like(p)
+    area = np.zeros(len(p))
+    for k in range(3):
+        np.add.at(normal_sum, tri[:, k], cross)
+        np.add.at(area, tri[:, k], np.linalg.norm(cross, axis=1) / 6.0)
+    normal = normal_sum / np.maximum(np.linalg.norm(normal_sum, axis=1, keepdims=True), 1e-300)
+    d = p[None, :, :] - p[:, None, :]  # receiver i -> emitter j
+    r2 = np.einsum("ijk,ijk->ij", d, d)
+    np.fill_diagonal(r2, np.inf)
+    v = d / np.sqrt(r2)[..., None]
+    cos_e = np.einsum("jk,ijk->ij", normal, v)
+    cos_e = {"back": np.clip(cos_e, 0, 1), "front": np.clip(-cos_e, 0, 1), "both": np.abs(cos_e)}[side]
+    cos_r = np.einsum("ik,ijk->ij", normal, v)
+    a = area[None, :]
+    if shadow == "form-factor":
+        s = a * cos_e * np.clip(cos_r, 0, 1) / (np.pi * r2 + a)
+    else:
+        s = (1 - 1 / np.sqrt(1 + a / (np.pi * r2))) * cos_e * np.clip(4 * cos_r, 0, 1)
+    s = np.where(cos_r > 0, s, 0.0)
+    weight = np.ones(len(p))
+    for _ in range(passes):
+        accessibility = np.clip(1 - (s * weight[None, :]).sum(axis=1), 0, 1)
+        weight = accessibility
+    return accessibility
+
+
+@pytest.mark.parametrize("shadow", ["form-factor", "listing-14-1"])
+@pytest.mark.parametrize(("passes", "side"), [(1, "back"), (2, "back"), (3, "both"), (2, "front")])
+def test_always_descending_equals_brute_force(shadow, passes, side):
+    """With a criterion that always descends, the walk is the all-pairs sum (float32 against float64)."""
+    points, triangles, start = sphere_over_plane()
+    settings = DiskSettings(passes=passes, shadow_term=shadow, refine=math.inf, emitter_side=side)
+    got, _ = DiskOcclusion(triangles, points, start, settings=settings).compute(points)
+    expected = brute_force(points, triangles, passes=passes, shadow=shadow, side=side)
+    np.testing.assert_allclose(got, expected, atol=2e-5, err_msg="hierarchy walk that always descends != brute force")
+    assert expected.min() < 0.8, "the scene must contain strongly occluded receivers"
+
+
+@pytest.mark.parametrize(("refine", "mean_tol", "max_tol"), [(2.0, 0.02, 0.08), (3.0, 0.008, 0.04)])
+def test_default_criterion_close_to_brute_force(refine, mean_tol, max_tol):
+    """The default refinement stays within stated bounds of the all-pairs sum, and visits far fewer nodes."""
+    points, triangles, start = sphere_over_plane()
+    exact, _ = DiskOcclusion(triangles, points, start, settings=DiskSettings(refine=math.inf)).compute(points)
+    got, _ = DiskOcclusion(triangles, points, start, settings=DiskSettings(refine=refine)).compute(points)
+    error = np.abs(got - exact)
+    assert error.mean() < mean_tol, f"mean |hierarchy - brute force| = {error.mean():.4f} at refine {refine}"
+    assert error.max() < max_tol, f"max |hierarchy - brute force| = {error.max():.4f} at refine {refine}"
+
+
+def test_threads_match_single_thread():
+    points, triangles, start = sphere_over_plane()
+    one, bent_one = DiskOcclusion(triangles, points, start, workers=1).compute(points)
+    two, bent_two = DiskOcclusion(triangles, points, start, workers=2).compute(points)
+    np.testing.assert_array_equal(one, two)
+    np.testing.assert_array_equal(bent_one, bent_two)
+
+
+def test_bent_normal_points_away_from_occluder():
+    """Under a sphere, the ground's bent normal tilts away from the sphere's centre."""
+    points, triangles, start = sphere_over_plane()
+    _, bent = DiskOcclusion(triangles, points, start).compute(points)
+    ground = np.arange(start[1], start[2])
+    p = points[ground]
+    near = (np.hypot(p[:, 0], p[:, 2]) > 0.4) & (np.hypot(p[:, 0], p[:, 2]) < 0.9)
+    radial = p[near] * np.array([1.0, 0.0, 1.0])
+    outward = np.einsum("ij,ij->i", bent[ground][near], radial)
+    assert (outward > 0).mean() > 0.95, "bent normals near the contact should lean away from the sphere"
+    np.testing.assert_allclose(np.linalg.norm(bent, axis=1), 1.0, atol=1e-5)
+
+
+def test_open_parts_after_welding():
+    """A sphere split at a seam is closed once welded; a plane is open."""
+    points, triangles = sphere()
+    # Split: duplicate every vertex of half the triangles, as a glTF export does at UV seams.
+    half = len(triangles) // 2
+    dup = points[triangles[:half].reshape(-1)]
+    split_points = np.concatenate([points, dup])
+    split_tris = triangles.copy()
+    split_tris[:half] = len(points) + np.arange(3 * half).reshape(-1, 3)
+    assert not open_vertex_mask(split_points, split_tris).any(), "a welded sphere is closed"
+    assert len(np.unique(weld_vertices(split_points))) == len(points)
+    gp, gc, gi = grid(6)
+    assert open_vertex_mask(gp, triangulate(gc, gi)).all(), "a plane is open"
+
+
+def test_triangulate_polygons():
+    counts = np.array([3, 4, 5])
+    indices = np.arange(12)
+    tris = triangulate(counts, indices)
+    np.testing.assert_array_equal(tris, [[0, 1, 2], [3, 4, 5], [3, 5, 6], [7, 8, 9], [7, 9, 10], [7, 10, 11]])
+    np.testing.assert_array_equal(triangulate(counts, indices, left_handed=True)[:, [0, 2, 1]], tris)

@@ -1,0 +1,122 @@
+"""Grouping of disk elements into a hierarchy, built once from the rest pose.
+
+Topology never changes, so the grouping is built once per mesh and only the node values are refitted each
+frame (:mod:`warp_ao.kernels.hierarchy`). Nodes are stored in depth-first preorder: a node's first child is
+``node + 1`` and ``skip[node]`` is the node after its subtree, which gives the seed's stackless
+``next``/``child`` walk. The per-mesh trees are laid one after another, so the last skip of one mesh's root is the
+next mesh's root and one walk covers every mesh.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Hierarchy:
+    """The fixed part of the element hierarchy.
+
+    Attributes:
+        node_skip: Preorder skip ("next") index per node, int32, shape [node_count]; a leaf has
+            ``node_skip[i] == i + 1``.
+        vertex_node: Leaf node of each vertex, int32, shape [vertex_count].
+        node_vertex: Vertex of each leaf node, or -1 for an inner node, int32, shape [node_count].
+        levels: Inner-node indices grouped by depth, deepest first (refit order); each int32.
+        mesh_root: Root node of each mesh, int32, shape [mesh_count].
+    """
+
+    node_skip: np.ndarray
+    vertex_node: np.ndarray
+    node_vertex: np.ndarray
+    levels: list[np.ndarray]
+    mesh_root: np.ndarray
+
+    @property
+    def node_count(self) -> int:
+        return len(self.node_skip)
+
+    @property
+    def inner_count(self) -> int:
+        return int(np.count_nonzero(self.node_vertex < 0))
+
+
+def _split(ids: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Median split of ``ids`` along the longest axis of their bounding box."""
+    p = positions[ids]
+    axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
+    half = len(ids) // 2
+    order = np.argpartition(p[:, axis], half)
+    return ids[order[:half]], ids[order[half:]]
+
+
+def build_hierarchy(
+    rest_positions: np.ndarray,
+    mesh_vertex_start: np.ndarray,
+    *,
+    leaf_size: int = 4,
+    branching: int = 4,
+) -> Hierarchy:
+    """Group every mesh's elements by recursive median splits of their rest positions.
+
+    Args:
+        rest_positions: Rest-pose element positions (world units), shape [vertex_count, 3].
+        mesh_vertex_start: First vertex of each mesh plus the end, shape [mesh_count + 1]; groups never mix meshes.
+        leaf_size: Largest group whose children are the elements themselves.
+        branching: Children per inner node above the leaf groups (a power of two: 2, 4 or 8).
+
+    Returns:
+        The preorder hierarchy over all meshes.
+    """
+    positions = np.asarray(rest_positions, dtype=np.float64)
+    vertex_count = len(positions)
+    splits = max(1, int(round(np.log2(max(branching, 2)))))
+    skip: list[int] = []
+    node_vertex: list[int] = []
+    depth: list[int] = []
+    mesh_root = []
+
+    def emit(ids: np.ndarray, level: int) -> None:
+        index = len(skip)
+        if len(ids) == 1:
+            skip.append(index + 1)
+            node_vertex.append(int(ids[0]))
+            depth.append(level)
+            return
+        skip.append(-1)
+        node_vertex.append(-1)
+        depth.append(level)
+        if len(ids) <= leaf_size:
+            children = [ids[i : i + 1] for i in range(len(ids))]
+        else:
+            children = [ids]
+            for _ in range(splits):
+                children = [half for group in children for half in (_split(group, positions) if len(group) > 1 else (group,))]
+        for child in children:
+            emit(child, level + 1)
+        skip[index] = len(skip)
+
+    starts = np.asarray(mesh_vertex_start, dtype=np.int64)
+    for m in range(len(starts) - 1):
+        ids = np.arange(starts[m], starts[m + 1])
+        if len(ids) == 0:
+            mesh_root.append(-1)
+            continue
+        mesh_root.append(len(skip))
+        emit(ids, 0)
+
+    node_skip = np.asarray(skip, dtype=np.int32)
+    node_vertex_arr = np.asarray(node_vertex, dtype=np.int32)
+    depth_arr = np.asarray(depth, dtype=np.int32)
+    vertex_node = np.full(vertex_count, -1, dtype=np.int32)
+    leaves = np.nonzero(node_vertex_arr >= 0)[0]
+    vertex_node[node_vertex_arr[leaves]] = leaves
+    inner = np.nonzero(node_vertex_arr < 0)[0]
+    levels = []
+    if len(inner):
+        for d in range(int(depth_arr[inner].max()), -1, -1):
+            level = inner[depth_arr[inner] == d].astype(np.int32)
+            if len(level):
+                levels.append(level)
+    return Hierarchy(node_skip, vertex_node, node_vertex_arr, levels, np.asarray(mesh_root, dtype=np.int32))

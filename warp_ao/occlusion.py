@@ -1,0 +1,281 @@
+"""The disk method on the host: elements, hierarchy refit and occlusion passes for one frame of points.
+
+:class:`DiskOcclusion` holds everything that is fixed for a scene (topology, the grouping, which parts are
+open) and, per frame, runs ``elements -> refit -> passes`` on the Warp device. One pass is sharded across
+threads: Warp CPU launches run on one thread each and release the GIL.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from warp_ao.hierarchy import build_hierarchy
+from warp_ao.kernels import elements as elements_kernels
+from warp_ao.kernels import hierarchy as hierarchy_kernels
+from warp_ao.kernels import occlusion as occlusion_kernels
+from warp_ao.scene import InputError
+from warp_ao.topology import open_vertex_mask
+
+SHADOW_TERMS = {
+    "form-factor": occlusion_kernels.SHADOW_FORM_FACTOR,
+    "listing-14-1": occlusion_kernels.SHADOW_LISTING_14_1,
+}
+"""Selectable shadow terms (see :mod:`warp_ao.kernels.occlusion`)."""
+
+EMITTER_SIDES = ("auto", "back", "front", "both")
+"""Which side of an emitter casts shadows; ``auto`` is back for closed parts and both sides for open parts."""
+
+
+@dataclass(frozen=True)
+class DiskSettings:
+    """Settings of the disk method.
+
+    Attributes:
+        passes: Occlusion passes; pass k > 1 weights each emitter by its own accessibility from pass k - 1.
+        shadow_term: ``"form-factor"`` or ``"listing-14-1"``.
+        refine: Descend into a group when closer than ``refine`` bounding radii; ``math.inf`` is brute force.
+        emitter_side: One of :data:`EMITTER_SIDES`.
+        leaf_size: Elements per lowest group.
+        branching: Children per inner node.
+    """
+
+    passes: int = 2
+    shadow_term: str = "form-factor"
+    refine: float = 2.0
+    emitter_side: str = "auto"
+    leaf_size: int = 4
+    branching: int = 4
+
+    def validate(self) -> None:
+        """Raise :class:`InputError` for out-of-range settings."""
+        if self.passes < 1:
+            raise InputError(f"passes must be at least 1, got {self.passes}")
+        if self.shadow_term not in SHADOW_TERMS:
+            raise InputError(f"unknown shadow term {self.shadow_term!r}; choose from {', '.join(SHADOW_TERMS)}")
+        if not self.refine >= 1.0:
+            raise InputError(f"refine must be >= 1 bounding radius, got {self.refine}")
+        if self.emitter_side not in EMITTER_SIDES:
+            raise InputError(f"unknown emitter side {self.emitter_side!r}; choose from {', '.join(EMITTER_SIDES)}")
+
+
+def default_workers() -> int:
+    """Worker threads used when none is given: every core this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class DiskOcclusion:
+    """Per-frame disk-based accessibility for a fixed set of triangle meshes.
+
+    Args:
+        triangles: Triangle vertex indices into the concatenated vertices, shape [triangle_count, 3].
+        rest_points: Rest-pose vertex positions (world units), shape [vertex_count, 3]; used for grouping and
+            for finding open parts.
+        mesh_vertex_start: First vertex of each mesh plus the end, shape [mesh_count + 1].
+        receivers: Vertices whose accessibility is returned, shape [receiver_count]; default all.
+        settings: Disk-method settings.
+        workers: Threads one pass is sharded across; default every core.
+        device: Warp device.
+    """
+
+    def __init__(
+        self,
+        triangles: np.ndarray,
+        rest_points: np.ndarray,
+        mesh_vertex_start: np.ndarray | None = None,
+        *,
+        receivers: np.ndarray | None = None,
+        settings: DiskSettings | None = None,
+        workers: int | None = None,
+        device: str = "cpu",
+    ):
+        self.settings = settings or DiskSettings()
+        self.settings.validate()
+        self.device = device
+        self.workers = workers or default_workers()
+        rest = np.asarray(rest_points, dtype=np.float32).reshape(-1, 3)
+        tris = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)
+        self.vertex_count = len(rest)
+        if mesh_vertex_start is None:
+            mesh_vertex_start = np.array([0, self.vertex_count])
+        self.hierarchy = build_hierarchy(
+            rest, mesh_vertex_start, leaf_size=self.settings.leaf_size, branching=self.settings.branching
+        )
+        h = self.hierarchy
+        node_count = h.node_count
+        tri_start, tri_ids = elements_kernels.vertex_triangle_table(tris, self.vertex_count)
+
+        side = self._node_sides(rest, tris)
+        with wp.ScopedDevice(device):
+            self._triangles = wp.array(tris.reshape(-1), dtype=wp.int32)
+            self._tri_start = wp.array(tri_start, dtype=wp.int32)
+            self._tri_ids = wp.array(tri_ids, dtype=wp.int32)
+            self._vertex_node = wp.array(h.vertex_node, dtype=wp.int32)
+            self._node_skip = wp.array(h.node_skip, dtype=wp.int32)
+            self._levels = [wp.array(level, dtype=wp.int32) for level in h.levels]
+            self._node_side = wp.array(side, dtype=wp.int32)
+            self.node_position = wp.zeros(node_count, dtype=wp.vec3)
+            self.node_normal = wp.zeros(node_count, dtype=wp.vec3)
+            self.node_area = wp.zeros(node_count, dtype=wp.float32)
+            self.node_radius = wp.zeros(node_count, dtype=wp.float32)
+            self._ones = wp.ones(node_count, dtype=wp.float32)
+            self._node_weight = wp.ones(node_count, dtype=wp.float32)
+            self._all_accessibility = wp.zeros(self.vertex_count, dtype=wp.float32)
+            self._all_bent = wp.zeros(self.vertex_count, dtype=wp.vec3)
+            if receivers is None:
+                self.receivers = np.arange(self.vertex_count)
+                self._receiver_node = self._vertex_node
+            else:
+                self.receivers = np.asarray(receivers, dtype=np.int64)
+                self._receiver_node = wp.array(h.vertex_node[self.receivers], dtype=wp.int32)
+            self._accessibility = wp.zeros(len(self.receivers), dtype=wp.float32)
+            self._bent = wp.zeros(len(self.receivers), dtype=wp.vec3)
+        # Load (compile or fetch from the kernel cache) before threads race to do it.
+        for module in (elements_kernels, hierarchy_kernels, occlusion_kernels):
+            wp.load_module(module, device=device)
+        self._pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
+
+    def _node_sides(self, rest: np.ndarray, tris: np.ndarray) -> np.ndarray:
+        """Shadow-casting side of every node (``SIDE_*``), decided per welded connected part."""
+        h = self.hierarchy
+        mode = self.settings.emitter_side
+        k = occlusion_kernels
+        if mode != "auto":
+            value = {"back": k.SIDE_BACK, "front": k.SIDE_FRONT, "both": k.SIDE_BOTH}[mode]
+            return np.full(h.node_count, int(value), dtype=np.int32)
+        open_vertex = open_vertex_mask(rest, tris)
+        vertex_side = np.where(open_vertex, int(k.SIDE_BOTH), int(k.SIDE_BACK)).astype(np.int32)
+        side = np.zeros(h.node_count, dtype=np.int32)
+        leaves = h.node_vertex >= 0
+        side[leaves] = vertex_side[h.node_vertex[leaves]]
+        # An inner node takes the side of most of its leaves (groups rarely straddle parts).
+        open_leaf = np.zeros(h.node_count, dtype=np.float64)
+        open_leaf[leaves] = open_vertex[h.node_vertex[leaves]]
+        prefix = np.concatenate([[0.0], np.cumsum(open_leaf)])
+        leaf_prefix = np.concatenate([[0], np.cumsum(leaves)])
+        inner = np.nonzero(~leaves)[0]
+        opened = prefix[h.node_skip[inner]] - prefix[inner]
+        total = leaf_prefix[h.node_skip[inner]] - leaf_prefix[inner]
+        side[inner] = np.where(opened * 2 > total, int(k.SIDE_BOTH), int(k.SIDE_BACK))
+        return side
+
+    def close(self) -> None:
+        """Stop the worker threads."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def __del__(self):
+        self.close()
+
+    def update(self, points) -> None:
+        """Recompute elements and refit the hierarchy for this frame's points.
+
+        Args:
+            points: World-space vertex positions, shape [vertex_count, 3]: a numpy array or a vec3 ``wp.array``
+                on this device.
+        """
+        if not isinstance(points, wp.array):
+            points = wp.array(np.asarray(points, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=self.device)
+        self._points = points
+        elements_kernels.compute_elements(
+            points,
+            self._triangles,
+            self._tri_start,
+            self._tri_ids,
+            self._vertex_node,
+            self.node_position,
+            self.node_normal,
+            self.node_area,
+            self.node_radius,
+            device=self.device,
+        )
+        hierarchy_kernels.refit_nodes(
+            self._levels,
+            self._node_skip,
+            self.node_position,
+            self.node_normal,
+            self.node_area,
+            self.node_radius,
+            device=self.device,
+        )
+
+    def _pass(self, receiver_node: wp.array, weight: wp.array, accessibility: wp.array, bent: wp.array) -> None:
+        count = receiver_node.shape[0]
+        shadow = int(SHADOW_TERMS[self.settings.shadow_term])
+
+        def launch(start: int, stop: int) -> None:
+            occlusion_kernels.occlusion_pass(
+                receiver_node,
+                self._node_skip,
+                self.node_position,
+                self.node_normal,
+                self.node_area,
+                self.node_radius,
+                self._node_side,
+                weight,
+                accessibility,
+                bent,
+                shadow=shadow,
+                refine=self.settings.refine,
+                receiver_start=start,
+                receiver_count=stop - start,
+                device=self.device,
+            )
+
+        if self._pool is None or count < 256 or self.device != "cpu":
+            launch(0, count)
+            return
+        # More shards than threads, so that uneven regions (dense contact areas) balance out.
+        shards = min(count // 64, 8 * self.workers)
+        bounds = np.linspace(0, count, shards + 1).astype(int)
+        list(self._pool.map(launch, bounds[:-1], bounds[1:]))
+
+    def compute(self, points=None) -> tuple[np.ndarray, np.ndarray]:
+        """Accessibility and bent normals of the receivers for one frame.
+
+        Args:
+            points: World-space vertex positions, shape [vertex_count, 3]; None reuses the last :meth:`update`.
+
+        Returns:
+            ``(accessibility, bent_normal)``: per-receiver accessibility in [0, 1], float32, shape
+            [receiver_count], and unit bent normals in world space, float32, shape [receiver_count, 3].
+        """
+        if points is not None:
+            self.update(points)
+        passes = self.settings.passes
+        weight = self._ones
+        for _ in range(passes - 1):
+            # Every element is an emitter, so intermediate passes need every element's accessibility.
+            self._pass(self._vertex_node, weight, self._all_accessibility, self._all_bent)
+            occlusion_kernels.scatter_weights(
+                self._vertex_node, self._all_accessibility, self._node_weight, device=self.device
+            )
+            hierarchy_kernels.refit_weights(
+                self._levels, self._node_skip, self.node_area, self._node_weight, device=self.device
+            )
+            weight = self._node_weight
+        self._pass(self._receiver_node, weight, self._accessibility, self._bent)
+        return self._accessibility.numpy().copy(), self._bent.numpy().copy()
+
+    def elements(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """This frame's disk elements in vertex order.
+
+        Returns:
+            ``(position, normal, area)``: shapes [vertex_count, 3], [vertex_count, 3], [vertex_count];
+            world units, unit normals (zero where degenerate), world units squared.
+        """
+        leaf = self.hierarchy.vertex_node
+        return (
+            self.node_position.numpy()[leaf],
+            self.node_normal.numpy()[leaf],
+            self.node_area.numpy()[leaf],
+        )
+

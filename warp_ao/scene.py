@@ -1,0 +1,171 @@
+"""Plain-array description of a scene: what the USD reader produces and the per-frame pipeline consumes.
+
+Nothing here imports ``pxr``. Matrices follow USD's row-vector convention (``p' = p @ M``, translation in the
+last row), float64, so that values read from a stage can be stored without reinterpretation; the kernels
+receive them transposed to Warp's column convention.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class InputError(ValueError):
+    """Invalid user input (file, frame spec, mesh path, arrays). The CLI prints its message as one line."""
+
+
+@dataclass
+class BlendShapes:
+    """Sparse blend-shape sub-shapes of one mesh, as ``UsdSkel.BlendShapeQuery`` describes them.
+
+    Attributes:
+        point_indices: Point index per offset, int32, shape [offset_count].
+        offsets: Point offsets in the mesh's rest space, float32, shape [offset_count, 3].
+        subshape_start: Start of each sub-shape in ``point_indices``/``offsets``, int32, shape [subshape_count + 1].
+    """
+
+    point_indices: np.ndarray
+    offsets: np.ndarray
+    subshape_start: np.ndarray
+
+    @property
+    def subshape_count(self) -> int:
+        return len(self.subshape_start) - 1
+
+
+@dataclass
+class SkinBinding:
+    """How one mesh is skinned to a skeleton.
+
+    Attributes:
+        skeleton_index: Index into :attr:`Scene.skeletons`.
+        joint_indices: Influencing joint per point and slot, already mapped to the skeleton's joint order,
+            int32, shape [point_count, influence_count].
+        joint_weights: Normalised weight per point and slot, float32, shape [point_count, influence_count].
+        geom_bind_transform: Mesh space to bind space, float64, shape [4, 4] (row-vector convention).
+        method: ``"classicLinear"`` or ``"dualQuaternion"``.
+        blend_shapes: Sparse sub-shapes, or None when the mesh has no blend shapes.
+    """
+
+    skeleton_index: int
+    joint_indices: np.ndarray
+    joint_weights: np.ndarray
+    geom_bind_transform: np.ndarray
+    method: str = "classicLinear"
+    blend_shapes: BlendShapes | None = None
+
+
+@dataclass
+class Skeleton:
+    """A skeleton instance (a UsdSkel binding's skeleton query) with its joint count and prim path."""
+
+    path: str
+    joint_count: int
+
+
+@dataclass
+class Mesh:
+    """One mesh that takes part (occludes, and is baked unless not a target).
+
+    Attributes:
+        path: USD prim path.
+        rest_points: Points at the rest/default pose in mesh space, float32, shape [point_count, 3].
+        face_vertex_counts: Vertices per face, int32, shape [face_count].
+        face_vertex_indices: Flattened face vertex indices, int32, shape [sum(face_vertex_counts)].
+        left_handed: True for ``orientation = "leftHanded"``.
+        skin: Skinning binding, or None for unskinned meshes.
+        animated_points: True when ``points`` has time samples (read per frame).
+        animated_transform: True when the local-to-world transform may change over time.
+        target: True when the mesh's primvars are baked.
+    """
+
+    path: str
+    rest_points: np.ndarray
+    face_vertex_counts: np.ndarray
+    face_vertex_indices: np.ndarray
+    left_handed: bool = False
+    skin: SkinBinding | None = None
+    animated_points: bool = False
+    animated_transform: bool = False
+    target: bool = True
+
+    @property
+    def point_count(self) -> int:
+        return len(self.rest_points)
+
+    @property
+    def is_static(self) -> bool:
+        return self.skin is None and not self.animated_points and not self.animated_transform
+
+
+@dataclass
+class FramePose:
+    """Everything that changes per frame, as plain arrays.
+
+    Attributes:
+        skinning_transforms: Per skeleton, joint skinning transforms (``ComputeSkinningTransforms``), float64,
+            shape [joint_count, 4, 4], row-vector convention.
+        skeleton_to_world: Per skeleton, its local-to-world transform, float64, shape [4, 4].
+        mesh_to_world: Per mesh, its local-to-world transform, float64, shape [4, 4] (unused for skinned meshes,
+            whose skinned points are in skeleton space).
+        blend_shape_weights: Per mesh, sub-shape weights float32 shape [subshape_count], or None.
+        points: Per mesh, time-sampled points in mesh space float32 shape [point_count, 3], or None to use
+            ``rest_points``.
+    """
+
+    skinning_transforms: list[np.ndarray] = field(default_factory=list)
+    skeleton_to_world: list[np.ndarray] = field(default_factory=list)
+    mesh_to_world: list[np.ndarray] = field(default_factory=list)
+    blend_shape_weights: list[np.ndarray | None] = field(default_factory=list)
+    points: list[np.ndarray | None] = field(default_factory=list)
+
+
+@dataclass
+class Scene:
+    """All meshes of a stage and its skeletons, plus stage metadata copied to the output layer."""
+
+    meshes: list[Mesh]
+    skeletons: list[Skeleton] = field(default_factory=list)
+    up_axis: str = "Y"
+    meters_per_unit: float = 0.01
+    time_codes_per_second: float = 24.0
+    start_time_code: float = 0.0
+    end_time_code: float = 0.0
+    default_prim: str | None = None
+
+    @property
+    def vertex_count(self) -> int:
+        return sum(m.point_count for m in self.meshes)
+
+
+def triangulate(face_vertex_counts: np.ndarray, face_vertex_indices: np.ndarray, *, left_handed: bool = False):
+    """Fan-triangulate polygons of any size, with right-handed winding.
+
+    Args:
+        face_vertex_counts: Vertices per face, shape [face_count]. Faces with fewer than 3 vertices are dropped.
+        face_vertex_indices: Flattened vertex indices, shape [sum(face_vertex_counts)].
+        left_handed: Reverse each triangle so that the right-hand rule gives the face normal USD means.
+
+    Returns:
+        Triangle vertex indices, int32, shape [triangle_count, 3].
+    """
+    counts = np.asarray(face_vertex_counts, dtype=np.int64)
+    indices = np.asarray(face_vertex_indices, dtype=np.int64)
+    if counts.size == 0:
+        return np.zeros((0, 3), dtype=np.int32)
+    if counts.min() < 0 or counts.sum() != len(indices):
+        raise InputError(
+            f"faceVertexCounts sum to {int(counts.sum())} but faceVertexIndices has {len(indices)} entries"
+        )
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    tri_per_face = np.maximum(counts - 2, 0)
+    face_of_tri = np.repeat(np.arange(len(counts)), tri_per_face)
+    # k-th triangle of a face fans from its first vertex: (0, k+1, k+2).
+    k = np.arange(len(face_of_tri)) - np.repeat(np.cumsum(tri_per_face) - tri_per_face, tri_per_face)
+    base = starts[face_of_tri]
+    tris = np.stack([indices[base], indices[base + k + 1], indices[base + k + 2]], axis=1)
+    if left_handed:
+        tris = tris[:, [0, 2, 1]]
+    return np.ascontiguousarray(tris, dtype=np.int32)

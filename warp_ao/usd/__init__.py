@@ -1,0 +1,1 @@
+"""USD I/O: the only modules of warp-ao that import pxr."""

@@ -49,8 +49,10 @@ def occlusion_pass_kernel(
     node_radius: wp.array(dtype=wp.float32),
     node_side: wp.array(dtype=wp.int32),
     node_weight: wp.array(dtype=wp.float32),
+    node_weight_back: wp.array(dtype=wp.float32),
     shadow: wp.int32,
     refine_squared: float,
+    normal_sign: float,
     receiver_offset: wp.int32,
     accessibility: wp.array(dtype=wp.float32),
     bent_normal: wp.array(dtype=wp.vec3),
@@ -58,7 +60,7 @@ def occlusion_pass_kernel(
     i = wp.tid() + receiver_offset
     me = receiver_node[i]
     p = node_position[me]
-    n = node_normal[me]
+    n = normal_sign * node_normal[me]
     node_count = node_skip.shape[0]
     total = float(0.0)
     bent = n
@@ -74,10 +76,18 @@ def occlusion_pass_kernel(
         else:
             if node != me and r2 > 0.0:
                 v = d / wp.sqrt(r2)
-                cos_e = emitter_cosine(node_side[node], wp.dot(node_normal[node], v))
+                side = node_side[node]
+                facing = wp.dot(node_normal[node], v)
+                cos_e = emitter_cosine(side, facing)
                 cos_r = wp.dot(n, v)
                 if cos_e > 0.0 and cos_r > 0.0:
-                    s = shadow_term(shadow, r2, cos_e, cos_r, node_area[node]) * node_weight[node]
+                    # The light an emitter blocks comes from beyond it. Seen from the back, that is its normal
+                    # side, whose accessibility is node_weight; a two-sided emitter seen from the front blocks
+                    # light from its back side instead, measured by node_weight_back.
+                    weight = node_weight[node]
+                    if side == SIDE_BOTH and facing < 0.0:
+                        weight = node_weight_back[node]
+                    s = shadow_term(shadow, r2, cos_e, cos_r, node_area[node]) * weight
                     total += s
                     bent -= s * v
             node = skip
@@ -108,11 +118,13 @@ def occlusion_pass(
     node_radius,
     node_side,
     node_weight,
+    node_weight_back,
     accessibility,
     bent_normal,
     *,
     shadow: int,
     refine: float,
+    normal_sign: float = 1.0,
     receiver_start: int = 0,
     receiver_count: int | None = None,
     device: str = "cpu",
@@ -127,12 +139,15 @@ def occlusion_pass(
         node_area: Node areas (world units squared), float32, shape [node_count].
         node_radius: Node bounding radii (world units), float32, shape [node_count].
         node_side: Which side of each node casts shadows (``SIDE_*``), int32, shape [node_count].
-        node_weight: Emitter weight per node (previous pass accessibility; 1 in pass 1), shape [node_count].
+        node_weight: Emitter weight per node (previous pass accessibility of its normal side; 1 in pass 1),
+            shape [node_count].
+        node_weight_back: The same for the back side, used for two-sided emitters seen from the front.
         accessibility: Output per-receiver accessibility in [0, 1], float32, shape [receiver_count].
         bent_normal: Output per-receiver unit bent normal (world space), vec3, shape [receiver_count].
         shadow: ``SHADOW_LISTING_14_1`` or ``SHADOW_FORM_FACTOR``.
         refine: Descend into a group when the receiver is closer than ``refine`` times its bounding radius;
             ``inf`` always descends (the brute-force all-pairs sum).
+        normal_sign: -1 computes the accessibility of the receivers' back hemispheres.
         receiver_start: First receiver of this launch (for sharding one pass across threads).
         receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
         device: Warp device.
@@ -154,8 +169,10 @@ def occlusion_pass(
             node_radius,
             node_side,
             node_weight,
+            node_weight_back,
             int(shadow),
             refine_squared,
+            float(normal_sign),
             int(receiver_start),
         ],
         outputs=[accessibility, bent_normal],

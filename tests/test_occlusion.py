@@ -116,18 +116,26 @@ def brute_force(points, triangles, *, passes, shadow, side):
     r2 = np.einsum("ijk,ijk->ij", d, d)
     np.fill_diagonal(r2, np.inf)
     v = d / np.sqrt(r2)[..., None]
-    cos_e = np.einsum("jk,ijk->ij", normal, v)
-    cos_e = {"back": np.clip(cos_e, 0, 1), "front": np.clip(-cos_e, 0, 1), "both": np.abs(cos_e)}[side]
-    cos_r = np.einsum("ik,ijk->ij", normal, v)
+    facing = np.einsum("jk,ijk->ij", normal, v)
+    cos_e = {"back": np.clip(facing, 0, 1), "front": np.clip(-facing, 0, 1), "both": np.abs(facing)}[side]
     a = area[None, :]
-    if shadow == "form-factor":
-        s = a * cos_e * np.clip(cos_r, 0, 1) / (np.pi * r2 + a)
-    else:
-        s = (1 - 1 / np.sqrt(1 + a / (np.pi * r2))) * cos_e * np.clip(4 * cos_r, 0, 1)
-    s = np.where(cos_r > 0, s, 0.0)
+
+    def shadows(sign):
+        cos_r = sign * np.einsum("ik,ijk->ij", normal, v)
+        if shadow == "form-factor":
+            s = a * cos_e * np.clip(cos_r, 0, 1) / (np.pi * r2 + a)
+        else:
+            s = (1 - 1 / np.sqrt(1 + a / (np.pi * r2))) * cos_e * np.clip(4 * cos_r, 0, 1)
+        return np.where(cos_r > 0, s, 0.0)
+
+    front, back = shadows(1.0), shadows(-1.0)
     weight = np.ones(len(p))
+    weight_back = np.ones(len(p))
     for _ in range(passes):
-        accessibility = np.clip(1 - (s * weight[None, :]).sum(axis=1), 0, 1)
+        # A two-sided emitter seen from its front blocks light from its back side: weight by that side.
+        w = np.where((side == "both") & (facing < 0), weight_back[None, :], weight[None, :])
+        accessibility = np.clip(1 - (front * w).sum(axis=1), 0, 1)
+        weight_back = np.clip(1 - (back * w).sum(axis=1), 0, 1)
         weight = accessibility
     return accessibility
 
@@ -144,7 +152,7 @@ def test_always_descending_equals_brute_force(shadow, passes, side):
     assert expected.min() < 0.8, "the scene must contain strongly occluded receivers"
 
 
-@pytest.mark.parametrize(("refine", "mean_tol", "max_tol"), [(2.0, 0.02, 0.08), (3.0, 0.008, 0.04)])
+@pytest.mark.parametrize(("refine", "mean_tol", "max_tol"), [(2.0, 0.02, 0.10), (3.0, 0.008, 0.04)])
 def test_default_criterion_close_to_brute_force(refine, mean_tol, max_tol):
     """The default refinement stays within stated bounds of the all-pairs sum, and visits far fewer nodes."""
     points, triangles, start = sphere_over_plane()

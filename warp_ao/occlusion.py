@@ -127,6 +127,11 @@ class DiskOcclusion:
             self.node_radius = wp.zeros(node_count, dtype=wp.float32)
             self._ones = wp.ones(node_count, dtype=wp.float32)
             self._node_weight = wp.ones(node_count, dtype=wp.float32)
+            self._node_weight_back = wp.ones(node_count, dtype=wp.float32)
+            two_sided = np.nonzero(side[h.vertex_node] == int(occlusion_kernels.SIDE_BOTH))[0]
+            self._two_sided_node = wp.array(h.vertex_node[two_sided], dtype=wp.int32)
+            self._back_accessibility = wp.zeros(len(two_sided), dtype=wp.float32)
+            self._back_bent = wp.zeros(len(two_sided), dtype=wp.vec3)
             self._all_accessibility = wp.zeros(self.vertex_count, dtype=wp.float32)
             self._all_bent = wp.zeros(self.vertex_count, dtype=wp.vec3)
             if receivers is None:
@@ -207,7 +212,7 @@ class DiskOcclusion:
             device=self.device,
         )
 
-    def _pass(self, receiver_node: wp.array, weight: wp.array, accessibility: wp.array, bent: wp.array) -> None:
+    def _pass(self, receiver_node, weight, weight_back, accessibility, bent, normal_sign: float = 1.0) -> None:
         count = receiver_node.shape[0]
         shadow = int(SHADOW_TERMS[self.settings.shadow_term])
 
@@ -221,10 +226,12 @@ class DiskOcclusion:
                 self.node_radius,
                 self._node_side,
                 weight,
+                weight_back,
                 accessibility,
                 bent,
                 shadow=shadow,
                 refine=self.settings.refine,
+                normal_sign=normal_sign,
                 receiver_start=start,
                 receiver_count=stop - start,
                 device=self.device,
@@ -251,18 +258,26 @@ class DiskOcclusion:
         if points is not None:
             self.update(points)
         passes = self.settings.passes
-        weight = self._ones
+        weight = weight_back = self._ones
         for _ in range(passes - 1):
-            # Every element is an emitter, so intermediate passes need every element's accessibility.
-            self._pass(self._vertex_node, weight, self._all_accessibility, self._all_bent)
-            occlusion_kernels.scatter_weights(
-                self._vertex_node, self._all_accessibility, self._node_weight, device=self.device
-            )
-            hierarchy_kernels.refit_weights(
-                self._levels, self._node_skip, self.node_area, self._node_weight, device=self.device
-            )
-            weight = self._node_weight
-        self._pass(self._receiver_node, weight, self._accessibility, self._bent)
+            # Every element is an emitter, so intermediate passes need every element's accessibility, and
+            # two-sided elements also that of their back side.
+            self._pass(self._vertex_node, weight, weight_back, self._all_accessibility, self._all_bent)
+            has_back = self._two_sided_node.shape[0] > 0
+            if has_back:
+                self._pass(
+                    self._two_sided_node, weight, weight_back, self._back_accessibility, self._back_bent, -1.0
+                )
+            for receivers, values, target in (
+                (self._vertex_node, self._all_accessibility, self._node_weight),
+                (self._two_sided_node, self._back_accessibility, self._node_weight_back),
+            ):
+                if receivers.shape[0] == 0:
+                    continue
+                occlusion_kernels.scatter_weights(receivers, values, target, device=self.device)
+                hierarchy_kernels.refit_weights(self._levels, self._node_skip, self.node_area, target, device=self.device)
+            weight, weight_back = self._node_weight, self._node_weight_back
+        self._pass(self._receiver_node, weight, weight_back, self._accessibility, self._bent)
         return self._accessibility.numpy().copy(), self._bent.numpy().copy()
 
     def elements(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

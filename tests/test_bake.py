@@ -1,0 +1,228 @@
+"""End to end: the CLI and API bake real stages; the output layer follows the conventions; bad input fails cleanly."""
+
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
+
+import warp_ao
+from warp_ao.cli import main
+from warp_ao.scenes import primitives
+from warp_ao.scenes.demo import write_demo
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory) -> Path:
+    """The README's demo at its default settings, written once for this module."""
+    return write_demo(tmp_path_factory.mktemp("demo") / "demo.usda")
+
+
+@pytest.fixture(scope="module")
+def demo_baked(demo, tmp_path_factory):
+    """The demo baked by the CLI, plus the input's digest before the bake."""
+    before = digest(demo)
+    out = tmp_path_factory.mktemp("baked") / "demo_ao.usdc"
+    assert main(["bake", str(demo), "-o", str(out), "--quiet"]) == 0
+    return out, before
+
+
+def test_cli_bakes_demo(demo, demo_baked):
+    out, before = demo_baked
+    assert digest(demo) == before, "the input file must not change"
+    stage = Usd.Stage.Open(str(out))
+    source = Usd.Stage.Open(str(demo))
+    frames = np.arange(source.GetStartTimeCode(), source.GetEndTimeCode() + 1)
+    assert len(frames) >= 24
+    meshes = [p for p in source.Traverse() if p.IsA(UsdGeom.Mesh)]
+    assert len(meshes) >= 5
+    for src in meshes:
+        prim = stage.GetPrimAtPath(src.GetPath())
+        point_count = len(UsdGeom.Mesh(src).GetPointsAttr().Get())
+        ao = UsdGeom.PrimvarsAPI(prim).GetPrimvar("ao")
+        assert ao and ao.GetInterpolation() == UsdGeom.Tokens.vertex
+        assert ao.GetTypeName() == Sdf.ValueTypeNames.FloatArray
+        np.testing.assert_array_equal(ao.GetAttr().GetTimeSamples(), frames, err_msg=f"{src.GetPath()} samples")
+        for t in frames[[0, len(frames) // 2, -1]]:
+            value = np.asarray(ao.Get(t))
+            assert value.shape == (point_count,)
+            assert np.isfinite(value).all() and value.min() >= 0.0 and value.max() <= 1.0
+        bent = np.asarray(UsdGeom.PrimvarsAPI(prim).GetPrimvar("bentNormal").Get(frames[0]))
+        np.testing.assert_allclose(np.linalg.norm(bent, axis=1), 1.0, atol=1e-4)
+    # The figure really is occluded somewhere (armpits, contact), and open elsewhere.
+    all_ao = np.concatenate(
+        [UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(m.GetPath())).GetPrimvar("ao").Get(frames[-1]) for m in meshes]
+    )
+    assert all_ao.min() < 0.3 and all_ao.max() > 0.95
+
+
+def test_output_layer_conventions(demo, demo_baked):
+    out, _ = demo_baked
+    layer = Sdf.Layer.FindOrOpen(str(out))
+    source = Usd.Stage.Open(str(demo))
+    assert len(layer.subLayerPaths) == 1
+    assert (out.parent / layer.subLayerPaths[0]).resolve() == demo.resolve()
+    assert layer.timeCodesPerSecond == source.GetTimeCodesPerSecond()
+    assert layer.startTimeCode == source.GetStartTimeCode() and layer.endTimeCode == source.GetEndTimeCode()
+    assert layer.pseudoRoot.GetInfo("upAxis") == UsdGeom.GetStageUpAxis(source)
+    assert layer.pseudoRoot.GetInfo("metersPerUnit") == UsdGeom.GetStageMetersPerUnit(source)
+    assert layer.defaultPrim == source.GetDefaultPrim().GetName()
+    for spec in layer.rootPrims:
+        assert spec.specifier == Sdf.SpecifierOver, "the output only authors overs"
+    assert "warp_ao" in layer.customLayerData
+    assert not list(out.parent.glob(".*tmp*")), "no temporary file may remain"
+
+
+def test_frame_spec_and_mesh_selection(demo, tmp_path):
+    out = tmp_path / "part.usda"
+    arm = "/World/Figure/Body/ArmL"
+    assert main(["bake", str(demo), "-o", str(out), "--frames", "2:10x4", "--mesh", arm, "--quiet"]) == 0
+    stage = Usd.Stage.Open(str(out))
+    ao = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(arm)).GetPrimvar("ao")
+    assert ao.GetAttr().GetTimeSamples() == [2.0, 6.0, 10.0]
+    torso = stage.GetPrimAtPath("/World/Figure/Body/Torso")
+    assert not UsdGeom.PrimvarsAPI(torso).HasPrimvar("ao"), "only the selected mesh is baked"
+
+
+def test_subprocess_run(demo, tmp_path):
+    out = tmp_path / "sub.usdc"
+    result = subprocess.run(
+        [sys.executable, "-m", "warp_ao.cli", "bake", str(demo), "-o", str(out), "--frames", "1:2"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "baked 2 frames" in result.stdout
+    assert out.exists()
+
+
+def write_moving_stage(path: Path, *, time_codes_per_second=30.0, end=5.5, mode="transform"):
+    """A sphere that moves down towards a plane over the frames, by transform or by time-sampled points."""
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(end)
+    stage.SetTimeCodesPerSecond(time_codes_per_second)
+    UsdGeom.Xform.Define(stage, "/World")
+    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(4.0, 24))
+    points, counts, indices = primitives.uv_sphere(0.5, segments=24, rings=12)
+    heights = {t: 1.6 - 0.2 * t for t in range(1, 7)}
+    if mode == "transform":
+        xform = UsdGeom.Xform.Define(stage, "/World/Mover")
+        primitives.define_mesh(stage, "/World/Mover/Ball", points, counts, indices)
+        op = xform.AddTranslateOp()
+        for t, h in heights.items():
+            op.Set(Gf.Vec3d(0, h, 0), t)
+    else:
+        ball = primitives.define_mesh(stage, "/World/Ball", points, counts, indices)
+        for t, h in heights.items():
+            ball.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(points + np.float32([0, h, 0])), t)
+    primitives.export_stage(stage, path)
+    return heights
+
+
+@pytest.mark.parametrize("mode", ["transform", "points"])
+def test_animated_meshes_follow_the_frames(tmp_path, mode):
+    """Transform-animated and time-sampled meshes move; odd frame rates and a fractional end time work."""
+    src = tmp_path / f"moving_{mode}.usda"
+    write_moving_stage(src, mode=mode)
+    out = tmp_path / "moving_ao.usda"
+    summary = warp_ao.bake(src, out, workers=1)
+    assert summary.frame_count == 5, "end time 5.5 from 1 in steps of 1 gives frames 1..5"
+    stage = Usd.Stage.Open(str(out))
+    assert stage.GetTimeCodesPerSecond() == 30.0
+    ground = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Ground")).GetPrimvar("ao")
+    below = [float(np.min(ground.Get(t))) for t in range(1, 6)]
+    # The sphere comes closer every frame, so the ground under it darkens monotonically.
+    assert all(a > b for a, b in zip(below, below[1:], strict=False)), below
+    assert below[-1] < 0.6 and below[0] > 0.6
+
+
+def test_static_scene_samples(tmp_path):
+    src = primitives.write_static_stage(tmp_path / "static.usda", {"Plane": primitives.grid_plane(2.0, 8)})
+    out = tmp_path / "static_ao.usda"
+    warp_ao.bake(src, out)
+    stage = Usd.Stage.Open(str(out))  # keep the stage alive while its prims are used
+    ao = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Plane")).GetPrimvar("ao")
+    np.testing.assert_allclose(ao.Get(1), 1.0, err_msg="a lone plane is fully open")
+
+
+def _write_broken(tmp_path: Path, kind: str) -> Path:
+    path = tmp_path / f"{kind}.usda"
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.Xform.Define(stage, "/World")
+    if kind == "no_meshes":
+        UsdGeom.Sphere.Define(stage, "/World/Sphere")
+    elif kind == "nan_points":
+        points, counts, indices = primitives.grid_plane(1.0, 3)
+        points[4, 1] = np.nan
+        primitives.define_mesh(stage, "/World/Plane", points, counts, indices)
+    elif kind == "bad_influences":
+        root = UsdSkel.Root.Define(stage, "/World/Rig")
+        skel = UsdSkel.Skeleton.Define(stage, "/World/Rig/Skel")
+        skel.CreateJointsAttr(["a"])
+        skel.CreateBindTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1)]))
+        skel.CreateRestTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1)]))
+        mesh = primitives.define_mesh(stage, "/World/Rig/Plane", *primitives.grid_plane(1.0, 3))
+        binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+        binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
+        binding.CreateJointIndicesPrimvar(False, 1).Set(Vt.IntArray([0] * 5))  # 9 points, 5 influences
+        binding.CreateJointWeightsPrimvar(False, 1).Set(Vt.FloatArray([1.0] * 5))
+        UsdSkel.BindingAPI.Apply(root.GetPrim())
+    primitives.export_stage(stage, path)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("case", "extra", "message"),
+    [
+        ("missing", [], "not found"),
+        ("no_meshes", [], "no visible meshes"),
+        ("nan_points", [], "NaN"),
+        ("bad_influences", [], "/World/Rig/Plane"),
+        ("good", ["--frames", "3:1:x"], "frame spec"),
+        ("good", ["--mesh", "/World/Nothing"], "/World/Nothing"),
+        ("good", ["--mesh", "not a path"], "mesh path"),
+    ],
+)
+def test_bad_input_is_one_line_and_leaves_no_file(tmp_path, capsys, case, extra, message):
+    if case == "missing":
+        src = tmp_path / "missing.usda"
+    elif case == "good":
+        src = primitives.write_static_stage(tmp_path / "good.usda", {"Plane": primitives.grid_plane(1.0, 3)})
+    else:
+        src = _write_broken(tmp_path, case)
+    out = tmp_path / "out.usdc"
+    status = main(["bake", str(src), "-o", str(out), "--quiet", *extra])
+    err = capsys.readouterr().err.strip()
+    assert status == 1
+    assert err.startswith("warp-ao: error:") and "\n" not in err, err
+    assert "Traceback" not in err
+    assert message in err, err
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if "tmp" in p.name], "no temporary file may remain"
+
+
+def test_unreadable_file(tmp_path, capsys):
+    src = tmp_path / "garbage.usda"
+    src.write_text("this is not usd")
+    assert main(["bake", str(src), "-o", str(tmp_path / "o.usdc")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("warp-ao: error: cannot open") and "\n" not in err
+
+
+def test_info_lists_meshes(demo, capsys):
+    assert main(["info", str(demo)]) == 0
+    out = capsys.readouterr().out
+    assert "skeleton /World/Figure/Skel" in out
+    assert "mesh /World/Ground" in out and "static" in out
+    assert "skinned (classicLinear" in out
+    assert "frames 1..48 (48)" in out

@@ -1,0 +1,222 @@
+"""Python API for arrays: accessibility of one mesh, and a skinned mesh driven by joint transforms.
+
+These feed numpy arrays straight into the same per-frame pipeline the USD baker uses, for people who have no
+USD file.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from warp_ao.bake import FrameBaker
+from warp_ao.occlusion import DiskSettings
+from warp_ao.scene import FramePose, InputError, Mesh, Scene, Skeleton, SkinBinding
+
+
+def _points(array, name: str) -> np.ndarray:
+    points = np.asarray(array, dtype=np.float32)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise InputError(f"{name} must have shape [point_count, 3], got {points.shape}")
+    if not np.isfinite(points).all():
+        raise InputError(f"{name} contain NaN or inf")
+    return points
+
+
+def _topology(face_vertex_counts, face_vertex_indices, point_count: int) -> tuple[np.ndarray, np.ndarray]:
+    counts = np.asarray(face_vertex_counts, dtype=np.int64).reshape(-1)
+    indices = np.asarray(face_vertex_indices, dtype=np.int64).reshape(-1)
+    if counts.sum() != len(indices):
+        raise InputError(f"face_vertex_counts sum to {counts.sum()} but face_vertex_indices has {len(indices)} entries")
+    if len(indices) and (indices.min() < 0 or indices.max() >= point_count):
+        raise InputError(f"face_vertex_indices must lie in [0, {point_count})")
+    return counts.astype(np.int32), indices.astype(np.int32)
+
+
+def _matrix(array, name: str) -> np.ndarray:
+    matrix = np.asarray(array, dtype=np.float64)
+    if matrix.shape != (4, 4):
+        raise InputError(f"{name} must have shape [4, 4], got {matrix.shape}")
+    if not np.isfinite(matrix).all():
+        raise InputError(f"{name} contains NaN or inf")
+    return matrix
+
+
+def _settings(passes, shadow_term, refine, emitter_side) -> DiskSettings:
+    settings = DiskSettings(passes=passes, shadow_term=shadow_term, refine=refine, emitter_side=emitter_side)
+    settings.validate()
+    return settings
+
+
+def ambient_occlusion(
+    points,
+    face_vertex_counts,
+    face_vertex_indices,
+    *,
+    left_handed: bool = False,
+    method: str = "disk",
+    passes: int = 2,
+    shadow_term: str = "form-factor",
+    refine: float = 2.0,
+    emitter_side: str = "auto",
+    samples: int = 256,
+    seed: int = 0,
+    workers: int | None = None,
+    device: str = "cpu",
+) -> np.ndarray:
+    """Accessibility of every vertex of one mesh (which occludes itself).
+
+    Args:
+        points: Vertex positions, shape [point_count, 3].
+        face_vertex_counts: Vertices per face (polygons of any size), shape [face_count].
+        face_vertex_indices: Flattened face vertex indices, shape [sum(face_vertex_counts)].
+        left_handed: The faces wind clockwise (USD ``orientation = "leftHanded"``).
+        method: ``"disk"`` or ``"raytrace"``.
+        passes: Occlusion passes of the disk method.
+        shadow_term: ``"form-factor"`` or ``"listing-14-1"``.
+        refine: Descend into groups closer than this many bounding radii (``math.inf``: brute force).
+        emitter_side: ``"auto"``, ``"back"``, ``"front"`` or ``"both"``.
+        samples: Rays per vertex for ``method="raytrace"``.
+        seed: Random seed for ``method="raytrace"``.
+        workers: Threads per launch; default every core.
+        device: Warp device.
+
+    Returns:
+        Per-vertex accessibility in [0, 1] (1 open, 0 fully occluded), float32, shape [point_count].
+    """
+    points = _points(points, "points")
+    counts, indices = _topology(face_vertex_counts, face_vertex_indices, len(points))
+    mesh = Mesh("/Mesh", points, counts, indices, left_handed=left_handed)
+    baker = FrameBaker(
+        Scene([mesh]),
+        method=method,
+        settings=_settings(passes, shadow_term, refine, emitter_side),
+        samples=samples,
+        seed=seed,
+        workers=workers,
+        device=device,
+    )
+    try:
+        pose = FramePose(mesh_to_world=[np.eye(4)], blend_shape_weights=[None], points=[None])
+        [(_, accessibility, _)] = baker.frame(pose)
+    finally:
+        baker.close()
+    return accessibility
+
+
+class SkinnedMesh:
+    """A linear-blend or dual-quaternion skinned mesh whose accessibility is computed per pose.
+
+    Args:
+        rest_points: Rest (bind) pose points in mesh space, shape [point_count, 3].
+        face_vertex_counts: Vertices per face, shape [face_count].
+        face_vertex_indices: Flattened face vertex indices, shape [sum(face_vertex_counts)].
+        joint_indices: Influencing joint per point and slot, shape [point_count, influence_count].
+        joint_weights: Weight per point and slot (normalised here), shape [point_count, influence_count].
+        joint_count: Number of joints; default ``joint_indices.max() + 1``.
+        geom_bind_transform: Mesh space to bind space, shape [4, 4], row-vector convention; default identity.
+        skinning_method: ``"classicLinear"`` or ``"dualQuaternion"``.
+        left_handed: The faces wind clockwise.
+        method, passes, shadow_term, refine, emitter_side, samples, seed, workers, device: As in
+            :func:`ambient_occlusion`.
+
+    Joint transforms passed per pose are skinning transforms as ``UsdSkel.SkeletonQuery.ComputeSkinningTransforms``
+    returns them (inverse bind transform times the joint's posed transform), shape [joint_count, 4, 4], row-vector
+    convention (``p' = p @ M``).
+    """
+
+    def __init__(
+        self,
+        rest_points,
+        face_vertex_counts,
+        face_vertex_indices,
+        joint_indices,
+        joint_weights,
+        *,
+        joint_count: int | None = None,
+        geom_bind_transform=None,
+        skinning_method: str = "classicLinear",
+        left_handed: bool = False,
+        method: str = "disk",
+        passes: int = 2,
+        shadow_term: str = "form-factor",
+        refine: float = 2.0,
+        emitter_side: str = "auto",
+        samples: int = 256,
+        seed: int = 0,
+        workers: int | None = None,
+        device: str = "cpu",
+    ):
+        points = _points(rest_points, "rest_points")
+        counts, indices = _topology(face_vertex_counts, face_vertex_indices, len(points))
+        joint_indices = np.asarray(joint_indices, dtype=np.int64)
+        joint_weights = np.asarray(joint_weights, dtype=np.float64)
+        if joint_indices.ndim == 1:
+            joint_indices = joint_indices.reshape(len(points), -1) if joint_indices.size % len(points) == 0 else None
+        if joint_indices is None or joint_indices.ndim != 2 or joint_indices.shape[0] != len(points):
+            raise InputError(f"joint_indices must have shape [{len(points)}, influence_count]")
+        joint_weights = joint_weights.reshape(joint_indices.shape) if joint_weights.size == joint_indices.size else None
+        if joint_weights is None:
+            raise InputError(f"joint_weights must have the shape of joint_indices {joint_indices.shape}")
+        if not np.isfinite(joint_weights).all():
+            raise InputError("joint_weights contain NaN or inf")
+        if skinning_method not in ("classicLinear", "dualQuaternion"):
+            raise InputError(f"unknown skinning method {skinning_method!r}; use classicLinear or dualQuaternion")
+        self.joint_count = int(joint_count if joint_count is not None else joint_indices.max() + 1)
+        if joint_indices.min() < 0 or joint_indices.max() >= self.joint_count:
+            raise InputError(f"joint_indices must lie in [0, {self.joint_count})")
+        total = joint_weights.sum(axis=1, keepdims=True)
+        weights = np.divide(joint_weights, total, out=np.zeros_like(joint_weights), where=total > 0)
+        bind = np.eye(4) if geom_bind_transform is None else _matrix(geom_bind_transform, "geom_bind_transform")
+        skin = SkinBinding(
+            skeleton_index=0,
+            joint_indices=joint_indices.astype(np.int32),
+            joint_weights=weights.astype(np.float32),
+            geom_bind_transform=bind,
+            method=skinning_method,
+        )
+        self.mesh = Mesh("/Mesh", points, counts, indices, left_handed=left_handed, skin=skin)
+        scene = Scene([self.mesh], skeletons=[Skeleton("/Skeleton", self.joint_count)])
+        self._baker = FrameBaker(
+            scene,
+            method=method,
+            settings=_settings(passes, shadow_term, refine, emitter_side),
+            samples=samples,
+            seed=seed,
+            workers=workers,
+            device=device,
+        )
+
+    def _pose(self, joint_transforms) -> FramePose:
+        transforms = np.asarray(joint_transforms, dtype=np.float64)
+        if transforms.shape != (self.joint_count, 4, 4):
+            raise InputError(f"joint_transforms must have shape [{self.joint_count}, 4, 4], got {transforms.shape}")
+        if not np.isfinite(transforms).all():
+            raise InputError("joint_transforms contain NaN or inf")
+        return FramePose(
+            skinning_transforms=[transforms],
+            skeleton_to_world=[np.eye(4)],
+            mesh_to_world=[np.eye(4)],
+            blend_shape_weights=[None],
+            points=[None],
+        )
+
+    def points(self, joint_transforms) -> np.ndarray:
+        """Skinned points for a pose, float32, shape [point_count, 3]."""
+        return self._baker.geometry.update(self._pose(joint_transforms)).numpy().copy()
+
+    def occlusion(self, joint_transforms) -> tuple[np.ndarray, np.ndarray]:
+        """Accessibility and bent normals for a pose.
+
+        Returns:
+            ``(accessibility, bent_normal)``: float32 shapes [point_count] in [0, 1] and [point_count, 3] unit.
+        """
+        [(_, accessibility, bent)] = self._baker.frame(self._pose(joint_transforms))
+        return accessibility, bent
+
+    def ambient_occlusion(self, joint_transforms) -> np.ndarray:
+        """Per-vertex accessibility in [0, 1] for a pose, float32, shape [point_count]."""
+        return self.occlusion(joint_transforms)[0]
+
+    def close(self) -> None:
+        """Release worker threads."""
+        self._baker.close()

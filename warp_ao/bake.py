@@ -1,0 +1,264 @@
+"""The frame loop: read a stage, compute accessibility per frame, write the output layer.
+
+``read -> per frame: pose -> world points -> elements -> refit -> passes -> primvars -> commit``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from warp_ao.geometry import SceneGeometry
+from warp_ao.occlusion import DiskOcclusion, DiskSettings, default_workers
+from warp_ao.scene import InputError, Scene
+
+METHODS = ("disk", "raytrace")
+"""Selectable methods: the disk hierarchy, or ray tracing through a Warp BVH."""
+
+
+@dataclass
+class BakeSummary:
+    """What a bake did.
+
+    Attributes:
+        output_path: The written layer.
+        frame_count: Frames baked.
+        mesh_count: Meshes baked (targets).
+        element_count: Disk elements (vertices) of all meshes taking part.
+        seconds: Wall time of the whole bake, reading and writing included.
+        seconds_per_frame: Wall time of the frame loop divided by the frames.
+        method: ``"disk"`` or ``"raytrace"``.
+        stage_seconds: Accumulated seconds per stage (``pose``, ``points``, ``occlusion``, ``author``, ``save``).
+    """
+
+    output_path: str
+    frame_count: int
+    mesh_count: int
+    element_count: int
+    seconds: float
+    seconds_per_frame: float
+    method: str
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+
+    def line(self) -> str:
+        """One-line summary for the CLI."""
+        return (
+            f"baked {self.frame_count} frames of {self.mesh_count} meshes ({self.element_count:,} elements, "
+            f"{self.method}) to {self.output_path} in {self.seconds:.1f} s: {self.seconds_per_frame:.3f} s per frame"
+        )
+
+
+class FrameBaker:
+    """Per-frame accessibility for all target meshes of a scene.
+
+    Args:
+        scene: The scene.
+        method: One of :data:`METHODS`.
+        settings: Disk-method settings (``method="disk"``).
+        samples: Rays per vertex (``method="raytrace"``).
+        seed: Random seed of the ray tracer.
+        workers: Threads each launch is sharded across; default every core.
+        device: Warp device.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        *,
+        method: str = "disk",
+        settings: DiskSettings | None = None,
+        samples: int = 256,
+        seed: int = 0,
+        workers: int | None = None,
+        device: str = "cpu",
+    ):
+        if method not in METHODS:
+            raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        if samples < 1:
+            raise InputError(f"samples must be at least 1, got {samples}")
+        self.scene = scene
+        self.method = method
+        self.samples = samples
+        self.seed = seed
+        self.device = device
+        self.workers = workers or default_workers()
+        self.geometry = SceneGeometry(scene, device=device)
+        g = self.geometry
+        target_ranges = [
+            np.arange(g.mesh_vertex_start[i], g.mesh_vertex_start[i + 1])
+            for i, m in enumerate(scene.meshes)
+            if m.target
+        ]
+        self.target_meshes = [i for i, m in enumerate(scene.meshes) if m.target]
+        receivers = np.concatenate(target_ranges) if target_ranges else np.zeros(0, dtype=np.int64)
+        self.disk = DiskOcclusion(
+            g.triangles,
+            g.rest_points,
+            g.mesh_vertex_start,
+            receivers=receivers,
+            settings=settings,
+            workers=self.workers,
+            device=device,
+        )
+        self._tracer = None
+        self.stage_seconds = {"points": 0.0, "occlusion": 0.0}
+
+    def frame(self, pose) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """Bake one frame.
+
+        Args:
+            pose: The frame's :class:`warp_ao.scene.FramePose`.
+
+        Returns:
+            Per target mesh: ``(mesh index, accessibility [point_count] in [0, 1], bent normal [point_count, 3])``.
+        """
+        t0 = time.perf_counter()
+        points = self.geometry.update(pose)
+        self.geometry.check_finite()
+        t1 = time.perf_counter()
+        self.disk.update(points)
+        if self.method == "disk":
+            accessibility, bent = self.disk.compute()
+        else:
+            accessibility, bent = self._raytrace(points)
+        t2 = time.perf_counter()
+        self.stage_seconds["points"] += t1 - t0
+        self.stage_seconds["occlusion"] += t2 - t1
+        out = []
+        offset = 0
+        for index in self.target_meshes:
+            n = self.scene.meshes[index].point_count
+            out.append((index, accessibility[offset : offset + n], bent[offset : offset + n]))
+            offset += n
+        return out
+
+    def _raytrace(self, points) -> tuple[np.ndarray, np.ndarray]:
+        from warp_ao.raytrace import RayTracer
+
+        host_points = points.numpy()
+        if self._tracer is None:
+            self._tracer = RayTracer(host_points, self.geometry.triangles, device=self.device)
+        else:
+            self._tracer.update(host_points)
+        position, normal, _ = self.disk.elements()
+        receivers = self.disk.receivers
+        return self._tracer.accessibility(
+            position[receivers], normal[receivers], samples=self.samples, seed=self.seed, workers=self.workers
+        )
+
+    def close(self) -> None:
+        """Release worker threads."""
+        self.disk.close()
+
+
+def bake(
+    input_path: str | os.PathLike,
+    output_path: str | os.PathLike,
+    *,
+    frames: str | None = None,
+    meshes: list[str] | None = None,
+    method: str = "disk",
+    passes: int = 2,
+    shadow_term: str = "form-factor",
+    refine: float = 2.0,
+    emitter_side: str = "auto",
+    samples: int = 256,
+    seed: int = 0,
+    bent_normals: bool = True,
+    workers: int | None = None,
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+) -> BakeSummary:
+    """Bake accessibility (``primvars:ao``) and bent normals for an animated USD stage.
+
+    The input is never modified: the output is a new layer that sublayers it and authors overs with one time
+    sample per frame, written under a temporary name and renamed when complete.
+
+    Args:
+        input_path: Input USD file (``.usd``, ``.usda``, ``.usdc``, ``.usdz``).
+        output_path: Output layer; ``.usdc``/``.usd`` is binary, ``.usda`` text.
+        frames: USD frame spec (``"1:48"``, ``"101:109x2"``); default the stage's start to end in steps of 1.
+        meshes: Prim paths to bake (meshes or their ancestors); default all. Every mesh occludes regardless.
+        method: ``"disk"`` (the hierarchy of disk elements) or ``"raytrace"``.
+        passes: Occlusion passes of the disk method.
+        shadow_term: ``"form-factor"`` or ``"listing-14-1"``.
+        refine: Descend into a group closer than this many bounding radii.
+        emitter_side: ``"auto"``, ``"back"``, ``"front"`` or ``"both"``.
+        samples: Rays per vertex for ``method="raytrace"``.
+        seed: Random seed for ``method="raytrace"``.
+        bent_normals: Also author ``primvars:bentNormal``.
+        workers: Threads per launch; default every core.
+        device: Warp device (``"cpu"``, ``"cuda:0"``).
+        progress: Called as ``progress(frames_done, frame_count)`` after each frame.
+
+    Returns:
+        A :class:`BakeSummary`.
+
+    Raises:
+        InputError: Bad input (file, frames, mesh paths, influences, NaN/inf); no output is left behind.
+    """
+    from warp_ao.usd.reader import StageReader
+    from warp_ao.usd.writer import OutputLayer, check_output_path
+
+    started = time.perf_counter()
+    check_output_path(output_path, input_path)
+    settings = DiskSettings(passes=passes, shadow_term=shadow_term, refine=refine, emitter_side=emitter_side)
+    settings.validate()
+    reader = StageReader(input_path, mesh_paths=meshes)
+    times = reader.frames(frames)
+    scene = reader.scene
+    baker = FrameBaker(
+        scene, method=method, settings=settings, samples=samples, seed=seed, workers=workers, device=device
+    )
+    recorded = {
+        "method": method,
+        "frames": frames or f"{times[0]:g}:{times[-1]:g}",
+        "samples": samples if method == "raytrace" else None,
+        "seed": seed if method == "raytrace" else None,
+        **({k: v for k, v in asdict(settings).items()} if method == "disk" else {}),
+    }
+    recorded["refine"] = recorded.get("refine") if np.isfinite(refine) else "inf"
+    layer = OutputLayer(output_path, input_path, scene, settings=recorded)
+    stage_seconds = {"pose": 0.0, "author": 0.0, "save": 0.0}
+    try:
+        loop_start = time.perf_counter()
+        for done, t in enumerate(times, start=1):
+            t0 = time.perf_counter()
+            pose = reader.pose(t)
+            t1 = time.perf_counter()
+            results = baker.frame(pose)
+            t2 = time.perf_counter()
+            for index, accessibility, bent in results:
+                path = scene.meshes[index].path
+                layer.set_ao(path, t, accessibility)
+                if bent_normals:
+                    layer.set_bent_normal(path, t, bent)
+            t3 = time.perf_counter()
+            stage_seconds["pose"] += t1 - t0
+            stage_seconds["author"] += t3 - t2
+            if progress is not None:
+                progress(done, len(times))
+        loop_seconds = time.perf_counter() - loop_start
+        t4 = time.perf_counter()
+        written = layer.commit()
+        stage_seconds["save"] = time.perf_counter() - t4
+    except BaseException:
+        layer.discard()
+        raise
+    finally:
+        baker.close()
+    stage_seconds.update(baker.stage_seconds)
+    return BakeSummary(
+        output_path=str(written),
+        frame_count=len(times),
+        mesh_count=len(baker.target_meshes),
+        element_count=scene.vertex_count,
+        seconds=time.perf_counter() - started,
+        seconds_per_frame=loop_seconds / len(times),
+        method=method,
+        stage_seconds=stage_seconds,
+    )

@@ -1,0 +1,189 @@
+"""The ``warp-ao`` command line: ``bake``, ``info`` and ``demo``.
+
+Every failure of the input is one line on stderr and exit status 1; no traceback, no output file.
+Set ``WARP_AO_TRACEBACK=1`` to see the traceback of an unexpected internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+from warp_ao.scene import InputError
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got {value}")
+    return value
+
+
+def _refine(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'inf', got {text!r}") from None
+    if not value >= 1.0:
+        raise argparse.ArgumentTypeError(f"expected at least 1 (bounding radii), got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from warp_ao.bake import METHODS
+    from warp_ao.occlusion import EMITTER_SIDES, SHADOW_TERMS
+
+    parser = argparse.ArgumentParser(
+        prog="warp-ao",
+        description="Bake dynamic ambient occlusion for animated, skinned USD characters with NVIDIA Warp.",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+
+    bake = commands.add_parser("bake", help="bake primvars:ao and primvars:bentNormal", formatter_class=fmt)
+    bake.add_argument("input", metavar="INPUT", help="input USD file (never modified)")
+    bake.add_argument("-o", "--output", required=True, metavar="OUTPUT", help="output layer (.usdc, .usda, .usd)")
+    bake.add_argument("--frames", metavar="SPEC", help="USD frame spec such as 1:48 or 101:109x2 (default: stage range)")
+    bake.add_argument("--method", choices=METHODS, default="disk", help="disk hierarchy or ray tracing")
+    bake.add_argument("--passes", type=_positive_int, default=2, help="occlusion passes of the disk method")
+    bake.add_argument("--shadow-term", choices=list(SHADOW_TERMS), default="form-factor", help="element shadow term")
+    bake.add_argument("--refine", type=_refine, default=2.0, help="descend into groups closer than this many radii")
+    bake.add_argument("--emitter-side", choices=EMITTER_SIDES, default="auto", help="which side of a disk shadows")
+    bake.add_argument("--samples", type=_positive_int, default=256, help="rays per vertex for --method raytrace")
+    bake.add_argument("--seed", type=int, default=0, help="random seed for --method raytrace")
+    bake.add_argument("--mesh", action="append", metavar="PRIM_PATH", help="bake only these meshes (repeatable)")
+    bake.add_argument("--no-bent-normal", action="store_true", help="do not author primvars:bentNormal")
+    bake.add_argument("--workers", type=_positive_int, default=None, help="threads per launch (default: every core)")
+    bake.add_argument("--device", default="cpu", help="Warp device")
+    bake.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+
+    info = commands.add_parser("info", help="list meshes, skeletons and the frame range", formatter_class=fmt)
+    info.add_argument("input", metavar="INPUT", help="USD file")
+
+    demo = commands.add_parser("demo", help="write the demo scene (no download needed)", formatter_class=fmt)
+    demo.add_argument("output", metavar="OUTPUT", help="output USD file for the demo scene")
+    demo.add_argument("--frames", type=_positive_int, default=48, help="animation length")
+    demo.add_argument("--detail", type=float, default=1.0, help="tessellation scale (1 is about 6k vertices)")
+    return parser
+
+
+def _progress_bar(enabled: bool):
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=None, unit="frame", file=sys.stderr, dynamic_ncols=True, leave=False)
+
+    def update(done: int, total: int) -> None:
+        if bar.total != total:
+            bar.total = total
+        bar.update(done - bar.n)
+
+    return update, bar.close
+
+
+def _run_bake(args) -> int:
+    from warp_ao.bake import bake
+
+    show_bar = not args.quiet and sys.stderr.isatty()
+    progress, close = _progress_bar(show_bar)
+    try:
+        summary = bake(
+            args.input,
+            args.output,
+            frames=args.frames,
+            meshes=args.mesh,
+            method=args.method,
+            passes=args.passes,
+            shadow_term=args.shadow_term,
+            refine=args.refine,
+            emitter_side=args.emitter_side,
+            samples=args.samples,
+            seed=args.seed,
+            bent_normals=not args.no_bent_normal,
+            workers=args.workers,
+            device=args.device,
+            progress=progress,
+        )
+    finally:
+        close()
+    if not args.quiet:
+        print(summary.line())
+    return 0
+
+
+def _run_info(args) -> int:
+    from warp_ao.usd.reader import StageReader
+
+    reader = StageReader(args.input)
+    scene = reader.scene
+    frames = reader.frames()
+    print(f"{args.input}")
+    print(
+        f"  frames {frames[0]:g}..{frames[-1]:g} ({len(frames)}) at {scene.time_codes_per_second:g} fps, "
+        f"upAxis {scene.up_axis}, metersPerUnit {scene.meters_per_unit:g}"
+    )
+    for skeleton in scene.skeletons:
+        print(f"  skeleton {skeleton.path}: {skeleton.joint_count} joints")
+    for mesh in scene.meshes:
+        if mesh.skin is not None:
+            kind = f"skinned ({mesh.skin.method}, {mesh.skin.joint_indices.shape[1]} influences"
+            if mesh.skin.blend_shapes is not None:
+                kind += f", {mesh.skin.blend_shapes.subshape_count} blend sub-shapes"
+            kind += ")"
+        elif mesh.animated_points:
+            kind = "time-sampled points"
+        elif mesh.animated_transform:
+            kind = "animated transform"
+        else:
+            kind = "static"
+        print(f"  mesh {mesh.path}: {mesh.point_count:,} points, {len(mesh.face_vertex_counts):,} faces, {kind}")
+    print(f"  {len(scene.meshes)} meshes, {scene.vertex_count:,} elements")
+    return 0
+
+
+def _run_demo(args) -> int:
+    from warp_ao.scenes.demo import write_demo
+
+    if not math.isfinite(args.detail) or args.detail <= 0:
+        raise InputError(f"--detail must be a positive number, got {args.detail}")
+    path = write_demo(args.output, frames=args.frames, detail=args.detail)
+    print(f"wrote demo scene {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    import warp as wp
+
+    # Warp's start-up banner and compile notes would interleave with the progress bar and summary.
+    wp.config.log_level = wp.LOG_WARNING
+    try:
+        if args.command == "bake":
+            return _run_bake(args)
+        if args.command == "info":
+            return _run_info(args)
+        return _run_demo(args)
+    except InputError as error:
+        print(f"warp-ao: error: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("warp-ao: interrupted; no output written", file=sys.stderr)
+        return 130
+    except Exception as error:  # an internal error: still one line unless asked for the traceback
+        if os.environ.get("WARP_AO_TRACEBACK"):
+            raise
+        message = str(error).strip().splitlines()
+        print(f"warp-ao: internal error: {type(error).__name__}: {message[0] if message else ''}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,215 @@
+"""Reading a stage into a :class:`warp_ao.scene.Scene` plus per-frame poses.
+
+Every visible ``UsdGeom.Mesh`` (purpose default or render) takes part: skinned through UsdSkel, animated by
+transforms or time-sampled points, or static. Everything that leaves this module is plain numpy.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
+
+from warp_ao.scene import FramePose, InputError, Mesh, Scene
+
+def open_stage(path: str | os.PathLike) -> Usd.Stage:
+    """Open a stage read-only in spirit (nothing is ever saved to it).
+
+    Raises:
+        InputError: The file is missing, unreadable or not a USD layer.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"input file not found: {p}")
+    if not p.is_file():
+        raise InputError(f"input is not a file: {p}")
+    if not os.access(p, os.R_OK):
+        raise InputError(f"input file is not readable: {p}")
+    try:
+        stage = Usd.Stage.Open(str(p), Usd.Stage.LoadAll)
+    except Tf.ErrorException as error:
+        first = str(error).strip().splitlines()
+        raise InputError(f"cannot open {p} as USD: {first[-1].strip() if first else 'unknown error'}") from None
+    if stage is None:
+        raise InputError(f"cannot open {p} as USD")
+    return stage
+
+
+def _matrix(m) -> np.ndarray:
+    return np.array(m, dtype=np.float64).reshape(4, 4)
+
+
+def _is_taking_part(prim: Usd.Prim) -> bool:
+    imageable = UsdGeom.Imageable(prim)
+    if imageable.ComputeVisibility(Usd.TimeCode.EarliestTime()) == UsdGeom.Tokens.invisible:
+        return False
+    return imageable.ComputePurpose() in (UsdGeom.Tokens.default_, UsdGeom.Tokens.render)
+
+
+def _transform_might_vary(prim: Usd.Prim) -> bool:
+    while prim and not prim.IsPseudoRoot():
+        xformable = UsdGeom.Xformable(prim)
+        if xformable and xformable.TransformMightBeTimeVarying():
+            return True
+        prim = prim.GetParent()
+    return False
+
+
+def parse_frames(stage: Usd.Stage, spec: str | None = None) -> list[float]:
+    """Time codes to bake.
+
+    Args:
+        stage: The input stage.
+        spec: A USD frame spec (``"1:48"``, ``"101:109x2"``, ``"12"``); None means the stage's start to end
+            time codes in steps of 1 (a non-integer end is not passed).
+
+    Raises:
+        InputError: The spec does not parse or selects no frame.
+    """
+    if spec is None:
+        start, end = stage.GetStartTimeCode(), stage.GetEndTimeCode()
+        if end < start:
+            raise InputError(f"stage end time code {end} is before its start {start}")
+        count = int(math.floor(end - start + 1e-9)) + 1
+        return [float(start + i) for i in range(count)]
+    try:
+        time_range = UsdUtils.TimeCodeRange.CreateFromFrameSpec(spec)
+    except Tf.ErrorException:
+        time_range = None
+    if time_range is None or not time_range.IsValid():
+        raise InputError(f"bad frame spec {spec!r}; expected e.g. '1:48', '101:109x2' or '12'")
+    frames = [float(t.GetValue()) for t in time_range]
+    if not frames:
+        raise InputError(f"frame spec {spec!r} selects no frame")
+    return frames
+
+
+class StageReader:
+    """A stage read into a :class:`Scene`, with per-frame poses on demand.
+
+    Args:
+        path: Input USD file.
+        mesh_paths: Prim paths to bake (meshes, or ancestors of meshes); None bakes every mesh. All meshes occlude.
+
+    Raises:
+        InputError: Unreadable file, no meshes, a bad mesh path, or invalid topology or influences.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, mesh_paths: list[str] | None = None):
+        from warp_ao.usd.skel import SkelReader
+
+        self.path = Path(path)
+        self.stage = open_stage(self.path)
+        stage = self.stage
+        prims = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh) and _is_taking_part(p)]
+        if not prims:
+            raise InputError(f"no visible meshes in {self.path}")
+        targets = self._targets(prims, mesh_paths)
+        self._skel = SkelReader(stage, [p.GetPath() for p in prims])
+        meshes = []
+        for prim in prims:
+            meshes.append(self._read_mesh(prim, str(prim.GetPath()) in targets))
+        self._prims = prims
+        default_prim = stage.GetDefaultPrim()
+        self.scene = Scene(
+            meshes=meshes,
+            skeletons=self._skel.skeletons,
+            up_axis=str(UsdGeom.GetStageUpAxis(stage)),
+            meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
+            time_codes_per_second=float(stage.GetTimeCodesPerSecond()),
+            start_time_code=float(stage.GetStartTimeCode()),
+            end_time_code=float(stage.GetEndTimeCode()),
+            default_prim=default_prim.GetName() if default_prim else None,
+        )
+
+    def _targets(self, prims: list[Usd.Prim], mesh_paths: list[str] | None) -> set[str]:
+        all_paths = [str(p.GetPath()) for p in prims]
+        if not mesh_paths:
+            return set(all_paths)
+        targets: set[str] = set()
+        for text in mesh_paths:
+            if not Sdf.Path.IsValidPathString(text) or not Sdf.Path(text).IsAbsolutePath():
+                raise InputError(f"bad mesh path {text!r}: expected an absolute prim path like /Root/Body")
+            path = Sdf.Path(text)
+            below = [p for p in all_paths if Sdf.Path(p).HasPrefix(path)]
+            if not below:
+                raise InputError(f"no visible mesh at or below {text}")
+            targets.update(below)
+        return targets
+
+    def _read_mesh(self, prim: Usd.Prim, target: bool) -> Mesh:
+        mesh = UsdGeom.Mesh(prim)
+        path = str(prim.GetPath())
+        points_attr = mesh.GetPointsAttr()
+        time = Usd.TimeCode.EarliestTime()
+        points = points_attr.Get(time)
+        counts = mesh.GetFaceVertexCountsAttr().Get(time)
+        indices = mesh.GetFaceVertexIndicesAttr().Get(time)
+        if points is None or len(points) == 0:
+            raise InputError(f"mesh {path} has no points")
+        points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        counts = np.asarray(counts if counts is not None else [], dtype=np.int32)
+        indices = np.asarray(indices if indices is not None else [], dtype=np.int32)
+        if not np.isfinite(points).all():
+            raise InputError(f"mesh {path} has NaN or inf in its points")
+        if len(indices) and (indices.min() < 0 or indices.max() >= len(points)):
+            raise InputError(f"mesh {path} has face vertex indices outside its {len(points)} points")
+        if counts.sum() != len(indices):
+            raise InputError(f"mesh {path}: faceVertexCounts sum to {counts.sum()} but there are {len(indices)} indices")
+        skin = self._skel.binding_for(path)
+        return Mesh(
+            path=path,
+            rest_points=points,
+            face_vertex_counts=counts,
+            face_vertex_indices=indices,
+            left_handed=mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded,
+            skin=skin,
+            animated_points=skin is None and points_attr.ValueMightBeTimeVarying(),
+            animated_transform=skin is None and _transform_might_vary(prim),
+            target=target,
+        )
+
+    def frames(self, spec: str | None = None) -> list[float]:
+        """Time codes to bake (see :func:`parse_frames`)."""
+        return parse_frames(self.stage, spec)
+
+    def pose(self, time: float) -> FramePose:
+        """Everything that changes per frame at ``time``, as plain arrays.
+
+        Raises:
+            InputError: NaN or inf in this frame's points or transforms.
+        """
+        code = Usd.TimeCode(time)
+        cache = UsdGeom.XformCache(code)
+        pose = FramePose()
+        transforms, skeleton_to_world, weights = self._skel.pose(time)
+        pose.skinning_transforms = transforms
+        pose.skeleton_to_world = skeleton_to_world
+        for prim, mesh in zip(self._prims, self.scene.meshes, strict=True):
+            # Skinned points are in skeleton space, but a mesh bound for blend shapes only stays in mesh space.
+            matrix = _matrix(cache.GetLocalToWorldTransform(prim))
+            if not np.isfinite(matrix).all():
+                raise InputError(f"mesh {mesh.path} has NaN or inf in its transform at time {time:g}")
+            pose.mesh_to_world.append(matrix)
+            if mesh.skin is not None:
+                pose.points.append(None)
+                pose.blend_shape_weights.append(weights.get(mesh.path))
+                continue
+            pose.blend_shape_weights.append(None)
+            if mesh.animated_points:
+                points = UsdGeom.Mesh(prim).GetPointsAttr().Get(code)
+                points = np.asarray(points, dtype=np.float32).reshape(-1, 3) if points is not None else None
+                if points is not None and len(points) != mesh.point_count:
+                    raise InputError(
+                        f"mesh {mesh.path} has {len(points)} points at time {time:g}, {mesh.point_count} at rest; "
+                        "changing topology is not supported"
+                    )
+                if points is not None and not np.isfinite(points).all():
+                    raise InputError(f"mesh {mesh.path} has NaN or inf in its points at time {time:g}")
+                pose.points.append(points)
+            else:
+                pose.points.append(None)
+        return pose

@@ -1,0 +1,126 @@
+"""Writing baked primvars: a new layer that sublayers the input and authors overs at the same prim paths.
+
+The layer is authored through Sdf (no second composition of the input) under a temporary name in the output's
+folder and renamed over the output only when it is complete, so an interrupted bake leaves no partial file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+from pxr import Sdf, Vt
+
+from warp_ao.scene import InputError, Scene
+
+SUPPORTED_EXTENSIONS = (".usda", ".usdc", ".usd")
+
+
+def check_output_path(output_path: str | os.PathLike, input_path: str | os.PathLike) -> Path:
+    """Validate the output path before any work is done.
+
+    Raises:
+        InputError: Unsupported extension, missing folder, or the output would overwrite the input.
+    """
+    out = Path(output_path)
+    if out.suffix.lower() not in SUPPORTED_EXTENSIONS:
+        raise InputError(f"output must end in {', '.join(SUPPORTED_EXTENSIONS)}: {out}")
+    if not out.parent.resolve().is_dir():
+        raise InputError(f"output folder does not exist: {out.parent}")
+    if out.resolve() == Path(input_path).resolve():
+        raise InputError("output would overwrite the input; the input is never modified")
+    return out
+
+
+class OutputLayer:
+    """An output layer being written; :meth:`commit` renames it into place, :meth:`discard` removes it.
+
+    Args:
+        output_path: Final path; the file format follows the extension (``.usdc``/``.usd`` crate, ``.usda`` text).
+        input_path: The baked input, referenced as the layer's only sublayer (by a path relative to the output).
+        scene: Stage metadata to copy (up axis, meters per unit, time codes, default prim).
+        settings: Recorded in ``customLayerData["warp_ao"]`` (JSON-compatible values).
+    """
+
+    def __init__(self, output_path, input_path, scene: Scene, *, settings: dict | None = None):
+        self.output_path = check_output_path(output_path, input_path)
+        out = self.output_path
+        self._temp_path = out.with_name(f".{out.stem}.tmp-{os.getpid()}{out.suffix}")
+        layer = Sdf.Layer.CreateNew(str(self._temp_path))
+        if layer is None:
+            raise InputError(f"cannot create output layer {out}")
+        self.layer = layer
+        input_abs = Path(input_path).resolve()
+        try:
+            sublayer = os.path.relpath(input_abs, out.parent.resolve())
+        except ValueError:  # different drives on Windows
+            sublayer = str(input_abs)
+        layer.subLayerPaths.append(Path(sublayer).as_posix())
+        # Copy the stage metadata; timeCodesPerSecond must match, or the sublayer's samples would be rescaled.
+        layer.timeCodesPerSecond = scene.time_codes_per_second
+        layer.framesPerSecond = scene.time_codes_per_second
+        layer.startTimeCode = scene.start_time_code
+        layer.endTimeCode = scene.end_time_code
+        root = layer.pseudoRoot
+        root.SetInfo("upAxis", scene.up_axis)
+        root.SetInfo("metersPerUnit", float(scene.meters_per_unit))
+        if scene.default_prim:
+            layer.defaultPrim = scene.default_prim
+        if settings is not None:
+            layer.customLayerData = {"warp_ao": json.dumps(settings, sort_keys=True)}
+        self._attributes: dict[tuple[str, str], Sdf.AttributeSpec] = {}
+
+    def _attribute(self, prim_path: str, name: str, type_name, interpolation: str) -> Sdf.AttributeSpec:
+        key = (prim_path, name)
+        spec = self._attributes.get(key)
+        if spec is None:
+            prim = Sdf.CreatePrimInLayer(self.layer, Sdf.Path(prim_path))
+            spec = Sdf.AttributeSpec(prim, name, type_name)
+            spec.SetInfo("interpolation", interpolation)
+            self._attributes[key] = spec
+        return spec
+
+    def set_ao(self, prim_path: str, time: float | None, accessibility: np.ndarray) -> None:
+        """Author ``primvars:ao`` (float[], vertex) at ``time`` (None: the default value).
+
+        Args:
+            prim_path: Mesh prim path.
+            time: USD time code.
+            accessibility: Per-vertex accessibility in [0, 1], shape [point_count].
+        """
+        spec = self._attribute(prim_path, "primvars:ao", Sdf.ValueTypeNames.FloatArray, "vertex")
+        self._set(spec, time, Vt.FloatArray.FromNumpy(np.ascontiguousarray(accessibility, dtype=np.float32)))
+
+    def set_bent_normal(self, prim_path: str, time: float | None, bent_normal: np.ndarray) -> None:
+        """Author ``primvars:bentNormal`` (normal3f[], vertex, world space) at ``time``.
+
+        Args:
+            prim_path: Mesh prim path.
+            time: USD time code.
+            bent_normal: Per-vertex unit bent normals in world space, shape [point_count, 3].
+        """
+        spec = self._attribute(prim_path, "primvars:bentNormal", Sdf.ValueTypeNames.Normal3fArray, "vertex")
+        self._set(spec, time, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(bent_normal, dtype=np.float32)))
+
+    def _set(self, spec: Sdf.AttributeSpec, time: float | None, value) -> None:
+        if time is None:
+            spec.default = value
+        else:
+            self.layer.SetTimeSample(spec.path, float(time), value)
+
+    def commit(self) -> Path:
+        """Save the layer and rename it over the output path."""
+        if not self.layer.Save():
+            self.discard()
+            raise InputError(f"could not save {self.output_path}")
+        os.replace(self._temp_path, self.output_path)
+        return self.output_path
+
+    def discard(self) -> None:
+        """Remove the temporary file, leaving no output behind."""
+        try:
+            self._temp_path.unlink()
+        except FileNotFoundError:
+            pass

@@ -48,7 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     bake = commands.add_parser("bake", help="bake primvars:ao and primvars:bentNormal", formatter_class=fmt)
     bake.add_argument("input", metavar="INPUT", help="input USD file (never modified)")
     bake.add_argument("-o", "--output", required=True, metavar="OUTPUT", help="output layer (.usdc, .usda, .usd)")
-    bake.add_argument("--frames", metavar="SPEC", help="USD frame spec such as 1:48 or 101:109x2 (default: stage range)")
+    bake.add_argument(
+        "--frames", metavar="SPEC", help="USD frame spec such as 1:48 or 101:109x2 (default: stage range)"
+    )
     bake.add_argument("--method", choices=METHODS, default="disk", help="disk hierarchy or ray tracing")
     bake.add_argument("--passes", type=_positive_int, default=2, help="occlusion passes of the disk method")
     bake.add_argument("--shadow-term", choices=list(SHADOW_TERMS), default="form-factor", help="element shadow term")

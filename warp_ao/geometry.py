@@ -46,9 +46,9 @@ class SceneGeometry:
         self.vertex_count = int(self.mesh_vertex_start[-1])
         with wp.ScopedDevice(device):
             self.points = wp.zeros(self.vertex_count, dtype=wp.vec3)
+            skinning = skinning_kernels.SkinningData.from_binding
             self._skinning = [
-                skinning_kernels.SkinningData.from_binding(m.rest_points, m.skin, device=device) if m.skin is not None else None
-                for m in scene.meshes
+                skinning(m.rest_points, m.skin, device=device) if m.skin is not None else None for m in scene.meshes
             ]
             self._rest = [
                 wp.array(m.rest_points, dtype=wp.vec3) if m.skin is None else None for m in scene.meshes

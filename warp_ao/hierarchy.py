@@ -92,7 +92,9 @@ def build_hierarchy(
         else:
             children = [ids]
             for _ in range(splits):
-                children = [half for group in children for half in (_split(group, positions) if len(group) > 1 else (group,))]
+                children = [
+                    half for group in children for half in (_split(group, positions) if len(group) > 1 else (group,))
+                ]
         for child in children:
             emit(child, level + 1)
         skip[index] = len(skip)

@@ -173,8 +173,9 @@ class DiskOcclusion:
 
     def close(self) -> None:
         """Stop the worker threads."""
-        if self._pool is not None:
-            self._pool.shutdown()
+        pool = getattr(self, "_pool", None)  # absent when __init__ failed early
+        if pool is not None:
+            pool.shutdown()
             self._pool = None
 
     def __del__(self):
@@ -265,9 +266,7 @@ class DiskOcclusion:
             self._pass(self._vertex_node, weight, weight_back, self._all_accessibility, self._all_bent)
             has_back = self._two_sided_node.shape[0] > 0
             if has_back:
-                self._pass(
-                    self._two_sided_node, weight, weight_back, self._back_accessibility, self._back_bent, -1.0
-                )
+                self._pass(self._two_sided_node, weight, weight_back, self._back_accessibility, self._back_bent, -1.0)
             for receivers, values, target in (
                 (self._vertex_node, self._all_accessibility, self._node_weight),
                 (self._two_sided_node, self._back_accessibility, self._node_weight_back),
@@ -275,7 +274,9 @@ class DiskOcclusion:
                 if receivers.shape[0] == 0:
                     continue
                 occlusion_kernels.scatter_weights(receivers, values, target, device=self.device)
-                hierarchy_kernels.refit_weights(self._levels, self._node_skip, self.node_area, target, device=self.device)
+                hierarchy_kernels.refit_weights(
+                    self._levels, self._node_skip, self.node_area, target, device=self.device
+                )
             weight, weight_back = self._node_weight, self._node_weight_back
         self._pass(self._receiver_node, weight, weight_back, self._accessibility, self._bent)
         return self._accessibility.numpy().copy(), self._bent.numpy().copy()
@@ -293,4 +294,3 @@ class DiskOcclusion:
             self.node_normal.numpy()[leaf],
             self.node_area.numpy()[leaf],
         )
-

@@ -43,7 +43,8 @@ class SkinBinding:
         skeleton_index: Index into :attr:`Scene.skeletons`.
         joint_indices: Influencing joint per point and slot, already mapped to the skeleton's joint order,
             int32, shape [point_count, influence_count].
-        joint_weights: Normalised weight per point and slot, float32, shape [point_count, influence_count].
+        joint_weights: Weight per point and slot as authored (UsdSkel does not normalise when skinning), float32,
+            shape [point_count, influence_count].
         geom_bind_transform: Mesh space to bind space, float64, shape [4, 4] (row-vector convention).
         method: ``"classicLinear"`` or ``"dualQuaternion"``.
         blend_shapes: Sparse sub-shapes, or None when the mesh has no blend shapes.
@@ -108,8 +109,8 @@ class FramePose:
         skinning_transforms: Per skeleton, joint skinning transforms (``ComputeSkinningTransforms``), float64,
             shape [joint_count, 4, 4], row-vector convention.
         skeleton_to_world: Per skeleton, its local-to-world transform, float64, shape [4, 4].
-        mesh_to_world: Per mesh, its local-to-world transform, float64, shape [4, 4] (unused for skinned meshes,
-            whose skinned points are in skeleton space).
+        mesh_to_world: Per mesh, its local-to-world transform, float64, shape [4, 4] (skinned points are in
+            skeleton space, so it is used for a skinned mesh only when it is bound for blend shapes alone).
         blend_shape_weights: Per mesh, sub-shape weights float32 shape [subshape_count], or None.
         points: Per mesh, time-sampled points in mesh space float32 shape [point_count, 3], or None to use
             ``rest_points``.

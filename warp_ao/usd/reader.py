@@ -15,6 +15,7 @@ from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
 
 from warp_ao.scene import FramePose, InputError, Mesh, Scene
 
+
 def open_stage(path: str | os.PathLike) -> Usd.Stage:
     """Open a stage read-only in spirit (nothing is ever saved to it).
 
@@ -158,7 +159,9 @@ class StageReader:
         if len(indices) and (indices.min() < 0 or indices.max() >= len(points)):
             raise InputError(f"mesh {path} has face vertex indices outside its {len(points)} points")
         if counts.sum() != len(indices):
-            raise InputError(f"mesh {path}: faceVertexCounts sum to {counts.sum()} but there are {len(indices)} indices")
+            raise InputError(
+                f"mesh {path}: faceVertexCounts sum to {counts.sum()} but there are {len(indices)} indices"
+            )
         skin = self._skel.binding_for(path)
         return Mesh(
             path=path,

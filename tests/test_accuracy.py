@@ -1,0 +1,91 @@
+"""The disk method against a ray-traced estimate of the same accessibility, on analytic scenes and CesiumMan."""
+
+import numpy as np
+import pytest
+
+import warp_ao
+from warp_ao.occlusion import DiskOcclusion, DiskSettings
+from warp_ao.raytrace import RayTracer
+from warp_ao.scene import triangulate
+from warp_ao.scenes import primitives
+
+from .conftest import shared_path
+
+
+def combine(*meshes):
+    """Concatenate (points, counts, indices) meshes into points, triangles and per-mesh vertex starts."""
+    points, triangles, start = [], [], [0]
+    for p, c, i in meshes:
+        triangles.append(triangulate(c, i) + start[-1])
+        points.append(p)
+        start.append(start[-1] + len(p))
+    return np.concatenate(points), np.concatenate(triangles), np.array(start)
+
+
+def compare(points, triangles, start, *, samples=1024, seed=3, **settings):
+    disk = DiskOcclusion(triangles, points, start, settings=DiskSettings(**settings))
+    accessibility, _ = disk.compute(points)
+    position, normal, _ = disk.elements()
+    reference, _ = RayTracer(points, triangles).accessibility(position, normal, samples=samples, seed=seed)
+    return accessibility, reference
+
+
+def test_sphere_over_plane():
+    """A closed sphere hovering over an open ground plane (both cast shadows on each other)."""
+    sphere = primitives.uv_sphere(0.5, (0.0, 0.6, 0.0), segments=32, rings=16)
+    ground = primitives.grid_plane(4.0, 32)
+    points, triangles, start = combine(sphere, ground)
+    disk, ray = compare(points, triangles, start)
+    error = np.abs(disk - ray)
+    assert error.mean() < 0.03, f"mean abs error {error.mean():.4f}"
+    assert np.percentile(error, 95) < 0.12, f"P95 {np.percentile(error, 95):.4f}"
+    ground_ids = np.arange(start[1], start[2])
+    under = ground_ids[np.hypot(points[ground_ids, 0], points[ground_ids, 2]) < 0.2]
+    assert ray[under].max() < 0.45 and disk[under].max() < 0.6, "the ground under the sphere is dark in both"
+    # Pass 2 under-occludes right under the sphere (the sphere's lower band is itself shadowed by the ground).
+    np.testing.assert_allclose(disk[under], ray[under], atol=0.2, err_msg="ground under the sphere")
+
+
+def test_inside_closed_box_is_dark():
+    """A small sphere inside a closed box sees only the box's inner (back) faces: accessibility near 0."""
+    inner = primitives.uv_sphere(0.3, (0.0, 0.0, 0.0), segments=16, rings=8)
+    shell = primitives.box(2.0, (0.0, 0.0, 0.0), subdivisions=8)
+    points, triangles, start = combine(inner, shell)
+    disk, ray = compare(points, triangles, start, samples=256)
+    sphere_ids = np.arange(start[0], start[1])
+    np.testing.assert_allclose(ray[sphere_ids], 0.0, atol=1e-6, err_msg="every ray from inside a closed box hits")
+    np.testing.assert_allclose(disk[sphere_ids], 0.0, atol=0.02, err_msg="disk accessibility inside a closed box")
+
+
+def test_lone_plane_is_open():
+    points, counts, indices = primitives.grid_plane(2.0, 12)
+    disk = warp_ao.ambient_occlusion(points, counts, indices)
+    ray = warp_ao.ambient_occlusion(points, counts, indices, method="raytrace", samples=64)
+    np.testing.assert_allclose(disk, 1.0, atol=1e-6, err_msg="a lone plane occludes nothing of itself")
+    np.testing.assert_allclose(ray, 1.0, atol=1e-6)
+
+
+def test_lone_convex_sphere_is_open():
+    points, counts, indices = primitives.uv_sphere(1.0, segments=24, rings=12)
+    disk = warp_ao.ambient_occlusion(points, counts, indices)
+    np.testing.assert_allclose(disk, 1.0, atol=1e-6, err_msg="a convex body does not occlude itself")
+
+
+@pytest.mark.slow
+def test_cesium_man_against_1024_rays():
+    """CesiumMan with default settings: mean abs error <= 0.03 on every frame checked (1024-ray reference)."""
+    from warp_ao.bake import FrameBaker
+    from warp_ao.usd.reader import StageReader
+
+    reader = StageReader(shared_path("assets", "characters", "CesiumMan.usdz"))
+    disk = FrameBaker(reader.scene)
+    ray = FrameBaker(reader.scene, method="raytrace", samples=1024, seed=11)
+    for t in (1.0, 16.0, 32.0, 48.0):
+        pose = reader.pose(t)
+        [(_, got, _)] = disk.frame(pose)
+        [(_, expected, _)] = ray.frame(pose)
+        error = np.abs(got - expected)
+        assert error.mean() <= 0.03, f"frame {t:g}: mean abs error {error.mean():.4f}"
+        assert np.percentile(error, 95) <= 0.10, f"frame {t:g}: P95 {np.percentile(error, 95):.4f}"
+    disk.close()
+    ray.close()

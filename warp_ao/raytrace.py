@@ -73,12 +73,12 @@ class RayTracer:
 
     Refit or rebuild: a refit (about 1 ms for 40k triangles on CPU) keeps the build pose's tree topology and only
     grows its boxes, so rays slow down as parts of the mesh move relative to each other; a rebuild (SAH on CPU,
-    about 12-17 ms for 40-50k triangles) restores a fresh tree. Measured with 8 capsule limbs swinging about a
-    common centre (37k triangles): refitted trees traced 1.0x / 1.1x / 1.75x / 2.6x / 3.2x slower than rebuilt ones
-    at 5% / 11% / 27% / 50% / 63% (of the bounding diagonal) largest point drift; a smoothly bending tube stayed
-    within ~1.1x even at 50% drift. Tracing accessibility (hundreds of rays per receiver) costs far more than
-    either, so ``rebuild="auto"`` refits while no point has drifted more than 5% of the build pose's diagonal
-    (common translation removed) since the last build, and rebuilds otherwise.
+    12-20 ms for 40-50k triangles) restores a fresh tree. Measured with 8 capsule limbs swinging about a common
+    centre (37k triangles, 64 rays per vertex, 2 threads): refitted trees traced 0.98x / 1.2x / 1.9x / 2.6x / 3.6x
+    as slow as rebuilt ones at 5% / 11% / 27% / 50% / 63% largest point drift (of the bounding diagonal, common
+    translation removed); a smoothly bending tube (51k triangles) stayed within 1.05x even at 80% drift. Tracing
+    (hundreds of milliseconds and up) dwarfs a rebuild, so ``rebuild="auto"`` refits while no point has drifted more
+    than 5% of the build pose's diagonal since the last build, and rebuilds otherwise.
 
     Args:
         points: Occluder vertex positions, world units, float32, shape [point_count, 3].

@@ -165,6 +165,10 @@ def _write_broken(tmp_path: Path, kind: str) -> Path:
         points, counts, indices = primitives.grid_plane(1.0, 3)
         points[4, 1] = np.nan
         primitives.define_mesh(stage, "/World/Plane", points, counts, indices)
+    elif kind == "nan_transform":
+        xform = UsdGeom.Xform.Define(stage, "/World/Mover")
+        xform.AddTranslateOp().Set(Gf.Vec3d(0.0, float("nan"), 0.0))
+        primitives.define_mesh(stage, "/World/Mover/Plane", *primitives.grid_plane(1.0, 3))
     elif kind == "bad_influences":
         root = UsdSkel.Root.Define(stage, "/World/Rig")
         skel = UsdSkel.Skeleton.Define(stage, "/World/Rig/Skel")
@@ -187,6 +191,7 @@ def _write_broken(tmp_path: Path, kind: str) -> Path:
         ("missing", [], "not found"),
         ("no_meshes", [], "no visible meshes"),
         ("nan_points", [], "NaN"),
+        ("nan_transform", [], "NaN"),
         ("bad_influences", [], "/World/Rig/Plane"),
         ("good", ["--frames", "3:1:x"], "frame spec"),
         ("good", ["--mesh", "/World/Nothing"], "/World/Nothing"),
@@ -226,3 +231,47 @@ def test_info_lists_meshes(demo, capsys):
     assert "mesh /World/Ground" in out and "static" in out
     assert "skinned (classicLinear" in out
     assert "frames 1..48 (48)" in out
+
+
+def test_compare_against_reference(demo, demo_baked, tmp_path, capsys):
+    """`compare` reports zero error against itself and the true error against a ray-traced reference."""
+    import json
+
+    from warp_ao.compare import compare_bakes
+
+    out, _ = demo_baked
+    same = compare_bakes(out, out)
+    assert same.overall.mean_abs == 0.0 and same.overall.max == 0.0 and same.overall.temporal == 0.0
+    reference = tmp_path / "ref.usdc"
+    assert (
+        main(
+            [
+                "bake",
+                str(demo),
+                "-o",
+                str(reference),
+                "--method",
+                "raytrace",
+                "--samples",
+                "16",
+                "--frames",
+                "1:3",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert main(["compare", str(out), str(reference), "--json", "--sample", "500"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["frames"]) == {"1", "2", "3"}
+    overall = report["overall"]
+    assert overall["count"] == 1500
+    assert 0.0 < overall["mean_abs"] < 0.2 and overall["p95"] >= overall["mean_abs"]
+    assert overall["temporal"] is not None
+    # Recompute one frame's mean error by hand from the two layers.
+    from warp_ao.usd.reader import read_baked_primvar
+
+    baked, ref = read_baked_primvar(out), read_baked_primvar(reference)
+    full = compare_bakes(out, reference)
+    by_hand = np.mean(np.abs(np.concatenate([baked[m][2.0] - ref[m][2.0] for m in sorted(ref)])))
+    np.testing.assert_allclose(full.frames[2.0].mean_abs, by_hand, rtol=1e-6)

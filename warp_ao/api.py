@@ -150,12 +150,10 @@ class SkinnedMesh:
         counts, indices = _topology(face_vertex_counts, face_vertex_indices, len(points))
         joint_indices = np.asarray(joint_indices, dtype=np.int64)
         joint_weights = np.asarray(joint_weights, dtype=np.float64)
-        if joint_indices.ndim == 1:
-            joint_indices = joint_indices.reshape(len(points), -1) if joint_indices.size % len(points) == 0 else None
-        if joint_indices is None or joint_indices.ndim != 2 or joint_indices.shape[0] != len(points):
-            raise InputError(f"joint_indices must have shape [{len(points)}, influence_count]")
-        joint_weights = joint_weights.reshape(joint_indices.shape) if joint_weights.size == joint_indices.size else None
-        if joint_weights is None:
+        if joint_indices.ndim != 2 or joint_indices.shape[0] != len(points):
+            shape = joint_indices.shape
+            raise InputError(f"joint_indices must have shape [{len(points)}, influence_count], got {shape}")
+        if joint_weights.shape != joint_indices.shape:
             raise InputError(f"joint_weights must have the shape of joint_indices {joint_indices.shape}")
         if not np.isfinite(joint_weights).all():
             raise InputError("joint_weights contain NaN or inf")

@@ -32,7 +32,9 @@ class BakeSummary:
         seconds: Wall time of the whole bake, reading and writing included.
         seconds_per_frame: Wall time of the frame loop divided by the frames.
         method: ``"disk"`` or ``"raytrace"``.
-        stage_seconds: Accumulated seconds per stage (``pose``, ``points``, ``occlusion``, ``author``, ``save``).
+        stage_seconds: Accumulated seconds per stage: ``pose`` (reading USD), ``points`` (skinning and transforms),
+            ``elements`` (elements and hierarchy refit), ``occlusion`` (passes or rays), ``author`` (time samples),
+            ``save``.
     """
 
     output_path: str
@@ -105,7 +107,7 @@ class FrameBaker:
             device=device,
         )
         self._tracer = None
-        self.stage_seconds = {"points": 0.0, "occlusion": 0.0}
+        self.stage_seconds = {"points": 0.0, "elements": 0.0, "occlusion": 0.0}
 
     def frame(self, pose) -> list[tuple[int, np.ndarray, np.ndarray]]:
         """Bake one frame.
@@ -121,13 +123,15 @@ class FrameBaker:
         self.geometry.check_finite()
         t1 = time.perf_counter()
         self.disk.update(points)
+        t2 = time.perf_counter()
         if self.method == "disk":
             accessibility, bent = self.disk.compute()
         else:
             accessibility, bent = self._raytrace(points)
-        t2 = time.perf_counter()
+        t3 = time.perf_counter()
         self.stage_seconds["points"] += t1 - t0
-        self.stage_seconds["occlusion"] += t2 - t1
+        self.stage_seconds["elements"] += t2 - t1
+        self.stage_seconds["occlusion"] += t3 - t2
         out = []
         offset = 0
         for index in self.target_meshes:

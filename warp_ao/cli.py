@@ -1,4 +1,4 @@
-"""The ``warp-ao`` command line: ``bake``, ``info`` and ``demo``.
+"""The ``warp-ao`` command line: ``bake``, ``info``, ``compare`` and ``demo``.
 
 Every failure of the input is one line on stderr and exit status 1; no traceback, no output file.
 Set ``WARP_AO_TRACEBACK=1`` to see the traceback of an unexpected internal error.
@@ -66,6 +66,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = commands.add_parser("info", help="list meshes, skeletons and the frame range", formatter_class=fmt)
     info.add_argument("input", metavar="INPUT", help="USD file")
+
+    compare = commands.add_parser(
+        "compare", help="error of a baked primvars:ao against a reference bake", formatter_class=fmt
+    )
+    compare.add_argument("baked", metavar="BAKED", help="baked output to judge")
+    compare.add_argument(
+        "reference", metavar="REFERENCE", help="reference bake (e.g. --method raytrace --samples 1024)"
+    )
+    compare.add_argument("--primvar", default="ao", help="scalar primvar to compare")
+    compare.add_argument("--sample", type=_positive_int, default=None, help="compare a seeded subset of N vertices")
+    compare.add_argument("--seed", type=int, default=0, help="seed of the vertex subset")
+    compare.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
     demo = commands.add_parser("demo", help="write the demo scene (no download needed)", formatter_class=fmt)
     demo.add_argument("output", metavar="OUTPUT", help="output USD file for the demo scene")
@@ -149,6 +161,18 @@ def _run_info(args) -> int:
     return 0
 
 
+def _run_compare(args) -> int:
+    from warp_ao.compare import compare_bakes
+
+    result = compare_bakes(args.baked, args.reference, primvar=args.primvar, sample=args.sample, seed=args.seed)
+    if args.json:
+        print(result.to_json())
+    else:
+        print(f"{args.baked} against {args.reference}: {len(result.meshes)} meshes, {result.overall.count:,} values")
+        print(result.table())
+    return 0
+
+
 def _run_demo(args) -> int:
     from warp_ao.scenes.demo import write_demo
 
@@ -172,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run_bake(args)
         if args.command == "info":
             return _run_info(args)
+        if args.command == "compare":
+            return _run_compare(args)
         return _run_demo(args)
     except InputError as error:
         print(f"warp-ao: error: {error}", file=sys.stderr)

@@ -216,3 +216,36 @@ class StageReader:
             else:
                 pose.points.append(None)
         return pose
+
+
+def read_baked_primvar(path: str | os.PathLike, name: str = "ao") -> dict[str, dict[float, np.ndarray]]:
+    """Every time sample of a baked per-vertex primvar, per mesh.
+
+    Args:
+        path: A baked output layer (or any stage).
+        name: Primvar name without the ``primvars:`` prefix.
+
+    Returns:
+        Mesh prim path to {time code: values, float32, shape [point_count] or [point_count, k]}; a primvar with only
+        a default value is returned under the time code ``nan``.
+
+    Raises:
+        InputError: The file cannot be opened or holds no such primvar.
+    """
+    stage = open_stage(path)
+    result: dict[str, dict[float, np.ndarray]] = {}
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdGeom.Mesh):
+            continue
+        primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
+        if not primvar or not primvar.HasAuthoredValue():
+            continue
+        times = primvar.GetAttr().GetTimeSamples()
+        samples = {}
+        for t in times or [math.nan]:
+            value = primvar.Get(Usd.TimeCode(t) if not math.isnan(t) else Usd.TimeCode.Default())
+            samples[float(t)] = np.asarray(value, dtype=np.float32)
+        result[str(prim.GetPath())] = samples
+    if not result:
+        raise InputError(f"{path} has no primvars:{name} on any mesh")
+    return result

@@ -25,7 +25,8 @@ class SceneGeometry:
         triangles: Triangles of all meshes in concatenated vertex indices, int32, shape [triangle_count, 3].
         rest_points: Rest-pose points used for grouping (bind space for skinned meshes, mesh space otherwise),
             float32, shape [vertex_count, 3].
-        points: This frame's world-space points, vec3, shape [vertex_count].
+        points: This frame's world-space points minus :attr:`origin`, vec3, shape [vertex_count].
+        origin: World position subtracted from every point (float64, shape [3]), fixed on the first frame.
     """
 
     def __init__(self, scene: Scene, *, device: str = "cpu"):
@@ -53,8 +54,8 @@ class SceneGeometry:
             self._rest = [
                 wp.array(m.rest_points, dtype=wp.vec3) if m.skin is None else None for m in scene.meshes
             ]
-            self._scratch = [wp.zeros(m.point_count, dtype=wp.vec3) for m in scene.meshes]
         self._done_static = False
+        self.origin: np.ndarray | None = None
 
     def update(self, pose: FramePose) -> wp.array:
         """Compute this frame's world points of every mesh.
@@ -63,30 +64,37 @@ class SceneGeometry:
             pose: The frame's skinning transforms, skeleton and mesh transforms, weights and sampled points.
 
         Returns:
-            World-space points of all meshes, vec3, shape [vertex_count] (the :attr:`points` array).
+            World-space points of all meshes minus :attr:`origin`, vec3, shape [vertex_count] (:attr:`points`).
 
         Raises:
             InputError: The deformed points contain NaN or inf.
         """
+        if self.origin is None:
+            self.origin = _scene_origin(pose)
+        # Accessibility is translation invariant: shift the world so that float32 keeps its precision far from
+        # the origin (a character 10 km out), composing the shift into the float64 transforms.
+        shift = np.eye(4)
+        shift[3, :3] = -self.origin
         for index, mesh in enumerate(self.scene.meshes):
             if mesh.is_static and self._done_static:
                 continue
-            out = self._scratch[index]
+            start = int(self.mesh_vertex_start[index])
+            out = self.points[start : start + mesh.point_count]
             if mesh.skin is not None:
                 skeleton = mesh.skin.skeleton_index
                 self._skinning[index].skin(
                     pose.skinning_transforms[skeleton],
-                    pose.skeleton_to_world[skeleton],
+                    pose.skeleton_to_world[skeleton] @ shift,
                     blend_shape_weights=pose.blend_shape_weights[index],
-                    mesh_to_world=pose.mesh_to_world[index],
+                    mesh_to_world=pose.mesh_to_world[index] @ shift,
                     out=out,
                 )
             else:
                 source = self._rest[index]
                 if pose.points[index] is not None:
                     source = wp.array(pose.points[index], dtype=wp.vec3, device=self.device)
-                skinning_kernels.transform_points(source, pose.mesh_to_world[index], out=out, device=self.device)
-            wp.copy(self.points, out, dest_offset=int(self.mesh_vertex_start[index]), count=mesh.point_count)
+                transform = pose.mesh_to_world[index] @ shift
+                skinning_kernels.transform_points(source, transform, out=out, device=self.device)
         self._done_static = True
         return self.points
 
@@ -98,6 +106,12 @@ class SceneGeometry:
             first = int(np.argmax(bad))
             mesh = int(np.searchsorted(self.mesh_vertex_start, first, side="right") - 1)
             raise InputError(f"mesh {self.scene.meshes[mesh].path} has NaN or inf in its deformed points")
+
+
+def _scene_origin(pose: FramePose) -> np.ndarray:
+    """A world point near the scene: the mean translation of the first frame's skeleton and mesh transforms."""
+    translations = [m[3, :3] for m in [*pose.skeleton_to_world, *pose.mesh_to_world]]
+    return np.mean(translations, axis=0) if translations else np.zeros(3)
 
 
 def _apply(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:

@@ -275,3 +275,32 @@ def test_compare_against_reference(demo, demo_baked, tmp_path, capsys):
     full = compare_bakes(out, reference)
     by_hand = np.mean(np.abs(np.concatenate([baked[m][2.0] - ref[m][2.0] for m in sorted(ref)])))
     np.testing.assert_allclose(full.frames[2.0].mean_abs, by_hand, rtol=1e-6)
+
+
+def test_display_color_and_recorded_settings(demo, demo_baked):
+    """displayColor mirrors the accessibility as grey; the settings used are in customLayerData."""
+    import json
+
+    out, _ = demo_baked
+    stage = Usd.Stage.Open(str(out))
+    prim = stage.GetPrimAtPath("/World/Figure/Body/Torso")
+    primvars = UsdGeom.PrimvarsAPI(prim)
+    ao = np.asarray(primvars.GetPrimvar("ao").Get(12))
+    color = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+    assert color.GetInterpolation() == UsdGeom.Tokens.vertex
+    np.testing.assert_allclose(np.asarray(color.Get(12)), np.repeat(ao[:, None], 3, axis=1))
+    settings = json.loads(Sdf.Layer.FindOrOpen(str(out)).customLayerData["warp_ao"])
+    assert settings["method"] == "disk" and settings["passes"] == 2 and settings["shadow_term"] == "form-factor"
+
+
+def test_display_color_never_replaces_the_assets_own(tmp_path):
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.Xform.Define(stage, "/World")
+    mesh = primitives.define_mesh(stage, "/World/Plane", *primitives.grid_plane(1.0, 3))
+    mesh.CreateDisplayColorPrimvar().Set(Vt.Vec3fArray([Gf.Vec3f(1, 0, 0)]))
+    src = primitives.export_stage(stage, tmp_path / "red.usda")
+    out = tmp_path / "red_ao.usda"
+    warp_ao.bake(src, out)
+    composed = Usd.Stage.Open(str(out))
+    color = UsdGeom.Mesh(composed.GetPrimAtPath("/World/Plane")).GetDisplayColorPrimvar().Get()
+    assert list(color) == [Gf.Vec3f(1, 0, 0)], "the asset's own displayColor stays"

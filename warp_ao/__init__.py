@@ -11,12 +11,11 @@ The public API:
 Importing the package does not import ``pxr``; only the USD I/O in :mod:`warp_ao.usd` does.
 """
 
+from warp_ao._version import __version__
 from warp_ao.api import SkinnedMesh, ambient_occlusion
 from warp_ao.bake import BakeSummary, bake
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
 from warp_ao.scene import InputError
-
-__version__ = "0.1.0"
 
 __all__ = [
     "BakeSummary",
@@ -24,6 +23,7 @@ __all__ = [
     "DiskSettings",
     "InputError",
     "SkinnedMesh",
+    "__version__",
     "ambient_occlusion",
     "bake",
 ]

@@ -12,12 +12,16 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from warp_ao._version import __version__
 from warp_ao.geometry import SceneGeometry
 from warp_ao.occlusion import DiskOcclusion, DiskSettings, default_workers
 from warp_ao.scene import InputError, Scene
 
 METHODS = ("disk", "raytrace")
 """Selectable methods: the disk hierarchy, or ray tracing through a Warp BVH."""
+
+DISPLAY_COLORS = ("ao", "none")
+"""What ``primvars:displayColor`` shows: the accessibility as grey, or nothing (not authored)."""
 
 
 @dataclass
@@ -173,6 +177,7 @@ def bake(
     samples: int = 256,
     seed: int = 0,
     bent_normals: bool = True,
+    display_color: str = "ao",
     workers: int | None = None,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
@@ -195,6 +200,8 @@ def bake(
         samples: Rays per vertex for ``method="raytrace"``.
         seed: Random seed for ``method="raytrace"``.
         bent_normals: Also author ``primvars:bentNormal``.
+        display_color: ``"ao"`` also authors ``primvars:displayColor`` as grey levels of the accessibility (on
+            meshes whose input has no displayColor of its own, which is never replaced); ``"none"`` does not.
         workers: Threads per launch; default every core.
         device: Warp device (``"cpu"``, ``"cuda:0"``).
         progress: Called as ``progress(frames_done, frame_count)`` after each frame.
@@ -212,6 +219,8 @@ def bake(
     check_output_path(output_path, input_path)
     settings = DiskSettings(passes=passes, shadow_term=shadow_term, refine=refine, emitter_side=emitter_side)
     settings.validate()
+    if display_color not in DISPLAY_COLORS:
+        raise InputError(f"unknown display color {display_color!r}; choose from {', '.join(DISPLAY_COLORS)}")
     reader = StageReader(input_path, mesh_paths=meshes)
     times = reader.frames(frames)
     scene = reader.scene
@@ -219,13 +228,16 @@ def bake(
         scene, method=method, settings=settings, samples=samples, seed=seed, workers=workers, device=device
     )
     recorded = {
+        "warp_ao_version": __version__,
         "method": method,
         "frames": frames or f"{times[0]:g}:{times[-1]:g}",
-        "samples": samples if method == "raytrace" else None,
-        "seed": seed if method == "raytrace" else None,
-        **({k: v for k, v in asdict(settings).items()} if method == "disk" else {}),
+        "bent_normals": bent_normals,
+        "display_color": display_color,
     }
-    recorded["refine"] = recorded.get("refine") if np.isfinite(refine) else "inf"
+    if method == "disk":
+        recorded.update(asdict(settings), refine=refine if np.isfinite(refine) else "inf")
+    else:
+        recorded.update(samples=samples, seed=seed)
     layer = OutputLayer(output_path, input_path, scene, settings=recorded)
     stage_seconds = {"pose": 0.0, "author": 0.0, "save": 0.0}
     try:
@@ -241,6 +253,8 @@ def bake(
                 layer.set_ao(path, t, accessibility)
                 if bent_normals:
                     layer.set_bent_normal(path, t, bent)
+                if display_color == "ao" and not scene.meshes[index].has_display_color:
+                    layer.set_display_color(path, t, accessibility)
             t3 = time.perf_counter()
             stage_seconds["pose"] += t1 - t0
             stage_seconds["author"] += t3 - t2

@@ -35,7 +35,7 @@ def _refine(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from warp_ao.bake import METHODS
+    from warp_ao.bake import DISPLAY_COLORS, METHODS
     from warp_ao.occlusion import EMITTER_SIDES, SHADOW_TERMS
 
     parser = argparse.ArgumentParser(
@@ -60,6 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
     bake.add_argument("--seed", type=int, default=0, help="random seed for --method raytrace")
     bake.add_argument("--mesh", action="append", metavar="PRIM_PATH", help="bake only these meshes (repeatable)")
     bake.add_argument("--no-bent-normal", action="store_true", help="do not author primvars:bentNormal")
+    bake.add_argument(
+        "--display-color",
+        choices=DISPLAY_COLORS,
+        default="ao",
+        help="author primvars:displayColor from the result (never over the asset's own displayColor)",
+    )
     bake.add_argument("--workers", type=_positive_int, default=None, help="threads per launch (default: every core)")
     bake.add_argument("--device", default="cpu", help="Warp device")
     bake.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
@@ -120,6 +126,7 @@ def _run_bake(args) -> int:
             samples=args.samples,
             seed=args.seed,
             bent_normals=not args.no_bent_normal,
+            display_color=args.display_color,
             workers=args.workers,
             device=args.device,
             progress=progress,

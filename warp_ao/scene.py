@@ -80,6 +80,7 @@ class Mesh:
         animated_points: True when ``points`` has time samples (read per frame).
         animated_transform: True when the local-to-world transform may change over time.
         target: True when the mesh's primvars are baked.
+        has_display_color: True when the input authors the mesh's own ``primvars:displayColor`` (never replaced).
     """
 
     path: str
@@ -91,6 +92,7 @@ class Mesh:
     animated_points: bool = False
     animated_transform: bool = False
     target: bool = True
+    has_display_color: bool = False
 
     @property
     def point_count(self) -> int:

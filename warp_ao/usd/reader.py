@@ -173,6 +173,7 @@ class StageReader:
             animated_points=skin is None and points_attr.ValueMightBeTimeVarying(),
             animated_transform=skin is None and _transform_might_vary(prim),
             target=target,
+            has_display_color=mesh.GetDisplayColorPrimvar().HasAuthoredValue(),
         )
 
     def frames(self, spec: str | None = None) -> list[float]:

@@ -104,6 +104,19 @@ class OutputLayer:
         spec = self._attribute(prim_path, "primvars:bentNormal", Sdf.ValueTypeNames.Normal3fArray, "vertex")
         self._set(spec, time, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(bent_normal, dtype=np.float32)))
 
+    def set_display_color(self, prim_path: str, time: float | None, accessibility: np.ndarray) -> None:
+        """Author ``primvars:displayColor`` (color3f[], vertex) as grey levels of the accessibility, so that a
+        viewer shows the bake on meshes with no bound material.
+
+        Args:
+            prim_path: Mesh prim path.
+            time: USD time code.
+            accessibility: Per-vertex accessibility in [0, 1], shape [point_count].
+        """
+        spec = self._attribute(prim_path, "primvars:displayColor", Sdf.ValueTypeNames.Color3fArray, "vertex")
+        grey = np.repeat(np.asarray(accessibility, dtype=np.float32)[:, None], 3, axis=1)
+        self._set(spec, time, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(grey)))
+
     def _set(self, spec: Sdf.AttributeSpec, time: float | None, value) -> None:
         if time is None:
             spec.default = value

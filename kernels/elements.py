@@ -22,10 +22,12 @@ def compute_elements_kernel(
     vertex_triangle_start: wp.array(dtype=wp.int32),
     vertex_triangles: wp.array(dtype=wp.int32),
     vertex_node: wp.array(dtype=wp.int32),
+    vertex_orientation: wp.array(dtype=wp.float32),
     node_position: wp.array(dtype=wp.vec3),
     node_normal: wp.array(dtype=wp.vec3),
     node_area: wp.array(dtype=wp.float32),
     node_radius: wp.array(dtype=wp.float32),
+    node_dipole: wp.array(dtype=wp.vec3),
 ):
     vertex = wp.tid()
     normal_sum = wp.vec3(0.0)
@@ -50,6 +52,9 @@ def compute_elements_kernel(
     area = area_sum / 6.0
     node_area[node] = area
     node_radius[node] = wp.sqrt(area / wp.pi)
+    # Area-weighted outward normal (a third of each adjacent triangle's), oriented so that closed parts enclose
+    # positively; open parts bound nothing and carry none. Summed up the tree it gives winding numbers.
+    node_dipole[node] = vertex_orientation[vertex] * normal_sum / 6.0
 
 
 def vertex_triangle_table(triangles: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -79,10 +84,12 @@ def compute_elements(
     vertex_triangle_start: wp.array,
     vertex_triangles: wp.array,
     vertex_node: wp.array,
+    vertex_orientation: wp.array,
     node_position: wp.array,
     node_normal: wp.array,
     node_area: wp.array,
     node_radius: wp.array,
+    node_dipole: wp.array,
     *,
     device: str = "cpu",
 ) -> None:
@@ -94,16 +101,20 @@ def compute_elements(
         vertex_triangle_start: CSR row starts from :func:`vertex_triangle_table`, shape [vertex_count + 1].
         vertex_triangles: CSR triangle ids, shape [3 * triangle_count].
         vertex_node: Leaf node index of each vertex, int32, shape [vertex_count].
+        vertex_orientation: +1 on closed outward parts, -1 on closed inward parts, 0 on open parts, float32,
+            shape [vertex_count].
         node_position: Output node positions (world units), vec3, shape [node_count].
         node_normal: Output unit normals (zero for a degenerate element), vec3, shape [node_count].
         node_area: Output disk areas (world units squared), float32, shape [node_count].
         node_radius: Output bounding radii, sqrt(area / pi) for a leaf, float32, shape [node_count].
+        node_dipole: Output oriented area vector (orientation x area x normal) of closed parts, vec3,
+            shape [node_count].
         device: Warp device.
     """
     wp.launch(
         compute_elements_kernel,
         dim=points.shape[0],
-        inputs=[points, triangles, vertex_triangle_start, vertex_triangles, vertex_node],
-        outputs=[node_position, node_normal, node_area, node_radius],
+        inputs=[points, triangles, vertex_triangle_start, vertex_triangles, vertex_node, vertex_orientation],
+        outputs=[node_position, node_normal, node_area, node_radius, node_dipole],
         device=device,
     )

@@ -20,10 +20,12 @@ def refit_nodes_kernel(
     node_normal: wp.array(dtype=wp.vec3),
     node_area: wp.array(dtype=wp.float32),
     node_radius: wp.array(dtype=wp.float32),
+    node_dipole: wp.array(dtype=wp.vec3),
 ):
     node = level_nodes[wp.tid()]
     end = node_skip[node]
     area = float(0.0)
+    dipole = wp.vec3(0.0)
     weighted_position = wp.vec3(0.0)
     mean_position = wp.vec3(0.0)
     normal_sum = wp.vec3(0.0)
@@ -35,6 +37,7 @@ def refit_nodes_kernel(
         weighted_position += a * node_position[child]
         mean_position += node_position[child]
         normal_sum += a * node_normal[child]
+        dipole += node_dipole[child]
         count += 1.0
         child = node_skip[child]
     position = mean_position / count
@@ -54,6 +57,7 @@ def refit_nodes_kernel(
     node_position[node] = position
     node_area[node] = area
     node_radius[node] = radius
+    node_dipole[node] = dipole
 
 
 @wp.kernel
@@ -83,7 +87,9 @@ def refit_weights_kernel(
         node_weight[node] = plain / count
 
 
-def refit_nodes(levels, node_skip, node_position, node_normal, node_area, node_radius, *, device="cpu") -> None:
+def refit_nodes(
+    levels, node_skip, node_position, node_normal, node_area, node_radius, node_dipole, *, device="cpu"
+) -> None:
     """Recompute every inner node from its children, deepest level first.
 
     Args:
@@ -93,6 +99,7 @@ def refit_nodes(levels, node_skip, node_position, node_normal, node_area, node_r
         node_normal: Normalised area-weighted normal, vec3, shape [node_count]; inner entries written.
         node_area: Summed area (world units squared), float32, shape [node_count]; inner entries written.
         node_radius: Radius that covers the children's spheres, float32, shape [node_count]; inner entries written.
+        node_dipole: Summed oriented area vectors, vec3, shape [node_count]; inner entries written.
         device: Warp device.
     """
     for level in levels:
@@ -100,7 +107,7 @@ def refit_nodes(levels, node_skip, node_position, node_normal, node_area, node_r
             refit_nodes_kernel,
             dim=level.shape[0],
             inputs=[level, node_skip],
-            outputs=[node_position, node_normal, node_area, node_radius],
+            outputs=[node_position, node_normal, node_area, node_radius, node_dipole],
             device=device,
         )
 

@@ -20,15 +20,30 @@ SIDE_FRONT = wp.constant(1)
 """The emitter shadows receivers that see its front (Hoberock & Jia)."""
 SIDE_BOTH = wp.constant(2)
 """The emitter shadows from either side (right for open sheets: a ground plane, cloth)."""
+SIDE_INVERTED = wp.constant(3)
+"""A closed part whose normals point inward: it shadows from its front, and the light it blocks comes from its
+back side."""
 
 
 @wp.func
 def emitter_cosine(side: wp.int32, cos_e: float):
     if side == SIDE_BACK:
         return wp.clamp(cos_e, 0.0, 1.0)
-    if side == SIDE_FRONT:
+    if side == SIDE_FRONT or side == SIDE_INVERTED:
         return wp.clamp(-cos_e, 0.0, 1.0)
     return wp.min(wp.abs(cos_e), 1.0)
+
+
+@wp.func
+def winding_term(dipole: wp.vec3, d: wp.vec3, r2: float, area: float, is_leaf: bool):
+    """Solid angle / 4 pi that an oriented area element subtends (its winding-number share), as a dipole.
+
+    A leaf's distance is softened by its own disk radius so that a receiver touching it does not blow up.
+    """
+    soft = r2
+    if is_leaf:
+        soft = r2 + area / wp.pi
+    return wp.dot(dipole, d) / (4.0 * wp.pi * soft * wp.sqrt(soft))
 
 
 @wp.func
@@ -50,19 +65,27 @@ def occlusion_pass_kernel(
     node_side: wp.array(dtype=wp.int32),
     node_weight: wp.array(dtype=wp.float32),
     node_weight_back: wp.array(dtype=wp.float32),
+    node_part: wp.array(dtype=wp.int32),
+    node_dipole: wp.array(dtype=wp.vec3),
     shadow: wp.int32,
     refine_squared: float,
     normal_sign: float,
+    buried_low: float,
+    buried_high: float,
     receiver_offset: wp.int32,
     accessibility: wp.array(dtype=wp.float32),
     bent_normal: wp.array(dtype=wp.vec3),
+    winding: wp.array(dtype=wp.float32),
 ):
     i = wp.tid() + receiver_offset
     me = receiver_node[i]
     p = node_position[me]
     n = normal_sign * node_normal[me]
+    my_part = node_part[me]
     node_count = node_skip.shape[0]
     total = float(0.0)
+    inside = float(0.0)
+    own = float(0.0)
     bent = n
     node = int(0)
     while node < node_count:
@@ -74,6 +97,14 @@ def occlusion_pass_kernel(
             # Too close for the group's single disk: descend into its children (the next node in preorder).
             node = node + 1
         else:
+            # Winding number of the other closed parts: about 1 inside one of them, 0 outside. A group that
+            # holds the receiver's own part always contains the receiver, so it is never accepted here.
+            if r2 > 0.0:
+                w = winding_term(node_dipole[node], d, r2, node_area[node], skip == node + 1)
+                if node_part[node] != my_part:
+                    inside += w
+                else:
+                    own += w
             if node != me and r2 > 0.0:
                 v = d / wp.sqrt(r2)
                 side = node_side[node]
@@ -85,13 +116,20 @@ def occlusion_pass_kernel(
                     # side, whose accessibility is node_weight; a two-sided emitter seen from the front blocks
                     # light from its back side instead, measured by node_weight_back.
                     weight = node_weight[node]
-                    if side == SIDE_BOTH and facing < 0.0:
+                    if (side == SIDE_BOTH or side == SIDE_INVERTED) and facing < 0.0:
                         weight = node_weight_back[node]
                     s = shadow_term(shadow, r2, cos_e, cos_r, node_area[node]) * weight
                     total += s
                     bent -= s * v
             node = skip
-    accessibility[i] = wp.clamp(1.0 - total, 0.0, 1.0)
+    # A receiver buried inside another closed part sees only that part's inside: every ray is blocked. The
+    # smooth step keeps receivers near the boundary from popping between frames.
+    # On its own closed part a receiver sees that part subtend half of all directions (winding 1/2); one more
+    # layer of the same part folded over it (a self-intersecting shell) adds a whole one.
+    inside += wp.max(own - 0.5, 0.0)
+    buried = wp.smoothstep(buried_low, buried_high, inside)
+    accessibility[i] = wp.clamp(1.0 - total, 0.0, 1.0) * (1.0 - buried)
+    winding[i] = inside
     length = wp.length(bent)
     if length > 0.0:
         bent_normal[i] = bent / length
@@ -119,12 +157,16 @@ def occlusion_pass(
     node_side,
     node_weight,
     node_weight_back,
+    node_part,
+    node_dipole,
     accessibility,
     bent_normal,
+    winding,
     *,
     shadow: int,
     refine: float,
     normal_sign: float = 1.0,
+    buried: tuple[float, float] | None = (0.3, 0.6),
     receiver_start: int = 0,
     receiver_count: int | None = None,
     device: str = "cpu",
@@ -142,12 +184,18 @@ def occlusion_pass(
         node_weight: Emitter weight per node (previous pass accessibility of its normal side; 1 in pass 1),
             shape [node_count].
         node_weight_back: The same for the back side, used for two-sided emitters seen from the front.
+        node_part: Connected part of each node's elements, -1 for several, int32, shape [node_count].
+        node_dipole: Oriented area vector of the closed parts below each node, vec3, shape [node_count].
         accessibility: Output per-receiver accessibility in [0, 1], float32, shape [receiver_count].
         bent_normal: Output per-receiver unit bent normal (world space), vec3, shape [receiver_count].
+        winding: Output winding number of the other closed parts at each receiver (about 1 inside, 0 outside),
+            float32, shape [receiver_count].
         shadow: ``SHADOW_LISTING_14_1`` or ``SHADOW_FORM_FACTOR``.
         refine: Descend into a group when the receiver is closer than ``refine`` times its bounding radius;
             ``inf`` always descends (the brute-force all-pairs sum).
         normal_sign: -1 computes the accessibility of the receivers' back hemispheres.
+        buried: Winding numbers ``(low, high)`` over which a receiver fades from open to buried (accessibility
+            0); None keeps buried receivers as the disks find them.
         receiver_start: First receiver of this launch (for sharding one pass across threads).
         receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
         device: Warp device.
@@ -157,6 +205,8 @@ def occlusion_pass(
     if receiver_count <= 0:
         return
     refine_squared = float(min(refine * refine, 3.0e38))
+    # A (low, high) beyond any winding number never buries.
+    low, high = buried if buried is not None else (1.0e30, 2.0e30)
     wp.launch(
         occlusion_pass_kernel,
         dim=receiver_count,
@@ -170,12 +220,16 @@ def occlusion_pass(
             node_side,
             node_weight,
             node_weight_back,
+            node_part,
+            node_dipole,
             int(shadow),
             refine_squared,
             float(normal_sign),
+            float(low),
+            float(high),
             int(receiver_start),
         ],
-        outputs=[accessibility, bent_normal],
+        outputs=[accessibility, bent_normal, winding],
         device=device,
     )
 

@@ -89,3 +89,33 @@ def test_cesium_man_against_1024_rays():
         assert np.percentile(error, 95) <= 0.10, f"frame {t:g}: P95 {np.percentile(error, 95):.4f}"
     disk.close()
     ray.close()
+
+
+def test_buried_vertices_are_dark():
+    """Where one closed sphere pushes into another, its buried vertices are dark, as every ray finds them."""
+    a = primitives.uv_sphere(0.5, (0.0, 0.0, 0.0), segments=32, rings=16)
+    b = primitives.uv_sphere(0.5, (0.6, 0.0, 0.0), segments=32, rings=16)
+    points, triangles, start = combine(a, b)
+    disk, ray = compare(points, triangles, start, samples=256)
+    plain, _ = compare(points, triangles, start, samples=16, buried=False)
+    ids = np.arange(start[0], start[1])
+    deep = ids[np.linalg.norm(points[ids] - [0.6, 0.0, 0.0], axis=1) < 0.4]
+    assert len(deep) > 20
+    np.testing.assert_allclose(ray[deep], 0.0, atol=1e-6, err_msg="rays from inside the other sphere all hit")
+    np.testing.assert_allclose(disk[deep], 0.0, atol=0.02, err_msg="buried vertices fade to 0")
+    assert plain[deep].mean() > disk[deep].mean() + 0.03, "without the winding test buried vertices stay lighter"
+    error = np.abs(disk - ray)
+    assert error.mean() < np.abs(plain - ray).mean(), "fading buried vertices lowers the mean error"
+
+
+def test_inward_box_is_a_dark_room():
+    """A closed box with inward normals (a room): receivers on its walls see only walls, shadowing from the front."""
+    room = primitives.box(2.0, (0.0, 0.0, 0.0), subdivisions=8, inward=True)
+    points, triangles, start = combine(room)
+    disk, ray = compare(points, triangles, start, samples=256)
+    np.testing.assert_allclose(ray, 0.0, atol=1e-6)
+    # Walls are dark; the crease vertices, whose normals bisect two walls, see their neighbours at grazing angles
+    # that per-vertex disks under-resolve on this coarse box.
+    assert np.median(disk) < 0.02 and np.percentile(disk, 90) < 0.25, np.percentile(disk, [50, 90])
+    back_only, _ = compare(points, triangles, start, samples=4, emitter_side="back")
+    assert back_only.min() > 0.99, "treated as an outward shell, the room would be wide open"

@@ -25,6 +25,8 @@ class Hierarchy:
         node_vertex: Vertex of each leaf node, or -1 for an inner node, int32, shape [node_count].
         levels: Inner-node indices grouped by depth, deepest first (refit order); each int32.
         mesh_root: Root node of each mesh, int32, shape [mesh_count].
+        node_part: Connected part of every element below the node, or -1 when they belong to several parts,
+            int32, shape [node_count].
     """
 
     node_skip: np.ndarray
@@ -32,6 +34,7 @@ class Hierarchy:
     node_vertex: np.ndarray
     levels: list[np.ndarray]
     mesh_root: np.ndarray
+    node_part: np.ndarray
 
     @property
     def node_count(self) -> int:
@@ -51,18 +54,46 @@ def _split(ids: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return ids[order[:half]], ids[order[half:]]
 
 
+def _split_parts(ids: np.ndarray, part: np.ndarray, positions: np.ndarray, count: int) -> list[np.ndarray]:
+    """Split ``ids`` into up to ``count`` groups of whole parts, ordered along the longest axis of part centres."""
+    labels, inverse, sizes = np.unique(part[ids], return_inverse=True, return_counts=True)
+    centre = np.zeros((len(labels), 3))
+    np.add.at(centre, inverse, positions[ids])
+    centre /= sizes[:, None]
+    axis = int(np.argmax(centre.max(axis=0) - centre.min(axis=0)))
+    order = np.argsort(centre[:, axis], kind="stable")
+    if len(labels) <= count:
+        bins = np.arange(len(labels))
+    else:
+        # Cut the ordered parts where the running element count crosses equal shares; a dominant part could
+        # take every share, so fall back to halving the list of parts then.
+        cumulative = np.cumsum(sizes[order])
+        bins = np.minimum((cumulative - sizes[order]) * count // cumulative[-1], count - 1)
+        if bins.min() == bins.max():
+            bins = (np.arange(len(labels)) * 2) // len(labels)
+    group_of_label = np.empty(len(labels), dtype=np.int64)
+    group_of_label[order] = bins
+    group = group_of_label[inverse]
+    return [ids[group == g] for g in range(count) if np.any(group == g)]
+
+
 def build_hierarchy(
     rest_positions: np.ndarray,
     mesh_vertex_start: np.ndarray,
     *,
+    part: np.ndarray | None = None,
     leaf_size: int = 4,
     branching: int = 4,
 ) -> Hierarchy:
     """Group every mesh's elements by recursive median splits of their rest positions.
 
+    Groups never mix meshes. With ``part`` they also keep connected parts apart for as long as a group holds more
+    than one part, so every part is a whole subtree (a receiver can tell its own part from others').
+
     Args:
         rest_positions: Rest-pose element positions (world units), shape [vertex_count, 3].
-        mesh_vertex_start: First vertex of each mesh plus the end, shape [mesh_count + 1]; groups never mix meshes.
+        mesh_vertex_start: First vertex of each mesh plus the end, shape [mesh_count + 1].
+        part: Connected-part label per vertex, shape [vertex_count]; None treats each mesh as one part.
         leaf_size: Largest group whose children are the elements themselves.
         branching: Children per inner node above the leaf groups (a power of two: 2, 4 or 8).
 
@@ -71,6 +102,10 @@ def build_hierarchy(
     """
     positions = np.asarray(rest_positions, dtype=np.float64)
     vertex_count = len(positions)
+    starts = np.asarray(mesh_vertex_start, dtype=np.int64)
+    if part is None:
+        part = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+    part = np.asarray(part, dtype=np.int64)
     splits = max(1, int(round(np.log2(max(branching, 2)))))
     skip: list[int] = []
     node_vertex: list[int] = []
@@ -87,7 +122,9 @@ def build_hierarchy(
         skip.append(-1)
         node_vertex.append(-1)
         depth.append(level)
-        if len(ids) <= leaf_size:
+        if part[ids].min() != part[ids].max():
+            children = _split_parts(ids, part, positions, branching)
+        elif len(ids) <= leaf_size:
             children = [ids[i : i + 1] for i in range(len(ids))]
         else:
             children = [ids]
@@ -99,7 +136,6 @@ def build_hierarchy(
             emit(child, level + 1)
         skip[index] = len(skip)
 
-    starts = np.asarray(mesh_vertex_start, dtype=np.int64)
     for m in range(len(starts) - 1):
         ids = np.arange(starts[m], starts[m + 1])
         if len(ids) == 0:
@@ -121,4 +157,18 @@ def build_hierarchy(
             level = inner[depth_arr[inner] == d].astype(np.int32)
             if len(level):
                 levels.append(level)
-    return Hierarchy(node_skip, vertex_node, node_vertex_arr, levels, np.asarray(mesh_root, dtype=np.int32))
+    # Parts are whole subtrees, so their leaves are contiguous in preorder: a subtree is one part exactly when
+    # its first and last leaves are.
+    is_leaf = node_vertex_arr >= 0
+    leaf_part = np.where(is_leaf, part[np.maximum(node_vertex_arr, 0)], -1)
+    index = np.arange(len(node_skip))
+    prev_leaf = np.maximum.accumulate(np.where(is_leaf, index, -1))
+    next_leaf = np.minimum.accumulate(np.where(is_leaf, index, len(index))[::-1])[::-1]
+    node_part = leaf_part.astype(np.int32)
+    if len(inner):
+        first = leaf_part[next_leaf[inner + 1]]
+        last = leaf_part[prev_leaf[node_skip[inner] - 1]]
+        node_part[inner] = np.where(first == last, first, -1)
+    return Hierarchy(
+        node_skip, vertex_node, node_vertex_arr, levels, np.asarray(mesh_root, dtype=np.int32), node_part
+    )

@@ -19,13 +19,16 @@ from warp_ao.kernels import elements as elements_kernels
 from warp_ao.kernels import hierarchy as hierarchy_kernels
 from warp_ao.kernels import occlusion as occlusion_kernels
 from warp_ao.scene import InputError
-from warp_ao.topology import open_vertex_mask
+from warp_ao.topology import surface_parts
 
 SHADOW_TERMS = {
     "form-factor": occlusion_kernels.SHADOW_FORM_FACTOR,
     "listing-14-1": occlusion_kernels.SHADOW_LISTING_14_1,
 }
 """Selectable shadow terms (see :mod:`warp_ao.kernels.occlusion`)."""
+
+BURIED_WINDING = (0.3, 0.6)
+"""Winding numbers of other closed parts over which a receiver fades from open to buried."""
 
 EMITTER_SIDES = ("auto", "back", "front", "both")
 """Which side of an emitter casts shadows; ``auto`` is back for closed parts and both sides for open parts."""
@@ -42,6 +45,8 @@ class DiskSettings:
         emitter_side: One of :data:`EMITTER_SIDES`.
         leaf_size: Elements per lowest group.
         branching: Children per inner node.
+        buried: Fade receivers inside other closed parts (winding number above about 0.5) to accessibility 0,
+            which is what every ray from there finds, and stop them shadowing others twice.
     """
 
     passes: int = 2
@@ -50,6 +55,7 @@ class DiskSettings:
     emitter_side: str = "auto"
     leaf_size: int = 4
     branching: int = 4
+    buried: bool = True
 
     def validate(self) -> None:
         """Raise :class:`InputError` for out-of-range settings."""
@@ -105,14 +111,20 @@ class DiskOcclusion:
         self.vertex_count = len(rest)
         if mesh_vertex_start is None:
             mesh_vertex_start = np.array([0, self.vertex_count])
+        # Welded connected parts: closed outward, closed inward, or open; the grouping keeps parts apart.
+        part, self.vertex_orientation = surface_parts(rest, tris)
         self.hierarchy = build_hierarchy(
-            rest, mesh_vertex_start, leaf_size=self.settings.leaf_size, branching=self.settings.branching
+            rest,
+            mesh_vertex_start,
+            part=part,
+            leaf_size=self.settings.leaf_size,
+            branching=self.settings.branching,
         )
         h = self.hierarchy
         node_count = h.node_count
         tri_start, tri_ids = elements_kernels.vertex_triangle_table(tris, self.vertex_count)
 
-        side = self._node_sides(rest, tris)
+        side = self._node_sides()
         with wp.ScopedDevice(device):
             self._triangles = wp.array(tris.reshape(-1), dtype=wp.int32)
             self._tri_start = wp.array(tri_start, dtype=wp.int32)
@@ -121,6 +133,9 @@ class DiskOcclusion:
             self._node_skip = wp.array(h.node_skip, dtype=wp.int32)
             self._levels = [wp.array(level, dtype=wp.int32) for level in h.levels]
             self._node_side = wp.array(side, dtype=wp.int32)
+            self._node_part = wp.array(h.node_part, dtype=wp.int32)
+            self._vertex_orientation = wp.array(self.vertex_orientation.astype(np.float32), dtype=wp.float32)
+            self.node_dipole = wp.zeros(node_count, dtype=wp.vec3)
             self.node_position = wp.zeros(node_count, dtype=wp.vec3)
             self.node_normal = wp.zeros(node_count, dtype=wp.vec3)
             self.node_area = wp.zeros(node_count, dtype=wp.float32)
@@ -128,12 +143,16 @@ class DiskOcclusion:
             self._ones = wp.ones(node_count, dtype=wp.float32)
             self._node_weight = wp.ones(node_count, dtype=wp.float32)
             self._node_weight_back = wp.ones(node_count, dtype=wp.float32)
-            two_sided = np.nonzero(side[h.vertex_node] == int(occlusion_kernels.SIDE_BOTH))[0]
+            # Elements whose shadow can block light from their back side need that side's accessibility too.
+            back_sides = [int(occlusion_kernels.SIDE_BOTH), int(occlusion_kernels.SIDE_INVERTED)]
+            two_sided = np.nonzero(np.isin(side[h.vertex_node], back_sides))[0]
             self._two_sided_node = wp.array(h.vertex_node[two_sided], dtype=wp.int32)
             self._back_accessibility = wp.zeros(len(two_sided), dtype=wp.float32)
             self._back_bent = wp.zeros(len(two_sided), dtype=wp.vec3)
+            self._back_winding = wp.zeros(len(two_sided), dtype=wp.float32)
             self._all_accessibility = wp.zeros(self.vertex_count, dtype=wp.float32)
             self._all_bent = wp.zeros(self.vertex_count, dtype=wp.vec3)
+            self._all_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
             if receivers is None:
                 self.receivers = np.arange(self.vertex_count)
                 self._receiver_node = self._vertex_node
@@ -142,33 +161,33 @@ class DiskOcclusion:
                 self._receiver_node = wp.array(h.vertex_node[self.receivers], dtype=wp.int32)
             self._accessibility = wp.zeros(len(self.receivers), dtype=wp.float32)
             self._bent = wp.zeros(len(self.receivers), dtype=wp.vec3)
+            self._winding = wp.zeros(len(self.receivers), dtype=wp.float32)
         # Load (compile or fetch from the kernel cache) before threads race to do it.
         for module in (elements_kernels, hierarchy_kernels, occlusion_kernels):
             wp.load_module(module, device=device)
         self._pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
 
-    def _node_sides(self, rest: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    def _node_sides(self) -> np.ndarray:
         """Shadow-casting side of every node (``SIDE_*``), decided per welded connected part."""
         h = self.hierarchy
-        mode = self.settings.emitter_side
         k = occlusion_kernels
+        mode = self.settings.emitter_side
         if mode != "auto":
             value = {"back": k.SIDE_BACK, "front": k.SIDE_FRONT, "both": k.SIDE_BOTH}[mode]
             return np.full(h.node_count, int(value), dtype=np.int32)
-        open_vertex = open_vertex_mask(rest, tris)
-        vertex_side = np.where(open_vertex, int(k.SIDE_BOTH), int(k.SIDE_BACK)).astype(np.int32)
-        side = np.zeros(h.node_count, dtype=np.int32)
+        by_orientation = np.array([int(k.SIDE_INVERTED), int(k.SIDE_BOTH), int(k.SIDE_BACK)], dtype=np.int32)
         leaves = h.node_vertex >= 0
-        side[leaves] = vertex_side[h.node_vertex[leaves]]
-        # An inner node takes the side of most of its leaves (groups rarely straddle parts).
-        open_leaf = np.zeros(h.node_count, dtype=np.float64)
-        open_leaf[leaves] = open_vertex[h.node_vertex[leaves]]
-        prefix = np.concatenate([[0.0], np.cumsum(open_leaf)])
-        leaf_prefix = np.concatenate([[0], np.cumsum(leaves)])
+        leaf_side = np.full(h.node_count, -1, dtype=np.int32)
+        leaf_side[leaves] = by_orientation[self.vertex_orientation[h.node_vertex[leaves]] + 1]
+        # Parts are whole subtrees, so most inner nodes hold one part; a node over several takes the side most of
+        # its leaves have.
+        side = leaf_side.copy()
         inner = np.nonzero(~leaves)[0]
-        opened = prefix[h.node_skip[inner]] - prefix[inner]
-        total = leaf_prefix[h.node_skip[inner]] - leaf_prefix[inner]
-        side[inner] = np.where(opened * 2 > total, int(k.SIDE_BOTH), int(k.SIDE_BACK))
+        counts = []
+        for value in by_orientation:
+            prefix = np.concatenate([[0], np.cumsum(leaf_side == value)])
+            counts.append(prefix[h.node_skip[inner]] - prefix[inner])
+        side[inner] = by_orientation[np.argmax(np.stack(counts), axis=0)]
         return side
 
     def close(self) -> None:
@@ -197,10 +216,12 @@ class DiskOcclusion:
             self._tri_start,
             self._tri_ids,
             self._vertex_node,
+            self._vertex_orientation,
             self.node_position,
             self.node_normal,
             self.node_area,
             self.node_radius,
+            self.node_dipole,
             device=self.device,
         )
         hierarchy_kernels.refit_nodes(
@@ -210,10 +231,11 @@ class DiskOcclusion:
             self.node_normal,
             self.node_area,
             self.node_radius,
+            self.node_dipole,
             device=self.device,
         )
 
-    def _pass(self, receiver_node, weight, weight_back, accessibility, bent, normal_sign: float = 1.0) -> None:
+    def _pass(self, receiver_node, weight, weight_back, accessibility, bent, winding, normal_sign=1.0) -> None:
         count = receiver_node.shape[0]
         shadow = int(SHADOW_TERMS[self.settings.shadow_term])
 
@@ -228,11 +250,15 @@ class DiskOcclusion:
                 self._node_side,
                 weight,
                 weight_back,
+                self._node_part,
+                self.node_dipole,
                 accessibility,
                 bent,
+                winding,
                 shadow=shadow,
                 refine=self.settings.refine,
                 normal_sign=normal_sign,
+                buried=BURIED_WINDING if self.settings.buried else None,
                 receiver_start=start,
                 receiver_count=stop - start,
                 device=self.device,
@@ -263,10 +289,20 @@ class DiskOcclusion:
         for _ in range(passes - 1):
             # Every element is an emitter, so intermediate passes need every element's accessibility, and
             # two-sided elements also that of their back side.
-            self._pass(self._vertex_node, weight, weight_back, self._all_accessibility, self._all_bent)
+            self._pass(
+                self._vertex_node, weight, weight_back, self._all_accessibility, self._all_bent, self._all_winding
+            )
             has_back = self._two_sided_node.shape[0] > 0
             if has_back:
-                self._pass(self._two_sided_node, weight, weight_back, self._back_accessibility, self._back_bent, -1.0)
+                self._pass(
+                    self._two_sided_node,
+                    weight,
+                    weight_back,
+                    self._back_accessibility,
+                    self._back_bent,
+                    self._back_winding,
+                    -1.0,
+                )
             for receivers, values, target in (
                 (self._vertex_node, self._all_accessibility, self._node_weight),
                 (self._two_sided_node, self._back_accessibility, self._node_weight_back),
@@ -278,7 +314,7 @@ class DiskOcclusion:
                     self._levels, self._node_skip, self.node_area, target, device=self.device
                 )
             weight, weight_back = self._node_weight, self._node_weight_back
-        self._pass(self._receiver_node, weight, weight_back, self._accessibility, self._bent)
+        self._pass(self._receiver_node, weight, weight_back, self._accessibility, self._bent, self._winding)
         return self._accessibility.numpy().copy(), self._bent.numpy().copy()
 
     def elements(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

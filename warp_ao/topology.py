@@ -68,6 +68,47 @@ def connected_components(triangles: np.ndarray, vertex_count: int) -> np.ndarray
     return parent
 
 
+def surface_parts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Connected parts of a triangle mesh after welding, and how each part bounds space.
+
+    Args:
+        points: Vertex positions, shape [vertex_count, 3].
+        triangles: Triangle vertex indices, shape [triangle_count, 3].
+
+    Returns:
+        ``(part, orientation)``: per vertex, the label of its welded connected part (int64, shape [vertex_count]),
+        and per vertex the orientation of that part (int8, shape [vertex_count]): +1 for a closed part with
+        outward normals, -1 for a closed part whose normals point inward (negative signed volume), 0 for an open
+        part (one with an edge used by exactly one triangle) or a vertex on no triangle.
+    """
+    vertex_count = len(points)
+    p = np.asarray(points, dtype=np.float64)
+    tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    welded = weld_vertices(p)
+    wt = welded[tris]
+    keep = (wt[:, 0] != wt[:, 1]) & (wt[:, 1] != wt[:, 2]) & (wt[:, 0] != wt[:, 2])
+    wt = wt[keep]
+    component = connected_components(wt, vertex_count)
+    part = component[welded]
+    if len(wt) == 0:
+        return part, np.zeros(vertex_count, dtype=np.int8)
+    edges = np.concatenate([wt[:, [0, 1]], wt[:, [1, 2]], wt[:, [2, 0]]])
+    edges.sort(axis=1)
+    key = edges[:, 0] * vertex_count + edges[:, 1]
+    unique, counts = np.unique(key, return_counts=True)
+    open_part = np.zeros(vertex_count, dtype=bool)
+    open_part[component[unique[counts == 1] // vertex_count]] = True
+    # Signed volume per part (divergence theorem): negative means the normals point inward.
+    volume = np.einsum("ij,ij->i", p[wt[:, 0]], np.cross(p[wt[:, 1]], p[wt[:, 2]])) / 6.0
+    part_volume = np.zeros(vertex_count)
+    np.add.at(part_volume, component[wt[:, 0]], volume)
+    used = np.zeros(vertex_count, dtype=bool)
+    used[wt.reshape(-1)] = True
+    orientation = np.where(part_volume[part] < 0.0, -1, 1).astype(np.int8)
+    orientation[open_part[part] | ~used[welded]] = 0
+    return part, orientation
+
+
 def open_vertex_mask(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Which vertices lie on an open connected part (one with a boundary edge), after welding.
 
@@ -76,25 +117,6 @@ def open_vertex_mask(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         triangles: Triangle vertex indices, shape [triangle_count, 3].
 
     Returns:
-        True where the vertex's welded part has an edge used by exactly one triangle, bool, shape [vertex_count].
+        True where the vertex's welded part is open, bool, shape [vertex_count].
     """
-    vertex_count = len(points)
-    tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-    if len(tris) == 0:
-        return np.ones(vertex_count, dtype=bool)
-    welded = weld_vertices(points)
-    wt = welded[tris]
-    keep = (wt[:, 0] != wt[:, 1]) & (wt[:, 1] != wt[:, 2]) & (wt[:, 0] != wt[:, 2])
-    wt = wt[keep]
-    component = connected_components(wt, vertex_count)
-    edges = np.concatenate([wt[:, [0, 1]], wt[:, [1, 2]], wt[:, [2, 0]]])
-    edges.sort(axis=1)
-    key = edges[:, 0] * vertex_count + edges[:, 1]
-    unique, counts = np.unique(key, return_counts=True)
-    boundary = unique[counts == 1]
-    open_part = np.zeros(vertex_count, dtype=bool)
-    open_part[component[boundary // vertex_count]] = True
-    # Vertices of no surviving triangle are their own open part.
-    used = np.zeros(vertex_count, dtype=bool)
-    used[wt.reshape(-1)] = True
-    return open_part[component[welded]] | ~used[welded]
+    return surface_parts(points, triangles)[1] == 0

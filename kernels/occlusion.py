@@ -54,6 +54,59 @@ def shadow_term(shadow: wp.int32, r2: float, cos_e: float, cos_r: float, area: f
     return area * cos_e * wp.clamp(cos_r, 0.0, 1.0) / (wp.pi * r2 + area)
 
 
+@wp.func
+def edge_term(n: wp.vec3, a: wp.vec3, b: wp.vec3):
+    """One edge's share of Lambert's polygon form factor (times 2 pi), seen from the origin with normal n."""
+    la = wp.length(a)
+    lb = wp.length(b)
+    if la <= 0.0 or lb <= 0.0:
+        return 0.0
+    ua = a / la
+    ub = b / lb
+    c = wp.cross(ua, ub)
+    lc = wp.length(c)
+    if lc <= 1.0e-12:
+        return 0.0
+    # atan2 keeps the angle accurate when the edge is seen nearly end-on (acos loses it near 1 in float32).
+    return wp.atan2(lc, wp.dot(ua, ub)) * wp.dot(n, c / lc)
+
+
+@wp.func
+def clipped_triangle_form_factor(n: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """Exact cosine form factor of a triangle (corners relative to the receiver) clipped to the receiver's upper
+    half-space: Lambert's formula over the clipped polygon, whose closing edge runs in the tangent plane."""
+    total = float(0.0)
+    exit_point = wp.vec3(0.0)
+    entry_point = wp.vec3(0.0)
+    crossings = int(0)
+    for k in range(3):
+        p0 = a
+        p1 = b
+        if k == 1:
+            p0 = b
+            p1 = c
+        elif k == 2:
+            p0 = c
+            p1 = a
+        h0 = wp.dot(p0, n)
+        h1 = wp.dot(p1, n)
+        if h0 >= 0.0 and h1 >= 0.0:
+            total += edge_term(n, p0, p1)
+        elif h0 >= 0.0:
+            x = p0 + (p1 - p0) * (h0 / (h0 - h1))
+            total += edge_term(n, p0, x)
+            exit_point = x
+            crossings += 1
+        elif h1 >= 0.0:
+            x = p0 + (p1 - p0) * (h0 / (h0 - h1))
+            total += edge_term(n, x, p1)
+            entry_point = x
+            crossings += 1
+    if crossings == 2:
+        total += edge_term(n, exit_point, entry_point)
+    return wp.abs(total) / (2.0 * wp.pi)
+
+
 @wp.kernel
 def occlusion_pass_kernel(
     receiver_node: wp.array(dtype=wp.int32),
@@ -67,8 +120,14 @@ def occlusion_pass_kernel(
     node_weight_back: wp.array(dtype=wp.float32),
     node_part: wp.array(dtype=wp.int32),
     node_dipole: wp.array(dtype=wp.vec3),
+    node_vertex: wp.array(dtype=wp.int32),
+    vertex_node: wp.array(dtype=wp.int32),
+    triangles: wp.array(dtype=wp.int32),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
     shadow: wp.int32,
     refine_squared: float,
+    near_squared: float,
     normal_sign: float,
     buried_low: float,
     buried_high: float,
@@ -82,6 +141,9 @@ def occlusion_pass_kernel(
     p = node_position[me]
     n = normal_sign * node_normal[me]
     my_part = node_part[me]
+    my_vertex = node_vertex[me]
+    # A corner closer than this is the receiver itself (split vertices at seams sit at the same place).
+    same_point = 1.0e-8 * node_radius[me] * node_radius[me]
     node_count = node_skip.shape[0]
     total = float(0.0)
     inside = float(0.0)
@@ -105,7 +167,31 @@ def occlusion_pass_kernel(
                     inside += w
                 else:
                     own += w
-            if node != me and r2 > 0.0:
+            if skip == node + 1 and node != me and r2 < near_squared * rad * rad:
+                # Near field: a disk closer than a few of its radii is a poor stand-in for the surface it
+                # samples, so use the exact form factors of its third of each adjacent triangle.
+                side = node_side[node]
+                emitter = node_vertex[node]
+                for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
+                    t = vertex_triangles[k]
+                    ia = triangles[3 * t]
+                    ib = triangles[3 * t + 1]
+                    ic = triangles[3 * t + 2]
+                    if ia != my_vertex and ib != my_vertex and ic != my_vertex:
+                        qa = node_position[vertex_node[ia]] - p
+                        qb = node_position[vertex_node[ib]] - p
+                        qc = node_position[vertex_node[ic]] - p
+                        closest = wp.min(wp.dot(qa, qa), wp.min(wp.dot(qb, qb), wp.dot(qc, qc)))
+                        centre = (qa + qb + qc) / 3.0
+                        facing = wp.dot(wp.cross(qb - qa, qc - qa), centre)
+                        if closest > same_point and emitter_cosine(side, facing) > 0.0:
+                            weight = node_weight[node]
+                            if (side == SIDE_BOTH or side == SIDE_INVERTED) and facing < 0.0:
+                                weight = node_weight_back[node]
+                            s = clipped_triangle_form_factor(n, qa, qb, qc) * weight / 3.0
+                            total += s
+                            bent -= s * wp.normalize(centre)
+            elif node != me and r2 > 0.0:
                 v = d / wp.sqrt(r2)
                 side = node_side[node]
                 facing = wp.dot(node_normal[node], v)
@@ -159,12 +245,18 @@ def occlusion_pass(
     node_weight_back,
     node_part,
     node_dipole,
+    node_vertex,
+    vertex_node,
+    triangles,
+    vertex_triangle_start,
+    vertex_triangles,
     accessibility,
     bent_normal,
     winding,
     *,
     shadow: int,
     refine: float,
+    near_field: float = 0.0,
     normal_sign: float = 1.0,
     buried: tuple[float, float] | None = (0.3, 0.6),
     receiver_start: int = 0,
@@ -186,6 +278,11 @@ def occlusion_pass(
         node_weight_back: The same for the back side, used for two-sided emitters seen from the front.
         node_part: Connected part of each node's elements, -1 for several, int32, shape [node_count].
         node_dipole: Oriented area vector of the closed parts below each node, vec3, shape [node_count].
+        node_vertex: Vertex of each leaf node (-1 for inner nodes), int32, shape [node_count].
+        vertex_node: Leaf node of each vertex, int32, shape [vertex_count].
+        triangles: Flattened triangle vertex indices, int32, shape [3 * triangle_count].
+        vertex_triangle_start: Vertex-to-triangle CSR row starts, int32, shape [vertex_count + 1].
+        vertex_triangles: Vertex-to-triangle CSR triangle ids, int32.
         accessibility: Output per-receiver accessibility in [0, 1], float32, shape [receiver_count].
         bent_normal: Output per-receiver unit bent normal (world space), vec3, shape [receiver_count].
         winding: Output winding number of the other closed parts at each receiver (about 1 inside, 0 outside),
@@ -193,6 +290,8 @@ def occlusion_pass(
         shadow: ``SHADOW_LISTING_14_1`` or ``SHADOW_FORM_FACTOR``.
         refine: Descend into a group when the receiver is closer than ``refine`` times its bounding radius;
             ``inf`` always descends (the brute-force all-pairs sum).
+        near_field: Elements closer than this many of their disk radii shadow with the exact form factors of their
+            triangles (a third of each) instead of their disk; 0 always uses disks.
         normal_sign: -1 computes the accessibility of the receivers' back hemispheres.
         buried: Winding numbers ``(low, high)`` over which a receiver fades from open to buried (accessibility
             0); None keeps buried receivers as the disks find them.
@@ -222,8 +321,14 @@ def occlusion_pass(
             node_weight_back,
             node_part,
             node_dipole,
+            node_vertex,
+            vertex_node,
+            triangles,
+            vertex_triangle_start,
+            vertex_triangles,
             int(shadow),
             refine_squared,
+            float(near_field * near_field),
             float(normal_sign),
             float(low),
             float(high),

@@ -23,15 +23,63 @@ def shadow_term_probe_kernel(
     out[i] = occlusion_kernels.shadow_term(shadow, r2[i], 1.0, 1.0, area[i])
 
 
+COAXIAL = [(0.1, 1.0), (0.5, 1.0), (1.0, 1.0), (2.0, 0.5), (3.0, 0.1), (0.01, 10.0)]
+
+
+@wp.kernel
+def triangle_form_factor_probe_kernel(corners: wp.array(dtype=wp.vec3), normal: wp.vec3, out: wp.array(dtype=float)):
+    t = wp.tid()
+    out[t] = occlusion_kernels.clipped_triangle_form_factor(
+        normal, corners[3 * t], corners[3 * t + 1], corners[3 * t + 2]
+    )
+
+
+def triangle_form_factors(corners, normal=(0.0, 0.0, 1.0)):
+    corners = wp.array(np.asarray(corners, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3)
+    out = wp.zeros(corners.shape[0] // 3, dtype=float)
+    wp.launch(triangle_form_factor_probe_kernel, dim=out.shape[0], inputs=[corners, wp.vec3(normal)], outputs=[out])
+    return out.numpy()
+
+
+@pytest.mark.parametrize(("radius", "height"), COAXIAL[:5])
+def test_triangle_form_factor_of_a_coaxial_disk(radius, height):
+    """The exact triangle form factors of a 512-gon fan sum to the disk's R^2 / (R^2 + h^2) (polygon-corrected)."""
+    segments = 512
+    angle = np.linspace(0.0, 2.0 * np.pi, segments + 1)
+    rim = np.stack([radius * np.cos(angle), radius * np.sin(angle), np.full_like(angle, height)], axis=1)
+    centre = np.array([0.0, 0.0, height])
+    corners = np.stack([np.broadcast_to(centre, (segments, 3)), rim[:-1], rim[1:]], axis=1)
+    got = triangle_form_factors(corners).sum()
+    polygon_area = 0.5 * segments * radius**2 * np.sin(2 * np.pi / segments)
+    r2 = polygon_area / np.pi
+    np.testing.assert_allclose(got, r2 / (r2 + height**2), rtol=2e-4, err_msg=f"R={radius}, h={height}")
+
+
+@pytest.mark.parametrize(("distance", "height"), [(1.0, 1.0), (0.5, 2.0), (2.0, 0.5)])
+def test_triangle_form_factor_clips_to_the_horizon(distance, height):
+    """A wall perpendicular to the receiver's plane: F = (1 - d / sqrt(d^2 + H^2)) / 2 for a wide wall of height H,
+    whether or not the wall also reaches below the horizon (the part below must be clipped away)."""
+    width = 2000.0
+    above = [[distance, -width, 0.0], [distance, width, 0.0], [distance, width, height], [distance, -width, height]]
+    through = [
+        [distance, -width, -height],
+        [distance, width, -height],
+        [distance, width, height],
+        [distance, -width, height],
+    ]
+    expected = 0.5 * (1.0 - distance / math.hypot(distance, height))
+    for quad in (above, through):
+        q = np.asarray(quad)
+        got = triangle_form_factors([q[[0, 1, 2]], q[[0, 2, 3]]]).sum()
+        np.testing.assert_allclose(got, expected, rtol=2e-3, err_msg=f"d={distance}, H={height}")
+
+
 def _probe(shadow, radius, height):
     r2 = wp.array(np.square(height), dtype=float)
     area = wp.array(np.pi * np.square(radius), dtype=float)
     out = wp.zeros(len(radius), dtype=float)
     wp.launch(shadow_term_probe_kernel, dim=len(radius), inputs=[int(shadow), r2, area], outputs=[out], device="cpu")
     return out.numpy()
-
-
-COAXIAL = [(0.1, 1.0), (0.5, 1.0), (1.0, 1.0), (2.0, 0.5), (3.0, 0.1), (0.01, 10.0)]
 
 
 @pytest.mark.parametrize(("radius", "height"), COAXIAL)
@@ -145,7 +193,7 @@ def brute_force(points, triangles, *, passes, shadow, side):
 def test_always_descending_equals_brute_force(shadow, passes, side):
     """With a criterion that always descends, the walk is the all-pairs sum (float32 against float64)."""
     points, triangles, start = sphere_over_plane()
-    settings = DiskSettings(passes=passes, shadow_term=shadow, refine=math.inf, emitter_side=side)
+    settings = DiskSettings(passes=passes, shadow_term=shadow, refine=math.inf, emitter_side=side, near_field=0.0)
     got, _ = DiskOcclusion(triangles, points, start, settings=settings).compute(points)
     expected = brute_force(points, triangles, passes=passes, shadow=shadow, side=side)
     np.testing.assert_allclose(got, expected, atol=2e-5, err_msg="hierarchy walk that always descends != brute force")

@@ -47,6 +47,8 @@ class DiskSettings:
         branching: Children per inner node.
         buried: Fade receivers inside other closed parts (winding number above about 0.5) to accessibility 0,
             which is what every ray from there finds, and stop them shadowing others twice.
+        near_field: Elements closer than this many disk radii shadow with the exact, horizon-clipped form factors
+            of their triangles (Hoberock & Jia's near field); 0 keeps disks everywhere.
     """
 
     passes: int = 2
@@ -56,6 +58,7 @@ class DiskSettings:
     leaf_size: int = 4
     branching: int = 4
     buried: bool = True
+    near_field: float = 3.0
 
     def validate(self) -> None:
         """Raise :class:`InputError` for out-of-range settings."""
@@ -65,6 +68,8 @@ class DiskSettings:
             raise InputError(f"unknown shadow term {self.shadow_term!r}; choose from {', '.join(SHADOW_TERMS)}")
         if not self.refine >= 1.0:
             raise InputError(f"refine must be >= 1 bounding radius, got {self.refine}")
+        if not self.near_field >= 0.0:
+            raise InputError(f"near_field must be >= 0 disk radii, got {self.near_field}")
         if self.emitter_side not in EMITTER_SIDES:
             raise InputError(f"unknown emitter side {self.emitter_side!r}; choose from {', '.join(EMITTER_SIDES)}")
 
@@ -134,6 +139,7 @@ class DiskOcclusion:
             self._levels = [wp.array(level, dtype=wp.int32) for level in h.levels]
             self._node_side = wp.array(side, dtype=wp.int32)
             self._node_part = wp.array(h.node_part, dtype=wp.int32)
+            self._node_vertex = wp.array(h.node_vertex, dtype=wp.int32)
             self._vertex_orientation = wp.array(self.vertex_orientation.astype(np.float32), dtype=wp.float32)
             self.node_dipole = wp.zeros(node_count, dtype=wp.vec3)
             self.node_position = wp.zeros(node_count, dtype=wp.vec3)
@@ -252,11 +258,17 @@ class DiskOcclusion:
                 weight_back,
                 self._node_part,
                 self.node_dipole,
+                self._node_vertex,
+                self._vertex_node,
+                self._triangles,
+                self._tri_start,
+                self._tri_ids,
                 accessibility,
                 bent,
                 winding,
                 shadow=shadow,
                 refine=self.settings.refine,
+                near_field=self.settings.near_field,
                 normal_sign=normal_sign,
                 buried=BURIED_WINDING if self.settings.buried else None,
                 receiver_start=start,

@@ -30,6 +30,9 @@ SHADOW_TERMS = {
 BURIED_WINDING = (0.3, 0.6)
 """Winding numbers of other closed parts over which a receiver fades from open to buried."""
 
+COMBINES = ("last", "blend", "weighted-min")
+"""How the last two passes are combined into the result."""
+
 EMITTER_SIDES = ("auto", "back", "front", "both")
 """Which side of an emitter casts shadows; ``auto`` is back for closed parts and both sides for open parts."""
 
@@ -49,6 +52,8 @@ class DiskSettings:
             which is what every ray from there finds, and stop them shadowing others twice.
         near_field: Elements closer than this many disk radii shadow with the exact, horizon-clipped form factors
             of their triangles (Hoberock & Jia's near field); 0 keeps disks everywhere.
+        combine: How the last two passes make the result: ``"last"`` (the last pass), ``"blend"``
+            (0.6 last + 0.4 previous, the GPU Gems 2 CD), ``"weighted-min"`` (0.7 min + 0.3 max, GPU Gems 3).
     """
 
     passes: int = 2
@@ -59,6 +64,7 @@ class DiskSettings:
     branching: int = 4
     buried: bool = True
     near_field: float = 3.0
+    combine: str = "last"
 
     def validate(self) -> None:
         """Raise :class:`InputError` for out-of-range settings."""
@@ -70,6 +76,8 @@ class DiskSettings:
             raise InputError(f"refine must be >= 1 bounding radius, got {self.refine}")
         if not self.near_field >= 0.0:
             raise InputError(f"near_field must be >= 0 disk radii, got {self.near_field}")
+        if self.combine not in COMBINES:
+            raise InputError(f"unknown pass combination {self.combine!r}; choose from {', '.join(COMBINES)}")
         if self.emitter_side not in EMITTER_SIDES:
             raise InputError(f"unknown emitter side {self.emitter_side!r}; choose from {', '.join(EMITTER_SIDES)}")
 
@@ -327,7 +335,16 @@ class DiskOcclusion:
                 )
             weight, weight_back = self._node_weight, self._node_weight_back
         self._pass(self._receiver_node, weight, weight_back, self._accessibility, self._bent, self._winding)
-        return self._accessibility.numpy().copy(), self._bent.numpy().copy()
+        accessibility = self._accessibility.numpy().copy()
+        if passes > 1 and self.settings.combine != "last":
+            # Passes alternate between over- and under-occlusion; blend the last two.
+            previous = self._all_accessibility.numpy()[self.receivers]
+            if self.settings.combine == "blend":
+                accessibility = 0.6 * accessibility + 0.4 * previous  # GPU Gems 2 CD
+            else:
+                low, high = np.minimum(accessibility, previous), np.maximum(accessibility, previous)
+                accessibility = 0.7 * low + 0.3 * high  # GPU Gems 3 weighted minimum
+        return accessibility, self._bent.numpy().copy()
 
     def elements(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """This frame's disk elements in vertex order.

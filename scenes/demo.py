@@ -10,10 +10,13 @@ Needs no download. ``write_demo`` writes a Y-up stage (metersPerUnit 1, the figu
   influences through its own ``skel:joints``), ``ArmL``/``ArmR`` (closed tapered tubes, quads, 4 influences)
   and ``LegL``/``LegR`` (closed tapered tubes, triangles, 3 influences).
 
-Every mesh's points are authored in its own space with a non-identity ``geomBindTransform``; the limb joints
-have oriented rest frames. Over the animation (frame 1 is the bind pose) the arms swing in and the elbows bend
-until forearms and hands lie against the torso, then swing back out; the left and then the right knee come up
-until the thigh lies against the belly. :data:`CONTACT_PAIRS` names those contacts.
+Every mesh's points are authored in its own space with a non-identity ``geomBindTransform`` (also authored as
+the mesh's own transform, which UsdSkel ignores, so tools that do not skin show the bind pose); the limb joints
+have oriented rest frames. Frame 1 is the bind pose (A-pose). The arms swing down and in while the elbows and
+wrists bend, until the forearms and hands lie against the waist (hands on hips), hold, and swing back out by the
+last frame; meanwhile first the left, then the right knee comes up until the thigh lies against the lower belly,
+with the spine leaning forward and the head nodding. Each limb comes within a few millimetres of the torso
+without passing into it; :data:`CONTACT_PAIRS` names those contacts.
 """
 
 from __future__ import annotations
@@ -63,9 +66,9 @@ _LEG_BLEND = ((-0.03, 0.05), (0.42, 0.07), (0.82, 0.04))
 _TORSO_BLEND = ((1.06, 0.07), (1.28, 0.08))  # root|spine, spine|chest, by height
 
 # Peak pose of the left limbs: target directions of their segments in skeleton space (the right side mirrors
-# X). The arms come down and forward, the elbows and wrists bend so forearm and hand lie against the belly; the
-# thigh comes up against the belly with the shin hanging down. Tuned so that the surfaces meet the torso within
-# a few millimetres without passing into it.
+# X). Upper arm down, out and back, forearm and hand in and forward around the waist; thigh level, shin hanging.
+# Tuned by bisection (the forearm's inward component, the thigh's elevation) to a ~3 mm gap to the torso at
+# detail 1.0 with no limb surface inside it at any frame.
 _ARM_TARGETS = ((0.19, -0.21, -0.06), (-0.1385, -0.10, 0.10), (-0.30, -0.10, 0.50))  # upper arm, forearm, hand
 _LEG_TARGETS = ((0.0, 0.047, 0.999), (0.0, -1.0, 0.10))  # thigh, shin
 _ANKLE_FLEX = 20.0  # degrees, foot pointing while the knee is up
@@ -145,10 +148,6 @@ def _translation(v) -> np.ndarray:
     m = np.eye(4)
     m[3, :3] = v
     return m
-
-
-def _transform_points(points: np.ndarray, m: np.ndarray) -> np.ndarray:
-    return points @ m[:3, :3] + m[3, :3]
 
 
 def _quat_from_matrix(m: np.ndarray) -> np.ndarray:
@@ -320,10 +319,11 @@ def _animation(frames: int, bind: np.ndarray, orient: np.ndarray, parents: np.nd
     for f in range(frames):
         u = f / (frames - 1)
         delta = _pose_rotations(u, orient)
+        env = _envelopes(u)
         for j in range(count):
             m = delta[j] @ rest_local[j]  # rotate in the joint's frame, then its rest local transform
             if j == head:
-                m[3, 1] += _HEAD_BOB * max(_envelopes(u)["knee_L"], _envelopes(u)["knee_R"])
+                m[3, 1] += _HEAD_BOB * max(env["knee_L"], env["knee_R"])
             locals_[f, j] = m
             translations[f, j] = m[3, :3]
             rotations[f, j] = _quat_from_matrix(m)
@@ -408,17 +408,29 @@ def _figure_meshes(detail: float, bind: np.ndarray) -> dict:
     dense = _partition_weights(height, _TORSO_BLEND)
     ji, jw = _top_influences(dense, [_joint("root"), _joint("spine"), _joint("chest")], 2)
     meshes[TORSO_PATH] = dict(
-        points=points, counts=counts, indices=indices, joint_indices=ji, joint_weights=jw, element_size=2,
-        constant=False, geom_bind=_translation(_TORSO_CENTER),
+        points=points,
+        counts=counts,
+        indices=indices,
+        joint_indices=ji,
+        joint_weights=jw,
+        element_size=2,
+        constant=False,
+        geom_bind=_translation(_TORSO_CENTER),
     )
 
     # Head: sphere of triangles about its centre, rigid on the head joint (constant influence, local joints).
     points, counts, indices = uv_sphere(_HEAD_RADIUS, (0.0, 0.0, 0.0), segments, max(6, int(round(16 * detail))))
     counts, indices = _split_quads(counts, indices)
     meshes[HEAD_PATH] = dict(
-        points=points, counts=counts, indices=indices, joint_indices=np.array([0], dtype=np.int32),
-        joint_weights=np.array([1.0], dtype=np.float32), element_size=1, constant=True,
-        geom_bind=_translation(_HEAD_CENTER), local_joints=[_JOINTS[_joint("head")]],
+        points=points,
+        counts=counts,
+        indices=indices,
+        joint_indices=np.array([0], dtype=np.int32),
+        joint_weights=np.array([1.0], dtype=np.float32),
+        element_size=1,
+        constant=True,
+        geom_bind=_translation(_HEAD_CENTER),
+        local_joints=[_JOINTS[_joint("head")]],
     )
 
     # Limbs: tubes along +Y of the root joint's frame (= the mesh space), so geomBindTransform is that joint's.
@@ -428,8 +440,14 @@ def _figure_meshes(detail: float, bind: np.ndarray) -> dict:
         joints = [_joint("chest"), _joint(f"shoulder_{suffix}"), _joint(f"elbow_{suffix}"), _joint(f"wrist_{suffix}")]
         ji, jw = _top_influences(dense, joints, 4)
         meshes[LIMB_PATHS[f"Arm{suffix}"]] = dict(
-            points=points, counts=counts, indices=indices, joint_indices=ji, joint_weights=jw, element_size=4,
-            constant=False, geom_bind=bind[_joint(f"shoulder_{suffix}")],
+            points=points,
+            counts=counts,
+            indices=indices,
+            joint_indices=ji,
+            joint_weights=jw,
+            element_size=4,
+            constant=False,
+            geom_bind=bind[_joint(f"shoulder_{suffix}")],
         )
         points, counts, indices, along = _tube(_LEG_PROFILE, segments, spacing, cap_rings)
         counts, indices = _split_quads(counts, indices)
@@ -437,8 +455,14 @@ def _figure_meshes(detail: float, bind: np.ndarray) -> dict:
         joints = [_joint("root"), _joint(f"hip_{suffix}"), _joint(f"knee_{suffix}"), _joint(f"ankle_{suffix}")]
         ji, jw = _top_influences(dense, joints, 3)
         meshes[LIMB_PATHS[f"Leg{suffix}"]] = dict(
-            points=points, counts=counts, indices=indices, joint_indices=ji, joint_weights=jw, element_size=3,
-            constant=False, geom_bind=bind[_joint(f"hip_{suffix}")],
+            points=points,
+            counts=counts,
+            indices=indices,
+            joint_indices=ji,
+            joint_weights=jw,
+            element_size=3,
+            constant=False,
+            geom_bind=bind[_joint(f"hip_{suffix}")],
         )
     return meshes
 
@@ -459,8 +483,8 @@ def write_demo(path: str | Path, *, frames: int = 48, detail: float = 1.0, fps: 
         path: Output file; parent folders are created.
         frames: Number of frames (time codes 1..frames), >= 2. The contacts need about 24 or more to be sampled
             near their peaks.
-        detail: Tessellation scale, > 0. 1.0 gives about 5.6k vertices in all; the vertex count grows about as
-            ``detail ** 2`` (2.5 gives about 35k).
+        detail: Tessellation scale, > 0. The vertex count grows about as ``detail ** 2``: 1.0 gives 5133 vertices
+            in all, 2.5 gives 32433 and 2.6 gives 34731.
         fps: ``timeCodesPerSecond`` (and ``framesPerSecond``).
 
     Returns:
@@ -541,7 +565,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m warp_ao.scenes.demo", description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path, help="output stage (.usda, .usdc or .usd)")
     parser.add_argument("--frames", type=int, default=48, help="frames, time codes 1..N (default 48)")
-    parser.add_argument("--detail", type=float, default=1.0, help="tessellation scale (1.0: ~5.6k vertices)")
+    parser.add_argument("--detail", type=float, default=1.0, help="tessellation scale (1.0: ~5.1k vertices, 2.6: ~35k)")
     parser.add_argument("--fps", type=float, default=24.0, help="time codes per second (default 24)")
     args = parser.parse_args(argv)
     try:

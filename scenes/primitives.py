@@ -63,9 +63,7 @@ def revolve(
     ring = 1 + np.arange(rings)[:, None] * segments  # first vertex of each ring
     # Bottom fan (pole, ring0[j], ring0[j+1]): +Y along the edge to the ring, then +phi: outward.
     bottom_tris = np.stack([np.full(segments, bottom_idx), ring[0] + j, ring[0] + jn], axis=1)
-    quads = np.stack(
-        [ring[:-1] + j, ring[1:] + j, ring[1:] + jn, ring[:-1] + jn], axis=-1
-    ).reshape(-1, 4)
+    quads = np.stack([ring[:-1] + j, ring[1:] + j, ring[1:] + jn, ring[:-1] + jn], axis=-1).reshape(-1, 4)
     top_tris = np.stack([ring[-1] + j, np.full(segments, top_idx), ring[-1] + jn], axis=1)
     counts = np.concatenate([np.full(segments, 3), np.full(len(quads), 4), np.full(segments, 3)])
     indices = np.concatenate([bottom_tris.ravel(), quads.ravel(), top_tris.ravel()])

@@ -166,7 +166,10 @@ def test_demo_stage_metadata_and_layout(demo_path):
     assert stage.GetDefaultPrim().GetPath() == "/World"
     meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
     assert {str(p.GetPath()) for p in meshes} == {
-        demo.GROUND_PATH, demo.TORSO_PATH, demo.HEAD_PATH, *demo.LIMB_PATHS.values()
+        demo.GROUND_PATH,
+        demo.TORSO_PATH,
+        demo.HEAD_PATH,
+        *demo.LIMB_PATHS.values(),
     }
     for prim in meshes:  # every ancestor below the pseudo-root is typed (UsdSkel skips typeless parents)
         parent = prim.GetParent()
@@ -200,7 +203,9 @@ def test_demo_skeleton_and_animation(skinned_demo):
     np.testing.assert_allclose(at_start, bind, atol=1e-5, err_msg="frame 1 differs from the bind pose")
     rest = np.array(skel.GetRestTransformsAttr().Get())
     np.testing.assert_allclose(
-        np.array(skinned_demo.skel_query.ComputeJointLocalTransforms(1)), rest, atol=1e-5,
+        np.array(skinned_demo.skel_query.ComputeJointLocalTransforms(1)),
+        rest,
+        atol=1e-5,
         err_msg="frame 1 joint-local transforms differ from restTransforms",
     )
     moved = np.array(skinned_demo.skel_query.ComputeJointSkelTransforms(20))
@@ -295,7 +300,9 @@ def test_demo_cli_and_formats(tmp_path):
     assert crate.read_bytes()[:8] == b"PXR-USDC"
     result = subprocess.run(
         [sys.executable, "-m", "warp_ao.scenes.demo", str(tmp_path / "m.usda"), "--frames", "24", "--detail", "0.3"],
-        capture_output=True, text=True, check=True,
+        capture_output=True,
+        text=True,
+        check=True,
     )
     assert result.stdout == "" and (tmp_path / "m.usda").exists()
     with pytest.raises(ValueError):

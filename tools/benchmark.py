@@ -5,7 +5,7 @@ the public API with 1 worker and with every core, after a warm-up bake so that k
 table of seconds per frame per stage: reading USD (pose), skinning (points), elements and hierarchy refit,
 occlusion passes, authoring time samples, and saving.
 
-    python tools/benchmark.py --detail 2.7 --frames 24
+    python tools/benchmark.py --detail 2.6 --frames 24
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def run(input_path: Path, output_path: Path, *, workers: int, method: str, sampl
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--detail", type=float, default=2.7, help="demo tessellation scale (2.7 is about 35k)")
+    parser.add_argument("--detail", type=float, default=2.6, help="demo tessellation scale (2.6 is about 35k vertices)")
     parser.add_argument("--frames", type=int, default=24, help="frames to bake")
     parser.add_argument("--method", default="disk", choices=("disk", "raytrace"))
     parser.add_argument("--samples", type=int, default=64, help="rays per vertex for --method raytrace")

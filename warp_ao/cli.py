@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="write the demo scene (no download needed)", formatter_class=fmt)
     demo.add_argument("output", metavar="OUTPUT", help="output USD file for the demo scene")
     demo.add_argument("--frames", type=_positive_int, default=48, help="animation length")
-    demo.add_argument("--detail", type=float, default=1.0, help="tessellation scale (1 is about 6k vertices)")
+    demo.add_argument("--detail", type=float, default=1.0, help="tessellation scale (1 is about 5k vertices)")
     return parser
 
 

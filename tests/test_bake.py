@@ -153,6 +153,7 @@ def test_static_scene_samples(tmp_path):
     stage = Usd.Stage.Open(str(out))  # keep the stage alive while its prims are used
     ao = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Plane")).GetPrimvar("ao")
     np.testing.assert_allclose(ao.Get(1), 1.0, err_msg="a lone plane is fully open")
+    assert ao.GetAttr().GetNumTimeSamples() == 0, "a fully static scene writes a default value, not samples"
 
 
 def _write_broken(tmp_path: Path, kind: str) -> Path:

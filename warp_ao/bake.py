@@ -238,29 +238,35 @@ def bake(
         recorded.update(asdict(settings), refine=refine if np.isfinite(refine) else "inf")
     else:
         recorded.update(samples=samples, seed=seed)
+    # Nothing moves in a fully static scene: one evaluation, written as the default value (no time samples).
+    static = all(m.is_static for m in scene.meshes)
+    recorded["static"] = static
     layer = OutputLayer(output_path, input_path, scene, settings=recorded)
     stage_seconds = {"pose": 0.0, "author": 0.0, "save": 0.0}
     try:
         loop_start = time.perf_counter()
-        for done, t in enumerate(times, start=1):
+        for done, t in enumerate(times[:1] if static else times, start=1):
             t0 = time.perf_counter()
             pose = reader.pose(t)
             t1 = time.perf_counter()
             results = baker.frame(pose)
             t2 = time.perf_counter()
+            when = None if static else t
             for index, accessibility, bent in results:
                 path = scene.meshes[index].path
-                layer.set_ao(path, t, accessibility)
+                layer.set_ao(path, when, accessibility)
                 if bent_normals:
-                    layer.set_bent_normal(path, t, bent)
+                    layer.set_bent_normal(path, when, bent)
                 if display_color == "ao" and not scene.meshes[index].has_display_color:
-                    layer.set_display_color(path, t, accessibility)
+                    layer.set_display_color(path, when, accessibility)
             t3 = time.perf_counter()
             stage_seconds["pose"] += t1 - t0
             stage_seconds["author"] += t3 - t2
             if progress is not None:
-                progress(done, len(times))
+                progress(done, 1 if static else len(times))
         loop_seconds = time.perf_counter() - loop_start
+        if static:
+            times = times[:1]
         t4 = time.perf_counter()
         written = layer.commit()
         stage_seconds["save"] = time.perf_counter() - t4

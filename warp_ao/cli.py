@@ -1,4 +1,4 @@
-"""The ``warp-ao`` command line: ``bake``, ``info``, ``compare`` and ``demo``.
+"""The ``warp-ao`` command line: ``bake``, ``info``, ``compare``, ``preview``, ``report`` and ``demo``.
 
 Every failure of the input is one line on stderr and exit status 1; no traceback, no output file.
 Set ``WARP_AO_TRACEBACK=1`` to see the traceback of an unexpected internal error.
@@ -70,8 +70,13 @@ def build_parser() -> argparse.ArgumentParser:
     bake.add_argument("--device", default="cpu", help="Warp device")
     bake.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
 
-    info = commands.add_parser("info", help="list meshes, skeletons and the frame range", formatter_class=fmt)
+    info = commands.add_parser(
+        "info", help="list meshes, skeletons and the frame range; what a baked output holds", formatter_class=fmt
+    )
     info.add_argument("input", metavar="INPUT", help="USD file")
+    info.add_argument(
+        "--validate", action="store_true", help="run every UsdValidation validator and the primvar-length check"
+    )
 
     compare = commands.add_parser(
         "compare", help="error of a baked primvars:ao against a reference bake", formatter_class=fmt
@@ -84,6 +89,18 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--sample", type=_positive_int, default=None, help="compare a seeded subset of N vertices")
     compare.add_argument("--seed", type=int, default=0, help="seed of the vertex subset")
     compare.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    from warp_ao.preview import add_preview_arguments
+    from warp_ao.report import add_report_arguments
+
+    preview = commands.add_parser(
+        "preview", help="render a baked primvar: a frame, an animation, or a comparison", formatter_class=fmt
+    )
+    add_preview_arguments(preview)
+    report = commands.add_parser(
+        "report", help="plot AO histograms, per-mesh curves and errors against a reference", formatter_class=fmt
+    )
+    add_report_arguments(report)
 
     demo = commands.add_parser("demo", help="write the demo scene (no download needed)", formatter_class=fmt)
     demo.add_argument("output", metavar="OUTPUT", help="output USD file for the demo scene")
@@ -165,6 +182,39 @@ def _run_info(args) -> int:
             kind = "static"
         print(f"  mesh {mesh.path}: {mesh.point_count:,} points, {len(mesh.face_vertex_counts):,} faces, {kind}")
     print(f"  {len(scene.meshes)} meshes, {scene.vertex_count:,} elements")
+    from warp_ao.usd.baked import describe_bake
+
+    for line in describe_bake(args.input) or []:
+        print(line)
+    if args.validate:
+        from warp_ao.usd.validate import check_primvar_lengths, validate_stage
+
+        problems = validate_stage(args.input) + check_primvar_lengths(args.input)
+        print(f"  validation: {len(problems)} error{'' if len(problems) == 1 else 's'}")
+        for problem in problems:
+            print(f"    {problem}")
+        return 1 if problems else 0
+    return 0
+
+
+def _run_preview(args) -> int:
+    from warp_ao.preview import preview_command
+
+    progress, close = _progress_bar(bool(args.animation) and sys.stderr.isatty())
+    try:
+        written = preview_command(args, progress=progress)
+    finally:
+        close()
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def _run_report(args) -> int:
+    from warp_ao.report import report_command
+
+    for path in report_command(args):
+        print(f"wrote {path}")
     return 0
 
 
@@ -205,6 +255,10 @@ def main(argv: list[str] | None = None) -> int:
             return _run_info(args)
         if args.command == "compare":
             return _run_compare(args)
+        if args.command == "preview":
+            return _run_preview(args)
+        if args.command == "report":
+            return _run_report(args)
         return _run_demo(args)
     except InputError as error:
         print(f"warp-ao: error: {error}", file=sys.stderr)

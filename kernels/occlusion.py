@@ -127,6 +127,7 @@ def occlusion_pass_kernel(
     vertex_triangles: wp.array(dtype=wp.int32),
     shadow: wp.int32,
     refine_squared: float,
+    max_solid_angle: float,
     near_squared: float,
     normal_sign: float,
     buried_low: float,
@@ -155,7 +156,7 @@ def occlusion_pass_kernel(
         r2 = wp.dot(d, d)
         skip = node_skip[node]
         rad = node_radius[node]
-        if skip > node + 1 and r2 < refine_squared * rad * rad:
+        if skip > node + 1 and (r2 < refine_squared * rad * rad or node_area[node] > max_solid_angle * r2):
             # Too close for the group's single disk: descend into its children (the next node in preorder).
             node = node + 1
         else:
@@ -257,6 +258,7 @@ def occlusion_pass(
     shadow: int,
     refine: float,
     near_field: float = 0.0,
+    max_solid_angle: float = 1.0e30,
     normal_sign: float = 1.0,
     buried: tuple[float, float] | None = (0.3, 0.6),
     receiver_start: int = 0,
@@ -290,6 +292,7 @@ def occlusion_pass(
         shadow: ``SHADOW_LISTING_14_1`` or ``SHADOW_FORM_FACTOR``.
         refine: Descend into a group when the receiver is closer than ``refine`` times its bounding radius;
             ``inf`` always descends (the brute-force all-pairs sum).
+        max_solid_angle: Also descend into a group whose area over squared distance exceeds this (steradians).
         near_field: Elements closer than this many of their disk radii shadow with the exact form factors of their
             triangles (a third of each) instead of their disk; 0 always uses disks.
         normal_sign: -1 computes the accessibility of the receivers' back hemispheres.
@@ -328,6 +331,7 @@ def occlusion_pass(
             vertex_triangles,
             int(shadow),
             refine_squared,
+            float(max_solid_angle),
             float(near_field * near_field),
             float(normal_sign),
             float(low),

@@ -41,12 +41,6 @@ def _matrix(array, name: str) -> np.ndarray:
     return matrix
 
 
-def _settings(passes, shadow_term, refine, emitter_side) -> DiskSettings:
-    settings = DiskSettings(passes=passes, shadow_term=shadow_term, refine=refine, emitter_side=emitter_side)
-    settings.validate()
-    return settings
-
-
 def ambient_occlusion(
     points,
     face_vertex_counts,
@@ -54,10 +48,13 @@ def ambient_occlusion(
     *,
     left_handed: bool = False,
     method: str = "disk",
-    passes: int = 2,
-    shadow_term: str = "form-factor",
-    refine: float = 2.0,
-    emitter_side: str = "auto",
+    settings: DiskSettings | None = None,
+    passes: int | None = None,
+    shadow_term: str | None = None,
+    refine: float | None = None,
+    max_solid_angle: float | None = None,
+    near_field: float | None = None,
+    emitter_side: str | None = None,
     samples: int = 256,
     seed: int = 0,
     workers: int | None = None,
@@ -71,9 +68,13 @@ def ambient_occlusion(
         face_vertex_indices: Flattened face vertex indices, shape [sum(face_vertex_counts)].
         left_handed: The faces wind clockwise (USD ``orientation = "leftHanded"``).
         method: ``"disk"`` or ``"raytrace"``.
+        settings: Every setting of the disk method (default :class:`DiskSettings()`); the options below, when
+            given, override single fields of it.
         passes: Occlusion passes of the disk method.
         shadow_term: ``"form-factor"`` or ``"listing-14-1"``.
         refine: Descend into groups closer than this many bounding radii (``math.inf``: brute force).
+        max_solid_angle: Also descend into groups whose area over squared distance exceeds this (steradians).
+        near_field: Use exact triangle form factors for elements closer than this many disk radii.
         emitter_side: ``"auto"``, ``"back"``, ``"front"`` or ``"both"``.
         samples: Rays per vertex for ``method="raytrace"``.
         seed: Random seed for ``method="raytrace"``.
@@ -89,7 +90,14 @@ def ambient_occlusion(
     baker = FrameBaker(
         Scene([mesh]),
         method=method,
-        settings=_settings(passes, shadow_term, refine, emitter_side),
+        settings=(settings or DiskSettings()).updated(
+            passes=passes,
+            shadow_term=shadow_term,
+            refine=refine,
+            max_solid_angle=max_solid_angle,
+            near_field=near_field,
+            emitter_side=emitter_side,
+        ),
         samples=samples,
         seed=seed,
         workers=workers,
@@ -116,8 +124,7 @@ class SkinnedMesh:
         geom_bind_transform: Mesh space to bind space, shape [4, 4], row-vector convention; default identity.
         skinning_method: ``"classicLinear"`` or ``"dualQuaternion"``.
         left_handed: The faces wind clockwise.
-        method, passes, shadow_term, refine, emitter_side, samples, seed, workers, device: As in
-            :func:`ambient_occlusion`.
+        method, settings, samples, seed, workers, device: As in :func:`ambient_occlusion`.
 
     Joint transforms passed per pose are skinning transforms as ``UsdSkel.SkeletonQuery.ComputeSkinningTransforms``
     returns them (inverse bind transform times the joint's posed transform), shape [joint_count, 4, 4], row-vector
@@ -137,10 +144,7 @@ class SkinnedMesh:
         skinning_method: str = "classicLinear",
         left_handed: bool = False,
         method: str = "disk",
-        passes: int = 2,
-        shadow_term: str = "form-factor",
-        refine: float = 2.0,
-        emitter_side: str = "auto",
+        settings: DiskSettings | None = None,
         samples: int = 256,
         seed: int = 0,
         workers: int | None = None,
@@ -177,7 +181,7 @@ class SkinnedMesh:
         self._baker = FrameBaker(
             scene,
             method=method,
-            settings=_settings(passes, shadow_term, refine, emitter_side),
+            settings=settings,
             samples=samples,
             seed=seed,
             workers=workers,

@@ -170,10 +170,13 @@ def bake(
     frames: str | None = None,
     meshes: list[str] | None = None,
     method: str = "disk",
-    passes: int = 2,
-    shadow_term: str = "form-factor",
-    refine: float = 2.0,
-    emitter_side: str = "auto",
+    settings: DiskSettings | None = None,
+    passes: int | None = None,
+    shadow_term: str | None = None,
+    refine: float | None = None,
+    max_solid_angle: float | None = None,
+    near_field: float | None = None,
+    emitter_side: str | None = None,
     samples: int = 256,
     seed: int = 0,
     bent_normals: bool = True,
@@ -193,9 +196,13 @@ def bake(
         frames: USD frame spec (``"1:48"``, ``"101:109x2"``); default the stage's start to end in steps of 1.
         meshes: Prim paths to bake (meshes or their ancestors); default all. Every mesh occludes regardless.
         method: ``"disk"`` (the hierarchy of disk elements) or ``"raytrace"``.
+        settings: Every setting of the disk method (default :class:`DiskSettings()`); the options below, when
+            given, override single fields of it.
         passes: Occlusion passes of the disk method.
         shadow_term: ``"form-factor"`` or ``"listing-14-1"``.
         refine: Descend into a group closer than this many bounding radii.
+        max_solid_angle: Also descend into a group whose area over squared distance exceeds this (steradians).
+        near_field: Use exact triangle form factors for elements closer than this many disk radii.
         emitter_side: ``"auto"``, ``"back"``, ``"front"`` or ``"both"``.
         samples: Rays per vertex for ``method="raytrace"``.
         seed: Random seed for ``method="raytrace"``.
@@ -217,8 +224,14 @@ def bake(
 
     started = time.perf_counter()
     check_output_path(output_path, input_path)
-    settings = DiskSettings(passes=passes, shadow_term=shadow_term, refine=refine, emitter_side=emitter_side)
-    settings.validate()
+    settings = (settings or DiskSettings()).updated(
+        passes=passes,
+        shadow_term=shadow_term,
+        refine=refine,
+        max_solid_angle=max_solid_angle,
+        near_field=near_field,
+        emitter_side=emitter_side,
+    )
     if display_color not in DISPLAY_COLORS:
         raise InputError(f"unknown display color {display_color!r}; choose from {', '.join(DISPLAY_COLORS)}")
     reader = StageReader(input_path, mesh_paths=meshes)
@@ -235,7 +248,10 @@ def bake(
         "display_color": display_color,
     }
     if method == "disk":
-        recorded.update(asdict(settings), refine=refine if np.isfinite(refine) else "inf")
+        # JSON has no infinity: write it as the string "inf".
+        recorded.update(
+            {k: (v if not isinstance(v, float) or np.isfinite(v) else "inf") for k, v in asdict(settings).items()}
+        )
     else:
         recorded.update(samples=samples, seed=seed)
     # Nothing moves in a fully static scene: one evaluation, written as the default value (no time samples).

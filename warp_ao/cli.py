@@ -24,6 +24,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'inf', got {text!r}") from None
+    if not value >= 0.0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
+    return value
+
+
 def _refine(text: str) -> float:
     try:
         value = float(text)
@@ -36,7 +46,7 @@ def _refine(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     from warp_ao.bake import DISPLAY_COLORS, METHODS
-    from warp_ao.occlusion import EMITTER_SIDES, SHADOW_TERMS
+    from warp_ao.occlusion import EMITTER_SIDES, SHADOW_TERMS, DiskSettings
 
     parser = argparse.ArgumentParser(
         prog="warp-ao",
@@ -52,10 +62,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--frames", metavar="SPEC", help="USD frame spec such as 1:48 or 101:109x2 (default: stage range)"
     )
     bake.add_argument("--method", choices=METHODS, default="disk", help="disk hierarchy or ray tracing")
-    bake.add_argument("--passes", type=_positive_int, default=2, help="occlusion passes of the disk method")
-    bake.add_argument("--shadow-term", choices=list(SHADOW_TERMS), default="form-factor", help="element shadow term")
-    bake.add_argument("--refine", type=_refine, default=2.0, help="descend into groups closer than this many radii")
-    bake.add_argument("--emitter-side", choices=EMITTER_SIDES, default="auto", help="which side of a disk shadows")
+    disk = DiskSettings()
+    bake.add_argument("--passes", type=_positive_int, default=disk.passes, help="occlusion passes of the disk method")
+    bake.add_argument("--shadow-term", choices=list(SHADOW_TERMS), default=disk.shadow_term, help="element shadow term")
+    bake.add_argument(
+        "--refine", type=_refine, default=disk.refine, help="descend into groups closer than this many bounding radii"
+    )
+    bake.add_argument(
+        "--max-solid-angle",
+        type=_non_negative,
+        default=disk.max_solid_angle,
+        help="also descend into groups whose area / distance^2 exceeds this (steradians; inf: off)",
+    )
+    bake.add_argument(
+        "--near-field",
+        type=_non_negative,
+        default=disk.near_field,
+        help="exact triangle form factors for disks closer than this many radii (0: disks only)",
+    )
+    bake.add_argument(
+        "--emitter-side", choices=EMITTER_SIDES, default=disk.emitter_side, help="which side of a disk shadows"
+    )
     bake.add_argument("--samples", type=_positive_int, default=256, help="rays per vertex for --method raytrace")
     bake.add_argument("--seed", type=int, default=0, help="random seed for --method raytrace")
     bake.add_argument("--mesh", action="append", metavar="PRIM_PATH", help="bake only these meshes (repeatable)")
@@ -139,6 +166,8 @@ def _run_bake(args) -> int:
             passes=args.passes,
             shadow_term=args.shadow_term,
             refine=args.refine,
+            max_solid_angle=args.max_solid_angle,
+            near_field=args.near_field,
             emitter_side=args.emitter_side,
             samples=args.samples,
             seed=args.seed,

@@ -7,6 +7,8 @@ threads: Warp CPU launches run on one thread each and release the GIL.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -45,6 +47,8 @@ class DiskSettings:
         passes: Occlusion passes; pass k > 1 weights each emitter by its own accessibility from pass k - 1.
         shadow_term: ``"form-factor"`` or ``"listing-14-1"``.
         refine: Descend into a group when closer than ``refine`` bounding radii; ``math.inf`` is brute force.
+        max_solid_angle: Also descend into a group whose area over squared distance (about the solid angle it
+            subtends, steradians) exceeds this: an error-driven criterion; ``math.inf`` turns it off.
         emitter_side: One of :data:`EMITTER_SIDES`.
         leaf_size: Elements per lowest group.
         branching: Children per inner node.
@@ -65,6 +69,13 @@ class DiskSettings:
     buried: bool = True
     near_field: float = 3.0
     combine: str = "last"
+    max_solid_angle: float = math.inf
+
+    def updated(self, **options) -> DiskSettings:
+        """A copy with the options that are not None replaced, validated."""
+        settings = dataclasses.replace(self, **{k: v for k, v in options.items() if v is not None})
+        settings.validate()
+        return settings
 
     def validate(self) -> None:
         """Raise :class:`InputError` for out-of-range settings."""
@@ -74,6 +85,8 @@ class DiskSettings:
             raise InputError(f"unknown shadow term {self.shadow_term!r}; choose from {', '.join(SHADOW_TERMS)}")
         if not self.refine >= 1.0:
             raise InputError(f"refine must be >= 1 bounding radius, got {self.refine}")
+        if not self.max_solid_angle >= 0.0:
+            raise InputError(f"max_solid_angle must be >= 0 steradians, got {self.max_solid_angle}")
         if not self.near_field >= 0.0:
             raise InputError(f"near_field must be >= 0 disk radii, got {self.near_field}")
         if self.combine not in COMBINES:
@@ -277,6 +290,7 @@ class DiskOcclusion:
                 shadow=shadow,
                 refine=self.settings.refine,
                 near_field=self.settings.near_field,
+                max_solid_angle=min(self.settings.max_solid_angle, 1.0e30),
                 normal_sign=normal_sign,
                 buried=BURIED_WINDING if self.settings.buried else None,
                 receiver_start=start,

@@ -148,7 +148,6 @@ def occlusion_pass_kernel(
     node_count = node_skip.shape[0]
     total = float(0.0)
     inside = float(0.0)
-    own = float(0.0)
     bent = n
     node = int(0)
     while node < node_count:
@@ -162,12 +161,8 @@ def occlusion_pass_kernel(
         else:
             # Winding number of the other closed parts: about 1 inside one of them, 0 outside. A group that
             # holds the receiver's own part always contains the receiver, so it is never accepted here.
-            if r2 > 0.0:
-                w = winding_term(node_dipole[node], d, r2, node_area[node], skip == node + 1)
-                if node_part[node] != my_part:
-                    inside += w
-                else:
-                    own += w
+            if node_part[node] != my_part and r2 > 0.0:
+                inside += winding_term(node_dipole[node], d, r2, node_area[node], skip == node + 1)
             if skip == node + 1 and node != me and r2 < near_squared * rad * rad:
                 # Near field: a disk closer than a few of its radii is a poor stand-in for the surface it
                 # samples, so use the exact form factors of its third of each adjacent triangle.
@@ -211,9 +206,8 @@ def occlusion_pass_kernel(
             node = skip
     # A receiver buried inside another closed part sees only that part's inside: every ray is blocked. The
     # smooth step keeps receivers near the boundary from popping between frames.
-    # On its own closed part a receiver sees that part subtend half of all directions (winding 1/2); one more
-    # layer of the same part folded over it (a self-intersecting shell) adds a whole one.
-    inside += wp.max(own - 0.5, 0.0)
+    # (The receiver's own part is left out: on a coarse shell its disks' winding number strays far from the
+    # half a smooth surface has, so a fold of the same shell cannot be told from its curvature.)
     buried = wp.smoothstep(buried_low, buried_high, inside)
     accessibility[i] = wp.clamp(1.0 - total, 0.0, 1.0) * (1.0 - buried)
     winding[i] = inside

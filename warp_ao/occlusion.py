@@ -52,7 +52,7 @@ class DiskSettings:
         emitter_side: One of :data:`EMITTER_SIDES`.
         leaf_size: Elements per lowest group.
         branching: Children per inner node.
-        buried: Fade receivers inside other closed parts (winding number above about 0.5) to accessibility 0,
+        buried: Fade receivers inside other closed parts (winding number 0.3 to 0.6) to accessibility 0,
             which is what every ray from there finds, and stop them shadowing others twice.
         near_field: Elements closer than this many disk radii shadow with the exact, horizon-clipped form factors
             of their triangles (Hoberock & Jia's near field); 0 keeps disks everywhere.

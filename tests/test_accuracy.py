@@ -71,22 +71,32 @@ def test_lone_convex_sphere_is_open():
     np.testing.assert_allclose(disk, 1.0, atol=1e-6, err_msg="a convex body does not occlude itself")
 
 
+# Mean-error bounds per character on every checked frame, default settings, 1024-ray reference. RiggedFigure is a
+# 370-vertex low-poly figure with self-intersecting parts that all rays find enclosed; the disks do not (issue 4).
+CHARACTERS = [
+    ("CesiumMan", (1.0, 16.0, 32.0, 48.0), 0.015, 0.06),
+    ("RiggedSimple", (1.0, 25.0, 50.0), 0.005, 0.02),
+    ("RiggedFigure", (0.0, 15.0, 30.0), 0.08, 0.35),
+]
+
+
 @pytest.mark.slow
-def test_cesium_man_against_1024_rays():
-    """CesiumMan with default settings: mean abs error <= 0.03 on every frame checked (1024-ray reference)."""
+@pytest.mark.parametrize(("name", "frames", "mean_bound", "p95_bound"), CHARACTERS)
+def test_characters_against_1024_rays(name, frames, mean_bound, p95_bound):
+    """The shared characters with default settings against a 1024-ray reference (issue 2 asks <= 0.03 for CesiumMan)."""
     from warp_ao.bake import FrameBaker
     from warp_ao.usd.reader import StageReader
 
-    reader = StageReader(shared_path("assets", "characters", "CesiumMan.usdz"))
+    reader = StageReader(shared_path("assets", "characters", f"{name}.usdz"))
     disk = FrameBaker(reader.scene)
     ray = FrameBaker(reader.scene, method="raytrace", samples=1024, seed=11)
-    for t in (1.0, 16.0, 32.0, 48.0):
+    for t in frames:
         pose = reader.pose(t)
         [(_, got, _)] = disk.frame(pose)
         [(_, expected, _)] = ray.frame(pose)
         error = np.abs(got - expected)
-        assert error.mean() <= 0.03, f"frame {t:g}: mean abs error {error.mean():.4f}"
-        assert np.percentile(error, 95) <= 0.10, f"frame {t:g}: P95 {np.percentile(error, 95):.4f}"
+        assert error.mean() <= mean_bound, f"{name} frame {t:g}: mean abs error {error.mean():.4f}"
+        assert np.percentile(error, 95) <= p95_bound, f"{name} frame {t:g}: P95 {np.percentile(error, 95):.4f}"
     disk.close()
     ray.close()
 

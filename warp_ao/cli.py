@@ -24,24 +24,23 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number or 'inf', got {text!r}") from None
-    if not value >= 0.0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
-    return value
+def _at_least(minimum: float, what: str):
+    """An argparse type: a float (or 'inf') that is at least ``minimum``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number or 'inf', got {text!r}") from None
+        if not value >= minimum:
+            raise argparse.ArgumentTypeError(f"expected at least {minimum:g} ({what}), got {text}")
+        return value
+
+    return parse
 
 
-def _refine(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number or 'inf', got {text!r}") from None
-    if not value >= 1.0:
-        raise argparse.ArgumentTypeError(f"expected at least 1 (bounding radii), got {text}")
-    return value
+_non_negative = _at_least(0.0, "zero or more")
+_refine = _at_least(1.0, "bounding radii")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -20,6 +20,7 @@ from warp_ao.hierarchy import build_hierarchy
 from warp_ao.kernels import elements as elements_kernels
 from warp_ao.kernels import hierarchy as hierarchy_kernels
 from warp_ao.kernels import occlusion as occlusion_kernels
+from warp_ao.parallel import run_sharded
 from warp_ao.scene import InputError
 from warp_ao.topology import surface_parts
 
@@ -266,7 +267,7 @@ class DiskOcclusion:
         count = receiver_node.shape[0]
         shadow = int(SHADOW_TERMS[self.settings.shadow_term])
 
-        def launch(start: int, stop: int) -> None:
+        def launch(first: int, n: int) -> None:
             occlusion_kernels.occlusion_pass(
                 receiver_node,
                 self._node_skip,
@@ -293,18 +294,12 @@ class DiskOcclusion:
                 max_solid_angle=min(self.settings.max_solid_angle, 1.0e30),
                 normal_sign=normal_sign,
                 buried=BURIED_WINDING if self.settings.buried else None,
-                receiver_start=start,
-                receiver_count=stop - start,
+                receiver_start=first,
+                receiver_count=n,
                 device=self.device,
             )
 
-        if self._pool is None or count < 256 or self.device != "cpu":
-            launch(0, count)
-            return
-        # More shards than threads, so that uneven regions (dense contact areas) balance out.
-        shards = min(count // 64, 8 * self.workers)
-        bounds = np.linspace(0, count, shards + 1).astype(int)
-        list(self._pool.map(launch, bounds[:-1], bounds[1:]))
+        run_sharded(launch, count, workers=self.workers, device=self.device, pool=self._pool)
 
     def compute(self, points=None) -> tuple[np.ndarray, np.ndarray]:
         """Accessibility and bent normals of the receivers for one frame.

@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +31,7 @@ import warp as wp
 
 from warp_ao.geometry import SceneGeometry
 from warp_ao.kernels import render as render_kernels
+from warp_ao.parallel import run_sharded
 from warp_ao.scene import InputError, triangulate
 
 INSTALL_HINT = "pip install warp-ao[preview]"
@@ -273,24 +272,7 @@ def cast_primary_rays(
             device=device,
         )
 
-    if wp.get_device(device).is_cpu and workers > 1 and height > _MIN_BAND_ROWS:
-        band = max(_MIN_BAND_ROWS, -(-height // (workers * 8)))
-        errors: list[BaseException] = []
-        lock = threading.Lock()
-
-        def run(first: int) -> None:
-            try:
-                launch(first, min(band, height - first))
-            except BaseException as exc:  # re-raised on the calling thread
-                with lock:
-                    errors.append(exc)
-
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            list(pool.map(run, range(0, height, band)))
-        if errors:
-            raise errors[0]
-    else:
-        launch(0, height)
+    run_sharded(launch, height, workers=workers, device=device, min_chunk=_MIN_BAND_ROWS)
     return RayImage(face.numpy(), value.numpy(), facing.numpy(), depth.numpy())
 
 

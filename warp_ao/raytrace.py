@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warp as wp
 
 from warp_ao.kernels import raytrace as raytrace_kernels
+from warp_ao.parallel import run_sharded
 from warp_ao.scene import InputError
 
 #: Default ray-origin offset along the receiver normal, as a fraction of the scene's bounding-box diagonal.
@@ -268,25 +267,9 @@ class RayTracer:
                 device=device,
             )
 
-        if device.is_cpu and workers > 1 and count > _MIN_CHUNK:
-            chunk = max(_MIN_CHUNK, -(-count // (workers * _CHUNKS_PER_WORKER)))
-            starts = range(0, count, chunk)
-            errors: list[BaseException] = []
-            lock = threading.Lock()
-
-            def run(first: int) -> None:
-                try:
-                    launch(first, min(chunk, count - first))
-                except BaseException as exc:  # re-raised on the calling thread
-                    with lock:
-                        errors.append(exc)
-
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                list(pool.map(run, starts))
-            if errors:
-                raise errors[0]
-        else:
-            launch(0, count)
+        run_sharded(
+            launch, count, workers=workers, device=device, chunks_per_worker=_CHUNKS_PER_WORKER, min_chunk=_MIN_CHUNK
+        )
 
         return access_wp.numpy(), bent_wp.numpy()
 

@@ -17,8 +17,9 @@ from warp_ao.geometry import SceneGeometry
 from warp_ao.occlusion import DiskOcclusion, DiskSettings, default_workers
 from warp_ao.scene import InputError, Scene
 
-METHODS = ("disk", "raytrace")
-"""Selectable methods: the disk hierarchy, or ray tracing through a Warp BVH."""
+METHODS = ("disk", "raytrace", "embree")
+"""Selectable methods: the disk hierarchy, ray tracing through a Warp BVH, or the same estimator through Embree
+(the optional ``embreex`` package, for comparisons)."""
 
 DISPLAY_COLORS = ("ao", "none")
 """What ``primvars:displayColor`` shows: the accessibility as grey, or nothing (not authored)."""
@@ -145,11 +146,16 @@ class FrameBaker:
         return out
 
     def _raytrace(self, points) -> tuple[np.ndarray, np.ndarray]:
-        from warp_ao.raytrace import RayTracer
-
         host_points = points.numpy()
         if self._tracer is None:
-            self._tracer = RayTracer(host_points, self.geometry.triangles, device=self.device)
+            if self.method == "embree":
+                from warp_ao.embree import EmbreeTracer
+
+                self._tracer = EmbreeTracer(host_points, self.geometry.triangles)
+            else:
+                from warp_ao.raytrace import RayTracer
+
+                self._tracer = RayTracer(host_points, self.geometry.triangles, device=self.device)
         else:
             self._tracer.update(host_points)
         position, normal, _ = self.disk.elements()
@@ -195,7 +201,8 @@ def bake(
         output_path: Output layer; ``.usdc``/``.usd`` is binary, ``.usda`` text.
         frames: USD frame spec (``"1:48"``, ``"101:109x2"``); default the stage's start to end in steps of 1.
         meshes: Prim paths to bake (meshes or their ancestors); default all. Every mesh occludes regardless.
-        method: ``"disk"`` (the hierarchy of disk elements) or ``"raytrace"``.
+        method: ``"disk"`` (the hierarchy of disk elements), ``"raytrace"`` (Warp rays) or ``"embree"`` (the same
+            rays through Embree; needs ``pip install warp-ao[embree]``).
         settings: Every setting of the disk method (default :class:`DiskSettings()`); the options below, when
             given, override single fields of it.
         passes: Occlusion passes of the disk method.

@@ -1,0 +1,951 @@
+"""Speed against accuracy: warm seconds per frame and error against a high-sample reference, for every method.
+
+For a scene and a few frames, computes a reference with Warp ray tracing at ``--reference-samples`` rays per
+vertex (fixed seed), then sweeps
+
+* the disk method over passes, refine thresholds (``inf`` = brute force) and both shadow terms;
+* Warp ray tracing at 4, 8, ... 512 rays per vertex (another seed);
+* Embree ray tracing (``warp_ao.embree``, the optional ``embreex`` package) at the same sample counts, when
+  embreex is importable;
+
+and measures for each configuration the warm seconds per frame of the per-frame compute (points, elements and
+hierarchy refit, then the method: :meth:`warp_ao.bake.FrameBaker.frame` for the disk method and Warp rays; the same
+steps with an :class:`warp_ao.embree.EmbreeTracer` on the same receivers for Embree), with every core, plus the mean
+absolute error, P95, RMSE and maximum against the reference, pooled over the frames. Each configuration first runs
+every frame once untimed (compiles kernels, builds trees; its results are the ones scored), then each frame
+``--repeats`` times (3 for slow ones); a frame's time is the median of its repeats, the reported time the mean over
+frames.
+
+Writes ``speed_accuracy.csv``, ``speed_accuracy.md`` (table sorted by time, Pareto-front rows marked) and
+``speed_accuracy.png`` (error against seconds per frame, needs matplotlib: ``pip install warp-ao[chart]``) to
+``--out``, and prints the speed-up at equal error: the time the ray tracers need (interpolated along their
+samples curves, log error against log time) to reach the error of the default disk settings, over the disk's time.
+
+    python tools/speed_accuracy.py SCENE.usd --frames 1,24,48 --out docs/figures/scene
+    python tools/speed_accuracy.py --demo --out docs/figures/demo
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+FAMILIES = ("disk", "warp", "embree")
+"""Method families: the disk method, Warp ray tracing, Embree ray tracing."""
+
+FAMILY_NAMES = {"disk": "disk", "warp": "Warp rays", "embree": "Embree rays"}
+
+DEFAULT_PASSES = (1, 2, 3, 4)
+DEFAULT_REFINES = (1.5, 2.0, 3.0, 4.0, 6.0, math.inf)
+DEFAULT_SHADOW_TERMS = ("form-factor", "listing-14-1")
+DEFAULT_SAMPLES = (4, 8, 16, 32, 64, 128, 256, 512)
+REFERENCE_SEED = 20240601
+SLOW_SECONDS = 0.25
+"""Configurations slower than this per frame (warm-up) are timed with at most 3 repeats."""
+SWEEP_SEED = 7
+
+
+@dataclass
+class Row:
+    """One configuration's speed and error.
+
+    Attributes:
+        family: One of :data:`FAMILIES`.
+        label: Human-readable settings.
+        seconds: Warm seconds per frame (mean over frames of the median over repeats).
+        mean_abs: Mean absolute error against the reference, pooled over frames and vertices.
+        p95: 95th percentile of the absolute error.
+        rmse: Root mean square error.
+        max: Largest absolute error.
+        bias: Mean of result minus reference.
+        passes: Disk passes (disk rows).
+        shadow_term: Disk shadow term (disk rows).
+        refine: Disk refine threshold in bounding radii, ``inf`` for brute force (disk rows).
+        samples: Rays per vertex (ray rows).
+        default: The default disk settings (``DiskSettings()``).
+        pareto: On the Pareto front of all rows (no other row is both faster and more accurate).
+    """
+
+    family: str
+    label: str
+    seconds: float
+    mean_abs: float
+    p95: float
+    rmse: float = math.nan
+    max: float = math.nan
+    bias: float = math.nan
+    passes: int | None = None
+    shadow_term: str | None = None
+    refine: float | None = None
+    samples: int | None = None
+    default: bool = False
+    pareto: bool = False
+
+
+@dataclass
+class Sweep:
+    """What :func:`sweep` measured, with what it needs to describe it."""
+
+    rows: list[Row]
+    scene_name: str
+    frames: list[float]
+    receiver_count: int
+    triangle_count: int
+    reference_samples: int
+    reference_seed: int
+    seed: int
+    workers: int
+    repeats: int
+    reference_noise: float
+    """Expected mean absolute error of the reference itself, upper bound ``mean sqrt(2/pi a(1-a)/N)``."""
+    load_before: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    load_after: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    throughput: list[dict] = field(default_factory=list)
+    equal_error: list[EqualError] = field(default_factory=list)
+    """Speed-ups of the default disk settings at equal error, from the interleaved re-timing."""
+    retime_rounds: int = 0
+    machine: dict = field(default_factory=dict)
+    """How busy the machine was during the sweep (see :func:`machine_usage`); empty where unknown."""
+
+
+METRICS = {"mean_abs": "mean error", "p95": "P95 error"}
+"""Error metrics the speed-up at equal error is computed for."""
+
+
+@dataclass
+class EqualError:
+    """The time a family needs to reach the disk method's error, and the speed-up of the disk method.
+
+    Attributes:
+        family: The ray-tracing family compared.
+        metric: ``"mean_abs"`` or ``"p95"`` (see :data:`METRICS`).
+        error: The disk configuration's error in that metric.
+        disk_seconds: The disk configuration's seconds per frame.
+        seconds: The family's interpolated seconds per frame at ``error``; when ``status`` is ``"beyond"`` the time
+            of its most accurate configuration (a lower bound), when ``"above"`` its cheapest (an upper bound).
+        speedup: ``seconds / disk_seconds``: a lower bound when ``"beyond"``, an upper bound when ``"above"``.
+        status: ``"interpolated"``; ``"beyond"`` (the disk is more accurate than every configuration of the
+            family); ``"above"`` (every configuration of the family is more accurate than the disk).
+        rows: The family's rows the result was read from (the bracketing pair, or the end point).
+    """
+
+    family: str
+    metric: str
+    error: float
+    disk_seconds: float
+    seconds: float
+    speedup: float
+    status: str
+    rows: tuple = ()
+
+    def line(self) -> str:
+        """One sentence for the console and the report."""
+        name = FAMILY_NAMES.get(self.family, self.family)
+        what = f"the disk's {METRICS[self.metric]} {self.error:.4f}"
+        used = " and ".join(r.label for r in self.rows)
+        if self.status == "interpolated":
+            return (
+                f"{name} reach {what} in {self.seconds:.4f} s per frame (between {used}): the disk "
+                f"({self.disk_seconds:.4f} s) is {self.speedup:.2f}x as fast at equal {METRICS[self.metric]}"
+            )
+        if self.status == "beyond":
+            return (
+                f"{name} do not reach {what} within the sweep; at their most accurate ({used}, {self.seconds:.4f} s "
+                f"per frame) the disk ({self.disk_seconds:.4f} s) is already {self.speedup:.2f}x as fast: at least "
+                f"that at equal {METRICS[self.metric]}"
+            )
+        return (
+            f"{name} beat {what} even at their cheapest ({used}, {self.seconds:.4f} s per frame): the disk "
+            f"({self.disk_seconds:.4f} s) is at most {self.speedup:.2f}x as fast at equal {METRICS[self.metric]}"
+        )
+
+
+# --- Pure helpers (tested on hand-made numbers) -------------------------------------------------------------
+
+
+def pareto_front(rows: Sequence[Row]) -> list[Row]:
+    """Rows that no other row beats on both time and mean error (ties broken by the other key), sorted by time.
+
+    A row is on the front when every faster-or-equal row has a larger error, and it is not an exact duplicate
+    of an earlier row in both keys.
+    """
+    ordered = sorted(rows, key=lambda r: (r.seconds, r.mean_abs))
+    front = []
+    best = math.inf
+    for row in ordered:
+        if row.mean_abs < best:
+            front.append(row)
+            best = row.mean_abs
+    return front
+
+
+def mark_pareto(rows: Sequence[Row]) -> None:
+    """Set ``pareto`` on every row (in place)."""
+    front = {id(r) for r in pareto_front(rows)}
+    for row in rows:
+        row.pareto = id(row) in front
+
+
+def time_at_error(seconds: Sequence[float], errors: Sequence[float], target: float) -> tuple[float, str]:
+    """Seconds at which a cost/error curve reaches ``target`` error, interpolating log error against log time.
+
+    The curve's points are taken in order of increasing time (a ray tracer's samples), and the first segment
+    whose error falls from at least ``target`` to at most ``target`` is interpolated (ray-tracing error falls as
+    a power of the rays, so it is a straight line in log-log).
+
+    Returns:
+        ``(seconds, status)``: ``status`` is ``"interpolated"``, ``"beyond"`` (the target is below every error:
+        the time of the most accurate point is returned) or ``"above"`` (the target is above every error: the
+        time of the cheapest point).
+    """
+    seconds_at, status, _ = _time_at_error(seconds, errors, target)
+    return seconds_at, status
+
+
+def _time_at_error(seconds, errors, target) -> tuple[float, str, list[int]]:
+    """:func:`time_at_error`, plus the indices of the points used."""
+    if len(seconds) != len(errors) or not seconds:
+        raise ValueError("time_at_error needs as many errors as times, at least one")
+    order = sorted(range(len(seconds)), key=lambda i: seconds[i])
+    t = [float(seconds[i]) for i in order]
+    e = [float(errors[i]) for i in order]
+    if target >= e[0]:
+        return t[0], ("interpolated" if target == e[0] else "above"), [order[0]]
+    for i in range(len(t) - 1):
+        if e[i] >= target >= e[i + 1]:
+            if e[i] == e[i + 1]:
+                return t[i], "interpolated", [order[i]]
+            f = (math.log(e[i]) - math.log(target)) / (math.log(e[i]) - math.log(e[i + 1]))
+            at = math.exp(math.log(t[i]) + f * (math.log(t[i + 1]) - math.log(t[i])))
+            return at, "interpolated", [order[i], order[i + 1]]
+    best = min(range(len(e)), key=lambda i: e[i])
+    return t[best], "beyond", [order[best]]
+
+
+def speedup_at_equal_error(disk: Row, curve: Sequence[Row], metric: str = "mean_abs") -> EqualError:
+    """Speed-up of a disk configuration over a ray-tracing family at the disk's error.
+
+    Args:
+        disk: The disk configuration (usually the default settings).
+        curve: The family's rows (one per sample count).
+        metric: ``"mean_abs"`` or ``"p95"``.
+    """
+    target = getattr(disk, metric)
+    seconds, status, used = _time_at_error([r.seconds for r in curve], [getattr(r, metric) for r in curve], target)
+    return EqualError(
+        family=curve[0].family,
+        metric=metric,
+        error=target,
+        disk_seconds=disk.seconds,
+        seconds=seconds,
+        speedup=seconds / disk.seconds,
+        status=status,
+        rows=tuple(curve[i] for i in used),
+    )
+
+
+def parse_list(text: str, kind: Callable = float) -> list:
+    """``"1,2,inf"`` -> ``[1.0, 2.0, inf]`` (``kind`` converts each item)."""
+    return [kind(item) for item in text.split(",") if item.strip()]
+
+
+# --- Measuring ----------------------------------------------------------------------------------------------
+
+
+def _workers(workers: int | None) -> int:
+    return workers or len(os.sched_getaffinity(0))
+
+
+def _cpu_snapshot() -> tuple[float, float, float, float] | None:
+    """``(wall, this process's CPU seconds, whole machine's busy CPU seconds, steal seconds)``; None off Linux."""
+    try:
+        with open("/proc/stat") as f:
+            values = [int(v) for v in f.readline().split()[1:]]
+        tick = os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, AttributeError):
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq = values[:7]
+    steal = values[7] if len(values) > 7 else 0
+    own = os.times()
+    return time.perf_counter(), own.user + own.system, (user + nice + system + irq + softirq) / tick, steal / tick
+
+
+def machine_usage(before, after) -> dict:
+    """What else ran while this process measured, from two :func:`_cpu_snapshot` calls.
+
+    Returns:
+        ``wall_s``, ``own_cpu_s`` (this process), ``other_cpu_s`` (every other process, busy CPU time of the whole
+        machine minus ours), ``other_share`` (``other_cpu_s`` over wall time times cores) and ``steal_s`` (time the
+        hypervisor gave to other guests); empty when unknown.
+    """
+    if before is None or after is None:
+        return {}
+    wall = after[0] - before[0]
+    own = after[1] - before[1]
+    other = max(0.0, (after[2] - before[2]) - own)
+    cores = os.cpu_count() or 1
+    return {
+        "wall_s": wall,
+        "own_cpu_s": own,
+        "other_cpu_s": other,
+        "other_share": other / (wall * cores) if wall > 0 else math.nan,
+        "steal_s": after[3] - before[3],
+    }
+
+
+def _timed(compute: Callable, poses: Sequence, repeats: int) -> tuple[float, list[np.ndarray], int]:
+    """Warm seconds per frame of ``compute(pose)``, its results (from the untimed warm-up run), and the repeats.
+
+    Each frame runs ``repeats`` times, or 3 times for configurations slower than :data:`SLOW_SECONDS` per frame
+    (their median is steady and they dominate the tool's run time).
+    """
+    started = time.perf_counter()
+    results = [compute(pose) for pose in poses]  # warm-up: kernels compiled, trees built
+    if (time.perf_counter() - started) / len(poses) > SLOW_SECONDS:
+        repeats = min(repeats, 3)
+    per_frame = []
+    for pose in poses:
+        runs = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            compute(pose)
+            runs.append(time.perf_counter() - start)
+        per_frame.append(statistics.median(runs))
+    return float(np.mean(per_frame)), results, repeats
+
+
+def _baker_compute(baker) -> Callable:
+    def compute(pose) -> np.ndarray:
+        return np.concatenate([accessibility for _, accessibility, _ in baker.frame(pose)])
+
+    return compute
+
+
+def _embree_compute(baker, samples: int, seed: int, workers: int) -> Callable:
+    """The per-frame steps of ``FrameBaker.frame`` with ``method="raytrace"``, tracing with Embree."""
+    from warp_ao.embree import EmbreeTracer
+
+    state = {"tracer": None}
+
+    def compute(pose) -> np.ndarray:
+        points = baker.geometry.update(pose)
+        baker.geometry.check_finite()
+        baker.disk.update(points)
+        host_points = points.numpy()
+        if state["tracer"] is None:
+            state["tracer"] = EmbreeTracer(host_points, baker.geometry.triangles)
+        else:
+            state["tracer"].update(host_points)
+        position, normal, _ = baker.disk.elements()
+        receivers = baker.disk.receivers
+        accessibility, _ = state["tracer"].accessibility(
+            position[receivers], normal[receivers], samples=samples, seed=seed, workers=workers
+        )
+        return accessibility
+
+    return compute
+
+
+def _score(family: str, label: str, seconds: float, results: list[np.ndarray], reference: list[np.ndarray], **kw):
+    from warp_ao.compare import error_stats
+
+    stats = error_stats(np.concatenate(results), np.concatenate(reference))
+    return Row(
+        family=family,
+        label=label,
+        seconds=seconds,
+        mean_abs=stats.mean_abs,
+        p95=stats.p95,
+        rmse=stats.rmse,
+        max=stats.max,
+        bias=stats.bias,
+        **kw,
+    )
+
+
+def _make_compute(scene, row: Row, seed: int, workers: int) -> tuple[Callable, object]:
+    """``(compute, baker)`` for the configuration of ``row``; close the baker when done."""
+    from warp_ao.bake import FrameBaker
+    from warp_ao.occlusion import DiskSettings
+
+    if row.family == "disk":
+        settings = DiskSettings(passes=row.passes, shadow_term=row.shadow_term, refine=row.refine)
+        baker = FrameBaker(scene, method="disk", settings=settings, workers=workers)
+        return _baker_compute(baker), baker
+    if row.family == "warp":
+        baker = FrameBaker(scene, method="raytrace", samples=row.samples, seed=seed, workers=workers)
+        return _baker_compute(baker), baker
+    baker = FrameBaker(scene, method="disk", workers=workers)
+    return _embree_compute(baker, row.samples, seed, workers), baker
+
+
+def _interleaved_seconds(computes: dict, poses: Sequence, rounds: int) -> dict:
+    """Warm seconds per frame of several computations timed in turn, round after round (drift hits all alike).
+
+    Returns:
+        Per key: the mean over frames of the median over rounds.
+    """
+    for compute in computes.values():
+        for pose in poses:
+            compute(pose)
+    runs = {key: [[] for _ in poses] for key in computes}
+    for _ in range(rounds):
+        for key, compute in computes.items():
+            for i, pose in enumerate(poses):
+                start = time.perf_counter()
+                compute(pose)
+                runs[key][i].append(time.perf_counter() - start)
+    return {key: float(np.mean([statistics.median(r) for r in per_frame])) for key, per_frame in runs.items()}
+
+
+def equal_error(rows: Sequence[Row]) -> list[EqualError]:
+    """Speed-ups of the default disk row over each ray-tracing family in ``rows``, for every metric."""
+    default = [r for r in rows if r.default]
+    if not default:
+        return []
+    out = []
+    for family in FAMILIES[1:]:
+        curve = sorted((r for r in rows if r.family == family), key=lambda r: r.samples)
+        if curve:
+            out.extend(speedup_at_equal_error(default[0], curve, metric) for metric in METRICS)
+    return out
+
+
+def disk_label(settings) -> str:
+    refine = "brute force" if math.isinf(settings.refine) else f"refine {settings.refine:g}"
+    return f"{settings.passes} pass{'es' if settings.passes > 1 else ''}, {settings.shadow_term}, {refine}"
+
+
+def frame_times(reader, spec: str | None) -> list[float]:
+    """Time codes from a comma list of USD frame specs (``"1,24,48"``, ``"1:48x12"``); default start, middle, end."""
+    if spec:
+        times = []
+        for part in spec.split(","):
+            if part.strip():
+                times.extend(reader.frames(part.strip()))
+        return sorted(set(times))
+    all_times = reader.frames()
+    return sorted({all_times[0], all_times[len(all_times) // 2], all_times[-1]})
+
+
+def sweep(
+    scene_path: str | os.PathLike,
+    frames: str | None = None,
+    *,
+    reference_samples: int = 1024,
+    reference_seed: int = REFERENCE_SEED,
+    seed: int = SWEEP_SEED,
+    passes: Sequence[int] = DEFAULT_PASSES,
+    refines: Sequence[float] = DEFAULT_REFINES,
+    shadow_terms: Sequence[str] = DEFAULT_SHADOW_TERMS,
+    samples: Sequence[int] = DEFAULT_SAMPLES,
+    embree: bool | None = None,
+    repeats: int = 5,
+    workers: int | None = None,
+    throughput_samples: int | None = 64,
+    retime: bool = True,
+    progress: Callable[[str], None] | None = None,
+) -> Sweep:
+    """Measure every configuration on a scene (see the module docstring).
+
+    Args:
+        scene_path: Input USD file.
+        frames: Comma list of frame specs; default the stage's first, middle and last frame.
+        reference_samples: Rays per vertex of the Warp reference.
+        reference_seed: Seed of the reference (the sweep's ray tracers use ``seed``).
+        seed: Seed of the swept ray tracers (Warp and Embree draw the same rays for the same seed).
+        passes: Disk passes to sweep (with refines and shadow terms, a grid; the default settings are added
+            when the grid misses them).
+        refines: Disk refine thresholds (bounding radii; ``math.inf`` is brute force).
+        shadow_terms: Disk shadow terms.
+        samples: Rays per vertex for the ray-tracing families.
+        embree: Sweep Embree too; None for whenever embreex is importable.
+        repeats: Timed runs per frame and configuration (at most 3 for configurations slower than
+            :data:`SLOW_SECONDS` per frame).
+        workers: Threads; default every core.
+        throughput_samples: Also measure tracing throughput (Mrays/s, rays only) of both tracers with 1 thread
+            and with ``workers`` threads at this many rays per vertex on the first frame; None to skip.
+        retime: Re-time the default disk configuration and the ray configurations its speed-ups at equal error
+            are read from, interleaved, ``repeats`` rounds (the speed-ups then use those times).
+        progress: Called with a line after each configuration.
+
+    Returns:
+        A :class:`Sweep` whose rows have ``pareto`` and ``default`` set.
+    """
+    from warp_ao.bake import FrameBaker
+    from warp_ao.embree import embree_available
+    from warp_ao.occlusion import DiskSettings
+    from warp_ao.usd.reader import StageReader
+
+    say = progress or (lambda line: None)
+    workers = _workers(workers)
+    if embree is None:
+        embree = embree_available()
+    load_before = os.getloadavg()
+    snapshot = _cpu_snapshot()
+    reader = StageReader(scene_path)
+    scene = reader.scene
+    times = frame_times(reader, frames)
+    poses = [reader.pose(t) for t in times]  # read once: USD reading is not part of the per-frame compute
+
+    reference_baker = FrameBaker(
+        scene, method="raytrace", samples=reference_samples, seed=reference_seed, workers=workers
+    )
+    started = time.perf_counter()
+    reference = [_baker_compute(reference_baker)(pose) for pose in poses]
+    reference_baker.close()
+    say(f"reference: {reference_samples} rays per vertex, {len(times)} frames in {time.perf_counter() - started:.1f} s")
+    pooled = np.concatenate(reference).astype(np.float64)
+    reference_noise = float(np.mean(np.sqrt(2.0 / math.pi * pooled * (1.0 - pooled) / reference_samples)))
+
+    rows: list[Row] = []
+    default = DiskSettings()
+    configs = [
+        Row(
+            "disk",
+            disk_label(DiskSettings(passes=n, shadow_term=term, refine=refine)),
+            math.nan,
+            math.nan,
+            math.nan,
+            passes=n,
+            shadow_term=term,
+            refine=refine,
+            default=DiskSettings(passes=n, shadow_term=term, refine=refine) == default,
+        )
+        for term in shadow_terms
+        for refine in refines
+        for n in passes
+    ]
+    if not any(c.default for c in configs):  # the speed-ups need the default settings
+        configs.append(
+            Row(
+                "disk",
+                disk_label(default),
+                math.nan,
+                math.nan,
+                math.nan,
+                passes=default.passes,
+                shadow_term=default.shadow_term,
+                refine=default.refine,
+                default=True,
+            )
+        )
+    for family in ["warp"] + (["embree"] if embree else []):
+        configs += [Row(family, f"{n} rays", math.nan, math.nan, math.nan, samples=n) for n in samples]
+    for config in configs:
+        compute, baker = _make_compute(scene, config, seed, workers)
+        try:
+            seconds, results, _ = _timed(compute, poses, repeats)
+        finally:
+            baker.close()
+        kw = {k: getattr(config, k) for k in ("passes", "shadow_term", "refine", "samples", "default")}
+        row = _score(config.family, config.label, seconds, results, reference, **kw)
+        rows.append(row)
+        say(f"{FAMILY_NAMES[row.family]} {row.label}: {row.seconds:.4f} s/frame, mean abs {row.mean_abs:.4f}")
+
+    mark_pareto(rows)
+
+    # The headline numbers compare a few configurations only: re-time those in turn, so that drifts of a shared
+    # machine over the sweep do not land on one of them.
+    speedups = equal_error(rows)
+    rounds = repeats if retime else 0
+    if speedups and rounds:
+        needed = {id(s.rows[i]): s.rows[i] for s in speedups for i in range(len(s.rows))}
+        disk_row = next(r for r in rows if r.default)
+        needed[id(disk_row)] = disk_row
+        computes, bakers = {}, []
+        try:
+            for key, row in needed.items():
+                computes[key], baker = _make_compute(scene, row, seed, workers)
+                bakers.append(baker)
+            seconds = _interleaved_seconds(computes, poses, rounds)
+        finally:
+            for baker in bakers:
+                baker.close()
+        retimed = [replace(r, seconds=seconds[id(r)]) if id(r) in needed else r for r in rows]
+        speedups = equal_error(retimed)
+        for s in speedups:
+            say(s.line())
+
+    baker = FrameBaker(scene, method="disk", workers=workers)
+    receiver_count = len(baker.disk.receivers)
+    triangle_count = len(baker.geometry.triangles)
+    throughput = []
+    if throughput_samples:
+        throughput = measure_throughput(baker, poses[0], throughput_samples, workers, embree=embree)
+    baker.close()
+    return Sweep(
+        rows=rows,
+        scene_name=Path(scene_path).name,
+        frames=list(times),
+        receiver_count=receiver_count,
+        triangle_count=triangle_count,
+        reference_samples=reference_samples,
+        reference_seed=reference_seed,
+        seed=seed,
+        workers=workers,
+        repeats=repeats,
+        reference_noise=reference_noise,
+        load_before=load_before,
+        load_after=os.getloadavg(),
+        throughput=throughput,
+        equal_error=speedups,
+        retime_rounds=rounds,
+        machine=machine_usage(snapshot, _cpu_snapshot()),
+    )
+
+
+def measure_throughput(baker, pose, samples: int, workers: int, *, embree: bool, repeats: int = 3) -> list[dict]:
+    """Rays per second of the tracers alone (tree already built) on one frame's receivers, 1 and ``workers`` threads.
+
+    Returns:
+        One dict per (tracer, threads): ``tracer``, ``threads``, ``rays``, ``seconds`` (median), ``mrays_per_s``.
+    """
+    from warp_ao.raytrace import RayTracer
+
+    points = baker.geometry.update(pose)
+    baker.disk.update(points)
+    host_points = points.numpy()
+    position, normal, _ = baker.disk.elements()
+    receivers = baker.disk.receivers
+    position, normal = position[receivers], normal[receivers]
+    tracers = {"warp": RayTracer(host_points, baker.geometry.triangles)}
+    if embree:
+        from warp_ao.embree import EmbreeTracer
+
+        tracers["embree"] = EmbreeTracer(host_points, baker.geometry.triangles)
+    out = []
+    for name, tracer in tracers.items():
+        for threads in sorted({1, workers}):
+            tracer.accessibility(position, normal, samples=samples, seed=SWEEP_SEED, workers=threads)
+            runs = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                tracer.accessibility(position, normal, samples=samples, seed=SWEEP_SEED, workers=threads)
+                runs.append(time.perf_counter() - start)
+            seconds = statistics.median(runs)
+            rays = len(position) * samples
+            out.append(
+                {
+                    "tracer": name,
+                    "threads": threads,
+                    "rays": rays,
+                    "seconds": seconds,
+                    "mrays_per_s": rays / seconds / 1e6,
+                }
+            )
+    return out
+
+
+# --- Reporting ----------------------------------------------------------------------------------------------
+
+CSV_FIELDS = [
+    "family",
+    "label",
+    "passes",
+    "shadow_term",
+    "refine",
+    "samples",
+    "seconds_per_frame",
+    "mean_abs",
+    "p95",
+    "rmse",
+    "max",
+    "bias",
+    "default",
+    "pareto",
+]
+
+
+def write_csv(rows: Sequence[Row], path: Path) -> Path:
+    """One line per row, sorted by time."""
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        writer.writeheader()
+        for row in sorted(rows, key=lambda r: r.seconds):
+            d = asdict(row)
+            d["seconds_per_frame"] = d.pop("seconds")
+            d["refine"] = "" if row.refine is None else ("inf" if math.isinf(row.refine) else f"{row.refine:g}")
+            writer.writerow({k: ("" if d.get(k) is None else d[k]) for k in CSV_FIELDS})
+    return path
+
+
+def equal_error_lines(result: Sweep) -> list[EqualError]:
+    """Speed-ups of the default disk settings: the re-timed ones when the sweep made them, else from the table."""
+    return result.equal_error or equal_error(result.rows)
+
+
+def _machine_sentence(machine: dict) -> str:
+    if not machine:
+        return ""
+    return (
+        f" Other processes used {machine['other_cpu_s']:.1f} CPU-seconds during the {machine['wall_s']:.0f} s sweep "
+        f"({100 * machine['other_share']:.1f}% of the machine; this one {machine['own_cpu_s']:.0f} s); hypervisor "
+        f"steal {machine['steal_s']:.1f} s."
+    )
+
+
+def markdown(result: Sweep) -> str:
+    """The report: setup, the table sorted by time with the Pareto front marked, equal-error speed-ups."""
+    frames = ", ".join(f"{t:g}" for t in result.frames)
+    lb, la = result.load_before, result.load_after
+    lines = [
+        f"# Speed against accuracy: {result.scene_name}",
+        "",
+        f"{result.receiver_count:,} receivers (vertices), {result.triangle_count:,} triangles; frames {frames}. "
+        f"Reference: Warp ray tracing, {result.reference_samples} rays per vertex, seed {result.reference_seed}; "
+        f"swept ray tracers use seed {result.seed} (Warp and Embree draw the same rays). Time: warm seconds per "
+        f"frame of points + elements + method with {result.workers} threads, median of {result.repeats} repeats "
+        f"(3 above {SLOW_SECONDS:g} s), "
+        f"mean over frames. Error: against the reference, pooled over frames. The reference's own noise adds "
+        f"about {result.reference_noise:.4f} to a mean absolute error (bound mean sqrt(2/pi a(1-a)/N)). "
+        f"Load average (1/5/15 min) before {lb[0]:.2f}/{lb[1]:.2f}/{lb[2]:.2f}, after "
+        f"{la[0]:.2f}/{la[1]:.2f}/{la[2]:.2f} on {os.cpu_count()} cores." + _machine_sentence(result.machine),
+        "",
+        "| method | settings | s/frame | mean abs | P95 | RMSE | max | Pareto |",
+        "|---|---|---:|---:|---:|---:|---:|:---:|",
+    ]
+    for row in sorted(result.rows, key=lambda r: r.seconds):
+        label = row.label + (" (default)" if row.default else "")
+        lines.append(
+            f"| {FAMILY_NAMES[row.family]} | {label} | {row.seconds:.4f} | {row.mean_abs:.4f} | {row.p95:.4f} "
+            f"| {row.rmse:.4f} | {row.max:.4f} | {'**yes**' if row.pareto else ''} |"
+        )
+    speedups = equal_error_lines(result)
+    if speedups:
+        how = (
+            f"the disk and the ray configurations read re-timed in turn, {result.retime_rounds} rounds; the table "
+            "keeps the sweep's times"
+            if result.retime_rounds
+            else "times from the table"
+        )
+        lines += ["", f"Speed-up at equal error of the default disk settings ({how}):", ""]
+        lines += [f"- {s.line()}" for s in speedups]
+    if result.throughput:
+        lines += [
+            "",
+            "Tracing throughput (rays only, tree already built, first frame's receivers):",
+            "",
+            "| tracer | threads | rays | seconds | Mrays/s |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for t in result.throughput:
+            lines.append(
+                f"| {FAMILY_NAMES[t['tracer']]} | {t['threads']} | {t['rays']:,} | {t['seconds']:.3f} "
+                f"| {t['mrays_per_s']:.2f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def _minor_label(value: float, _position=None) -> str:
+    """Label the 2s and 5s between decades of a log axis (plain numbers, no powers of ten)."""
+    if not value > 0:
+        return ""
+    mantissa = value / 10 ** math.floor(math.log10(value) + 1e-9)
+    return f"{value:g}" if round(mantissa, 6) in (2.0, 5.0) else ""
+
+
+def write_chart(result: Sweep, path: Path) -> Path:
+    """Mean error and P95 against seconds per frame (log-log), one series per family, Pareto front drawn.
+
+    Raises:
+        ImportError: matplotlib is missing (with the extra to install).
+    """
+    try:
+        import matplotlib
+    except ImportError as exc:
+        raise ImportError(f"the chart needs matplotlib ({exc}); install it with: pip install warp-ao[chart]") from None
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+
+    rows = result.rows
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), dpi=90)
+    styles = {
+        ("disk", "form-factor"): dict(marker="o", color="tab:blue", label="disk, form-factor"),
+        ("disk", "listing-14-1"): dict(marker="^", color="tab:green", label="disk, listing 14-1"),
+    }
+    for ax, key, name in ((axes[0], "mean_abs", "mean absolute error"), (axes[1], "p95", "P95 absolute error")):
+        for (family, term), style in styles.items():
+            group = [r for r in rows if r.family == family and r.shadow_term == term]
+            if group:
+                brute = [r for r in group if math.isinf(r.refine)]
+                rest = [r for r in group if not math.isinf(r.refine)]
+                ax.scatter([r.seconds for r in rest], [getattr(r, key) for r in rest], s=18, alpha=0.75, **style)
+                ax.scatter(
+                    [r.seconds for r in brute],
+                    [getattr(r, key) for r in brute],
+                    s=30,
+                    facecolors="none",
+                    edgecolors=style["color"],
+                    marker=style["marker"],
+                    label=f"{style['label']}, brute force",
+                )
+        for family, color, marker in (("warp", "tab:orange", "s"), ("embree", "tab:red", "D")):
+            curve = sorted((r for r in rows if r.family == family), key=lambda r: r.samples)
+            if not curve:
+                continue
+            ax.plot(
+                [r.seconds for r in curve],
+                [getattr(r, key) for r in curve],
+                marker=marker,
+                ms=4,
+                color=color,
+                label=FAMILY_NAMES[family],
+            )
+            for r in curve[:: 2 if len(curve) > 5 else 1]:
+                ax.annotate(
+                    str(r.samples),
+                    (r.seconds, getattr(r, key)),
+                    textcoords="offset points",
+                    xytext=(3, 3),
+                    fontsize=7,
+                    color=color,
+                )
+        front = sorted((r for r in rows if r.pareto), key=lambda r: r.seconds)
+        if key == "mean_abs" and front:
+            ax.step(
+                [r.seconds for r in front],
+                [r.mean_abs for r in front],
+                where="post",
+                color="black",
+                lw=0.9,
+                ls="--",
+                label="Pareto front",
+            )
+            ax.scatter(
+                [r.seconds for r in front],
+                [r.mean_abs for r in front],
+                s=70,
+                facecolors="none",
+                edgecolors="black",
+                lw=0.8,
+            )
+        default = [r for r in rows if r.default]
+        if default:
+            ax.scatter(
+                [default[0].seconds],
+                [getattr(default[0], key)],
+                marker="*",
+                s=160,
+                color="gold",
+                edgecolors="black",
+                lw=0.6,
+                zorder=5,
+                label="disk default",
+            )
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        for axis in (ax.xaxis, ax.yaxis):
+            axis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+            axis.set_minor_formatter(FuncFormatter(_minor_label))
+        ax.set_xlabel(f"seconds per frame ({result.workers} threads, warm)")
+        ax.set_ylabel(name)
+        ax.grid(True, which="both", alpha=0.25)
+    axes[0].legend(fontsize=7, loc="best")
+    fig.suptitle(
+        f"{result.scene_name}: {result.receiver_count:,} vertices, error against {result.reference_samples}-ray "
+        f"reference",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def write_outputs(result: Sweep, out: Path, *, chart: bool = True) -> dict[str, Path]:
+    """Write the CSV, the markdown and (when matplotlib is present and ``chart``) the PNG into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = {
+        "csv": write_csv(result.rows, out / "speed_accuracy.csv"),
+        "md": out / "speed_accuracy.md",
+    }
+    written["md"].write_text(markdown(result))
+    if chart:
+        written["png"] = write_chart(result, out / "speed_accuracy.png")
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("scene", nargs="?", type=Path, help="input USD file")
+    parser.add_argument("--demo", action="store_true", help="generate the demo scene and use it")
+    parser.add_argument("--detail", type=float, default=1.0, help="demo tessellation scale (default %(default)s)")
+    parser.add_argument("--demo-frames", type=int, default=48, help="frames of the generated demo")
+    parser.add_argument("--frames", help="comma list of frame specs, e.g. 1,24,48; default first, middle, last")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--reference-samples", type=int, default=1024)
+    parser.add_argument("--reference-seed", type=int, default=REFERENCE_SEED)
+    parser.add_argument("--seed", type=int, default=SWEEP_SEED, help="seed of the swept ray tracers")
+    parser.add_argument("--passes", default="1,2,3,4")
+    parser.add_argument("--refine", default="1.5,2,3,4,6,inf", help="refine thresholds; inf is brute force")
+    parser.add_argument("--shadow-terms", default=",".join(DEFAULT_SHADOW_TERMS))
+    parser.add_argument("--samples", default=",".join(map(str, DEFAULT_SAMPLES)), help="rays per vertex")
+    parser.add_argument("--no-embree", action="store_true", help="skip Embree even when embreex is installed")
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs per frame and configuration")
+    parser.add_argument("--workers", type=int, help="threads; default every core")
+    parser.add_argument("--no-chart", action="store_true")
+    args = parser.parse_args(argv)
+    if (args.scene is None) == (not args.demo):
+        parser.error("give a scene or --demo (not both)")
+
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
+
+    def say(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    with tempfile.TemporaryDirectory() as folder:
+        scene_path = args.scene
+        if args.demo:
+            from warp_ao.scenes.demo import write_demo
+
+            scene_path = write_demo(Path(folder) / "demo.usdc", frames=args.demo_frames, detail=args.detail)
+        result = sweep(
+            scene_path,
+            args.frames,
+            reference_samples=args.reference_samples,
+            reference_seed=args.reference_seed,
+            seed=args.seed,
+            passes=parse_list(args.passes, int),
+            refines=parse_list(args.refine, float),
+            shadow_terms=[s.strip() for s in args.shadow_terms.split(",") if s.strip()],
+            samples=parse_list(args.samples, int),
+            embree=False if args.no_embree else None,
+            repeats=args.repeats,
+            workers=args.workers,
+            progress=say,
+        )
+        if args.demo:
+            result.scene_name = f"demo (detail {args.detail:g})"
+    chart = not args.no_chart
+    if chart:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            say("matplotlib is missing (pip install warp-ao[chart]): no chart")
+            chart = False
+    written = write_outputs(result, args.out, chart=chart)
+    print(markdown(result))
+    for s in equal_error_lines(result):
+        print(s.line())
+    print("wrote " + ", ".join(str(p) for p in written.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

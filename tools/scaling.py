@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|")
     while True:
         count = len(sphere_field(segments)[0])
-        if count > args.max_elements * 1.05:
+        if count > args.max_elements * 1.1:
             break
         n, seconds, build = measure(segments, workers=args.workers, repeats=args.repeats, settings=settings)
         rows.append((n, seconds))

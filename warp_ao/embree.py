@@ -27,7 +27,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from warp_ao.raytrace import DEFAULT_RELATIVE_RAY_OFFSET, stratification_rows
+from warp_ao.raytrace import DEFAULT_RELATIVE_RAY_OFFSET, _as_points, _as_triangles, _diagonal, stratification_rows
 from warp_ao.scene import InputError
 
 # Chunks of receivers, of nearly equal size: _CHUNKS_PER_WORKER per thread for load balance (a chunk is traced
@@ -51,22 +51,6 @@ def _embreex():
             f"the Embree tracer needs the embreex package ({exc}); install it with: pip install warp-ao[embree]"
         ) from None
     return rtcore, rtcore_scene, mesh_construction
-
-
-def _as_points(array, name: str) -> np.ndarray:
-    a = np.asarray(array)
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise InputError(f"{name} must have shape [N, 3], got {a.shape}")
-    a = np.ascontiguousarray(a, dtype=np.float32)
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"{name} contains non-finite values")
-    return a
-
-
-def _diagonal(points: np.ndarray) -> float:
-    if len(points) == 0:
-        return 0.0
-    return float(np.linalg.norm(points.max(axis=0).astype(np.float64) - points.min(axis=0)))
 
 
 # --- Warp's random numbers and the kernel's sample pattern, in numpy ------------------------------------------
@@ -211,14 +195,7 @@ class EmbreeTracer:
     def __init__(self, points, triangles):
         self._rtcore, self._rtcore_scene, self._mesh_construction = _embreex()
         points = _as_points(points, "points")
-        tris = np.asarray(triangles)
-        if tris.size == 0:
-            tris = np.zeros((0, 3), dtype=np.int32)
-        elif tris.ndim != 2 or tris.shape[1] != 3 or not np.issubdtype(tris.dtype, np.integer):
-            raise InputError(f"triangles must be integers of shape [T, 3], got {tris.dtype} {tris.shape}")
-        elif tris.min() < 0 or tris.max() >= len(points):
-            raise InputError(f"triangle indices must lie in [0, {len(points)}), got [{tris.min()}, {tris.max()}]")
-        self._triangles = np.ascontiguousarray(tris, dtype=np.int32)
+        self._triangles = _as_triangles(triangles, len(points))
         self._device = self._rtcore.EmbreeDevice()
         try:
             run_parameters = inspect.signature(self._rtcore_scene.EmbreeScene.run).parameters

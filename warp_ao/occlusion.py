@@ -321,8 +321,7 @@ class DiskOcclusion:
             self._pass(
                 self._vertex_node, weight, weight_back, self._all_accessibility, self._all_bent, self._all_winding
             )
-            has_back = self._two_sided_node.shape[0] > 0
-            if has_back:
+            if self._two_sided_node.shape[0] > 0:
                 self._pass(
                     self._two_sided_node,
                     weight,

@@ -1,7 +1,8 @@
 """Seconds per frame of a bake, by stage, on a generated multi-mesh skinned scene.
 
 Generates the demo figure at a chosen tessellation (default about 35k vertices in 7 meshes), then bakes it through
-the public API with 1 worker and with every core, after a warm-up bake so that kernels are compiled. Prints a
+the public API with 1 worker and with every core, after a 2-frame first bake that compiles the kernels (``--cold``:
+into an empty kernel cache) or loads them from Warp's cache. Prints a
 table of seconds per frame per stage: reading USD (pose), skinning (points), elements and hierarchy refit,
 occlusion passes, authoring time samples, and saving.
 
@@ -37,15 +38,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--method", default="disk", choices=("disk", "raytrace"))
     parser.add_argument("--samples", type=int, default=64, help="rays per vertex for --method raytrace")
     parser.add_argument("--input", type=Path, help="bake this USD file instead of a generated demo")
+    parser.add_argument("--cold", action="store_true", help="compile every kernel afresh (an empty kernel cache)")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
+    cold_cache = tempfile.TemporaryDirectory() if args.cold else None
+    if cold_cache is not None:
+        # Before Warp initialises: the first launches then compile instead of loading cached binaries.
+        wp.config.kernel_cache_dir = cold_cache.name
 
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         source = args.input or write_demo(folder / "bench.usdc", frames=args.frames, detail=args.detail)
         started = time.perf_counter()
         warp_ao.bake(source, folder / "warmup.usdc", frames="1:2", method=args.method, samples=args.samples)
-        print(f"warm-up (first compile or kernel-cache load, 2 frames): {time.perf_counter() - started:.2f} s")
+        kind = "cold: compiling every kernel" if args.cold else "kernel-cache load"
+        print(f"first bake of 2 frames ({kind}): {time.perf_counter() - started:.2f} s")
         cores = len(os.sched_getaffinity(0))
         rows = []
         for workers in sorted({1, cores}):

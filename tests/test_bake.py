@@ -305,3 +305,20 @@ def test_display_color_never_replaces_the_assets_own(tmp_path):
     composed = Usd.Stage.Open(str(out))
     color = UsdGeom.Mesh(composed.GetPrimAtPath("/World/Plane")).GetDisplayColorPrimvar().Get()
     assert list(color) == [Gf.Vec3f(1, 0, 0)], "the asset's own displayColor stays"
+
+
+def test_host_points_outlive_the_next_frame(demo):
+    """Each frame's host points are a copy: keeping them (a ray tracer's build pose, an animation's frames) must not
+    see the next frame's points, as a view of Warp's CPU memory would."""
+    from warp_ao.geometry import SceneGeometry
+    from warp_ao.usd.reader import StageReader
+
+    reader = StageReader(demo)
+    geometry = SceneGeometry(reader.scene)
+    geometry.update(reader.pose(1.0))
+    first = geometry.check_finite()
+    kept = first.copy()
+    geometry.update(reader.pose(24.0))
+    later = geometry.check_finite()
+    np.testing.assert_array_equal(first, kept, err_msg="frame 1's points changed when frame 24 was computed")
+    assert np.abs(later - first).max() > 0.05, "the figure moves between frames 1 and 24"

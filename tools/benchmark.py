@@ -12,7 +12,6 @@ occlusion passes, authoring time samples, and saving.
 from __future__ import annotations
 
 import argparse
-import os
 import resource
 import sys
 import tempfile
@@ -22,6 +21,7 @@ from pathlib import Path
 import warp as wp
 
 import warp_ao
+from warp_ao.parallel import default_workers
 from warp_ao.scenes.demo import write_demo
 
 STAGES = ("pose", "points", "elements", "occlusion", "author", "save")
@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         warp_ao.bake(source, folder / "warmup.usdc", frames="1:2", method=args.method, samples=args.samples)
         kind = "cold: compiling every kernel" if args.cold else "kernel-cache load"
         print(f"first bake of 2 frames ({kind}): {time.perf_counter() - started:.2f} s")
-        cores = len(os.sched_getaffinity(0))
+        cores = default_workers()
         rows = []
         for workers in sorted({1, cores}):
             summary = run(

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 import time
 
@@ -21,6 +20,7 @@ import numpy as np
 import warp as wp
 
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
+from warp_ao.parallel import default_workers
 from warp_ao.scene import triangulate
 from warp_ao.scenes import primitives
 
@@ -60,7 +60,7 @@ def measure(segments: int, *, workers: int, repeats: int, settings: DiskSettings
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--max-elements", type=int, default=1_000_000, help="largest scene to time")
-    parser.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)), help="threads per pass")
+    parser.add_argument("--workers", type=int, default=default_workers(), help="threads per pass")
     parser.add_argument("--repeats", type=int, default=3, help="timed repetitions per size (median)")
     parser.add_argument("--refine", type=float, default=DiskSettings().refine, help="refinement threshold")
     args = parser.parse_args(argv)

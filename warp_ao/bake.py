@@ -14,7 +14,8 @@ import numpy as np
 
 from warp_ao._version import __version__
 from warp_ao.geometry import SceneGeometry
-from warp_ao.occlusion import DiskOcclusion, DiskSettings, default_workers
+from warp_ao.occlusion import DiskOcclusion, DiskSettings
+from warp_ao.parallel import default_workers
 from warp_ao.scene import InputError, Scene
 
 METHODS = ("disk", "raytrace", "embree")
@@ -125,14 +126,14 @@ class FrameBaker:
         """
         t0 = time.perf_counter()
         points = self.geometry.update(pose)
-        self.geometry.check_finite()
+        host_points = self.geometry.check_finite()
         t1 = time.perf_counter()
         self.disk.update(points)
         t2 = time.perf_counter()
         if self.method == "disk":
             accessibility, bent = self.disk.compute()
         else:
-            accessibility, bent = self._raytrace(points)
+            accessibility, bent = self._raytrace(host_points)
         t3 = time.perf_counter()
         self.stage_seconds["points"] += t1 - t0
         self.stage_seconds["elements"] += t2 - t1
@@ -145,8 +146,7 @@ class FrameBaker:
             offset += n
         return out
 
-    def _raytrace(self, points) -> tuple[np.ndarray, np.ndarray]:
-        host_points = points.numpy()
+    def _raytrace(self, host_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._tracer is None:
             if self.method == "embree":
                 from warp_ao.embree import EmbreeTracer

@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import inspect
 import math
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from warp_ao.parallel import default_workers
 from warp_ao.raytrace import DEFAULT_RELATIVE_RAY_OFFSET, _as_points, _as_triangles, _diagonal, stratification_rows
 from warp_ao.scene import InputError
 
@@ -301,7 +301,7 @@ class EmbreeTracer:
         if ray_offset is None:
             ray_offset = DEFAULT_RELATIVE_RAY_OFFSET * max(self.diagonal, _diagonal(positions))
         if workers is None:
-            workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+            workers = default_workers()
         workers = max(1, int(workers))
         seed32 = (int(seed) + 2**31) % 2**32 - 2**31  # as the Warp tracer wraps it
         origins = positions + unit * np.float32(ray_offset)

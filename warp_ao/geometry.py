@@ -98,14 +98,23 @@ class SceneGeometry:
         self._done_static = True
         return self.points
 
-    def check_finite(self) -> None:
-        """Raise :class:`InputError` naming the first mesh whose current points are not finite."""
-        host = self.points.numpy()
+    def check_finite(self) -> np.ndarray:
+        """Copy this frame's points to the host and check them.
+
+        Returns:
+            A host copy of the points, float32, shape [vertex_count, 3]. A copy, not the view ``.numpy()`` gives on
+            the CPU: the next :meth:`update` overwrites that memory.
+
+        Raises:
+            InputError: Naming the first mesh whose current points are not finite.
+        """
+        host = self.points.numpy().copy()
         bad = ~np.isfinite(host).all(axis=1)
         if bad.any():
             first = int(np.argmax(bad))
             mesh = int(np.searchsorted(self.mesh_vertex_start, first, side="right") - 1)
             raise InputError(f"mesh {self.scene.meshes[mesh].path} has NaN or inf in its deformed points")
+        return host
 
 
 def _scene_origin(pose: FramePose) -> np.ndarray:

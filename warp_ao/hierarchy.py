@@ -24,7 +24,6 @@ class Hierarchy:
         vertex_node: Leaf node of each vertex, int32, shape [vertex_count].
         node_vertex: Vertex of each leaf node, or -1 for an inner node, int32, shape [node_count].
         levels: Inner-node indices grouped by depth, deepest first (refit order); each int32.
-        mesh_root: Root node of each mesh, int32, shape [mesh_count].
         node_part: Connected part of every element below the node, or -1 when they belong to several parts,
             int32, shape [node_count].
     """
@@ -33,16 +32,11 @@ class Hierarchy:
     vertex_node: np.ndarray
     node_vertex: np.ndarray
     levels: list[np.ndarray]
-    mesh_root: np.ndarray
     node_part: np.ndarray
 
     @property
     def node_count(self) -> int:
         return len(self.node_skip)
-
-    @property
-    def inner_count(self) -> int:
-        return int(np.count_nonzero(self.node_vertex < 0))
 
 
 def _split(ids: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +104,6 @@ def build_hierarchy(
     skip: list[int] = []
     node_vertex: list[int] = []
     depth: list[int] = []
-    mesh_root = []
 
     def emit(ids: np.ndarray, level: int) -> None:
         index = len(skip)
@@ -139,9 +132,7 @@ def build_hierarchy(
     for m in range(len(starts) - 1):
         ids = np.arange(starts[m], starts[m + 1])
         if len(ids) == 0:
-            mesh_root.append(-1)
             continue
-        mesh_root.append(len(skip))
         emit(ids, 0)
 
     node_skip = np.asarray(skip, dtype=np.int32)
@@ -169,6 +160,4 @@ def build_hierarchy(
         first = leaf_part[next_leaf[inner + 1]]
         last = leaf_part[prev_leaf[node_skip[inner] - 1]]
         node_part[inner] = np.where(first == last, first, -1)
-    return Hierarchy(
-        node_skip, vertex_node, node_vertex_arr, levels, np.asarray(mesh_root, dtype=np.int32), node_part
-    )
+    return Hierarchy(node_skip, vertex_node, node_vertex_arr, levels, node_part)

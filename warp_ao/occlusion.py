@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -20,7 +19,7 @@ from warp_ao.hierarchy import build_hierarchy
 from warp_ao.kernels import elements as elements_kernels
 from warp_ao.kernels import hierarchy as hierarchy_kernels
 from warp_ao.kernels import occlusion as occlusion_kernels
-from warp_ao.parallel import run_sharded
+from warp_ao.parallel import default_workers, run_sharded
 from warp_ao.scene import InputError
 from warp_ao.topology import surface_parts
 
@@ -94,14 +93,6 @@ class DiskSettings:
             raise InputError(f"unknown pass combination {self.combine!r}; choose from {', '.join(COMBINES)}")
         if self.emitter_side not in EMITTER_SIDES:
             raise InputError(f"unknown emitter side {self.emitter_side!r}; choose from {', '.join(EMITTER_SIDES)}")
-
-
-def default_workers() -> int:
-    """Worker threads used when none is given: every core this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
 
 
 class DiskOcclusion:
@@ -237,7 +228,6 @@ class DiskOcclusion:
         """
         if not isinstance(points, wp.array):
             points = wp.array(np.asarray(points, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=self.device)
-        self._points = points
         elements_kernels.compute_elements(
             points,
             self._triangles,

@@ -7,10 +7,19 @@ others, so the result does not depend on the split.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from concurrent.futures import Executor, ThreadPoolExecutor
 
 import warp as wp
+
+
+def default_workers() -> int:
+    """Worker threads used when none is given: every core this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def run_sharded(

@@ -31,7 +31,7 @@ import warp as wp
 
 from warp_ao.geometry import SceneGeometry
 from warp_ao.kernels import render as render_kernels
-from warp_ao.parallel import run_sharded
+from warp_ao.parallel import default_workers, run_sharded
 from warp_ao.scene import InputError, triangulate
 
 INSTALL_HINT = "pip install warp-ao[preview]"
@@ -301,7 +301,6 @@ class PreviewRenderer:
     """
 
     def __init__(self, path: str | os.PathLike, *, device: str = "cpu", workers: int | None = None):
-        from warp_ao.occlusion import default_workers
         from warp_ao.usd.reader import StageReader
 
         self.path = Path(path)
@@ -326,9 +325,8 @@ class PreviewRenderer:
 
     def points(self, time: float) -> np.ndarray:
         """World points of every mesh at ``time`` minus :attr:`origin`, float32, shape [vertex_count, 3]."""
-        points = self.geometry.update(self.reader.pose(time))
-        self.geometry.check_finite()
-        return points.numpy()
+        self.geometry.update(self.reader.pose(time))
+        return self.geometry.check_finite()
 
     @property
     def origin(self) -> np.ndarray:

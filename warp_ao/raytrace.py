@@ -10,14 +10,13 @@ the seed and its own index, so results are bit-identical whatever the number of 
 from __future__ import annotations
 
 import math
-import os
 import time
 
 import numpy as np
 import warp as wp
 
 from warp_ao.kernels import raytrace as raytrace_kernels
-from warp_ao.parallel import run_sharded
+from warp_ao.parallel import default_workers, run_sharded
 from warp_ao.scene import InputError
 
 #: Default ray-origin offset along the receiver normal, as a fraction of the scene's bounding-box diagonal.
@@ -202,7 +201,8 @@ class RayTracer:
             samples: Cosine-weighted rays per receiver; the standard error is about ``sqrt(a(1-a)/samples)``,
                 smaller thanks to stratification.
             seed: Random seed (any integer); the same seed gives bit-identical results.
-            workers: Python threads launching the CPU kernel on chunks of receivers; None for ``os.cpu_count()``.
+            workers: Python threads launching the CPU kernel on chunks of receivers; None for every core this process
+                may use.
                 Ignored (one launch) on CUDA devices.
             ray_offset: Ray origins are moved this far along the normal (world units) to avoid hitting the surface
                 the receiver lies on; None for ``1e-4`` times the scene's bounding-box diagonal.
@@ -235,7 +235,7 @@ class RayTracer:
             ray_offset = DEFAULT_RELATIVE_RAY_OFFSET * max(self.diagonal, _diagonal(positions))
         max_distance = math.inf if max_distance is None else float(max_distance)
         if workers is None:
-            workers = os.cpu_count() or 1
+            workers = default_workers()
         workers = max(1, int(workers))
 
         device = self.device
@@ -296,7 +296,7 @@ def raytrace_accessibility(
         receiver_normals: Receiver normals, shape [receiver_count, 3].
         samples: Rays per receiver.
         seed: Random seed.
-        workers: CPU threads; None for ``os.cpu_count()``.
+        workers: CPU threads; None for every core this process may use.
         ray_offset: Origin offset along the normal (world units); None for 1e-4 of the bounding diagonal.
         max_distance: Ray length (world units); None for unbounded.
         device: Warp device.

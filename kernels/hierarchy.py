@@ -21,11 +21,13 @@ def refit_nodes_kernel(
     node_area: wp.array(dtype=wp.float32),
     node_radius: wp.array(dtype=wp.float32),
     node_dipole: wp.array(dtype=wp.vec3),
+    node_flux: wp.array(dtype=wp.vec3),
 ):
     node = level_nodes[wp.tid()]
     end = node_skip[node]
     area = float(0.0)
     dipole = wp.vec3(0.0)
+    flux = wp.vec3(0.0)
     weighted_position = wp.vec3(0.0)
     mean_position = wp.vec3(0.0)
     normal_sum = wp.vec3(0.0)
@@ -38,6 +40,10 @@ def refit_nodes_kernel(
         mean_position += node_position[child]
         normal_sum += a * node_normal[child]
         dipole += node_dipole[child]
+        if node_skip[child] == child + 1:
+            flux += a * node_normal[child]
+        else:
+            flux += node_flux[child]
         count += 1.0
         child = node_skip[child]
     position = mean_position / count
@@ -58,6 +64,7 @@ def refit_nodes_kernel(
     node_area[node] = area
     node_radius[node] = radius
     node_dipole[node] = dipole
+    node_flux[node] = flux
 
 
 @wp.kernel
@@ -88,7 +95,7 @@ def refit_weights_kernel(
 
 
 def refit_nodes(
-    levels, node_skip, node_position, node_normal, node_area, node_radius, node_dipole, *, device="cpu"
+    levels, node_skip, node_position, node_normal, node_area, node_radius, node_dipole, node_flux, *, device="cpu"
 ) -> None:
     """Recompute every inner node from its children, deepest level first.
 
@@ -100,6 +107,8 @@ def refit_nodes(
         node_area: Summed area (world units squared), float32, shape [node_count]; inner entries written.
         node_radius: Radius that covers the children's spheres, float32, shape [node_count]; inner entries written.
         node_dipole: Summed oriented area vectors, vec3, shape [node_count]; inner entries written.
+        node_flux: Summed vector area (area times normal of every leaf below; shorter than the area where normals
+            disagree), vec3, shape [node_count]; inner entries written.
         device: Warp device.
     """
     for level in levels:
@@ -107,7 +116,7 @@ def refit_nodes(
             refit_nodes_kernel,
             dim=level.shape[0],
             inputs=[level, node_skip],
-            outputs=[node_position, node_normal, node_area, node_radius, node_dipole],
+            outputs=[node_position, node_normal, node_area, node_radius, node_dipole, node_flux],
             device=device,
         )
 

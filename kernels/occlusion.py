@@ -5,9 +5,14 @@ area, ``n_e``/``n_r`` the emitter/receiver normals. An emitter whose normal poin
 (``dot(n_e, v) > 0``) shows the receiver its back side, which is what casts shadows in Bunnell's method.
 """
 
+import numpy as np
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
+
+MAX_CELLS = 256
+"""Cells of the largest microbuffer (16 x 16)."""
+_microbuffer_t = wp.types.vector(length=MAX_CELLS, dtype=wp.float32)
 
 SHADOW_LISTING_14_1 = wp.constant(0)
 """GPU Gems 2 listing 14-1: ``(1 - 1/sqrt(1 + A/(pi r^2))) * sat(dot(n_e, v)) * sat(4 dot(n_r, v))``."""
@@ -218,6 +223,351 @@ def occlusion_pass_kernel(
         bent_normal[i] = n
 
 
+@wp.func
+def tangent_frame(n: wp.vec3):
+    """Two unit tangents that make a right-handed frame with the unit normal n (Duff et al. 2017)."""
+    s = wp.sign(n[2])
+    if n[2] == 0.0:
+        s = 1.0
+    a = -1.0 / (s + n[2])
+    b = n[0] * n[1] * a
+    t = wp.vec3(1.0 + s * n[0] * n[0] * a, s * b, -s * n[0])
+    bb = wp.vec3(b, s + n[1] * n[1] * a, -n[1])
+    return t, bb
+
+
+@wp.func
+def ray_triangle(w: wp.vec3, qa: wp.vec3, e1: wp.vec3, e2: wp.vec3):
+    """Whether the ray from the origin along w hits the triangle (qa, qa + e1, qa + e2) (Moller-Trumbore)."""
+    pvec = wp.cross(w, e2)
+    det = wp.dot(e1, pvec)
+    if wp.abs(det) < 1.0e-20:
+        return False
+    inv = 1.0 / det
+    tvec = -qa
+    u = wp.dot(tvec, pvec) * inv
+    if u < 0.0 or u > 1.0:
+        return False
+    qvec = wp.cross(tvec, e1)
+    v = wp.dot(w, qvec) * inv
+    if v < 0.0 or u + v > 1.0:
+        return False
+    t = wp.dot(e2, qvec) * inv
+    return t > 0.0
+
+
+@wp.func
+def bilinear_share(corner: int, fx: float, fy: float):
+    """Bilinear weight of corner 0..3 ((0,0), (1,0), (0,1), (1,1)) for fractional offsets fx, fy."""
+    wx = 1.0 - fx
+    if corner % 2 == 1:
+        wx = fx
+    wy = 1.0 - fy
+    if corner / 2 == 1:
+        wy = fy
+    return wx * wy
+
+
+@wp.func
+def axis_extremes(e1: wp.vec3, e2: wp.vec3, span: float, axis: wp.vec3, low: float, high: float):
+    """Extend [low, high] by the range of dot(w, axis) over the arc w = cos(f) e1 + sin(f) e2, f in [0, span]."""
+    a = wp.dot(e1, axis)
+    b = wp.dot(e2, axis)
+    end = wp.cos(span) * a + wp.sin(span) * b
+    low = wp.min(low, wp.min(a, end))
+    high = wp.max(high, wp.max(a, end))
+    peak = wp.atan2(b, a)
+    if peak < 0.0:
+        peak += 2.0 * wp.pi
+    amplitude = wp.sqrt(a * a + b * b)
+    if peak <= span:
+        high = wp.max(high, amplitude)
+    trough = peak + wp.pi
+    if trough >= 2.0 * wp.pi:
+        trough -= 2.0 * wp.pi
+    if trough <= span:
+        low = wp.min(low, -amplitude)
+    return wp.vec2(low, high)
+
+
+@wp.func
+def arc_bounds(u0: wp.vec3, u1: wp.vec3, tx: wp.vec3, ty: wp.vec3, bounds: wp.vec4):
+    """Extend (xmin, xmax, ymin, ymax) by the great-circle arc from u0 to u1 (unit vectors)."""
+    c = wp.dot(u0, u1)
+    perpendicular = u1 - c * u0
+    length = wp.length(perpendicular)
+    e2 = wp.vec3(0.0)
+    span = float(0.0)
+    if length > 1.0e-9:
+        e2 = perpendicular / length
+        span = wp.atan2(length, c)
+    x = axis_extremes(u0, e2, span, tx, bounds[0], bounds[1])
+    y = axis_extremes(u0, e2, span, ty, bounds[2], bounds[3])
+    return wp.vec4(x[0], x[1], y[0], y[1])
+
+
+@wp.kernel
+def microbuffer_pass_kernel(
+    receiver_node: wp.array(dtype=wp.int32),
+    node_skip: wp.array(dtype=wp.int32),
+    node_position: wp.array(dtype=wp.vec3),
+    node_normal: wp.array(dtype=wp.vec3),
+    node_area: wp.array(dtype=wp.float32),
+    node_radius: wp.array(dtype=wp.float32),
+    node_flux: wp.array(dtype=wp.vec3),
+    node_side: wp.array(dtype=wp.int32),
+    node_part: wp.array(dtype=wp.int32),
+    node_dipole: wp.array(dtype=wp.vec3),
+    node_vertex: wp.array(dtype=wp.int32),
+    vertex_node: wp.array(dtype=wp.int32),
+    triangles: wp.array(dtype=wp.int32),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    cell_weight: wp.array(dtype=wp.float32),
+    cell_point: wp.array(dtype=wp.vec3),
+    grid: wp.int32,
+    refine_squared: float,
+    max_solid_angle: float,
+    near_squared: float,
+    isotropic: float,
+    ray_offset: float,
+    buried_low: float,
+    buried_high: float,
+    receiver_offset: wp.int32,
+    accessibility: wp.array(dtype=wp.float32),
+    bent_normal: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid() + receiver_offset
+    me = receiver_node[i]
+    p = node_position[me]
+    n = node_normal[me]
+    if wp.length(n) == 0.0:
+        # A degenerate element has no hemisphere: open, as the disk sum leaves it.
+        accessibility[i] = 1.0
+        bent_normal[i] = n
+        return
+    # The buffer's orientation follows the surface (an edge of the receiver's first triangle), so a rigid motion of
+    # the mesh moves the cells with it and gives the same result.
+    tx, ty = tangent_frame(n)
+    my_vertex = node_vertex[me]
+    if vertex_triangle_start[my_vertex] < vertex_triangle_start[my_vertex + 1]:
+        first_triangle = vertex_triangles[vertex_triangle_start[my_vertex]]
+        neighbour = triangles[3 * first_triangle]
+        if neighbour == my_vertex:
+            neighbour = triangles[3 * first_triangle + 1]
+        to_neighbour = node_position[vertex_node[neighbour]] - p
+        along = to_neighbour - wp.dot(to_neighbour, n) * n
+        if wp.length(along) > 1.0e-6 * wp.length(to_neighbour):
+            tx = wp.normalize(along)
+            ty = wp.cross(n, tx)
+    h = 2.0 / float(grid)
+    # Near-field rays leave from just above the surface, as the ray tracer's do: the receiver's own triangles and
+    # those of vertices split at seams then block what they block a ray.
+    origin = p + ray_offset * n
+    # Covered share of each cell of the receiver's hemisphere, summed over occluders and capped at 1 when read.
+    cover = _microbuffer_t()
+    my_part = node_part[me]
+    inside = float(0.0)
+    node_count = node_skip.shape[0]
+    node = int(0)
+    while node < node_count:
+        d = node_position[node] - p
+        r2 = wp.dot(d, d)
+        skip = node_skip[node]
+        rad = node_radius[node]
+        leaf = skip == node + 1
+        if not leaf and (r2 < refine_squared * rad * rad or node_area[node] > max_solid_angle * r2):
+            # Too close for the group's footprint: descend into its children (the next node in preorder).
+            node = node + 1
+            continue
+        # Winding number of the other closed parts, as in occlusion_pass_kernel.
+        if node_part[node] != my_part and r2 > 0.0:
+            inside += winding_term(node_dipole[node], d, r2, node_area[node], leaf)
+        if leaf and node != me and r2 < near_squared * rad * rad:
+            # Near field: the exact triangles of a close element, one ray per cell centre. A triangle seen through
+            # several of its corners is rasterised again, which the union leaves unchanged.
+            emitter = node_vertex[node]
+            for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
+                tri = vertex_triangles[k]
+                ia = triangles[3 * tri]
+                ib = triangles[3 * tri + 1]
+                ic = triangles[3 * tri + 2]
+                qa = node_position[vertex_node[ia]] - origin
+                qb = node_position[vertex_node[ib]] - origin
+                qc = node_position[vertex_node[ic]] - origin
+                ha = wp.dot(qa, n)
+                hb = wp.dot(qb, n)
+                hc = wp.dot(qc, n)
+                if ha <= 0.0 and hb <= 0.0 and hc <= 0.0:
+                    continue
+                # Bounds in disk coordinates of the triangle clipped to the upper half-space: its edges are
+                # great-circle arcs between the clipped corners' directions.
+                bounds = wp.vec4(1.0e9, -1.0e9, 1.0e9, -1.0e9)
+                first = wp.vec3(0.0)
+                previous = wp.vec3(0.0)
+                count = int(0)
+                for m in range(3):
+                    q0 = qa
+                    q1 = qb
+                    h0 = ha
+                    h1 = hb
+                    if m == 1:
+                        q0 = qb
+                        q1 = qc
+                        h0 = hb
+                        h1 = hc
+                    elif m == 2:
+                        q0 = qc
+                        q1 = qa
+                        h0 = hc
+                        h1 = ha
+                    for j in range(2):
+                        ok = h0 > 0.0
+                        q = q0
+                        if j == 1:
+                            ok = (h0 > 0.0) != (h1 > 0.0)
+                            if ok:
+                                q = q0 + (q1 - q0) * (h0 / (h0 - h1))
+                                q = q - wp.dot(q, n) * n
+                        if ok:
+                            length = wp.length(q)
+                            if length > 0.0:
+                                u = q / length
+                                if count == 0:
+                                    first = u
+                                else:
+                                    bounds = arc_bounds(previous, u, tx, ty, bounds)
+                                previous = u
+                                count += 1
+                if count > 1:
+                    bounds = arc_bounds(previous, first, tx, ty, bounds)
+                lo = wp.vec2(bounds[0], bounds[2])
+                hi = wp.vec2(bounds[1], bounds[3])
+                x0 = wp.clamp(int((lo[0] + 1.0) / h - 0.5), 0, grid - 1)
+                x1 = wp.clamp(int((hi[0] + 1.0) / h + 0.5), 0, grid - 1)
+                y0 = wp.clamp(int((lo[1] + 1.0) / h - 0.5), 0, grid - 1)
+                y1 = wp.clamp(int((hi[1] + 1.0) / h + 0.5), 0, grid - 1)
+                e1 = qb - qa
+                e2 = qc - qa
+                for cy in range(y0, y1 + 1):
+                    for cx in range(x0, x1 + 1):
+                        cell = cy * grid + cx
+                        if cell_weight[cell] > 0.0:
+                            cp = cell_point[cell]
+                            w = cp[0] * tx + cp[1] * ty + cp[2] * n
+                            if ray_triangle(w, qa, e1, e2):
+                                cover[cell] = 1.0
+        elif node != me and r2 > 0.0:
+            r = wp.sqrt(r2)
+            v = d / r
+            cos_r = wp.dot(n, v)
+            area = node_area[node]
+            flux = node_flux[node]
+            if leaf:
+                flux = area * node_normal[node]
+            flux_length = wp.length(flux)
+            # Projected area of the side that can be seen from here. A closed part is seen once, through the
+            # surface that shows the receiver its back (its front surface hides the same directions); an open sheet
+            # shows either side. Normals that cancel in a group count as a convex blob's (a quarter of its area).
+            flux_v = wp.dot(flux, v)
+            side = node_side[node]
+            spread = wp.max(area - flux_length, 0.0)
+            projected = wp.abs(flux_v) + 2.0 * isotropic * spread
+            if side == SIDE_BACK:
+                projected = wp.max(flux_v, 0.0) + isotropic * spread
+            elif side == SIDE_FRONT or side == SIDE_INVERTED:
+                projected = wp.max(-flux_v, 0.0) + isotropic * spread
+            # Footprint in the unit disk of the tangent plane (Nusselt's analogue): solid angle times cos_r, so
+            # equal areas of the disk are equal shares of the cosine-weighted hemisphere.
+            sin_max = wp.min(rad / r, 1.0)
+            if cos_r > -sin_max:
+                footprint = wp.min(projected * wp.max(cos_r, 0.0) / r2, wp.pi)
+                cx_f = wp.dot(v, tx)
+                cy_f = wp.dot(v, ty)
+                rho = wp.sqrt(footprint / wp.pi)
+                if rho < 0.5 * h:
+                    # Smaller than a cell: share it bilinearly among the four nearest cells (binning it into one
+                    # would leave aliased holes between the cells that many small footprints happen to miss).
+                    gx = (cx_f + 1.0) / h - 0.5
+                    gy = (cy_f + 1.0) / h - 0.5
+                    ix = int(wp.floor(gx))
+                    iy = int(wp.floor(gy))
+                    fx = gx - float(ix)
+                    fy = gy - float(iy)
+                    share_sum = float(0.0)
+                    for corner in range(4):
+                        jx = wp.clamp(ix + corner % 2, 0, grid - 1)
+                        jy = wp.clamp(iy + corner / 2, 0, grid - 1)
+                        if cell_weight[jy * grid + jx] > 0.0:
+                            share_sum += bilinear_share(corner, fx, fy)
+                    if share_sum > 0.0:
+                        for corner in range(4):
+                            jx = wp.clamp(ix + corner % 2, 0, grid - 1)
+                            jy = wp.clamp(iy + corner / 2, 0, grid - 1)
+                            cell = jy * grid + jx
+                            if cell_weight[cell] > 0.0:
+                                # Divided by the cell's own share of the disk: rim cells are only partly inside.
+                                share = bilinear_share(corner, fx, fy) / share_sum
+                                cover[cell] = cover[cell] + share * footprint / (wp.pi * cell_weight[cell])
+                else:
+                    # A small cap of directions maps to an ellipse in the disk: its radial axis shrinks by
+                    # cos(theta), which keeps footprints near the horizon inside the disk.
+                    radial_length = wp.sqrt(cx_f * cx_f + cy_f * cy_f)
+                    ux = float(1.0)
+                    uy = float(0.0)
+                    if radial_length > 1.0e-6:
+                        ux = cx_f / radial_length
+                        uy = cy_f / radial_length
+                    cos_t = wp.sqrt(wp.max(1.0 - radial_length * radial_length, 0.0))
+                    cos_t = wp.max(cos_t, 0.05)
+                    a_t = wp.sqrt(footprint / (wp.pi * cos_t))
+                    a_r = a_t * cos_t
+                    # The true footprint of a surface near the horizon lies inside the disk: move an ellipse that
+                    # crosses the rim inward instead of losing the part outside.
+                    if radial_length + a_r > 1.0:
+                        inward = wp.max(1.0 - a_r, 0.0)
+                        cx_f = ux * inward
+                        cy_f = uy * inward
+                    x0 = wp.clamp(int((cx_f - a_t + 1.0) / h), 0, grid - 1)
+                    x1 = wp.clamp(int((cx_f + a_t + 1.0) / h), 0, grid - 1)
+                    y0 = wp.clamp(int((cy_f - a_t + 1.0) / h), 0, grid - 1)
+                    y1 = wp.clamp(int((cy_f + a_t + 1.0) / h), 0, grid - 1)
+                    for cy in range(y0, y1 + 1):
+                        for cx in range(x0, x1 + 1):
+                            cell = cy * grid + cx
+                            cp = cell_point[cell]
+                            dx = cp[0] - cx_f
+                            dy = cp[1] - cy_f
+                            dr = (dx * ux + dy * uy) / a_r
+                            dt = (dy * ux - dx * uy) / a_t
+                            sq = wp.sqrt(dr * dr + dt * dt)
+                            offset = wp.sqrt(dx * dx + dy * dy)
+                            edge = 1.0e9
+                            if sq > 1.0e-6:
+                                edge = (1.0 - sq) * offset / sq
+                            coverage = wp.clamp(edge / h + 0.5, 0.0, 1.0)
+                            cover[cell] = cover[cell] + coverage
+        node = skip
+    visible = float(0.0)
+    weight_sum = float(0.0)
+    bent = wp.vec3(0.0)
+    for cell in range(grid * grid):
+        open_share = cell_weight[cell] * (1.0 - wp.min(cover[cell], 1.0))
+        visible += open_share
+        weight_sum += cell_weight[cell]
+        cp = cell_point[cell]
+        bent += open_share * (cp[0] * tx + cp[1] * ty + cp[2] * n)
+    # A receiver buried inside another closed part sees only its inside; the buffer's far footprints leave a few
+    # per cent of gaps between them there, which the winding number closes.
+    buried = wp.smoothstep(buried_low, buried_high, inside)
+    accessibility[i] = wp.clamp(visible / weight_sum, 0.0, 1.0) * (1.0 - buried)
+    length = wp.length(bent)
+    if length > 0.0:
+        bent_normal[i] = bent / length
+    else:
+        bent_normal[i] = n
+
+
 @wp.kernel
 def scatter_weights_kernel(
     receiver_node: wp.array(dtype=wp.int32),
@@ -353,3 +703,148 @@ def scatter_weights(receiver_node, accessibility, node_weight, *, device: str = 
         outputs=[node_weight],
         device=device,
     )
+
+
+def microbuffer_pass(
+    receiver_node,
+    node_skip,
+    node_position,
+    node_normal,
+    node_area,
+    node_radius,
+    node_flux,
+    node_side,
+    node_part,
+    node_dipole,
+    node_vertex,
+    vertex_node,
+    triangles,
+    vertex_triangle_start,
+    vertex_triangles,
+    cell_weight,
+    cell_point,
+    accessibility,
+    bent_normal,
+    *,
+    resolution: int,
+    refine: float,
+    near_field: float,
+    ray_offset: float,
+    max_solid_angle: float = 1.0e30,
+    isotropic: float = 0.25,
+    buried: tuple[float, float] | None = (0.3, 0.6),
+    receiver_start: int = 0,
+    receiver_count: int | None = None,
+    device: str = "cpu",
+) -> None:
+    """Accessibility by rasterising occluders into a per-receiver hemisphere buffer (Christensen's microbuffer).
+
+    Each receiver walks the hierarchy as in :func:`occlusion_pass`, but instead of summing shadow terms it marks the
+    cells of a ``resolution x resolution`` grid over the unit disk of its tangent plane (Nusselt's analogue: equal
+    areas there are equal shares of the cosine-weighted hemisphere) that each occluder covers. Overlapping occluders
+    then shadow once, which is what removes Bunnell's double shadowing without extra passes. Near elements are
+    rasterised as their exact triangles, one ray per cell; distant elements and groups as the footprint of their
+    visible projected area.
+
+    Args:
+        receiver_node: Leaf node of each receiver, int32, shape [receiver_count].
+        node_skip, node_position, node_normal, node_area, node_radius, node_side, node_part, node_dipole,
+            node_vertex, vertex_node, triangles, vertex_triangle_start, vertex_triangles: As in
+            :func:`occlusion_pass`.
+        node_flux: Summed vector area of each group (see :func:`warp_ao.kernels.hierarchy.refit_nodes`), vec3,
+            shape [node_count]; leaf entries are not read.
+        cell_weight: Share of the cosine-weighted hemisphere per cell (sums to 1), float32, shape
+            [resolution * resolution]; see :func:`cell_table`.
+        cell_point: Representative unit direction per cell in the tangent frame (x, y in the disk, z up), vec3,
+            shape [resolution * resolution].
+        accessibility: Output per-receiver accessibility in [0, 1], float32, shape [receiver_count].
+        bent_normal: Output per-receiver unit bent normal (mean open direction, world space), vec3,
+            shape [receiver_count].
+        resolution: Cells per side of the grid, at most 16.
+        refine: Descend into a group closer than this many bounding radii.
+        max_solid_angle: Also descend into a group whose area over squared distance exceeds this (steradians).
+        near_field: Rasterise the exact triangles of elements closer than this many disk radii.
+        ray_offset: Near-field rays start this far above the receiver (world units), like the ray tracer's.
+        isotropic: Projected share of the part of a group's area whose normals cancel (a convex blob shows a
+            quarter of its area from every direction).
+        buried: Winding numbers of other closed parts over which a receiver fades to buried (accessibility 0);
+            None turns it off.
+        receiver_start: First receiver of this launch.
+        receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
+        device: Warp device.
+    """
+    if not 1 <= resolution * resolution <= MAX_CELLS:
+        raise ValueError(f"microbuffer resolution must be 1 to 16, got {resolution}")
+    low, high = buried if buried is not None else (1.0e30, 2.0e30)
+    if receiver_count is None:
+        receiver_count = receiver_node.shape[0] - receiver_start
+    if receiver_count <= 0:
+        return
+    wp.launch(
+        microbuffer_pass_kernel,
+        dim=receiver_count,
+        inputs=[
+            receiver_node,
+            node_skip,
+            node_position,
+            node_normal,
+            node_area,
+            node_radius,
+            node_flux,
+            node_side,
+            node_part,
+            node_dipole,
+            node_vertex,
+            vertex_node,
+            triangles,
+            vertex_triangle_start,
+            vertex_triangles,
+            cell_weight,
+            cell_point,
+            int(resolution),
+            float(min(refine * refine, 3.0e38)),
+            float(max_solid_angle),
+            float(min(near_field * near_field, 3.0e38)),
+            float(isotropic),
+            float(ray_offset),
+            float(low),
+            float(high),
+            int(receiver_start),
+        ],
+        outputs=[accessibility, bent_normal],
+        device=device,
+    )
+
+
+def cell_table(resolution: int, *, supersample: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Cells of a microbuffer: a ``resolution x resolution`` grid over [-1, 1]^2 clipped to the unit disk.
+
+    Args:
+        resolution: Cells per side.
+        supersample: Samples per cell side used to measure each cell's share of the disk.
+
+    Returns:
+        ``(cell_weight, cell_point)``: each cell's share of the cosine-weighted hemisphere (its area inside the unit
+        disk over pi, normalised to sum 1), float32, shape [resolution^2]; and its representative unit direction
+        (the centroid of its part of the disk lifted to the hemisphere; cells outside get a direction on the
+        horizon), float32, shape [resolution^2, 3].
+    """
+    h = 2.0 / resolution
+    s = (np.arange(supersample) + 0.5) / supersample
+    weight = np.zeros(resolution * resolution)
+    point = np.zeros((resolution * resolution, 3))
+    for iy in range(resolution):
+        for ix in range(resolution):
+            x, y = np.meshgrid(-1.0 + (ix + s) * h, -1.0 + (iy + s) * h, indexing="ij")
+            inside = x * x + y * y < 1.0
+            cell = iy * resolution + ix
+            weight[cell] = inside.mean()
+            if inside.any():
+                cx, cy = x[inside].mean(), y[inside].mean()
+            else:
+                cx, cy = -1.0 + (ix + 0.5) * h, -1.0 + (iy + 0.5) * h
+                scale = 0.999 / np.hypot(cx, cy)
+                cx, cy = cx * scale, cy * scale
+            point[cell] = (cx, cy, np.sqrt(max(0.0, 1.0 - cx * cx - cy * cy)))
+    weight /= weight.sum()
+    return weight.astype(np.float32), point.astype(np.float32)

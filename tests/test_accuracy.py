@@ -124,8 +124,11 @@ def test_inward_box_is_a_dark_room():
     points, triangles, start = combine(room)
     disk, ray = compare(points, triangles, start, samples=256)
     np.testing.assert_allclose(ray, 0.0, atol=1e-6)
-    # Walls are dark; the crease vertices, whose normals bisect two walls, see their neighbours at grazing angles
-    # that per-vertex disks under-resolve on this coarse box.
-    assert np.median(disk) < 0.02 and np.percentile(disk, 90) < 0.25, np.percentile(disk, [50, 90])
-    back_only, _ = compare(points, triangles, start, samples=4, emitter_side="back")
+    # Walls are dark. The microbuffer's far footprints (equal-area ellipses that cannot tile a wall) leave a few
+    # per cent of the cells between them uncovered; the receivers' own part is never "buried".
+    assert np.median(disk) < 0.06 and np.percentile(disk, 90) < 0.08, np.percentile(disk, [50, 90])
+    # Bunnell's sum needs the orientation: treated as an outward shell, the room would be wide open.
+    summed, _ = compare(points, triangles, start, samples=4, visibility="sum")
+    assert np.median(summed) < 0.02 and np.percentile(summed, 90) < 0.25, np.percentile(summed, [50, 90])
+    back_only, _ = compare(points, triangles, start, samples=4, visibility="sum", emitter_side="back")
     assert back_only.mean() > 0.99, "treated as an outward shell, the room would be wide open"

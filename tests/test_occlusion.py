@@ -193,7 +193,15 @@ def brute_force(points, triangles, *, passes, shadow, side):
 def test_always_descending_equals_brute_force(shadow, passes, side):
     """With a criterion that always descends, the walk is the all-pairs sum (float32 against float64)."""
     points, triangles, start = sphere_over_plane()
-    settings = DiskSettings(passes=passes, shadow_term=shadow, refine=math.inf, emitter_side=side, near_field=0.0)
+    settings = DiskSettings(
+        visibility="sum",
+        passes=passes,
+        shadow_term=shadow,
+        refine=math.inf,
+        max_solid_angle=math.inf,
+        emitter_side=side,
+        near_field=0.0,
+    )
     got, _ = DiskOcclusion(triangles, points, start, settings=settings).compute(points)
     expected = brute_force(points, triangles, passes=passes, shadow=shadow, side=side)
     np.testing.assert_allclose(got, expected, atol=2e-5, err_msg="hierarchy walk that always descends != brute force")
@@ -202,10 +210,11 @@ def test_always_descending_equals_brute_force(shadow, passes, side):
 
 @pytest.mark.parametrize(("refine", "mean_tol", "max_tol"), [(2.0, 0.02, 0.10), (3.0, 0.008, 0.04)])
 def test_default_criterion_close_to_brute_force(refine, mean_tol, max_tol):
-    """The default refinement stays within stated bounds of the all-pairs sum, and visits far fewer nodes."""
+    """The sum's refinement stays within stated bounds of its all-pairs sum."""
     points, triangles, start = sphere_over_plane()
-    exact, _ = DiskOcclusion(triangles, points, start, settings=DiskSettings(refine=math.inf)).compute(points)
-    got, _ = DiskOcclusion(triangles, points, start, settings=DiskSettings(refine=refine)).compute(points)
+    summed = DiskSettings(visibility="sum", max_solid_angle=math.inf)
+    exact, _ = DiskOcclusion(triangles, points, start, settings=summed.updated(refine=math.inf)).compute(points)
+    got, _ = DiskOcclusion(triangles, points, start, settings=summed.updated(refine=refine)).compute(points)
     error = np.abs(got - exact)
     assert error.mean() < mean_tol, f"mean |hierarchy - brute force| = {error.mean():.4f} at refine {refine}"
     assert error.max() < max_tol, f"max |hierarchy - brute force| = {error.max():.4f} at refine {refine}"
@@ -253,3 +262,111 @@ def test_triangulate_polygons():
     tris = triangulate(counts, indices)
     np.testing.assert_array_equal(tris, [[0, 1, 2], [3, 4, 5], [3, 5, 6], [7, 8, 9], [7, 9, 10], [7, 10, 11]])
     np.testing.assert_array_equal(triangulate(counts, indices, left_handed=True)[:, [0, 2, 1]], tris)
+
+
+def microbuffer_reference(points, triangles, *, resolution, ray_offset):
+    """The microbuffer with every triangle exact, in float64 numpy: one any-hit ray per cell against all triangles.
+
+    Elements and the buffer's orientation follow the kernels' definitions (area-weighted vertex normal; first
+    tangent along the first edge of the vertex's first triangle), independently of the kernels.
+    """
+    p = points.astype(np.float64)
+    tri = triangles
+    cross = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])
+    normal_sum = np.zeros_like(p)
+    for k in range(3):
+        np.add.at(normal_sum, tri[:, k], cross)
+    normal = normal_sum / np.linalg.norm(normal_sum, axis=1, keepdims=True)
+    weight, point = occlusion_kernels.cell_table(resolution)
+    weight = weight.astype(np.float64)
+    a, e1, e2 = p[tri[:, 0]], p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]
+    result = np.zeros(len(p))
+    for i in range(len(p)):
+        n = normal[i]
+        first = tri[np.nonzero((tri == i).any(axis=1))[0][0]]
+        other = first[0] if first[0] != i else first[1]
+        along = (p[other] - p[i]) - np.dot(p[other] - p[i], n) * n
+        tx = along / np.linalg.norm(along)
+        ty = np.cross(n, tx)
+        w = point[:, :1] * tx + point[:, 1:2] * ty + point[:, 2:3] * n  # [cells, 3]
+        origin = p[i] + ray_offset * n
+        # Moller-Trumbore, every cell against every triangle.
+        pvec = np.cross(w[:, None, :], e2[None, :, :])
+        det = np.einsum("tk,ctk->ct", e1, pvec)
+        ok = np.abs(det) > 1e-20
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        tvec = origin - a
+        u = np.einsum("tk,ctk->ct", tvec, pvec) * inv
+        qvec = np.cross(tvec, e1)
+        v = np.einsum("ck,tk->ct", w, qvec) * inv
+        t = np.einsum("tk,tk->t", e2, qvec)[None, :] * inv
+        hit = (ok & (u >= 0) & (u <= 1) & (v >= 0) & (u + v <= 1) & (t > 0)).any(axis=1)
+        result[i] = (weight * ~hit).sum() / weight.sum()
+    return result
+
+
+def small_scene():
+    """A coarse sphere resting close over a coarse ground: near contact, open and closed parts."""
+    sp, st = sphere(0.5, (0.0, 0.55, 0.0), segments=10, rings=6)
+    gp, gc, gi = grid(6, size=2.0)
+    points = np.concatenate([sp, gp])
+    triangles = np.concatenate([st, triangulate(gc, gi) + len(sp)])
+    return points, triangles, np.array([0, len(sp), len(points)])
+
+
+def test_microbuffer_without_hierarchy_equals_ray_casting():
+    """Descending everywhere and rasterising every triangle exactly, the buffer is one ray per cell."""
+    points, triangles, start = small_scene()
+    settings = DiskSettings(refine=math.inf, max_solid_angle=math.inf, near_field=math.inf, buried=False)
+    disk = DiskOcclusion(triangles, points, start, settings=settings)
+    got, _ = disk.compute(points)
+    expected = microbuffer_reference(points, triangles, resolution=settings.resolution, ray_offset=disk.ray_offset)
+    # A ray that grazes an edge may round either way in float32: one cell is at most 0.7 per cent.
+    np.testing.assert_allclose(got, expected, atol=0.015, err_msg="exact microbuffer != ray casting per cell")
+    assert np.abs(got - expected).mean() < 1e-3
+    assert expected.min() < 0.6, "the scene must contain strongly occluded receivers"
+
+
+@pytest.mark.parametrize("height", [0.25, 0.5, 1.0, 2.0])
+def test_microbuffer_under_a_disk(height):
+    """A receiver facing a coaxial disk of radius R at height h: accessibility h^2 / (R^2 + h^2) (Nusselt)."""
+    radius = 1.0
+    segments, rings = 96, 24
+    angle = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
+    ring = np.linspace(0.0, radius, rings + 1)[1:]
+    disk_points = [np.array([[0.0, height, 0.0]])]
+    for r in ring:
+        disk_points.append(np.stack([r * np.cos(angle), np.full(segments, height), r * np.sin(angle)], axis=1))
+    disk_points = np.concatenate(disk_points)
+    faces = [[0, 1 + (k + 1) % segments, 1 + k] for k in range(segments)]
+    for j in range(rings - 1):
+        a0, b0 = 1 + j * segments, 1 + (j + 1) * segments
+        for k in range(segments):
+            k1 = (k + 1) % segments
+            faces += [[a0 + k, a0 + k1, b0 + k1], [a0 + k, b0 + k1, b0 + k]]
+    receiver, rc, ri = grid(2, size=0.02)
+    points = np.concatenate([receiver, disk_points])
+    triangles = np.concatenate([triangulate(rc, ri), np.array(faces) + len(receiver)])
+    start = np.array([0, len(receiver), len(points)])
+    centre = np.argmin(np.linalg.norm(receiver, axis=1))
+    expected = height**2 / (radius**2 + height**2)
+    # Measured: within 0.032 at h = 0.25, where the open directions are a band within 14 degrees of the horizon,
+    # narrower than a rim cell of the 16 x 16 buffer; within 0.023 elsewhere. (The 96-gon is 0.07 % short.)
+    got, _ = DiskOcclusion(triangles, points, start, receivers=[centre]).compute(points)
+    np.testing.assert_allclose(got[0], expected, atol=0.035, err_msg=f"under a disk at h={height}")
+
+
+def test_microbuffer_default_close_to_exact():
+    """The default hierarchy and near field stay close to the exact buffer, and a rigid motion changes nothing."""
+    points, triangles, start = sphere_over_plane()
+    exact_settings = DiskSettings(refine=math.inf, max_solid_angle=math.inf, near_field=math.inf)
+    exact, _ = DiskOcclusion(triangles, points, start, settings=exact_settings).compute(points)
+    got, _ = DiskOcclusion(triangles, points, start).compute(points)
+    error = np.abs(got - exact)
+    assert error.mean() < 0.01 and np.percentile(error, 95) < 0.04, (error.mean(), np.percentile(error, 95))
+    angle = 0.7
+    rotation = np.array([[np.cos(angle), 0.0, np.sin(angle)], [0.0, 1.0, 0.0], [-np.sin(angle), 0.0, np.cos(angle)]])
+    moved = points @ rotation.T + np.array([3.0, -2.0, 5.0])
+    # Same grouping (built from the rest pose), points moved: the buffer's cells follow the surface.
+    again, _ = DiskOcclusion(triangles, points, start).compute(moved)
+    np.testing.assert_allclose(again, got, atol=2e-3, err_msg="a rigid motion changed the microbuffer result")

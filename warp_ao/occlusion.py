@@ -1,14 +1,22 @@
 """The disk method on the host: elements, hierarchy refit and occlusion passes for one frame of points.
 
 :class:`DiskOcclusion` holds everything that is fixed for a scene (topology, the grouping, which parts are
-open) and, per frame, runs ``elements -> refit -> passes`` on the Warp device. One pass is sharded across
+open) and, per frame, runs ``elements -> refit -> visibility`` on the Warp device. One pass is sharded across
 threads: Warp CPU launches run on one thread each and release the GIL.
+
+Two ways to turn the hierarchy into visibility (:attr:`DiskSettings.visibility`):
+
+- ``"microbuffer"`` (default): every receiver rasterises its occluders into a small grid over its cosine-weighted
+  hemisphere (Christensen's point-based occlusion), with the exact triangles of close elements. Overlapping
+  occluders shadow once, so one pass is right where Bunnell's sum double-shadows, and open, inverted and buried
+  parts need no special case.
+- ``"sum"``: Bunnell's sum of element shadow terms, with extra passes that weight each emitter by its own
+  accessibility (GPU Gems 2, ch. 14), Hoberock and Jia's exact near field, and winding-number burial.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -35,6 +43,15 @@ BURIED_WINDING = (0.3, 0.6)
 COMBINES = ("last", "blend", "weighted-min")
 """How the last two passes are combined into the result."""
 
+VISIBILITIES = ("microbuffer", "sum")
+"""How occluders combine: rasterised into a hemisphere buffer, or Bunnell's summed shadow terms with passes."""
+
+ISOTROPIC = 0.25
+"""Projected share of a group's area whose normals cancel: a convex closed blob shows a quarter of its area."""
+
+MAX_RESOLUTION = 16
+"""Largest microbuffer: 16 x 16 cells over the unit disk (about 200 inside it)."""
+
 EMITTER_SIDES = ("auto", "back", "front", "both")
 """Which side of an emitter casts shadows; ``auto`` is back for closed parts and both sides for open parts."""
 
@@ -44,32 +61,40 @@ class DiskSettings:
     """Settings of the disk method.
 
     Attributes:
-        passes: Occlusion passes; pass k > 1 weights each emitter by its own accessibility from pass k - 1.
-        shadow_term: ``"form-factor"`` or ``"listing-14-1"``.
+        visibility: One of :data:`VISIBILITIES`.
+        resolution: Cells per side of the microbuffer (``visibility="microbuffer"``), 2 to 16.
+        passes: Occlusion passes of ``visibility="sum"``; pass k > 1 weights each emitter by its own accessibility
+            from pass k - 1. The microbuffer needs one pass.
+        shadow_term: ``"form-factor"`` or ``"listing-14-1"`` (``visibility="sum"``).
         refine: Descend into a group when closer than ``refine`` bounding radii; ``math.inf`` is brute force.
         max_solid_angle: Also descend into a group whose area over squared distance (about the solid angle it
             subtends, steradians) exceeds this: an error-driven criterion; ``math.inf`` turns it off.
-        emitter_side: One of :data:`EMITTER_SIDES`.
+        emitter_side: One of :data:`EMITTER_SIDES`. For the microbuffer it picks which side of a group counts for
+            its projected area (a closed part is seen once, through its back-facing side).
         leaf_size: Elements per lowest group.
         branching: Children per inner node.
-        buried: Fade receivers inside other closed parts (winding number 0.3 to 0.6) to accessibility 0,
-            which is what every ray from there finds, and stop them shadowing others twice.
-        near_field: Elements closer than this many disk radii shadow with the exact, horizon-clipped form factors
-            of their triangles (Hoberock & Jia's near field); 0 keeps disks everywhere.
-        combine: How the last two passes make the result: ``"last"`` (the last pass), ``"blend"``
+        buried: Fade receivers inside other closed parts (winding number 0.3 to 0.6) to accessibility 0, which is
+            what every ray from there finds (with the sum it also stops them shadowing others twice; with the
+            microbuffer it closes the few per cent of gaps its far footprints leave in an enclosure).
+        near_field: Elements closer than this many disk radii shadow with their exact triangles: rasterised one ray
+            per cell (microbuffer), or as horizon-clipped form factors (sum; Hoberock & Jia's near field); 0 keeps
+            disks everywhere.
+        combine: ``visibility="sum"``: how the last two passes make the result: ``"last"`` (the last pass), ``"blend"``
             (0.6 last + 0.4 previous, the GPU Gems 2 CD), ``"weighted-min"`` (0.7 min + 0.3 max, GPU Gems 3).
     """
 
+    visibility: str = "microbuffer"
+    resolution: int = 16
     passes: int = 2
     shadow_term: str = "form-factor"
-    refine: float = 2.0
+    refine: float = 3.0
     emitter_side: str = "auto"
     leaf_size: int = 4
     branching: int = 4
     buried: bool = True
     near_field: float = 3.0
     combine: str = "last"
-    max_solid_angle: float = math.inf
+    max_solid_angle: float = 0.1
 
     def updated(self, **options) -> DiskSettings:
         """A copy with the options that are not None replaced, validated."""
@@ -79,6 +104,10 @@ class DiskSettings:
 
     def validate(self) -> None:
         """Raise :class:`InputError` for out-of-range settings."""
+        if self.visibility not in VISIBILITIES:
+            raise InputError(f"unknown visibility {self.visibility!r}; choose from {', '.join(VISIBILITIES)}")
+        if not 2 <= self.resolution <= MAX_RESOLUTION:
+            raise InputError(f"resolution must be 2 to {MAX_RESOLUTION} cells, got {self.resolution}")
         if self.passes < 1:
             raise InputError(f"passes must be at least 1, got {self.passes}")
         if self.shadow_term not in SHADOW_TERMS:
@@ -141,6 +170,9 @@ class DiskOcclusion:
         h = self.hierarchy
         node_count = h.node_count
         tri_start, tri_ids = elements_kernels.vertex_triangle_table(tris, self.vertex_count)
+        # Near-field rays start this far above the surface: the ray tracer's default offset for the same scene.
+        extent = np.ptp(rest, axis=0) if len(rest) else np.zeros(3)
+        self.ray_offset = 1.0e-4 * max(float(np.linalg.norm(extent)), 1.0e-12)
 
         side = self._node_sides()
         with wp.ScopedDevice(device):
@@ -155,6 +187,10 @@ class DiskOcclusion:
             self._node_vertex = wp.array(h.node_vertex, dtype=wp.int32)
             self._vertex_orientation = wp.array(self.vertex_orientation.astype(np.float32), dtype=wp.float32)
             self.node_dipole = wp.zeros(node_count, dtype=wp.vec3)
+            self.node_flux = wp.zeros(node_count, dtype=wp.vec3)
+            cell_weight, cell_point = occlusion_kernels.cell_table(self.settings.resolution)
+            self._cell_weight = wp.array(cell_weight, dtype=wp.float32)
+            self._cell_point = wp.array(cell_point, dtype=wp.vec3)
             self.node_position = wp.zeros(node_count, dtype=wp.vec3)
             self.node_normal = wp.zeros(node_count, dtype=wp.vec3)
             self.node_area = wp.zeros(node_count, dtype=wp.float32)
@@ -250,8 +286,45 @@ class DiskOcclusion:
             self.node_area,
             self.node_radius,
             self.node_dipole,
+            self.node_flux,
             device=self.device,
         )
+
+    def _microbuffer(self) -> None:
+        def launch(first: int, n: int) -> None:
+            occlusion_kernels.microbuffer_pass(
+                self._receiver_node,
+                self._node_skip,
+                self.node_position,
+                self.node_normal,
+                self.node_area,
+                self.node_radius,
+                self.node_flux,
+                self._node_side,
+                self._node_part,
+                self.node_dipole,
+                self._node_vertex,
+                self._vertex_node,
+                self._triangles,
+                self._tri_start,
+                self._tri_ids,
+                self._cell_weight,
+                self._cell_point,
+                self._accessibility,
+                self._bent,
+                resolution=self.settings.resolution,
+                refine=self.settings.refine,
+                max_solid_angle=min(self.settings.max_solid_angle, 1.0e30),
+                near_field=self.settings.near_field,
+                ray_offset=self.ray_offset,
+                isotropic=ISOTROPIC,
+                buried=BURIED_WINDING if self.settings.buried else None,
+                receiver_start=first,
+                receiver_count=n,
+                device=self.device,
+            )
+
+        run_sharded(launch, self._receiver_node.shape[0], workers=self.workers, device=self.device, pool=self._pool)
 
     def _pass(self, receiver_node, weight, weight_back, accessibility, bent, winding, normal_sign=1.0) -> None:
         count = receiver_node.shape[0]
@@ -303,6 +376,9 @@ class DiskOcclusion:
         """
         if points is not None:
             self.update(points)
+        if self.settings.visibility == "microbuffer":
+            self._microbuffer()
+            return self._accessibility.numpy().copy(), self._bent.numpy().copy()
         passes = self.settings.passes
         weight = weight_back = self._ones
         for _ in range(passes - 1):

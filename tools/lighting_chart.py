@@ -1,0 +1,177 @@
+"""Speed and accuracy of the disk-method lighting against the path tracer on the generated room.
+
+Usage: ``python tools/lighting_chart.py [--detail 0.4] [--room-detail 1.6] [--truth 2048] [--frame 12]
+[--out docs/figures/lighting]``.
+
+A path-traced run with ``--truth`` paths per vertex (seed 1) is the reference. The disk method (bounces 1 and 2) and
+the path tracer at several path counts (seed 0, 16 shadow rays per area light like the disk method) are timed per
+frame (warm: kernels compiled, BVH built) and compared with it by mean relative error. The speed-up "at equal error" is
+the path tracer's time interpolated (log-log) at the disk method's error, over the disk method's time. Writes
+``speed_accuracy.png`` (with matplotlib) and ``speed_accuracy.json``. Timings are wall time on this machine: rerun
+on a quiet one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from warp_ao.geometry import SceneGeometry
+from warp_ao.lighting import LightingSettings, LightingSolver, PathTracedLighting, relative_error
+from warp_ao.occlusion import DiskOcclusion
+from warp_ao.scenes.room import write_room
+from warp_ao.usd.lights import LightReader, read_albedo
+from warp_ao.usd.reader import StageReader
+
+
+def _timed(function, repeats: int = 2):
+    function()  # warm
+    best = float("inf")
+    result = None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = function()
+        best = min(best, time.perf_counter() - start)
+    return best, result
+
+
+def _equal_error_time(errors, seconds, target):
+    """Path-tracer seconds at ``target`` error, interpolated in log-log (errors fall as samples rise)."""
+    e = np.log(np.asarray(errors))[::-1]
+    s = np.log(np.asarray(seconds))[::-1]
+    if target <= np.exp(e[0]) or target >= np.exp(e[-1]):
+        return None
+    return float(np.exp(np.interp(np.log(target), e, s)))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--detail", type=float, default=0.4)
+    parser.add_argument("--room-detail", type=float, default=1.6)
+    parser.add_argument("--truth", type=int, default=2048)
+    parser.add_argument("--samples", type=int, nargs="+", default=[16, 32, 64, 128, 256, 512])
+    parser.add_argument("--frame", type=float, default=12.0)
+    parser.add_argument("--out", type=Path, default=Path("docs/figures/lighting"))
+    args = parser.parse_args(argv)
+    wp.config.log_level = wp.LOG_WARNING
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = write_room(Path(folder) / "room.usda", frames=24, detail=args.detail, room_detail=args.room_detail)
+        reader = StageReader(path)
+        scene = reader.scene
+        geometry = SceneGeometry(scene)
+        points = geometry.update(reader.pose(args.frame))
+        host = geometry.check_finite()
+        lights = LightReader(reader.stage).lights(args.frame, geometry.origin)
+        albedo = read_albedo(reader.stage, [m.path for m in scene.meshes])
+    print(f"room: {scene.vertex_count} vertices, {len(geometry.triangles)} triangles, load {os.getloadavg()[0]:.2f}")
+
+    truth_solver = PathTracedLighting(
+        geometry.triangles, albedo, settings=LightingSettings(bounces=2, samples=args.truth, seed=1)
+    )
+    start = time.perf_counter()
+    truth = truth_solver.solve(host, lights=lights)
+    b1, b2 = truth_solver.bounces
+    print(f"truth: {args.truth} paths in {time.perf_counter() - start:.1f} s")
+
+    disk = DiskOcclusion(geometry.triangles, geometry.rest_points, geometry.mesh_vertex_start)
+    records = {"vertices": scene.vertex_count, "truth_samples": args.truth, "disk": {}, "pathtrace": []}
+    for bounces, reference in ((1, b1), (2, b1 + b2)):
+        solver = LightingSolver(geometry.triangles, disk, albedo, settings=LightingSettings(bounces=bounces))
+
+        # Elements, refit and accessibility are the AO bake's, done once per frame whatever the lighting; the timed
+        # frame is the lighting itself (BVH refit, direct shadow rays, bounces), like the path tracer's solve.
+        disk.update(points)
+        accessibility, bent = disk.compute()
+
+        def frame(solver=solver, accessibility=accessibility, bent=bent):
+            return solver.solve(host, accessibility, bent, lights)
+
+        seconds, result = _timed(frame)
+        records["disk"][bounces] = {
+            "seconds": seconds,
+            "indirect_error": relative_error(result["indirectIrradiance"], reference),
+            "direct_error": relative_error(result["directIrradiance"], truth["directIrradiance"]),
+        }
+        solver.close()
+        print(
+            f"disk, {bounces} bounce(s): {seconds:.3f} s/frame, error {records['disk'][bounces]['indirect_error']:.4f}"
+        )
+    disk.close()
+
+    for samples in args.samples:
+        settings = LightingSettings(bounces=2, samples=samples, reference_light_samples=16, seed=0)
+        tracer = PathTracedLighting(geometry.triangles, albedo, settings=settings)
+        seconds, result = _timed(lambda tracer=tracer: tracer.solve(host, lights=lights), repeats=1)
+        one, two = tracer.bounces
+        records["pathtrace"].append(
+            {
+                "samples": samples,
+                "seconds": seconds,
+                "error_1": relative_error(one, b1),
+                "error_2": relative_error(one + two, b1 + b2),
+            }
+        )
+        print(
+            f"path tracer {samples}: {seconds:.3f} s/frame, errors {records['pathtrace'][-1]['error_1']:.4f} / "
+            f"{records['pathtrace'][-1]['error_2']:.4f}"
+        )
+    pt_seconds = [r["seconds"] for r in records["pathtrace"]]
+    for bounces in (1, 2):
+        target = records["disk"][bounces]["indirect_error"]
+        equal = _equal_error_time([r[f"error_{bounces}"] for r in records["pathtrace"]], pt_seconds, target)
+        records["disk"][bounces]["pathtrace_seconds_at_equal_error"] = equal
+        if equal is not None:
+            records["disk"][bounces]["speedup"] = equal / records["disk"][bounces]["seconds"]
+            print(
+                f"{bounces} bounce(s): path tracer at equal error {equal:.3f} s, "
+                f"{records['disk'][bounces]['speedup']:.1f}x"
+            )
+    records["load_average"] = os.getloadavg()[0]
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "speed_accuracy.json").write_text(json.dumps(records, indent=2))
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib missing: chart skipped")
+        return 0
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for bounces, marker in ((1, "o"), (2, "s")):
+        ax.loglog(
+            pt_seconds,
+            [r[f"error_{bounces}"] for r in records["pathtrace"]],
+            marker + "-",
+            label=f"path tracer, {bounces} bounce(s)",
+        )
+        d = records["disk"][bounces]
+        ax.loglog(
+            [d["seconds"]], [d["indirect_error"]], marker, markersize=10, label=f"disk method, {bounces} bounce(s)"
+        )
+    for r in records["pathtrace"]:
+        ax.annotate(
+            str(r["samples"]), (r["seconds"], r["error_1"]), fontsize=7, textcoords="offset points", xytext=(3, 3)
+        )
+    ax.set_xlabel("seconds per frame")
+    ax.set_ylabel(f"mean relative error vs {args.truth}-path reference")
+    ax.set_title(f"Indirect irradiance, room ({scene.vertex_count} vertices)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out / "speed_accuracy.png", dpi=120)
+    print(f"wrote {args.out / 'speed_accuracy.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

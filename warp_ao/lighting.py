@@ -1,0 +1,694 @@
+"""Direct, indirect and environment lighting from UsdLux lights, per frame, with the disk method or path tracing.
+
+:class:`LightingSolver` is the disk method (Bunnell, GPU Gems 2 ch. 14): direct light from every light with shadow
+rays through a ``wp.Mesh`` BVH, then per bounce a gather pass that distributes the reflected light over the element
+hierarchy of a :class:`warp_ao.occlusion.DiskOcclusion` and a shadow pass that subtracts what back-facing elements
+block; environment light is ``accessibility`` times the dome's cosine-convolved radiance in the bent normal's
+direction. :class:`PathTracedLighting` is the reference: the same quantities from cosine-weighted paths. Both return
+``{"directIrradiance", "indirectIrradiance"[, "environmentIrradiance"]}`` per receiver.
+
+Units: irradiance in the stage's units of light (``intensity * 2^exposure``, W/m^2-like); positions and distances in
+stage units, so a point light's ``1 / d^2`` uses stage-unit distances (``metersPerUnit`` does not rescale UsdLux
+lights). Lights and points are both world space minus the frame loop's float64 ``origin``.
+
+Dome light is not bounced: ``indirectIrradiance`` is the reflected light of the other lights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from warp_ao.kernels import elements as elements_kernels
+from warp_ao.kernels import lighting as lighting_kernels
+from warp_ao.kernels import pathtrace as pathtrace_kernels
+from warp_ao.parallel import default_workers, run_sharded
+from warp_ao.raytrace import DEFAULT_RELATIVE_RAY_OFFSET, RayTracer, stratification_rows
+from warp_ao.scene import InputError
+
+DEFAULT_ALBEDO = 0.5
+"""Albedo of a mesh with neither a displayColor nor a UsdPreviewSurface diffuseColor."""
+
+LIGHT_KINDS = {
+    "distant": lighting_kernels.LIGHT_DISTANT,
+    "point": lighting_kernels.LIGHT_POINT,
+    "sphere": lighting_kernels.LIGHT_SPHERE,
+    "rect": lighting_kernels.LIGHT_RECT,
+    "disk": lighting_kernels.LIGHT_DISK,
+}
+
+PRIMVARS = ("directIrradiance", "indirectIrradiance", "environmentIrradiance")
+"""Primvar names (without ``primvars:``) of the outputs, color3f per vertex."""
+
+
+@dataclass
+class Light:
+    """One light in world space minus the scene origin (stage units).
+
+    Attributes:
+        kind: ``"distant"``, ``"point"``, ``"sphere"``, ``"rect"``, ``"disk"`` or ``"dome"``.
+        path: Prim path.
+        color: ``intensity * 2^exposure * color`` (times blackbody): irradiance for distant and point lights,
+            radiance for area lights and domes; float64, shape [3].
+        position: Centre, shape [3].
+        direction: Unit -Z axis of the transform: where a DistantLight travels, where an area light emits.
+        axis_u: Half-width vector (rect) or radius vector along X (disk), shape [3].
+        axis_v: Half-height vector (rect) or radius vector along Y (disk), shape [3].
+        radius: Sphere radius (and the disk's mean radius), stage units.
+        angle: DistantLight angular diameter, degrees.
+        rotation: Dome orientation (rows: the dome's X, Y, Z axes in world space), float64, shape [3, 3].
+        texture: Dome lat-long radiance multipliers, float32, shape [height, width, 3], or None for constant.
+    """
+
+    kind: str
+    path: str
+    color: np.ndarray
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    direction: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -1.0]))
+    axis_u: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    axis_v: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    radius: float = 0.0
+    angle: float = 0.0
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    texture: np.ndarray | None = None
+
+
+def load_latlong(path: str) -> np.ndarray:
+    """Read a lat-long environment image as linear float RGB.
+
+    OpenImageIO (``pip install OpenImageIO``) reads every format, HDR and EXR included; without it imageio reads what
+    its installed plugins can (8-bit images are taken as sRGB and linearised).
+
+    Returns:
+        Float32, shape [height, width, 3].
+
+    Raises:
+        InputError: No library could read the file.
+    """
+    try:
+        import OpenImageIO as oiio  # noqa: N813
+
+        image = oiio.ImageInput.open(path)
+        if image is None:
+            raise InputError(f"cannot read dome texture {path}: {oiio.geterror()}")
+        pixels = np.asarray(image.read_image(format="float"), dtype=np.float32)
+        image.close()
+    except ImportError:
+        try:
+            import imageio.v3 as iio
+
+            raw = iio.imread(path)
+        except Exception as error:  # imageio raises many kinds
+            raise InputError(f"cannot read dome texture {path} ({error}); pip install OpenImageIO") from None
+        pixels = np.asarray(raw, dtype=np.float32)
+        if np.issubdtype(raw.dtype, np.integer):
+            pixels = pixels / float(np.iinfo(raw.dtype).max)
+            pixels = np.where(pixels <= 0.04045, pixels / 12.92, ((pixels + 0.055) / 1.055) ** 2.4)
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    if pixels.shape[2] == 1:
+        pixels = np.repeat(pixels, 3, axis=2)
+    return np.ascontiguousarray(pixels[:, :, :3], dtype=np.float32)
+
+
+def latlong_directions(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Texel-centre directions of a lat-long map (OpenEXR: top row +Y, longitude +pi at the left, 0 along +Z).
+
+    Returns:
+        ``(directions [height, width, 3], solid angle per texel [height, 1])``, float64.
+    """
+    latitude = 0.5 * math.pi - math.pi * (np.arange(height) + 0.5) / height
+    longitude = math.pi - 2.0 * math.pi * (np.arange(width) + 0.5) / width
+    lat, lon = np.meshgrid(latitude, longitude, indexing="ij")
+    d = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], axis=-1)
+    solid = (2.0 * math.pi / width) * (math.pi / height) * np.cos(latitude)[:, None]
+    return d, solid
+
+
+def sh_basis(d: np.ndarray) -> np.ndarray:
+    """The 9 real SH basis functions (order 2, Ramamoorthi & Hanrahan's order) at unit directions [..., 3]."""
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    return np.stack(
+        [
+            np.full_like(x, 0.282095),
+            0.488603 * y,
+            0.488603 * z,
+            0.488603 * x,
+            1.092548 * x * y,
+            1.092548 * y * z,
+            0.315392 * (3.0 * z * z - 1.0),
+            1.092548 * x * z,
+            0.546274 * (x * x - y * y),
+        ],
+        axis=-1,
+    )
+
+
+def dome_sh(light: Light) -> np.ndarray:
+    """Order-2 SH coefficients of a dome's radiance in world space, float32, shape [9, 3].
+
+    A constant dome has only the constant term (``2 sqrt(pi) L``), for which the SH irradiance is exactly ``pi L``.
+    """
+    color = np.asarray(light.color, dtype=np.float64)
+    sh = np.zeros((9, 3))
+    if light.texture is None:
+        sh[0] = 2.0 * math.sqrt(math.pi) * color
+        return sh.astype(np.float32)
+    texture = np.asarray(light.texture, dtype=np.float64)
+    local, solid = latlong_directions(*texture.shape[:2])
+    world = local @ np.asarray(light.rotation, dtype=np.float64)
+    basis = sh_basis(world) * solid[..., None]
+    sh = np.einsum("hwk,hwc->kc", basis, texture) * color
+    return sh.astype(np.float32)
+
+
+def pack_lights(lights: list[Light], device: str = "cpu") -> tuple[wp.array, ...]:
+    """The non-dome lights as the kernels' arrays ``(kind, position, direction, axis_u, axis_v, radius, cos_half,
+    color)``, each of shape [light_count]."""
+    lights = [light for light in lights if light.kind != "dome"]
+    for light in lights:
+        if light.kind not in LIGHT_KINDS:
+            raise InputError(f"light {light.path}: unknown kind {light.kind!r}")
+
+    def vec(name):
+        values = [np.asarray(getattr(light, name), dtype=np.float32).reshape(3) for light in lights]
+        return wp.array(np.array(values, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
+
+    cos_half = [math.cos(math.radians(0.5 * light.angle)) if light.kind == "distant" else 1.0 for light in lights]
+    return (
+        wp.array(
+            np.array([int(LIGHT_KINDS[light.kind]) for light in lights], dtype=np.int32), dtype=wp.int32, device=device
+        ),
+        vec("position"),
+        vec("direction"),
+        vec("axis_u"),
+        vec("axis_v"),
+        wp.array(np.array([light.radius for light in lights], dtype=np.float32), dtype=wp.float32, device=device),
+        wp.array(np.array(cos_half, dtype=np.float32), dtype=wp.float32, device=device),
+        vec("color"),
+    )
+
+
+@dataclass(frozen=True)
+class LightingSettings:
+    """Settings of the lighting solvers.
+
+    Attributes:
+        bounces: Indirect bounces, 0, 1 or 2; ``indirectIrradiance`` is their sum.
+        direct: Output ``directIrradiance`` (it is computed either way: it is what bounces).
+        light_samples: Shadow rays per vertex for each area light and each DistantLight with an angle (point lights
+            and sharp DistantLights take one).
+        shadow_passes: Disk method: shadow passes per bounce (0 ignores visibility; each further pass uses the
+            previous pass's result as the light that back-facing elements block).
+        refine: Disk method: descend into a group closer than this many bounding radii.
+        near_field: Disk method: elements closer than this many disk radii transfer light with the exact form
+            factors of their triangles.
+        albedo: Override every mesh's albedo with this grey level or RGB triple; None keeps what the stage says.
+        samples: Path tracer: paths per vertex.
+        reference_light_samples: Path tracer: shadow rays per area light for ``directIrradiance``.
+        seed: Random seed of every ray.
+        ray_offset: Ray origins move this far off the surface (stage units); None for 1e-4 of the scene diagonal.
+    """
+
+    bounces: int = 1
+    direct: bool = True
+    light_samples: int = 16
+    shadow_passes: int = 1
+    refine: float = 3.0
+    near_field: float = 3.0
+    albedo: float | tuple[float, float, float] | None = None
+    samples: int = 256
+    reference_light_samples: int = 256
+    seed: int = 0
+    ray_offset: float | None = None
+
+    def updated(self, **options) -> LightingSettings:
+        """A copy with the options that are not None replaced, validated."""
+        settings = dataclasses.replace(self, **{k: v for k, v in options.items() if v is not None})
+        settings.validate()
+        return settings
+
+    def validate(self) -> None:
+        """Raise :class:`InputError` for out-of-range settings."""
+        if self.bounces not in (0, 1, 2):
+            raise InputError(f"bounces must be 0, 1 or 2, got {self.bounces}")
+        for name in ("light_samples", "samples", "reference_light_samples"):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.shadow_passes < 0:
+            raise InputError(f"shadow_passes must be >= 0, got {self.shadow_passes}")
+        if not self.refine >= 1.0:
+            raise InputError(f"refine must be >= 1 bounding radius, got {self.refine}")
+        if not self.near_field >= 0.0:
+            raise InputError(f"near_field must be >= 0 disk radii, got {self.near_field}")
+        if self.albedo is not None:
+            a = np.broadcast_to(np.asarray(self.albedo, dtype=np.float64), (3,))
+            if not ((a >= 0.0) & (a <= 1.0)).all():
+                raise InputError(f"albedo must lie in [0, 1], got {self.albedo}")
+
+
+def _albedo_array(albedo, vertex_count: int, settings: LightingSettings) -> np.ndarray:
+    if settings.albedo is not None:
+        value = np.broadcast_to(np.asarray(settings.albedo, dtype=np.float32), (3,))
+        return np.ascontiguousarray(np.broadcast_to(value, (vertex_count, 3)), dtype=np.float32)
+    if albedo is None:
+        return np.full((vertex_count, 3), DEFAULT_ALBEDO, dtype=np.float32)
+    if isinstance(albedo, (list, tuple)):
+        albedo = np.concatenate([np.asarray(a, dtype=np.float32).reshape(-1, 3) for a in albedo])
+    albedo = np.asarray(albedo, dtype=np.float32).reshape(-1, 3)
+    if len(albedo) != vertex_count:
+        raise InputError(f"albedo has {len(albedo)} rows for {vertex_count} vertices")
+    return np.ascontiguousarray(albedo)
+
+
+def _ray_offset(settings: LightingSettings, points: np.ndarray) -> float:
+    if settings.ray_offset is not None:
+        return float(settings.ray_offset)
+    if len(points) == 0:
+        return 0.0
+    return DEFAULT_RELATIVE_RAY_OFFSET * float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+
+
+def _dome(lights: list[Light]) -> Light | None:
+    domes = [light for light in lights if light.kind == "dome"]
+    if len(domes) > 1:
+        # Several domes add up; a constant-colour sum is exact, textured ones are summed in SH.
+        total = dataclasses.replace(domes[0])
+        total.color = np.ones(3)
+        total.texture = None
+        total.sh = sum(dome_sh(d).astype(np.float64) for d in domes)
+        return total
+    return domes[0] if domes else None
+
+
+class LightingSolver:
+    """Disk-method lighting for one scene, per frame.
+
+    Built once per scene from what the frame loop has; :meth:`solve` runs after the disk's
+    :meth:`~warp_ao.occlusion.DiskOcclusion.update` for the frame (it reads the refitted hierarchy).
+
+    Args:
+        triangles: Triangles of all meshes in concatenated vertex indices, int32, shape [triangle_count, 3]
+            (``SceneGeometry.triangles``).
+        disk: The scene's :class:`warp_ao.occlusion.DiskOcclusion` (its hierarchy, elements and receivers).
+        albedo: Per-vertex albedo, float32 [vertex_count, 3], or a list of per-mesh [point_count, 3] arrays (from
+            :func:`warp_ao.usd.lights.read_albedo`); None for 0.5.
+        settings: Lighting settings.
+        tracer: A :class:`warp_ao.raytrace.RayTracer` over the same triangles to reuse for shadow rays; default
+            one of its own, kept up to date by :meth:`solve`.
+        workers: Threads a launch is sharded across; default every core.
+        device: Warp device.
+    """
+
+    def __init__(
+        self,
+        triangles: np.ndarray,
+        disk,
+        albedo=None,
+        *,
+        settings: LightingSettings | None = None,
+        tracer: RayTracer | None = None,
+        workers: int | None = None,
+        device: str = "cpu",
+    ):
+        self.settings = settings or LightingSettings()
+        self.settings.validate()
+        self.device = device
+        self.workers = workers or default_workers()
+        self.disk = disk
+        self.triangles = np.ascontiguousarray(np.asarray(triangles, dtype=np.int32).reshape(-1, 3))
+        h = disk.hierarchy
+        n = disk.vertex_count
+        self.vertex_count = n
+        self.receivers = np.asarray(disk.receivers, dtype=np.int64)
+        self._own_tracer = tracer is None
+        self.tracer = tracer
+        tri_start, tri_ids = elements_kernels.vertex_triangle_table(self.triangles, n)
+        with wp.ScopedDevice(device):
+            self._albedo = wp.array(_albedo_array(albedo, n, self.settings), dtype=wp.vec3)
+            self._ones = wp.array(np.ones((n, 3), dtype=np.float32), dtype=wp.vec3)
+            self._triangles = wp.array(self.triangles.reshape(-1), dtype=wp.int32)
+            self._tri_start = wp.array(tri_start, dtype=wp.int32)
+            self._tri_ids = wp.array(tri_ids, dtype=wp.int32)
+            self._vertex_node = wp.array(h.vertex_node, dtype=wp.int32)
+            self._node_vertex = wp.array(h.node_vertex, dtype=wp.int32)
+            self._node_skip = wp.array(h.node_skip, dtype=wp.int32)
+            self._levels = [wp.array(level, dtype=wp.int32) for level in h.levels]
+            self._node_projected = wp.zeros(h.node_count, dtype=wp.vec3)
+            self._node_value = wp.zeros(h.node_count, dtype=wp.vec3)
+            self._positions = wp.zeros(n, dtype=wp.vec3)
+            self._normals = wp.zeros(n, dtype=wp.vec3)
+            self._direct = wp.zeros(n, dtype=wp.vec3)
+            self._gathered = wp.zeros(n, dtype=wp.vec3)
+            self._blocked = wp.zeros(n, dtype=wp.vec3)
+            self._bounce = wp.zeros(n, dtype=wp.vec3)
+        for module in (lighting_kernels,):
+            wp.load_module(module, device=device)
+        self._pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
+        #: Seconds of the last :meth:`solve` per stage (``direct``, ``bounces``, ``environment``).
+        self.stage_seconds: dict[str, float] = {}
+
+    def close(self) -> None:
+        """Stop the worker threads."""
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.shutdown()
+            self._pool = None
+
+    def __del__(self):
+        self.close()
+
+    def _sharded(self, launch, count: int) -> None:
+        run_sharded(launch, count, workers=self.workers, device=self.device, pool=self._pool)
+
+    def _bounce_from(self, albedo: wp.array, source: wp.array, out: wp.array) -> None:
+        """One bounce: ``out`` = light reflected once by every element lit by ``source`` (gather, then shadow)."""
+        d = self.disk
+        s = self.settings
+        k = lighting_kernels
+
+        def run(mode, value_source, multiplier, target):
+            k.refit_values(
+                self._levels,
+                self._node_skip,
+                self._vertex_node,
+                d.node_area,
+                d.node_normal,
+                multiplier,
+                value_source,
+                self._node_projected,
+                self._node_value,
+                device=self.device,
+            )
+
+            def launch(first, count):
+                k.gather(
+                    self._vertex_node,
+                    self._node_skip,
+                    d.node_position,
+                    d.node_normal,
+                    d.node_area,
+                    d.node_radius,
+                    self._node_projected,
+                    self._node_value,
+                    self._node_vertex,
+                    self._triangles,
+                    self._tri_start,
+                    self._tri_ids,
+                    target,
+                    mode=mode,
+                    refine=s.refine,
+                    near_field=s.near_field,
+                    first=first,
+                    count=count,
+                    device=self.device,
+                )
+
+            self._sharded(launch, self.vertex_count)
+
+        run(k.GATHER_EMITTED, source, albedo, self._gathered)
+        if s.shadow_passes == 0:
+            wp.copy(out, self._gathered)
+            return
+        # The light a back-facing element blocks is what its front side gathers; refine it pass by pass.
+        passing = self._gathered
+        for _ in range(s.shadow_passes):
+            run(k.GATHER_BLOCKED, passing, self._ones, self._blocked)
+            k.subtract(self._gathered, self._blocked, out, device=self.device)
+            passing = out
+
+    def solve(self, points, accessibility, bent_normal, lights: list[Light]) -> dict[str, np.ndarray]:
+        """Lighting of the receivers for one frame.
+
+        Args:
+            points: This frame's vertex positions (world minus origin, stage units), float32 [vertex_count, 3] or a
+                vec3 ``wp.array``; the disk must already be updated to them.
+            accessibility: Per-receiver accessibility in [0, 1], shape [receiver_count] (for the dome).
+            bent_normal: Per-receiver unit bent normals, shape [receiver_count, 3] (for a textured dome).
+            lights: This frame's lights (:meth:`warp_ao.usd.lights.LightReader.lights`, same origin as the points).
+
+        Returns:
+            ``{"directIrradiance", "indirectIrradiance"}`` and, with a DomeLight, ``"environmentIrradiance"``: per
+            receiver, float32, shape [receiver_count, 3]. ``directIrradiance`` is absent when
+            ``settings.direct`` is off; ``indirectIrradiance`` is zero for ``bounces=0``.
+        """
+        import time
+
+        host = points.numpy() if isinstance(points, wp.array) else np.asarray(points, dtype=np.float32)
+        host = np.ascontiguousarray(host.reshape(-1, 3), dtype=np.float32)
+        s = self.settings
+        t0 = time.perf_counter()
+        if self.tracer is None:
+            self.tracer = RayTracer(host, self.triangles, device=self.device)
+        elif self._own_tracer:
+            self.tracer.update(host)
+        d = self.disk
+        leaf = self._vertex_node
+        # Element positions and normals in vertex order.
+        self._positions.assign(d.node_position.numpy()[d.hierarchy.vertex_node])
+        self._normals.assign(d.node_normal.numpy()[d.hierarchy.vertex_node])
+        del leaf
+        offset = _ray_offset(s, host)
+        packed = pack_lights(lights, self.device)
+        rows = stratification_rows(s.light_samples)
+        if packed[0].shape[0] == 0 or self.tracer.mesh is None:
+            self._direct.zero_()
+        else:
+            mesh_id = self.tracer.mesh.id
+
+            def launch(first, count):
+                lighting_kernels.direct(
+                    mesh_id,
+                    self._positions,
+                    self._normals,
+                    packed,
+                    self._direct,
+                    samples=s.light_samples,
+                    rows=rows,
+                    seed=s.seed,
+                    ray_offset=offset,
+                    first=first,
+                    count=count,
+                    device=self.device,
+                )
+
+            self._sharded(launch, self.vertex_count)
+        t1 = time.perf_counter()
+        receivers = self.receivers
+        result: dict[str, np.ndarray] = {}
+        if s.direct:
+            result["directIrradiance"] = self._direct.numpy()[receivers].copy()
+        indirect = np.zeros((len(receivers), 3), dtype=np.float32)
+        if s.bounces >= 1:
+            self._bounce_from(self._albedo, self._direct, self._bounce)
+            first = self._bounce.numpy().copy()
+            indirect += first[receivers]
+            if s.bounces >= 2:
+                source = wp.array(first, dtype=wp.vec3, device=self.device)
+                self._bounce_from(self._albedo, source, self._bounce)
+                indirect += self._bounce.numpy()[receivers]
+        result["indirectIrradiance"] = indirect
+        t2 = time.perf_counter()
+        dome = _dome(lights)
+        if dome is not None:
+            sh = getattr(dome, "sh", None)
+            sh = dome_sh(dome) if sh is None else sh
+            out = wp.zeros(len(receivers), dtype=wp.vec3, device=self.device)
+            lighting_kernels.environment(
+                wp.array(np.asarray(accessibility, dtype=np.float32).reshape(-1), dtype=wp.float32, device=self.device),
+                wp.array(np.asarray(bent_normal, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=self.device),
+                wp.array(np.asarray(sh, dtype=np.float32), dtype=wp.vec3, device=self.device),
+                out,
+                device=self.device,
+            )
+            result["environmentIrradiance"] = out.numpy().copy()
+        self.stage_seconds = {"direct": t1 - t0, "bounces": t2 - t1, "environment": time.perf_counter() - t2}
+        return result
+
+
+def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (zero where degenerate), as the disk elements define them, float32 [N, 3]."""
+    p = np.asarray(points, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    c = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
+    n = np.zeros_like(p)
+    for k in range(3):
+        np.add.at(n, t[:, k], c)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0).astype(np.float32)
+
+
+class PathTracedLighting:
+    """Path-traced reference lighting (also a method users may pick), with the solver's outputs.
+
+    Args:
+        triangles: Triangles in concatenated vertex indices, int32, shape [triangle_count, 3].
+        albedo: Per-vertex albedo [vertex_count, 3] or a list of per-mesh arrays; None for 0.5.
+        receivers: Vertices whose lighting is returned; default all.
+        settings: Lighting settings (``samples``, ``reference_light_samples``, ``bounces``, ``seed``).
+        vertex_count: Number of vertices (needed when ``albedo`` is None and ``receivers`` is given).
+        workers: Threads; default every core.
+        device: Warp device.
+    """
+
+    def __init__(
+        self,
+        triangles: np.ndarray,
+        albedo=None,
+        *,
+        receivers: np.ndarray | None = None,
+        settings: LightingSettings | None = None,
+        vertex_count: int | None = None,
+        workers: int | None = None,
+        device: str = "cpu",
+    ):
+        self.settings = settings or LightingSettings()
+        self.settings.validate()
+        self.device = device
+        self.workers = workers or default_workers()
+        self.triangles = np.ascontiguousarray(np.asarray(triangles, dtype=np.int32).reshape(-1, 3))
+        if vertex_count is None:
+            vertex_count = int(self.triangles.max()) + 1 if self.triangles.size else 0
+            if albedo is not None and not isinstance(albedo, (list, tuple)):
+                vertex_count = len(np.asarray(albedo).reshape(-1, 3))
+            elif isinstance(albedo, (list, tuple)):
+                vertex_count = sum(len(np.asarray(a).reshape(-1, 3)) for a in albedo)
+        self.vertex_count = vertex_count
+        self.receivers = np.arange(vertex_count) if receivers is None else np.asarray(receivers, dtype=np.int64)
+        self._albedo_host = _albedo_array(albedo, vertex_count, self.settings)
+        with wp.ScopedDevice(device):
+            self._albedo = wp.array(self._albedo_host, dtype=wp.vec3)
+            self._triangles = wp.array(self.triangles.reshape(-1), dtype=wp.int32)
+            self._receivers = wp.array(self.receivers.astype(np.int32), dtype=wp.int32)
+        self.tracer: RayTracer | None = None
+        wp.load_module(pathtrace_kernels, device=device)
+        wp.load_module(lighting_kernels, device=device)
+        self.stage_seconds: dict[str, float] = {}
+
+    def solve(self, points, accessibility=None, bent_normal=None, lights: list[Light] = ()) -> dict[str, np.ndarray]:
+        """Path-traced lighting of the receivers for one frame (``accessibility`` and ``bent_normal`` are unused:
+        the paths find the dome themselves). Returns the same dictionary as :meth:`LightingSolver.solve`."""
+        import time
+
+        host = points.numpy() if isinstance(points, wp.array) else np.asarray(points, dtype=np.float32)
+        host = np.ascontiguousarray(host.reshape(-1, 3), dtype=np.float32)
+        if len(host) != self.vertex_count:
+            raise InputError(f"expected {self.vertex_count} points, got {len(host)}")
+        s = self.settings
+        t0 = time.perf_counter()
+        if self.tracer is None:
+            self.tracer = RayTracer(host, self.triangles, device=self.device, rebuild=True)
+        else:
+            self.tracer.update(host)
+        device = self.device
+        normals = vertex_normals(host, self.triangles)
+        offset = _ray_offset(s, host)
+        packed = pack_lights(list(lights), device)
+        count = len(self.receivers)
+        with wp.ScopedDevice(device):
+            points_wp = wp.array(host, dtype=wp.vec3)
+            normals_wp = wp.array(normals, dtype=wp.vec3)
+            positions = wp.array(host[self.receivers], dtype=wp.vec3)
+            receiver_normals = wp.array(normals[self.receivers], dtype=wp.vec3)
+            direct = wp.zeros(count, dtype=wp.vec3)
+            bounce1 = wp.zeros(count, dtype=wp.vec3)
+            bounce2 = wp.zeros(count, dtype=wp.vec3)
+            environment = wp.zeros(count, dtype=wp.vec3)
+        mesh = self.tracer.mesh
+        result: dict[str, np.ndarray] = {}
+        if mesh is None:
+            return result
+        rows = stratification_rows(s.reference_light_samples)
+        if packed[0].shape[0] > 0:
+
+            def launch_direct(first, n):
+                lighting_kernels.direct(
+                    mesh.id,
+                    positions,
+                    receiver_normals,
+                    packed,
+                    direct,
+                    samples=s.reference_light_samples,
+                    rows=rows,
+                    seed=s.seed,
+                    ray_offset=offset,
+                    first=first,
+                    count=n,
+                    device=device,
+                )
+
+            run_sharded(launch_direct, count, workers=self.workers, device=device, chunks_per_worker=16)
+        t1 = time.perf_counter()
+        dome = _dome(list(lights))
+        dome_args = self._dome_args(dome)
+        bounces = s.bounces if packed[0].shape[0] > 0 else 0
+        if bounces > 0 or dome is not None:
+            path_rows = stratification_rows(s.samples)
+
+            def launch(first, n):
+                pathtrace_kernels.pathtrace(
+                    mesh.id,
+                    points_wp,
+                    self._triangles,
+                    normals_wp,
+                    self._albedo,
+                    self._receivers,
+                    packed,
+                    dome_args,
+                    bounce1,
+                    bounce2,
+                    environment,
+                    bounces=bounces,
+                    samples=s.samples,
+                    rows=path_rows,
+                    seed=s.seed,
+                    ray_offset=offset,
+                    first=first,
+                    count=n,
+                    device=device,
+                )
+
+            run_sharded(launch, count, workers=self.workers, device=device, chunks_per_worker=16)
+        if s.direct:
+            result["directIrradiance"] = direct.numpy().copy()
+        #: Separate bounces of the last solve, for comparisons, shape [receiver_count, 3] each.
+        self.bounces = (bounce1.numpy().copy(), bounce2.numpy().copy())
+        result["indirectIrradiance"] = self.bounces[0] + self.bounces[1]
+        if dome is not None:
+            result["environmentIrradiance"] = environment.numpy().copy()
+        self.stage_seconds = {"direct": t1 - t0, "paths": time.perf_counter() - t1}
+        return result
+
+    def _dome_args(self, dome: Light | None) -> tuple:
+        device = self.device
+        if dome is None:
+            return (0, wp.vec3(0.0), wp.mat33(np.eye(3)), wp.zeros((1, 1), dtype=wp.vec3, device=device), 0)
+        if getattr(dome, "sh", None) is not None:
+            raise InputError("the path tracer takes one DomeLight")
+        rotation = wp.mat33(np.asarray(dome.rotation, dtype=np.float32))
+        color = wp.vec3(*np.asarray(dome.color, dtype=np.float32))
+        if dome.texture is None:
+            return (1, color, rotation, wp.zeros((1, 1), dtype=wp.vec3, device=device), 0)
+        texture = wp.array(np.ascontiguousarray(dome.texture, dtype=np.float32), dtype=wp.vec3, device=device)
+        return (1, color, rotation, texture, 1)
+
+
+def relative_error(estimate: np.ndarray, reference: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Mean relative error ``sum |estimate - reference| / sum |reference|`` over receivers and channels.
+
+    Args:
+        estimate: Irradiance, shape [receiver_count, 3].
+        reference: Reference irradiance, same shape.
+        mask: Receivers to include, bool shape [receiver_count]; default all.
+    """
+    e = np.asarray(estimate, dtype=np.float64)
+    r = np.asarray(reference, dtype=np.float64)
+    if mask is not None:
+        e, r = e[mask], r[mask]
+    denominator = np.abs(r).sum()
+    return float(np.abs(e - r).sum() / denominator) if denominator > 0 else float(np.abs(e).sum())

@@ -376,7 +376,14 @@ def microbuffer_pass_kernel(
         skip = node_skip[node]
         rad = node_radius[node]
         leaf = skip == node + 1
-        if not leaf and (r2 < refine_squared * rad * rad or node_area[node] > max_solid_angle * r2):
+        below = wp.dot(d, n) < -rad
+        if below and node_part[node] == my_part:
+            # Wholly below the horizon and of the receiver's own part (which adds no winding number): nothing in it
+            # can block the hemisphere.
+            node = skip
+            continue
+        # Below the horizon, a group only adds its winding number, for which the distance criterion suffices.
+        if not leaf and (r2 < refine_squared * rad * rad or (not below and node_area[node] > max_solid_angle * r2)):
             # Too close for the group's footprint: descend into its children (the next node in preorder).
             node = node + 1
             continue

@@ -10,6 +10,7 @@ import importlib.util
 import math
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +97,77 @@ def test_machine_usage(tool):
 def test_parse_list(tool):
     assert tool.parse_list("1.5,2, inf") == [1.5, 2.0, math.inf]
     assert tool.parse_list("4,8,", int) == [4, 8]
+    assert tool.parse_list("") == []
+
+
+def test_default_grid_covers_both_visibility_modes(tool):
+    from warp_ao.occlusion import DiskSettings
+
+    grid = tool.disk_grid()
+    microbuffer = [s for s in grid if s.visibility == "microbuffer"]
+    sums = [s for s in grid if s.visibility == "sum"]
+    assert len(grid) == len(set(grid)) == 3 * 4 + 2 + 1 + 2 * 2 * 2, "12 res x msa, 2 more near fields, brute, 8 sum"
+    assert [tool.is_default(s) for s in grid].count(True) == 1 and DiskSettings() in grid
+    assert {(s.resolution, s.max_solid_angle) for s in microbuffer if s.near_field == 3.0 and s.refine == 3.0} == {
+        (r, m) for r in (8, 12, 16) for m in (0.05, 0.1, 0.2, math.inf)
+    }
+    assert {s.near_field for s in microbuffer if (s.resolution, s.max_solid_angle) == (16, 0.1)} == {0.0, 3.0, 6.0}
+    assert DiskSettings(refine=math.inf, max_solid_angle=math.inf) in grid, "the brute-force microbuffer"
+    assert all(math.isinf(s.max_solid_angle) for s in sums), "sum rows refine by distance only, as before"
+    assert {(s.passes, s.refine, s.shadow_term) for s in sums} == {
+        (n, r, t) for n in (1, 2) for r in (2.0, 3.0) for t in ("form-factor", "listing-14-1")
+    }
+    # An emptied axis drops its part; the default is still added for the speed-ups.
+    only = tool.disk_grid(visibilities=("sum",), sum_passes=(1,), sum_refines=(2.0,), shadow_terms=("form-factor",))
+    assert only == [DiskSettings(visibility="sum", passes=1, refine=2.0, max_solid_angle=math.inf), DiskSettings()]
+    from warp_ao.scene import InputError
+
+    with pytest.raises(InputError):
+        tool.disk_grid(resolutions=(40,))
+    with pytest.raises(InputError):
+        tool.disk_grid(visibilities=("microbuffer", "rays"))
+
+
+def test_settings_a_mode_ignores_are_not_told_apart(tool):
+    from warp_ao.occlusion import DiskSettings
+
+    # The microbuffer reads no passes or shadow term, the sum no resolution.
+    a, b = DiskSettings(passes=1, shadow_term="listing-14-1"), DiskSettings(resolution=8, visibility="sum")
+    assert tool.is_default(a) and not tool.is_default(b)
+    assert tool.unique_settings([DiskSettings(), a, b, DiskSettings(visibility="sum")]) == [DiskSettings(), b]
+    row = tool.Row("disk", tool.disk_label(a), 1.0, 0.1, 0.2, settings=a)
+    assert row.setting("passes") is None and row.setting("resolution") == 16 and row.visibility == "microbuffer"
+    assert (
+        row.method == "disk microbuffer"
+        and tool.Row("warp", "4 rays", 1.0, 0.1, 0.2, samples=4).setting("refine") is None
+    )
+    # The legacy lists (tools/failures.py): DiskSettings() with those fields replaced.
+    variants = tool.default_variants(passes=(1,), refines=(2.0, math.inf))
+    assert variants == [DiskSettings(passes=1, refine=2.0), DiskSettings(passes=1, refine=math.inf)]
+
+
+@pytest.mark.parametrize(
+    ("options", "label"),
+    [
+        ({}, "microbuffer 16, refine 3, msa 0.1, near 3"),
+        ({"resolution": 8, "max_solid_angle": math.inf, "near_field": 0.0}, "microbuffer 8, refine 3, msa inf, near 0"),
+        ({"refine": math.inf, "max_solid_angle": math.inf}, "microbuffer 16, brute force, near 3"),
+        ({"visibility": "sum", "refine": 2.0, "max_solid_angle": math.inf}, "sum, 2 passes, form-factor, refine 2"),
+        (
+            {"visibility": "sum", "passes": 1, "shadow_term": "listing-14-1", "refine": math.inf},
+            "sum, 1 pass, listing-14-1, brute force",
+        ),
+        (
+            {"visibility": "sum", "max_solid_angle": 0.2, "near_field": 0.0},
+            "sum, 2 passes, form-factor, refine 3, msa 0.2, near 0",
+        ),
+        ({"leaf_size": 8, "passes": 3}, "microbuffer 16, refine 3, msa 0.1, near 3, leaf size 8"),
+    ],
+)
+def test_disk_label(tool, options, label):
+    from warp_ao.occlusion import DiskSettings
+
+    assert tool.disk_label(DiskSettings(**options)) == label
 
 
 @pytest.fixture(scope="module")
@@ -103,14 +175,21 @@ def reduced_sweep(tool, tmp_path_factory):
     from warp_ao.scenes.demo import write_demo
 
     folder = tmp_path_factory.mktemp("speed_accuracy")
+    from warp_ao.occlusion import DiskSettings
+
     path = write_demo(folder / "tiny.usdc", frames=3, detail=0.4)
+    coarse_sum = DiskSettings(visibility="sum", refine=1.5, max_solid_angle=math.inf)
+    disk = [
+        DiskSettings(resolution=8, max_solid_angle=0.4, refine=1.5),  # the coarsest microbuffer
+        DiskSettings(refine=math.inf, max_solid_angle=math.inf),  # brute-force microbuffer
+        coarse_sum,
+        replace(coarse_sum, refine=math.inf),  # brute-force sum
+    ]  # the default settings are added
     result = tool.sweep(
         path,
         "1,2,3",
         reference_samples=256,
-        passes=(2,),
-        refines=(1.5, 2.0, math.inf),
-        shadow_terms=("form-factor",),
+        disk=disk,
         samples=(4, 32, 256),
         repeats=1,
         throughput_samples=8,
@@ -125,18 +204,17 @@ def test_reduced_sweep_errors(tool, reduced_sweep):
     assert all(r.seconds > 0 and math.isfinite(r.seconds) for r in rows), "every configuration was timed"
     from warp_ao.occlusion import DiskSettings
 
-    default = DiskSettings()
-    disk = {r.refine: r for r in rows if r.family == "disk" and r.passes == 2 and r.shadow_term == "form-factor"}
-    assert {1.5, 2.0, math.inf} <= set(disk)
-    # Brute force sums every element exactly; the hierarchy's coarsest setting approximates groups.
-    assert disk[math.inf].mean_abs <= disk[1.5].mean_abs + 0.005, (disk[math.inf].mean_abs, disk[1.5].mean_abs)
+    assert len([r for r in rows if r.family == "disk"]) == 5, "four settings and the default"
+    for visibility in ("microbuffer", "sum"):
+        disk = {r.settings.refine: r for r in rows if r.visibility == visibility}  # one row per refine
+        # Brute force takes every element exactly; the hierarchy's coarsest setting approximates groups.
+        brute, coarse = disk[math.inf].mean_abs, disk[1.5].mean_abs
+        assert brute <= coarse + 0.005, (visibility, brute, coarse)
     defaults = [r for r in rows if r.default]
     assert len(defaults) == 1, "the default settings are swept exactly once"
-    assert (defaults[0].passes, defaults[0].shadow_term, defaults[0].refine) == (
-        default.passes,
-        default.shadow_term,
-        default.refine,
-    )
+    assert defaults[0].settings == DiskSettings() and defaults[0].label == tool.disk_label(DiskSettings())
+    # The default microbuffer is far more accurate than 4 rays on this scene.
+    assert defaults[0].mean_abs < next(r for r in rows if r.samples == 4).mean_abs
     for family in {r.family for r in rows} - {"disk"}:
         curve = {r.samples: r for r in rows if r.family == family}
         assert curve[256].mean_abs < curve[32].mean_abs < curve[4].mean_abs, f"{family} error must fall with rays"
@@ -177,7 +255,16 @@ def test_outputs_are_written(tool, reduced_sweep):
     assert len(table) == len(result.rows)
     seconds = [float(r["seconds_per_frame"]) for r in table]
     assert seconds == sorted(seconds), "CSV sorted by time"
-    assert {"1.5", "2", "inf"} <= {r["refine"] for r in table if r["family"] == "disk"}
+    assert {"1.5", "inf", "3"} == {r["refine"] for r in table if r["family"] == "disk"}
+    for line in table:
+        if line["visibility"] == "microbuffer":
+            assert line["passes"] == line["shadow_term"] == "" and line["resolution"] in ("8", "16"), line
+            assert line["method"] == "disk microbuffer" and line["max_solid_angle"] in ("0.4", "0.1", "inf"), line
+        elif line["visibility"] == "sum":
+            assert line["resolution"] == "" and line["passes"] == "2" and line["max_solid_angle"] == "inf", line
+        else:
+            assert line["family"] in ("warp", "embree") and line["near_field"] == "" and int(line["samples"]) > 0
+    assert sum(line["default"] == "True" for line in table) == 1
     text = written["md"].read_text()
     assert "| method | settings | s/frame | mean abs | P95 |" in text
     assert text.count("**yes**") == sum(r.pareto for r in result.rows)
@@ -206,12 +293,15 @@ def test_cli_on_the_tiny_demo(tool, tmp_path, capsys):
             "1,3",
             "--reference-samples",
             "64",
-            "--passes",
-            "1",
-            "--refine",
-            "2",
-            "--shadow-terms",
-            "form-factor",
+            "--visibilities",
+            "microbuffer",
+            "--resolutions",
+            "8",
+            "--max-solid-angles",
+            "0.4",
+            "--near-fields",
+            "",
+            "--no-brute-force",
             "--samples",
             "4,16",
             "--repeats",
@@ -225,5 +315,13 @@ def test_cli_on_the_tiny_demo(tool, tmp_path, capsys):
     assert code == 0
     assert (out / "speed_accuracy.csv").exists() and (out / "speed_accuracy.md").exists()
     assert "Warp rays" in capsys.readouterr().out
-    # The grid (1 pass, refine 2) misses the default settings; they are added for the speed-ups.
-    assert "(default)" in (out / "speed_accuracy.md").read_text()
+    # The grid (one microbuffer 8) misses the default settings; they are added for the speed-ups.
+    text = (out / "speed_accuracy.md").read_text()
+    assert "microbuffer 16, refine 3, msa 0.1, near 3 (default)" in text and "microbuffer 8, refine 3, msa 0.4" in text
+    assert "disk sum" not in text
+
+
+def test_cli_rejects_a_bad_grid(tool, capsys):
+    with pytest.raises(SystemExit) as exc:
+        tool.main(["--demo", "--resolutions", "40", "--out", "/nonexistent"])
+    assert exc.value.code == 2 and "resolution" in capsys.readouterr().err

@@ -3,7 +3,15 @@
 For a scene and a few frames, computes a reference with Warp ray tracing at ``--reference-samples`` rays per
 vertex (fixed seed), then sweeps
 
-* the disk method over passes, refine thresholds (``inf`` = brute force) and both shadow terms;
+* the disk method (any :class:`warp_ao.occlusion.DiskSettings`; by default the grid of :func:`disk_grid`):
+
+  - ``visibility="microbuffer"`` over resolutions 8, 12, 16 x ``max_solid_angle`` 0.05, 0.1, 0.2, inf at
+    refine 3; near fields 0, 3, 6 disk radii at resolution 16 and ``max_solid_angle`` 0.1; brute force
+    (refine and ``max_solid_angle`` inf);
+  - ``visibility="sum"`` (Bunnell's summed shadow terms) over 1 and 2 passes x refine 2 and 3 x both shadow
+    terms, with ``max_solid_angle`` inf (distance refinement only);
+  - the default settings (``DiskSettings()``) always, added when the grid misses them;
+
 * Warp ray tracing at 4, 8, ... 512 rays per vertex (another seed);
 * Embree ray tracing (``warp_ao.embree``, the optional ``embreex`` package) at the same sample counts, when
   embreex is importable;
@@ -16,13 +24,15 @@ every frame once untimed (compiles kernels, builds trees; its results are the on
 ``--repeats`` times (3 for slow ones); a frame's time is the median of its repeats, the reported time the mean over
 frames.
 
-Writes ``speed_accuracy.csv``, ``speed_accuracy.md`` (table sorted by time, Pareto-front rows marked) and
-``speed_accuracy.png`` (error against seconds per frame, needs matplotlib: ``pip install warp-ao[chart]``) to
-``--out``, and prints the speed-up at equal error: the time the ray tracers need (interpolated along their
-samples curves, log error against log time) to reach the error of the default disk settings, over the disk's time.
+Writes ``speed_accuracy.csv`` (one column per disk setting, blank where the row's visibility ignores it),
+``speed_accuracy.md`` (table sorted by time, Pareto-front rows marked) and ``speed_accuracy.png`` (error against
+seconds per frame, needs matplotlib: ``pip install warp-ao[chart]``) to ``--out``, and prints the speed-up at equal
+error: the time the ray tracers need (interpolated along their samples curves, log error against log time) to
+reach the error of the default disk settings, over the disk's time.
 
     python tools/speed_accuracy.py SCENE.usd --frames 1,24,48 --out docs/figures/scene
     python tools/speed_accuracy.py --demo --out docs/figures/demo
+    python tools/speed_accuracy.py --demo --visibilities microbuffer --resolutions 16 --near-fields "" --out DIR
 """
 
 from __future__ import annotations
@@ -36,24 +46,55 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from warp_ao.occlusion import DiskSettings
 
 FAMILIES = ("disk", "warp", "embree")
 """Method families: the disk method, Warp ray tracing, Embree ray tracing."""
 
 FAMILY_NAMES = {"disk": "disk", "warp": "Warp rays", "embree": "Embree rays"}
 
-DEFAULT_PASSES = (1, 2, 3, 4)
-DEFAULT_REFINES = (1.5, 2.0, 3.0, 4.0, 6.0, math.inf)
+VISIBILITY_NAMES = {"microbuffer": "disk microbuffer", "sum": "disk sum"}
+"""Method column of the disk rows, per :attr:`DiskSettings.visibility`."""
+
+DEFAULT_VISIBILITIES = ("microbuffer", "sum")
+DEFAULT_RESOLUTIONS = (8, 12, 16)
+DEFAULT_MAX_SOLID_ANGLES = (0.05, 0.1, 0.2, math.inf)
+DEFAULT_MICROBUFFER_REFINE = 3.0
+DEFAULT_NEAR_FIELDS = (0.0, 3.0, 6.0)
+DEFAULT_SUM_PASSES = (1, 2)
+DEFAULT_SUM_REFINES = (2.0, 3.0)
 DEFAULT_SHADOW_TERMS = ("form-factor", "listing-14-1")
 DEFAULT_SAMPLES = (4, 8, 16, 32, 64, 128, 256, 512)
 REFERENCE_SEED = 20240601
 SLOW_SECONDS = 0.25
 """Configurations slower than this per frame (warm-up) are timed with at most 3 repeats."""
 SWEEP_SEED = 7
+
+SETTING_FIELDS = (
+    "visibility",
+    "resolution",
+    "passes",
+    "shadow_term",
+    "refine",
+    "max_solid_angle",
+    "near_field",
+    "emitter_side",
+    "leaf_size",
+    "branching",
+    "buried",
+    "combine",
+)
+"""Every :class:`DiskSettings` field, in the order of the CSV columns."""
+
+IGNORED_FIELDS = {"microbuffer": ("passes", "shadow_term", "combine"), "sum": ("resolution",)}
+"""Settings a visibility mode does not read: blank in the CSV, left out of labels, not told apart when deduplicating."""
 
 
 @dataclass
@@ -62,16 +103,14 @@ class Row:
 
     Attributes:
         family: One of :data:`FAMILIES`.
-        label: Human-readable settings.
+        label: Human-readable settings (:func:`disk_label` for disk rows).
         seconds: Warm seconds per frame (mean over frames of the median over repeats).
         mean_abs: Mean absolute error against the reference, pooled over frames and vertices.
         p95: 95th percentile of the absolute error.
         rmse: Root mean square error.
         max: Largest absolute error.
         bias: Mean of result minus reference.
-        passes: Disk passes (disk rows).
-        shadow_term: Disk shadow term (disk rows).
-        refine: Disk refine threshold in bounding radii, ``inf`` for brute force (disk rows).
+        settings: The disk settings (disk rows); None for ray rows.
         samples: Rays per vertex (ray rows).
         default: The default disk settings (``DiskSettings()``).
         pareto: On the Pareto front of all rows (no other row is both faster and more accurate).
@@ -85,12 +124,29 @@ class Row:
     rmse: float = math.nan
     max: float = math.nan
     bias: float = math.nan
-    passes: int | None = None
-    shadow_term: str | None = None
-    refine: float | None = None
+    settings: DiskSettings | None = None
     samples: int | None = None
     default: bool = False
     pareto: bool = False
+
+    def setting(self, name: str):
+        """The disk setting ``name`` (a :data:`SETTING_FIELDS` entry), or None for ray rows and for settings the
+        row's visibility mode ignores (see :data:`IGNORED_FIELDS`)."""
+        if self.settings is None or name in IGNORED_FIELDS.get(self.settings.visibility, ()):
+            return None
+        return getattr(self.settings, name)
+
+    @property
+    def visibility(self) -> str | None:
+        """``"microbuffer"`` or ``"sum"`` for disk rows, None for ray rows."""
+        return self.setting("visibility")
+
+    @property
+    def method(self) -> str:
+        """The table's method column: ``"disk microbuffer"``, ``"disk sum"``, ``"Warp rays"``, ``"Embree rays"``."""
+        if self.settings is not None:
+            return VISIBILITY_NAMES.get(self.settings.visibility, f"disk {self.settings.visibility}")
+        return FAMILY_NAMES[self.family]
 
 
 @dataclass
@@ -256,8 +312,153 @@ def speedup_at_equal_error(disk: Row, curve: Sequence[Row], metric: str = "mean_
 
 
 def parse_list(text: str, kind: Callable = float) -> list:
-    """``"1,2,inf"`` -> ``[1.0, 2.0, inf]`` (``kind`` converts each item)."""
+    """``"1,2,inf"`` -> ``[1.0, 2.0, inf]`` (``kind`` converts each item); ``""`` -> ``[]``."""
     return [kind(item) for item in text.split(",") if item.strip()]
+
+
+def _number(value: float) -> str:
+    return "inf" if math.isinf(value) else f"{value:g}"
+
+
+def canonical(settings: DiskSettings) -> DiskSettings:
+    """``settings`` with the fields its visibility mode ignores set to their defaults: equal when they compute alike."""
+    from warp_ao.occlusion import DiskSettings
+
+    base = DiskSettings()
+    return replace(settings, **{name: getattr(base, name) for name in IGNORED_FIELDS.get(settings.visibility, ())})
+
+
+def is_default(settings: DiskSettings) -> bool:
+    """Whether ``settings`` compute what ``DiskSettings()`` computes."""
+    from warp_ao.occlusion import DiskSettings
+
+    return canonical(settings) == canonical(DiskSettings())
+
+
+def disk_label(settings: DiskSettings) -> str:
+    """Short settings text, e.g. ``"microbuffer 16, refine 3, msa 0.1, near 3"``, ``"sum, 2 passes, form-factor,
+    refine 2"``.
+
+    The microbuffer always names its resolution, ``max_solid_angle`` (msa, steradians) and near field (disk radii);
+    the sum names ``max_solid_angle`` only when finite and the near field only when not the default. Refine ``inf``
+    is "brute force" (every element, so msa no longer matters). Other fields are named where not the default.
+    """
+    from warp_ao.occlusion import DiskSettings
+
+    base = DiskSettings()
+    if settings.visibility == "microbuffer":
+        parts = [f"microbuffer {settings.resolution}"]
+    else:
+        parts = [settings.visibility, f"{settings.passes} pass{'es' if settings.passes > 1 else ''}"]
+        parts.append(settings.shadow_term)
+    if math.isinf(settings.refine):
+        parts.append("brute force")
+    else:
+        parts.append(f"refine {settings.refine:g}")
+        if settings.visibility == "microbuffer" or not math.isinf(settings.max_solid_angle):
+            parts.append(f"msa {_number(settings.max_solid_angle)}")
+    if settings.visibility == "microbuffer" or settings.near_field != base.near_field:
+        parts.append(f"near {settings.near_field:g}")
+    ignored = IGNORED_FIELDS.get(settings.visibility, ())
+    for name in ("emitter_side", "leaf_size", "branching", "buried", "combine"):
+        value = getattr(settings, name)
+        if name not in ignored and value != getattr(base, name):
+            parts.append(f"{name.replace('_', ' ')} {value}")
+    return ", ".join(parts)
+
+
+def disk_grid(
+    *,
+    visibilities: Sequence[str] = DEFAULT_VISIBILITIES,
+    resolutions: Sequence[int] = DEFAULT_RESOLUTIONS,
+    max_solid_angles: Sequence[float] = DEFAULT_MAX_SOLID_ANGLES,
+    microbuffer_refine: float = DEFAULT_MICROBUFFER_REFINE,
+    near_fields: Sequence[float] = DEFAULT_NEAR_FIELDS,
+    brute_force: bool = True,
+    sum_passes: Sequence[int] = DEFAULT_SUM_PASSES,
+    sum_refines: Sequence[float] = DEFAULT_SUM_REFINES,
+    shadow_terms: Sequence[str] = DEFAULT_SHADOW_TERMS,
+    sum_max_solid_angle: float = math.inf,
+    include_default: bool = True,
+) -> list[DiskSettings]:
+    """The disk settings the sweep measures by default, validated and without duplicates (in order).
+
+    Every setting not named here keeps its ``DiskSettings()`` default.
+
+    Args:
+        visibilities: Modes to sweep, of ``"microbuffer"`` and ``"sum"``.
+        resolutions: Microbuffer cells per side; crossed with ``max_solid_angles`` at ``microbuffer_refine``.
+        max_solid_angles: Microbuffer ``max_solid_angle`` values (steradians; ``math.inf`` turns it off).
+        microbuffer_refine: The microbuffer grid's refine threshold (bounding radii).
+        near_fields: Microbuffer near fields (disk radii) at the default resolution and ``max_solid_angle``.
+        brute_force: Also the microbuffer with refine and ``max_solid_angle`` inf (every element).
+        sum_passes: Passes of the sum; crossed with ``sum_refines`` and ``shadow_terms``.
+        sum_refines: Refine thresholds of the sum (``math.inf`` is brute force).
+        shadow_terms: Shadow terms of the sum.
+        sum_max_solid_angle: ``max_solid_angle`` of every sum row (``math.inf``: distance refinement only, as
+            before the criterion existed).
+        include_default: Append ``DiskSettings()`` when the grid misses it (the speed-ups need it).
+
+    Raises:
+        warp_ao.scene.InputError: A setting out of range.
+    """
+    from warp_ao.occlusion import DiskSettings
+
+    base = DiskSettings()
+    grid = []
+    if "microbuffer" in visibilities:
+        mb = base.updated(visibility="microbuffer")
+        grid += [
+            mb.updated(resolution=r, max_solid_angle=m, refine=microbuffer_refine)
+            for r in resolutions
+            for m in max_solid_angles
+        ]
+        grid += [mb.updated(refine=microbuffer_refine, near_field=n) for n in near_fields]
+        if brute_force:
+            grid.append(mb.updated(refine=math.inf, max_solid_angle=math.inf))
+    if "sum" in visibilities:
+        grid += [
+            base.updated(visibility="sum", passes=n, shadow_term=term, refine=r, max_solid_angle=sum_max_solid_angle)
+            for term in shadow_terms
+            for n in sum_passes
+            for r in sum_refines
+        ]
+    unknown = [v for v in visibilities if v not in DEFAULT_VISIBILITIES]
+    if unknown:
+        base.updated(visibility=unknown[0])  # raises the library's message
+    if include_default:
+        grid.append(base)
+    return unique_settings(grid)
+
+
+def default_variants(
+    *,
+    passes: Sequence[int] | None = None,
+    refines: Sequence[float] | None = None,
+    shadow_terms: Sequence[str] | None = None,
+) -> list[DiskSettings]:
+    """The grid of ``DiskSettings()`` with ``passes``, ``refine`` and ``shadow_term`` replaced (None keeps the
+    default's value), validated; what :func:`sweep` measures when given those lists and no ``disk``."""
+    from warp_ao.occlusion import DiskSettings
+
+    base = DiskSettings()
+    return [
+        base.updated(passes=n, refine=r, shadow_term=term)
+        for term in shadow_terms or (base.shadow_term,)
+        for r in refines or (base.refine,)
+        for n in passes or (base.passes,)
+    ]
+
+
+def unique_settings(settings: Sequence[DiskSettings]) -> list[DiskSettings]:
+    """``settings`` without those that compute like an earlier one (see :func:`canonical`), in order."""
+    seen, out = set(), []
+    for s in settings:
+        key = canonical(s)
+        if key not in seen:
+            seen.add(key)
+            out.append(s)
+    return out
 
 
 # --- Measuring ----------------------------------------------------------------------------------------------
@@ -377,11 +578,9 @@ def _score(family: str, label: str, seconds: float, results: list[np.ndarray], r
 def _make_compute(scene, row: Row, seed: int, workers: int) -> tuple[Callable, object]:
     """``(compute, baker)`` for the configuration of ``row``; close the baker when done."""
     from warp_ao.bake import FrameBaker
-    from warp_ao.occlusion import DiskSettings
 
     if row.family == "disk":
-        settings = DiskSettings(passes=row.passes, shadow_term=row.shadow_term, refine=row.refine)
-        baker = FrameBaker(scene, method="disk", settings=settings, workers=workers)
+        baker = FrameBaker(scene, method="disk", settings=row.settings, workers=workers)
         return _baker_compute(baker), baker
     if row.family == "warp":
         baker = FrameBaker(scene, method="raytrace", samples=row.samples, seed=seed, workers=workers)
@@ -422,11 +621,6 @@ def equal_error(rows: Sequence[Row]) -> list[EqualError]:
     return out
 
 
-def disk_label(settings) -> str:
-    refine = "brute force" if math.isinf(settings.refine) else f"refine {settings.refine:g}"
-    return f"{settings.passes} pass{'es' if settings.passes > 1 else ''}, {settings.shadow_term}, {refine}"
-
-
 def frame_times(reader, spec: str | None) -> list[float]:
     """Time codes from a comma list of USD frame specs (``"1,24,48"``, ``"1:48x12"``); default start, middle, end."""
     if spec:
@@ -446,9 +640,10 @@ def sweep(
     reference_samples: int = 1024,
     reference_seed: int = REFERENCE_SEED,
     seed: int = SWEEP_SEED,
-    passes: Sequence[int] = DEFAULT_PASSES,
-    refines: Sequence[float] = DEFAULT_REFINES,
-    shadow_terms: Sequence[str] = DEFAULT_SHADOW_TERMS,
+    disk: Sequence[DiskSettings] | None = None,
+    passes: Sequence[int] | None = None,
+    refines: Sequence[float] | None = None,
+    shadow_terms: Sequence[str] | None = None,
     samples: Sequence[int] = DEFAULT_SAMPLES,
     embree: bool | None = None,
     repeats: int = 5,
@@ -465,10 +660,12 @@ def sweep(
         reference_samples: Rays per vertex of the Warp reference.
         reference_seed: Seed of the reference (the sweep's ray tracers use ``seed``).
         seed: Seed of the swept ray tracers (Warp and Embree draw the same rays for the same seed).
-        passes: Disk passes to sweep (with refines and shadow terms, a grid; the default settings are added
-            when the grid misses them).
-        refines: Disk refine thresholds (bounding radii; ``math.inf`` is brute force).
-        shadow_terms: Disk shadow terms.
+        disk: Disk settings to sweep; None for :func:`disk_grid`'s default grid. ``DiskSettings()`` is added
+            when missing (the speed-ups need it), and settings that compute alike are measured once.
+        passes: With ``refines`` and ``shadow_terms``, and ``disk`` None: sweep instead the grid of
+            ``DiskSettings()`` with these fields replaced (each None keeps the default's value).
+        refines: See ``passes`` (bounding radii; ``math.inf`` is brute force).
+        shadow_terms: See ``passes``.
         samples: Rays per vertex for the ray-tracing families.
         embree: Sweep Embree too; None for whenever embreex is importable.
         repeats: Timed runs per frame and configuration (at most 3 for configurations slower than
@@ -489,6 +686,9 @@ def sweep(
     from warp_ao.usd.reader import StageReader
 
     say = progress or (lambda line: None)
+    if disk is None and (passes, refines, shadow_terms) != (None, None, None):
+        disk = default_variants(passes=passes, refines=refines, shadow_terms=shadow_terms)
+    settings = disk_grid() if disk is None else unique_settings([*disk, DiskSettings()])
     workers = _workers(workers)
     if embree is None:
         embree = embree_available()
@@ -510,37 +710,9 @@ def sweep(
     reference_noise = float(np.mean(np.sqrt(2.0 / math.pi * pooled * (1.0 - pooled) / reference_samples)))
 
     rows: list[Row] = []
-    default = DiskSettings()
     configs = [
-        Row(
-            "disk",
-            disk_label(DiskSettings(passes=n, shadow_term=term, refine=refine)),
-            math.nan,
-            math.nan,
-            math.nan,
-            passes=n,
-            shadow_term=term,
-            refine=refine,
-            default=DiskSettings(passes=n, shadow_term=term, refine=refine) == default,
-        )
-        for term in shadow_terms
-        for refine in refines
-        for n in passes
+        Row("disk", disk_label(s), math.nan, math.nan, math.nan, settings=s, default=is_default(s)) for s in settings
     ]
-    if not any(c.default for c in configs):  # the speed-ups need the default settings
-        configs.append(
-            Row(
-                "disk",
-                disk_label(default),
-                math.nan,
-                math.nan,
-                math.nan,
-                passes=default.passes,
-                shadow_term=default.shadow_term,
-                refine=default.refine,
-                default=True,
-            )
-        )
     for family in ["warp"] + (["embree"] if embree else []):
         configs += [Row(family, f"{n} rays", math.nan, math.nan, math.nan, samples=n) for n in samples]
     for config in configs:
@@ -549,10 +721,10 @@ def sweep(
             seconds, results, _ = _timed(compute, poses, repeats)
         finally:
             baker.close()
-        kw = {k: getattr(config, k) for k in ("passes", "shadow_term", "refine", "samples", "default")}
+        kw = {k: getattr(config, k) for k in ("settings", "samples", "default")}
         row = _score(config.family, config.label, seconds, results, reference, **kw)
         rows.append(row)
-        say(f"{FAMILY_NAMES[row.family]} {row.label}: {row.seconds:.4f} s/frame, mean abs {row.mean_abs:.4f}")
+        say(f"{row.method} {row.label}: {row.seconds:.4f} s/frame, mean abs {row.mean_abs:.4f}")
 
     mark_pareto(rows)
 
@@ -652,10 +824,9 @@ def measure_throughput(baker, pose, samples: int, workers: int, *, embree: bool,
 
 CSV_FIELDS = [
     "family",
+    "method",
     "label",
-    "passes",
-    "shadow_term",
-    "refine",
+    *SETTING_FIELDS,
     "samples",
     "seconds_per_frame",
     "mean_abs",
@@ -666,18 +837,28 @@ CSV_FIELDS = [
     "default",
     "pareto",
 ]
+"""Columns of ``speed_accuracy.csv``: a disk setting is blank for ray rows and where the row's visibility ignores it;
+infinite thresholds are written ``inf``."""
 
 
 def write_csv(rows: Sequence[Row], path: Path) -> Path:
-    """One line per row, sorted by time."""
+    """One line per row, sorted by time (columns: :data:`CSV_FIELDS`)."""
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         writer.writeheader()
         for row in sorted(rows, key=lambda r: r.seconds):
-            d = asdict(row)
-            d["seconds_per_frame"] = d.pop("seconds")
-            d["refine"] = "" if row.refine is None else ("inf" if math.isinf(row.refine) else f"{row.refine:g}")
-            writer.writerow({k: ("" if d.get(k) is None else d[k]) for k in CSV_FIELDS})
+            settings = {k: row.setting(k) for k in SETTING_FIELDS}
+            writer.writerow(
+                {
+                    "family": row.family,
+                    "method": row.method,
+                    "label": row.label,
+                    **{k: "" if v is None else _number(v) if isinstance(v, float) else v for k, v in settings.items()},
+                    "samples": "" if row.samples is None else row.samples,
+                    "seconds_per_frame": row.seconds,
+                    **{k: getattr(row, k) for k in ("mean_abs", "p95", "rmse", "max", "bias", "default", "pareto")},
+                }
+            )
     return path
 
 
@@ -713,13 +894,19 @@ def markdown(result: Sweep) -> str:
         f"Load average (1/5/15 min) before {lb[0]:.2f}/{lb[1]:.2f}/{lb[2]:.2f}, after "
         f"{la[0]:.2f}/{la[1]:.2f}/{la[2]:.2f} on {os.cpu_count()} cores." + _machine_sentence(result.machine),
         "",
+        "Disk settings: *microbuffer N* rasterises occluders into N x N cells per receiver, *sum* adds Bunnell's "
+        "shadow terms over passes; *refine* descends into groups closer than that many bounding radii (*brute "
+        "force*: every element), *msa* (max_solid_angle) also into groups subtending more steradians, *near* "
+        "shadows with exact triangles within that many disk radii. Unnamed settings are DiskSettings() defaults; "
+        "the sum rows use msa inf unless named.",
+        "",
         "| method | settings | s/frame | mean abs | P95 | RMSE | max | Pareto |",
         "|---|---|---:|---:|---:|---:|---:|:---:|",
     ]
     for row in sorted(result.rows, key=lambda r: r.seconds):
         label = row.label + (" (default)" if row.default else "")
         lines.append(
-            f"| {FAMILY_NAMES[row.family]} | {label} | {row.seconds:.4f} | {row.mean_abs:.4f} | {row.p95:.4f} "
+            f"| {row.method} | {label} | {row.seconds:.4f} | {row.mean_abs:.4f} | {row.p95:.4f} "
             f"| {row.rmse:.4f} | {row.max:.4f} | {'**yes**' if row.pareto else ''} |"
         )
     speedups = equal_error_lines(result)
@@ -756,6 +943,57 @@ def _minor_label(value: float, _position=None) -> str:
     return f"{value:g}" if round(mantissa, 6) in (2.0, 5.0) else ""
 
 
+SUM_COLORS = {"form-factor": "tab:green", "listing-14-1": "tab:olive"}
+SUM_MARKERS = {1: "v", 2: "^", 3: "<", 4: ">"}
+
+
+def _disk_groups(rows: Sequence[Row]) -> list[tuple[str, dict, list[Row]]]:
+    """Chart series of the disk rows: ``(legend label, scatter style, rows)``.
+
+    Microbuffer rows are circles in shades of blue, one shade per resolution; sum rows are triangles in greens,
+    one colour per shadow term and one marker per pass count.
+    """
+    from matplotlib import colormaps
+
+    microbuffer = sorted({r.settings.resolution for r in rows if r.settings.visibility == "microbuffer"})
+    blues = colormaps["Blues"]
+    groups = []
+    for i, resolution in enumerate(microbuffer):
+        shade = 0.95 if len(microbuffer) == 1 else 0.45 + 0.5 * i / (len(microbuffer) - 1)
+        group = [r for r in rows if r.settings.visibility == "microbuffer" and r.settings.resolution == resolution]
+        groups.append((f"microbuffer {resolution}", dict(marker="o", color=blues(shade)), group))
+    keys = sorted({(r.settings.shadow_term, r.settings.passes) for r in rows if r.settings.visibility != "microbuffer"})
+    for term, passes in keys:
+        group = [
+            r
+            for r in rows
+            if r.settings.visibility != "microbuffer" and (r.settings.shadow_term, r.settings.passes) == (term, passes)
+        ]
+        style = dict(marker=SUM_MARKERS.get(passes, "d"), color=SUM_COLORS.get(term, "tab:cyan"))
+        groups.append((f"sum, {passes} pass{'es' if passes > 1 else ''}, {term}", style, group))
+    return groups
+
+
+def _tag(settings: DiskSettings) -> str:
+    """A disk point's tag on the chart: what its series (resolution, or passes and shadow term) does not say."""
+    from warp_ao.occlusion import DiskSettings
+
+    base = DiskSettings()
+    if math.isinf(settings.refine):
+        tag = "brute"
+    elif settings.visibility == "microbuffer":
+        tag = _number(settings.max_solid_angle)
+        if settings.refine != DEFAULT_MICROBUFFER_REFINE:
+            tag += f" r{settings.refine:g}"
+    else:
+        tag = f"r{settings.refine:g}"
+        if not math.isinf(settings.max_solid_angle):
+            tag += f" msa {settings.max_solid_angle:g}"
+    if settings.near_field != base.near_field:
+        tag += f" near {settings.near_field:g}"
+    return tag
+
+
 def write_chart(result: Sweep, path: Path) -> Path:
     """Mean error and P95 against seconds per frame (log-log), one series per family, Pareto front drawn.
 
@@ -768,29 +1006,37 @@ def write_chart(result: Sweep, path: Path) -> Path:
         raise ImportError(f"the chart needs matplotlib ({exc}); install it with: pip install warp-ao[chart]") from None
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
+    from matplotlib.lines import Line2D
     from matplotlib.ticker import FuncFormatter
 
     rows = result.rows
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), dpi=90)
-    styles = {
-        ("disk", "form-factor"): dict(marker="o", color="tab:blue", label="disk, form-factor"),
-        ("disk", "listing-14-1"): dict(marker="^", color="tab:green", label="disk, listing 14-1"),
-    }
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.2), dpi=90)
+    groups = _disk_groups([r for r in rows if r.settings is not None])
     for ax, key, name in ((axes[0], "mean_abs", "mean absolute error"), (axes[1], "p95", "P95 absolute error")):
-        for (family, term), style in styles.items():
-            group = [r for r in rows if r.family == family and r.shadow_term == term]
-            if group:
-                brute = [r for r in group if math.isinf(r.refine)]
-                rest = [r for r in group if not math.isinf(r.refine)]
-                ax.scatter([r.seconds for r in rest], [getattr(r, key) for r in rest], s=18, alpha=0.75, **style)
-                ax.scatter(
-                    [r.seconds for r in brute],
-                    [getattr(r, key) for r in brute],
-                    s=30,
-                    facecolors="none",
-                    edgecolors=style["color"],
-                    marker=style["marker"],
-                    label=f"{style['label']}, brute force",
+        for label, style, group in groups:
+            brute = [r for r in group if math.isinf(r.settings.refine)]
+            rest = [r for r in group if not math.isinf(r.settings.refine)]
+            ax.scatter(
+                [r.seconds for r in rest], [getattr(r, key) for r in rest], s=20, alpha=0.8, label=label, **style
+            )
+            ax.scatter(
+                [r.seconds for r in brute],
+                [getattr(r, key) for r in brute],
+                s=34,
+                facecolors="none",
+                edgecolors=style["color"],
+                marker=style["marker"],
+                label=None if rest else label,
+            )
+            for r in group:
+                ax.annotate(
+                    _tag(r.settings),
+                    (r.seconds, getattr(r, key)),
+                    textcoords="offset points",
+                    xytext=(3, -7),
+                    fontsize=5.5,
+                    color=style["color"],
+                    alpha=0.9,
                 )
         for family, color, marker in (("warp", "tab:orange", "s"), ("embree", "tab:red", "D")):
             curve = sorted((r for r in rows if r.family == family), key=lambda r: r.samples)
@@ -843,7 +1089,7 @@ def write_chart(result: Sweep, path: Path) -> Path:
                 edgecolors="black",
                 lw=0.6,
                 zorder=5,
-                label="disk default",
+                label=f"default: {default[0].label}",
             )
         ax.set_xscale("log")
         ax.set_yscale("log")
@@ -853,13 +1099,26 @@ def write_chart(result: Sweep, path: Path) -> Path:
         ax.set_xlabel(f"seconds per frame ({result.workers} threads, warm)")
         ax.set_ylabel(name)
         ax.grid(True, which="both", alpha=0.25)
-    axes[0].legend(fontsize=7, loc="best")
+    handles, labels = axes[0].get_legend_handles_labels()
+    if any(math.isinf(r.settings.refine) for r in rows if r.settings is not None):
+        handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec="grey", label="hollow: brute force"))
+        labels.append("hollow: brute force")
+    fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=5, frameon=False)
+    fig.text(
+        0.99,
+        0.005,
+        "point tags: microbuffer msa (steradians), sum refine r (bounding radii); near = near field (disk radii)",
+        fontsize=6,
+        ha="right",
+        color="grey",
+    )
     fig.suptitle(
         f"{result.scene_name}: {result.receiver_count:,} vertices, error against {result.reference_samples}-ray "
         f"reference",
         fontsize=10,
     )
-    fig.tight_layout()
+    legend_rows = math.ceil(len(labels) / 5)
+    fig.tight_layout(rect=(0, 0.035 * legend_rows + 0.02, 1, 1))
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
@@ -889,9 +1148,63 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reference-samples", type=int, default=1024)
     parser.add_argument("--reference-seed", type=int, default=REFERENCE_SEED)
     parser.add_argument("--seed", type=int, default=SWEEP_SEED, help="seed of the swept ray tracers")
-    parser.add_argument("--passes", default="1,2,3,4")
-    parser.add_argument("--refine", default="1.5,2,3,4,6,inf", help="refine thresholds; inf is brute force")
-    parser.add_argument("--shadow-terms", default=",".join(DEFAULT_SHADOW_TERMS))
+    grid = parser.add_argument_group(
+        "disk grid", 'comma lists; an empty list ("") drops that part of the grid; DiskSettings() is always swept'
+    )
+    grid.add_argument(
+        "--visibilities",
+        default=",".join(DEFAULT_VISIBILITIES),
+        help="disk visibility modes to sweep (default %(default)s)",
+    )
+    grid.add_argument(
+        "--resolutions",
+        default=",".join(map(str, DEFAULT_RESOLUTIONS)),
+        help="microbuffer cells per side, 2 to 16, crossed with --max-solid-angles (default %(default)s)",
+    )
+    grid.add_argument(
+        "--max-solid-angles",
+        default=",".join(map(_number, DEFAULT_MAX_SOLID_ANGLES)),
+        help="microbuffer max_solid_angle values in steradians, inf turns it off (default %(default)s)",
+    )
+    grid.add_argument(
+        "--microbuffer-refine",
+        type=float,
+        default=DEFAULT_MICROBUFFER_REFINE,
+        help="refine threshold (bounding radii) of the microbuffer rows (default %(default)s)",
+    )
+    grid.add_argument(
+        "--near-fields",
+        default=",".join(map(_number, DEFAULT_NEAR_FIELDS)),
+        help="microbuffer near fields in disk radii, at the default resolution and max_solid_angle "
+        "(default %(default)s)",
+    )
+    grid.add_argument(
+        "--brute-force",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also the brute-force microbuffer: refine and max_solid_angle inf (default on)",
+    )
+    grid.add_argument(
+        "--sum-passes",
+        default=",".join(map(str, DEFAULT_SUM_PASSES)),
+        help="passes of the sum, crossed with --sum-refines and --shadow-terms (default %(default)s)",
+    )
+    grid.add_argument(
+        "--sum-refines",
+        default=",".join(map(_number, DEFAULT_SUM_REFINES)),
+        help="refine thresholds of the sum in bounding radii, inf is brute force (default %(default)s)",
+    )
+    grid.add_argument(
+        "--shadow-terms",
+        default=",".join(DEFAULT_SHADOW_TERMS),
+        help="shadow terms of the sum (default %(default)s)",
+    )
+    grid.add_argument(
+        "--sum-max-solid-angle",
+        type=float,
+        default=math.inf,
+        help="max_solid_angle of every sum row; inf (default) refines by distance only",
+    )
     parser.add_argument("--samples", default=",".join(map(str, DEFAULT_SAMPLES)), help="rays per vertex")
     parser.add_argument("--no-embree", action="store_true", help="skip Embree even when embreex is installed")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per frame and configuration")
@@ -900,6 +1213,23 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if (args.scene is None) == (not args.demo):
         parser.error("give a scene or --demo (not both)")
+    from warp_ao.scene import InputError
+
+    try:
+        disk = disk_grid(
+            visibilities=[v.strip() for v in args.visibilities.split(",") if v.strip()],
+            resolutions=parse_list(args.resolutions, int),
+            max_solid_angles=parse_list(args.max_solid_angles),
+            microbuffer_refine=args.microbuffer_refine,
+            near_fields=parse_list(args.near_fields),
+            brute_force=args.brute_force,
+            sum_passes=parse_list(args.sum_passes, int),
+            sum_refines=parse_list(args.sum_refines),
+            shadow_terms=[s.strip() for s in args.shadow_terms.split(",") if s.strip()],
+            sum_max_solid_angle=args.sum_max_solid_angle,
+        )
+    except (InputError, ValueError) as exc:
+        parser.error(str(exc))
 
     import warp as wp
 
@@ -921,9 +1251,7 @@ def main(argv: list[str] | None = None) -> int:
             reference_samples=args.reference_samples,
             reference_seed=args.reference_seed,
             seed=args.seed,
-            passes=parse_list(args.passes, int),
-            refines=parse_list(args.refine, float),
-            shadow_terms=[s.strip() for s in args.shadow_terms.split(",") if s.strip()],
+            disk=disk,
             samples=parse_list(args.samples, int),
             embree=False if args.no_embree else None,
             repeats=args.repeats,

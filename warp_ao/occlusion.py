@@ -92,7 +92,7 @@ class DiskSettings:
     leaf_size: int = 4
     branching: int = 4
     buried: bool = True
-    near_field: float = 3.0
+    near_field: float = 4.0
     combine: str = "last"
     max_solid_angle: float = 0.1
 

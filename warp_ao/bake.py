@@ -5,10 +5,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -25,6 +28,19 @@ METHODS = ("disk", "raytrace", "embree")
 DISPLAY_COLORS = ("ao", "none")
 """What ``primvars:displayColor`` shows: the accessibility as grey, or nothing (not authored)."""
 
+PARALLEL_MODES = ("auto", "frames", "threads")
+"""How ``workers`` are used: frame chunks in worker processes, or each launch sharded across threads; ``auto``
+picks frames for an animated scene on the CPU with at least two frames per worker and at least
+:data:`MIN_FRAME_PARALLEL_WORK` element-frames, threads otherwise."""
+
+PRIMVARS = {
+    "primvars:ao": ("float[]", "vertex"),
+    "primvars:bentNormal": ("normal3f[]", "vertex"),
+    "primvars:displayColor": ("color3f[]", "vertex"),
+}
+"""Sdf value type name and interpolation of every primvar :meth:`FrameBaker.primvars` may return; a new output
+adds its entry here and its array in :meth:`FrameBaker.primvars`."""
+
 
 @dataclass
 class BakeSummary:
@@ -40,7 +56,13 @@ class BakeSummary:
         method: ``"disk"`` or ``"raytrace"``.
         stage_seconds: Accumulated seconds per stage: ``pose`` (reading USD), ``points`` (skinning and transforms),
             ``elements`` (elements and hierarchy refit), ``occlusion`` (passes or rays), ``author`` (time samples),
-            ``save``.
+            ``save``; a chunked bake adds ``bake`` (pose to primvars in the workers, all processes summed) and
+            ``merge`` (chunks into the output).
+        parallel: ``"threads"`` or ``"frames"``, or ``"dask"`` with a scheduler.
+        workers: Per worker process started for this bake: its pid, its start-up seconds and any kernel module
+            it compiled (none when the kernel cache is warm).
+        resumed_frames: Frames taken from the chunks of an earlier run (``resume``).
+        worker_restarts: Times the local worker pool broke (a worker died) and was replaced.
     """
 
     output_path: str
@@ -51,6 +73,10 @@ class BakeSummary:
     seconds_per_frame: float
     method: str
     stage_seconds: dict[str, float] = field(default_factory=dict)
+    parallel: str = "threads"
+    workers: list[dict] = field(default_factory=list)
+    resumed_frames: int = 0
+    worker_restarts: int = 0
 
     def line(self) -> str:
         """One-line summary for the CLI."""
@@ -146,6 +172,32 @@ class FrameBaker:
             offset += n
         return out
 
+    def primvars(
+        self, pose, *, bent_normals: bool = True, display_color: str = "ao"
+    ) -> dict[str, dict[str, np.ndarray]]:
+        """Bake one frame into the primvars to author.
+
+        Args:
+            pose: The frame's :class:`warp_ao.scene.FramePose`.
+            bent_normals: Include ``primvars:bentNormal``.
+            display_color: ``"ao"`` includes ``primvars:displayColor`` (grey levels of the accessibility, [n, 3])
+                on meshes without one of their own.
+
+        Returns:
+            Per target mesh prim path: {attribute name (a key of :data:`PRIMVARS`): float32 array, shape
+            [point_count] or [point_count, 3]}.
+        """
+        out = {}
+        for index, accessibility, bent in self.frame(pose):
+            mesh = self.scene.meshes[index]
+            values = {"primvars:ao": accessibility}
+            if bent_normals:
+                values["primvars:bentNormal"] = bent
+            if display_color == "ao" and not mesh.has_display_color:
+                values["primvars:displayColor"] = np.repeat(np.asarray(accessibility, np.float32)[:, None], 3, axis=1)
+            out[mesh.path] = values
+        return out
+
     def _raytrace(self, host_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._tracer is None:
             if self.method == "embree":
@@ -169,9 +221,57 @@ class FrameBaker:
         self.disk.close()
 
 
+def author(layer, primvars: dict[str, dict[str, np.ndarray]], time: float | None) -> None:
+    """Author one frame's :meth:`FrameBaker.primvars` into an output layer at ``time`` (None: default values)."""
+    for prim_path, values in primvars.items():
+        for name, array in values.items():
+            sdf_type, interpolation = PRIMVARS[name]
+            layer.set_primvar(prim_path, name, sdf_type, interpolation, time, array)
+
+
+def default_chunk_size(frame_count: int, workers: int) -> int:
+    """Frames per chunk: about eight chunks per worker (so the last chunks balance), at most 16 frames (bounding
+    the memory of a chunk and the work a killed worker loses)."""
+    return int(min(16, max(1, math.ceil(frame_count / (8 * max(1, workers))))))
+
+
+MIN_FRAME_PARALLEL_WORK = 500_000
+"""Element-frames (elements times frames) from which ``parallel="auto"`` bakes frame chunks in worker processes.
+
+Measured with ``tools/workers.py`` on 2 cores (bake wall time, speed-up over one worker): the 5k-vertex demo at 48
+frames (246k element-frames) gains 1.6x either way; CesiumMan at 48 frames (157k) 1.7x with threads, 1.4x with
+processes; the demo at 240 frames (1.2M) 2.1x with processes, 1.75x with threads. A worker process costs about
+0.5 s to start (Python, Warp, its baker), which only a long enough bake pays back; below that, sharding every
+launch across threads is as fast or faster."""
+
+
+def choose_parallel(
+    parallel: str, *, workers: int, frame_count: int, static: bool, device: str, elements: int | None = None
+) -> str:
+    """``"frames"`` or ``"threads"`` for ``parallel="auto"`` (see :data:`PARALLEL_MODES`).
+
+    Args:
+        parallel: One of :data:`PARALLEL_MODES`.
+        workers: Cores to use.
+        frame_count: Frames to bake.
+        static: True for a fully static scene (one evaluation).
+        device: Warp device.
+        elements: Element count; when given, bakes under :data:`MIN_FRAME_PARALLEL_WORK` keep to threads.
+    """
+    if parallel not in PARALLEL_MODES:
+        raise InputError(f"unknown parallel mode {parallel!r}; choose from {', '.join(PARALLEL_MODES)}")
+    if parallel != "auto":
+        return parallel
+    # Frame chunks need a CPU device (one GPU gains nothing from several processes), enough frames per worker, and
+    # enough work to pay for starting the worker processes.
+    cpu = str(device).startswith("cpu")
+    big = elements is None or elements * frame_count >= MIN_FRAME_PARALLEL_WORK
+    return "frames" if workers >= 2 and cpu and not static and frame_count >= 2 * workers and big else "threads"
+
+
 def bake(
     input_path: str | os.PathLike,
-    output_path: str | os.PathLike,
+    output_path: str | os.PathLike | None,
     *,
     frames: str | None = None,
     meshes: list[str] | None = None,
@@ -188,17 +288,24 @@ def bake(
     bent_normals: bool = True,
     display_color: str = "ao",
     workers: int | None = None,
+    parallel: str = "auto",
+    chunk_size: int | None = None,
+    chunk_output: str | os.PathLike | None = None,
+    resume: bool = False,
+    scheduler: str | None = None,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
 ) -> BakeSummary:
     """Bake accessibility (``primvars:ao``) and bent normals for an animated USD stage.
 
     The input is never modified: the output is a new layer that sublayers it and authors overs with one time
-    sample per frame, written under a temporary name and renamed when complete.
+    sample per frame, written under a temporary name and renamed when complete. Frames are written as they finish
+    (the layer is saved after every chunk), so memory stays flat however long the animation.
 
     Args:
         input_path: Input USD file (``.usd``, ``.usda``, ``.usdc``, ``.usdz``).
-        output_path: Output layer; ``.usdc``/``.usd`` is binary, ``.usda`` text.
+        output_path: Output layer; ``.usdc``/``.usd`` is binary, ``.usda`` text. May be None with ``chunk_output``
+            (a farm job that only writes its chunks; ``warp-ao stitch`` combines them).
         frames: USD frame spec (``"1:48"``, ``"101:109x2"``); default the stage's start to end in steps of 1.
         meshes: Prim paths to bake (meshes or their ancestors); default all. Every mesh occludes regardless.
         method: ``"disk"`` (the hierarchy of disk elements), ``"raytrace"`` (Warp rays) or ``"embree"`` (the same
@@ -216,21 +323,37 @@ def bake(
         bent_normals: Also author ``primvars:bentNormal``.
         display_color: ``"ao"`` also authors ``primvars:displayColor`` as grey levels of the accessibility (on
             meshes whose input has no displayColor of its own, which is never replaced); ``"none"`` does not.
-        workers: Threads per launch; default every core.
+        workers: Cores to use; default every core. With a Dask scheduler: the LocalCluster's worker count.
+        parallel: ``"frames"`` (chunks of frames in worker processes), ``"threads"`` (each launch sharded across
+            threads) or ``"auto"`` (see :data:`PARALLEL_MODES`). Both give bitwise-identical values.
+        chunk_size: Frames per chunk; default :func:`default_chunk_size`.
+        chunk_output: Keep the chunk layers in this folder (default: a hidden folder beside the output, removed
+            when the bake succeeds).
+        resume: Reuse the complete, verified chunks of an interrupted bake with the same settings and input.
+        scheduler: Run chunks as tasks on a Dask cluster: a scheduler address, or ``"local"`` for a LocalCluster
+            of ``workers`` processes on this machine (needs ``pip install warp-ao[distributed]``).
         device: Warp device (``"cpu"``, ``"cuda:0"``).
-        progress: Called as ``progress(frames_done, frame_count)`` after each frame.
+        progress: Called as ``progress(frames_done, frame_count)`` as frames are written.
 
     Returns:
         A :class:`BakeSummary`.
 
     Raises:
-        InputError: Bad input (file, frames, mesh paths, influences, NaN/inf); no output is left behind.
+        InputError: Bad input (file, frames, mesh paths, influences, NaN/inf, scheduler, chunk folder); no output
+            is left behind.
     """
     from warp_ao.usd.reader import StageReader
     from warp_ao.usd.writer import OutputLayer, check_output_path
 
     started = time.perf_counter()
-    check_output_path(output_path, input_path)
+    if output_path is None and chunk_output is None:
+        raise InputError("give an output layer, a chunk folder, or both")
+    if output_path is not None:
+        check_output_path(output_path, input_path)
+    if chunk_output is not None and Path(chunk_output).exists() and not Path(chunk_output).is_dir():
+        raise InputError(f"chunk output {chunk_output} exists and is not a folder")
+    if chunk_size is not None and chunk_size < 1:
+        raise InputError(f"chunk size must be at least 1, got {chunk_size}")
     settings = (settings or DiskSettings()).updated(
         passes=passes,
         shadow_term=shadow_term,
@@ -241,55 +364,125 @@ def bake(
     )
     if display_color not in DISPLAY_COLORS:
         raise InputError(f"unknown display color {display_color!r}; choose from {', '.join(DISPLAY_COLORS)}")
-    reader = StageReader(input_path, mesh_paths=meshes)
-    times = reader.frames(frames)
-    scene = reader.scene
-    baker = FrameBaker(
-        scene, method=method, settings=settings, samples=samples, seed=seed, workers=workers, device=device
+    if method not in METHODS:
+        raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    workers = workers or default_workers()
+    from warp_ao.distribute import BakeJob, LocalPool, input_stamp, load_kernels
+
+    job = BakeJob(
+        input_path=str(Path(input_path).resolve()),
+        meshes=tuple(meshes) if meshes else None,
+        method=method,
+        settings=settings,
+        samples=samples,
+        seed=seed,
+        bent_normals=bent_normals,
+        display_color=display_color,
+        device=device,
+        threads=1,
     )
-    recorded = {
-        "warp_ao_version": __version__,
-        "method": method,
-        "frames": frames or f"{times[0]:g}:{times[-1]:g}",
-        "bent_normals": bent_normals,
-        "display_color": display_color,
-    }
-    if method == "disk":
-        # JSON has no infinity: write it as the string "inf".
-        recorded.update(
-            {k: (v if not isinstance(v, float) or np.isfinite(v) else "inf") for k, v in asdict(settings).items()}
-        )
-    else:
-        recorded.update(samples=samples, seed=seed)
-    # Nothing moves in a fully static scene: one evaluation, written as the default value (no time samples).
-    static = all(m.is_static for m in scene.meshes)
-    recorded["static"] = static
-    layer = OutputLayer(output_path, input_path, scene, settings=recorded)
-    stage_seconds = {"pose": 0.0, "author": 0.0, "save": 0.0}
+    pool = None
     try:
+        reader = StageReader(input_path, mesh_paths=meshes)
+        times = reader.frames(frames)
+        scene = reader.scene
+        recorded = {
+            "warp_ao_version": __version__,
+            "method": method,
+            "frames": frames or f"{times[0]:g}:{times[-1]:g}",
+            "bent_normals": bent_normals,
+            "display_color": display_color,
+        }
+        if method == "disk":
+            # JSON has no infinity: write it as the string "inf".
+            recorded.update(
+                {k: (v if not isinstance(v, float) or np.isfinite(v) else "inf") for k, v in asdict(settings).items()}
+            )
+        else:
+            recorded.update(samples=samples, seed=seed)
+        # Nothing moves in a fully static scene: one evaluation, written as the default value (no time samples).
+        static = all(m.is_static for m in scene.meshes)
+        recorded["static"] = static
+        if static:
+            times = times[:1]
+        mode = choose_parallel(
+            parallel,
+            workers=workers,
+            frame_count=len(times),
+            static=static,
+            device=device,
+            elements=scene.vertex_count,
+        )
+        if mode == "frames" and scheduler is None and workers >= 2:
+            # Kernels are compiled (or loaded) here, once; then the worker processes start, each reading the stage
+            # and building its baker from the kernel cache while this process builds its own.
+            load_kernels(method, device=device)
+            pool = LocalPool(workers - 1, dataclasses.replace(job, input_stamp=input_stamp(input_path)), scene)
+        size = chunk_size or default_chunk_size(len(times), workers if mode == "frames" or scheduler else 1)
+        chunked = mode == "frames" or chunk_output is not None or resume or scheduler is not None
+        if not chunked:
+            layer = OutputLayer(output_path, input_path, scene, settings=recorded)
+            return _bake_serial(
+                reader, layer, times, scene, started=started, static=static, chunk_size=size, progress=progress,
+                baker_options=dict(method=method, settings=settings, samples=samples, seed=seed, workers=workers,
+                                   device=device),
+                primvar_options=dict(bent_normals=bent_normals, display_color=display_color),
+            )  # fmt: skip
+        from warp_ao.distribute import run_chunked
+
+        job = dataclasses.replace(
+            job,
+            input_stamp=input_stamp(input_path),
+            threads=1 if mode == "frames" or scheduler else workers,
+            recorded={k: v for k, v in recorded.items() if k != "frames"},
+            static=static,
+        )
+        summary = run_chunked(
+            job,
+            reader,
+            times,
+            output_path=output_path,
+            output_settings=recorded,
+            chunk_output=chunk_output,
+            chunk_size=size,
+            resume=resume,
+            scheduler=scheduler,
+            workers=workers,
+            pool=pool,
+            progress=progress,
+        )
+        pool = None  # run_chunked owns and stops it
+        summary.parallel = "dask" if scheduler else mode
+    finally:
+        if pool is not None:
+            pool.shutdown(terminate=True)
+    summary.seconds = time.perf_counter() - started
+    return summary
+
+
+def _bake_serial(
+    reader, layer, times, scene, *, started, static, chunk_size, progress, baker_options, primvar_options
+) -> BakeSummary:
+    """Every frame in this process, launches sharded across threads; the layer is saved every ``chunk_size``."""
+    stage_seconds = {"pose": 0.0, "author": 0.0, "save": 0.0}
+    baker = None
+    try:
+        baker = FrameBaker(scene, **baker_options)
         loop_start = time.perf_counter()
-        for done, t in enumerate(times[:1] if static else times, start=1):
+        for done, t in enumerate(times, start=1):
             t0 = time.perf_counter()
             pose = reader.pose(t)
             t1 = time.perf_counter()
-            results = baker.frame(pose)
+            primvars = baker.primvars(pose, **primvar_options)
             t2 = time.perf_counter()
-            when = None if static else t
-            for index, accessibility, bent in results:
-                path = scene.meshes[index].path
-                layer.set_ao(path, when, accessibility)
-                if bent_normals:
-                    layer.set_bent_normal(path, when, bent)
-                if display_color == "ao" and not scene.meshes[index].has_display_color:
-                    layer.set_display_color(path, when, accessibility)
-            t3 = time.perf_counter()
+            author(layer, primvars, None if static else t)
+            if done % chunk_size == 0 and done < len(times):
+                layer.save()  # saved samples are file-backed: memory stays flat
             stage_seconds["pose"] += t1 - t0
-            stage_seconds["author"] += t3 - t2
+            stage_seconds["author"] += time.perf_counter() - t2
             if progress is not None:
-                progress(done, 1 if static else len(times))
+                progress(done, len(times))
         loop_seconds = time.perf_counter() - loop_start
-        if static:
-            times = times[:1]
         t4 = time.perf_counter()
         written = layer.commit()
         stage_seconds["save"] = time.perf_counter() - t4
@@ -297,7 +490,8 @@ def bake(
         layer.discard()
         raise
     finally:
-        baker.close()
+        if baker is not None:
+            baker.close()
     stage_seconds.update(baker.stage_seconds)
     return BakeSummary(
         output_path=str(written),
@@ -306,6 +500,6 @@ def bake(
         element_count=scene.vertex_count,
         seconds=time.perf_counter() - started,
         seconds_per_frame=loop_seconds / len(times),
-        method=method,
+        method=baker.method,
         stage_seconds=stage_seconds,
     )

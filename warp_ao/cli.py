@@ -1,4 +1,4 @@
-"""The ``warp-ao`` command line: ``bake``, ``info``, ``compare``, ``preview``, ``report`` and ``demo``.
+"""The ``warp-ao`` command line: ``bake``, ``stitch``, ``info``, ``compare``, ``preview``, ``report`` and ``demo``.
 
 Every failure of the input is one line on stderr and exit status 1; no traceback, no output file.
 Set ``WARP_AO_TRACEBACK=1`` to see the traceback of an unexpected internal error.
@@ -44,7 +44,7 @@ _refine = _at_least(1.0, "bounding radii")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from warp_ao.bake import DISPLAY_COLORS, METHODS
+    from warp_ao.bake import DISPLAY_COLORS, METHODS, PARALLEL_MODES
     from warp_ao.occlusion import EMITTER_SIDES, SHADOW_TERMS, DiskSettings
 
     parser = argparse.ArgumentParser(
@@ -56,7 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     bake = commands.add_parser("bake", help="bake primvars:ao and primvars:bentNormal", formatter_class=fmt)
     bake.add_argument("input", metavar="INPUT", help="input USD file (never modified)")
-    bake.add_argument("-o", "--output", required=True, metavar="OUTPUT", help="output layer (.usdc, .usda, .usd)")
+    bake.add_argument(
+        "-o", "--output", metavar="OUTPUT", help="output layer (.usdc, .usda, .usd); optional with --chunk-output"
+    )
     bake.add_argument(
         "--frames", metavar="SPEC", help="USD frame spec such as 1:48 or 101:109x2 (default: stage range)"
     )
@@ -92,9 +94,38 @@ def build_parser() -> argparse.ArgumentParser:
         default="ao",
         help="author primvars:displayColor from the result (never over the asset's own displayColor)",
     )
-    bake.add_argument("--workers", type=_positive_int, default=None, help="threads per launch (default: every core)")
+    bake.add_argument(
+        "--workers", type=_positive_int, default=None, help="cores to use, or Dask LocalCluster workers (default: all)"
+    )
+    bake.add_argument(
+        "--parallel",
+        choices=PARALLEL_MODES,
+        default="auto",
+        help="frames: chunks of frames in worker processes; threads: each launch split across threads; "
+        "auto: frames when every worker gets 2 or more frames of an animated scene",
+    )
+    bake.add_argument("--chunk-size", type=_positive_int, default=None, help="frames per chunk (default: automatic)")
+    bake.add_argument(
+        "--chunk-output", metavar="DIR", help="write (and keep) one layer per chunk here; combine with 'warp-ao stitch'"
+    )
+    bake.add_argument("--resume", action="store_true", help="reuse the verified chunks of an interrupted bake")
+    bake.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run chunks on a Dask cluster (tcp://host:port), or 'local' for a LocalCluster of --workers processes",
+    )
     bake.add_argument("--device", default="cpu", help="Warp device")
     bake.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+
+    stitch = commands.add_parser(
+        "stitch", help="combine the chunks of 'bake --chunk-output DIR' into one layer", formatter_class=fmt
+    )
+    stitch.add_argument("chunks", metavar="DIR", help="chunk folder")
+    stitch.add_argument("-o", "--output", required=True, metavar="OUTPUT", help="output layer (.usdc, .usda, .usd)")
+    stitch.add_argument(
+        "--frames", metavar="SPEC", help="frames the chunks must cover (default: the input stage's range)"
+    )
+    stitch.add_argument("--quiet", action="store_true", help="no summary")
 
     info = commands.add_parser(
         "info", help="list meshes, skeletons and the frame range; what a baked output holds", formatter_class=fmt
@@ -153,6 +184,8 @@ def _progress_bar(enabled: bool):
 def _run_bake(args) -> int:
     from warp_ao.bake import bake
 
+    if args.output is None and args.chunk_output is None:
+        raise InputError("give -o OUTPUT, --chunk-output DIR (farm jobs, combined by 'warp-ao stitch'), or both")
     show_bar = not args.quiet and sys.stderr.isatty()
     progress, close = _progress_bar(show_bar)
     try:
@@ -173,6 +206,11 @@ def _run_bake(args) -> int:
             bent_normals=not args.no_bent_normal,
             display_color=args.display_color,
             workers=args.workers,
+            parallel=args.parallel,
+            chunk_size=args.chunk_size,
+            chunk_output=args.chunk_output,
+            resume=args.resume,
+            scheduler=args.scheduler,
             device=args.device,
             progress=progress,
         )
@@ -180,6 +218,15 @@ def _run_bake(args) -> int:
         close()
     if not args.quiet:
         print(summary.line())
+    return 0
+
+
+def _run_stitch(args) -> int:
+    from warp_ao.usd.chunks import stitch
+
+    written, frame_count, chunk_count = stitch(args.chunks, args.output, frames=args.frames)
+    if not args.quiet:
+        print(f"stitched {chunk_count} chunks ({frame_count} frames) to {written}")
     return 0
 
 
@@ -279,6 +326,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "bake":
             return _run_bake(args)
+        if args.command == "stitch":
+            return _run_stitch(args)
         if args.command == "info":
             return _run_info(args)
         if args.command == "compare":

@@ -2,12 +2,20 @@
 
 The layer is authored through Sdf (no second composition of the input) under a temporary name in the output's
 folder and renamed over the output only when it is complete, so an interrupted bake leaves no partial file.
+
+Memory stays flat however long the animation: the layer is always a crate (``.usdc``) file while it is written,
+and :meth:`OutputLayer.save` writes the samples so far into it; USD's crate layers read saved values back from the
+file on demand, so they no longer sit in memory (measured: 1,000 frames of 5k vertices grow the process by ~5 MB
+when saved every 24 frames, by ~150 MB when saved once). A ``.usda`` output is exported from that crate file when
+it is committed; the text writer holds every sample while it exports (measured: +137 MB for those 1,000 frames),
+so long bakes should write ``.usdc``.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -47,8 +55,13 @@ class OutputLayer:
     def __init__(self, output_path, input_path, scene: Scene, *, settings: dict | None = None):
         self.output_path = check_output_path(output_path, input_path)
         out = self.output_path
-        self._temp_path = out.with_name(f".{out.stem}.tmp-{os.getpid()}{out.suffix}")
-        layer = Sdf.Layer.CreateNew(str(self._temp_path))
+        # Always a crate file while writing (saved values become file-backed); .usda is exported on commit.
+        self._text = out.suffix.lower() == ".usda"
+        # Unique per layer, so that a retried chunk in the same process never meets a layer still in USD's registry.
+        tag = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self._temp_path = out.with_name(f".{out.stem}.tmp-{tag}{out.suffix}")
+        self._crate_path = out.with_name(f".{out.stem}.tmp-{tag}.usdc") if self._text else self._temp_path
+        layer = Sdf.Layer.CreateNew(str(self._crate_path))
         if layer is None:
             raise InputError(f"cannot create output layer {out}")
         self.layer = layer
@@ -76,11 +89,39 @@ class OutputLayer:
         key = (prim_path, name)
         spec = self._attributes.get(key)
         if spec is None:
+            if isinstance(type_name, str):
+                type_name = Sdf.ValueTypeNames.Find(type_name)
             prim = Sdf.CreatePrimInLayer(self.layer, Sdf.Path(prim_path))
-            spec = Sdf.AttributeSpec(prim, name, type_name)
-            spec.SetInfo("interpolation", interpolation)
+            spec = prim.attributes.get(name) or Sdf.AttributeSpec(prim, name, type_name)
+            if spec.typeName != type_name:
+                raise InputError(f"{prim_path}.{name} is {spec.typeName}, not {type_name}")
+            if interpolation:
+                spec.SetInfo("interpolation", interpolation)
             self._attributes[key] = spec
         return spec
+
+    def set_primvar(
+        self, prim_path: str, name: str, sdf_type: str, interpolation: str, time: float | None, values
+    ) -> None:
+        """Author any array primvar at ``time`` (None: the default value).
+
+        Args:
+            prim_path: Mesh prim path.
+            name: Attribute name with its namespace, e.g. ``"primvars:ao"``.
+            sdf_type: Sdf value type name of an array type, e.g. ``"float[]"``, ``"color3f[]"``, ``"normal3f[]"``.
+            interpolation: Primvar interpolation (``"vertex"``, ``"constant"``, ...).
+            time: USD time code.
+            values: Numpy array (converted to the type's float32 element type, shape [n] or [n, k]) or a Vt array.
+        """
+        spec = self._attribute(prim_path, name, sdf_type, interpolation)
+        if isinstance(values, np.ndarray):
+            vt_class = spec.typeName.type.pythonClass
+            # Vt array classes name their element type: IntArray, DoubleArray, Vec3dArray, FloatArray, Vec3fArray...
+            kind = vt_class.__name__
+            double = "Double" in kind or kind.endswith("dArray")
+            dtype = np.int32 if "Int" in kind else np.float64 if double else np.float32
+            values = vt_class.FromNumpy(np.ascontiguousarray(values, dtype=dtype))
+        self._set(spec, time, values)
 
     def set_ao(self, prim_path: str, time: float | None, accessibility: np.ndarray) -> None:
         """Author ``primvars:ao`` (float[], vertex) at ``time`` (None: the default value).
@@ -123,17 +164,30 @@ class OutputLayer:
         else:
             self.layer.SetTimeSample(spec.path, float(time), value)
 
-    def commit(self) -> Path:
-        """Save the layer and rename it over the output path."""
+    def save(self) -> None:
+        """Write the samples so far to the temporary crate file, which makes them file-backed (memory stays flat)."""
         if not self.layer.Save():
             self.discard()
             raise InputError(f"could not save {self.output_path}")
+
+    def commit(self) -> Path:
+        """Save the layer and rename it over the output path."""
+        self.save()
+        if self._text and not self.layer.Export(str(self._temp_path)):
+            self.discard()
+            raise InputError(f"could not save {self.output_path}")
         os.replace(self._temp_path, self.output_path)
+        self._remove(self._crate_path)
         return self.output_path
 
     def discard(self) -> None:
-        """Remove the temporary file, leaving no output behind."""
+        """Remove the temporary files, leaving no output behind."""
+        self._remove(self._temp_path)
+        self._remove(self._crate_path)
+
+    @staticmethod
+    def _remove(path: Path) -> None:
         try:
-            self._temp_path.unlink()
+            path.unlink()
         except FileNotFoundError:
             pass

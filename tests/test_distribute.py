@@ -1,0 +1,233 @@
+"""Scaling out: worker processes, Dask, farm chunks and stitch, killed workers, resume; all bitwise equal to serial.
+
+Every address stays on loopback; every cluster is closed by the test that starts it.
+"""
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Sdf
+
+import warp_ao
+from warp_ao.bake import choose_parallel, default_chunk_size
+from warp_ao.cli import main
+from warp_ao.scenes.demo import write_demo
+from warp_ao.usd.reader import read_baked_primvar
+
+PRIMVARS = ("ao", "bentNormal", "displayColor")
+FRAMES = 8
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory) -> Path:
+    """A small demo: ~800 vertices, 8 frames."""
+    return write_demo(tmp_path_factory.mktemp("demo") / "demo.usda", frames=FRAMES, detail=0.4)
+
+
+@pytest.fixture(scope="module")
+def serial(demo, tmp_path_factory) -> Path:
+    """The reference: one process, one thread, no chunks."""
+    out = tmp_path_factory.mktemp("serial") / "serial.usdc"
+    summary = warp_ao.bake(demo, out, workers=1)
+    assert summary.parallel == "threads" and summary.frame_count == FRAMES
+    return out
+
+
+def assert_identical(got: Path, expected: Path) -> None:
+    """Same meshes, same time samples and bitwise-equal values of every baked primvar."""
+    for name in PRIMVARS:
+        a, b = read_baked_primvar(got, name), read_baked_primvar(expected, name)
+        assert a.keys() == b.keys(), f"{name}: meshes differ"
+        for mesh in b:
+            assert sorted(a[mesh]) == sorted(b[mesh]), f"{name} {mesh}: time samples differ"
+            for t in b[mesh]:
+                np.testing.assert_array_equal(a[mesh][t], b[mesh][t], err_msg=f"{name} {mesh} at {t}")
+
+
+def assert_one_clean_layer(out: Path, demo: Path) -> None:
+    layer = Sdf.Layer.FindOrOpen(str(out))
+    assert [str((out.parent / p).resolve()) for p in layer.subLayerPaths] == [str(demo.resolve())]
+    assert all(spec.specifier == Sdf.SpecifierOver for spec in layer.rootPrims)
+    leftovers = [p.name for p in out.parent.iterdir() if "tmp" in p.name or p.name.endswith(".chunks")]
+    assert not leftovers, f"temporary files or chunk folders left: {leftovers}"
+
+
+@pytest.mark.parametrize(
+    ("parallel", "workers", "frames", "static", "device", "elements", "expected"),
+    [
+        ("auto", 2, 240, False, "cpu", 5133, "frames"),  # the demo, 240 frames
+        ("auto", 2, 48, False, "cpu", 5133, "threads"),  # 48 frames: too little work to pay for starting processes
+        ("auto", 2, 3, False, "cpu", 10**6, "threads"),  # fewer than 2 frames per worker
+        ("auto", 2, 240, True, "cpu", 5133, "threads"),  # nothing moves
+        ("auto", 1, 240, False, "cpu", 5133, "threads"),
+        ("auto", 2, 240, False, "cuda:0", 5133, "threads"),
+        ("frames", 2, 3, False, "cpu", 800, "frames"),
+        ("threads", 2, 48, False, "cpu", 5133, "threads"),
+    ],
+)
+def test_auto_parallel_choice(parallel, workers, frames, static, device, elements, expected):
+    got = choose_parallel(
+        parallel, workers=workers, frame_count=frames, static=static, device=device, elements=elements
+    )
+    assert got == expected
+
+
+@pytest.mark.parametrize(("frames", "workers", "expected"), [(48, 2, 3), (1000, 2, 16), (5, 2, 1), (48, 1, 6)])
+def test_default_chunk_size(frames, workers, expected):
+    assert default_chunk_size(frames, workers) == expected
+
+
+@pytest.mark.parametrize("parallel", ["frames", "threads"])
+def test_workers_give_serial_values(demo, serial, tmp_path, parallel):
+    """Frame chunks in two processes, and launches on two threads, both equal the one-thread bake bit for bit."""
+    out = tmp_path / f"{parallel}.usdc"
+    summary = warp_ao.bake(demo, out, workers=2, parallel=parallel, chunk_size=2)
+    assert summary.parallel == parallel
+    assert_identical(out, serial)
+    assert_one_clean_layer(out, demo)
+    if parallel == "frames":
+        assert summary.workers, "a worker process baked chunks"
+        for report in summary.workers:
+            assert report["compiled_modules"] == [], "workers load kernels from the cache, they do not compile"
+
+
+def test_usda_output_and_progress(demo, serial, tmp_path):
+    out = tmp_path / "frames.usda"
+    seen = []
+    warp_ao.bake(demo, out, workers=2, parallel="frames", chunk_size=3, progress=lambda d, n: seen.append((d, n)))
+    assert_identical(out, serial)
+    assert seen[-1] == (FRAMES, FRAMES) and [d for d, _ in seen] == sorted(d for d, _ in seen)
+    assert out.read_text().startswith("#usda")
+
+
+def test_killed_worker_process_is_replaced(demo, serial, tmp_path):
+    """SIGKILL a worker process mid-bake: its chunk runs again on a fresh pool; nothing lost or duplicated."""
+    import multiprocessing
+
+    killed = []
+
+    def kill_one(done, total):
+        if not killed:
+            children = multiprocessing.active_children()
+            assert children, "the pool has worker processes"
+            for child in children:  # the pool's one worker (and any other child of this test process)
+                os.kill(child.pid, signal.SIGKILL)
+                killed.append(child.pid)
+
+    out = tmp_path / "killed.usdc"
+    summary = warp_ao.bake(demo, out, workers=2, parallel="frames", chunk_size=1, progress=kill_one)
+    assert killed
+    assert summary.worker_restarts >= 1, "the broken pool was replaced"
+    assert_identical(out, serial)
+    assert_one_clean_layer(out, demo)
+
+
+def test_resume_skips_verified_chunks(demo, serial, tmp_path, capsys):
+    out = tmp_path / "resumed.usdc"
+    chunk_dir = tmp_path / ".resumed.usdc.chunks"
+
+    def interrupt(done, total):
+        if done >= 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        warp_ao.bake(demo, out, workers=1, chunk_size=2, resume=True, progress=interrupt)
+    assert not out.exists(), "an interrupted bake leaves no output"
+    manifests = sorted(chunk_dir.glob("chunk_*.json"))
+    assert len(manifests) == 2, "two complete chunks stay for --resume"
+    for path in manifests:
+        manifest = json.loads(path.read_text())
+        assert len(manifest["sha256"]) == 64 and manifest["frames"]
+
+    # Other settings: refused, nothing written, the chunks kept.
+    status = main(["bake", str(demo), "-o", str(out), "--resume", "--passes", "1", "--workers", "1", "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert status == 1 and err.startswith("warp-ao: error:") and "\n" not in err and "settings" in err, err
+    assert not out.exists() and len(list(chunk_dir.glob("chunk_*.json"))) == 2
+
+    # A corrupt chunk is baked again; the good one is reused.
+    corrupt = chunk_dir / json.loads(manifests[1].read_text())["layer"]
+    corrupt.write_bytes(corrupt.read_bytes()[:100])
+    summary = warp_ao.bake(demo, out, workers=2, chunk_size=2, resume=True)
+    assert summary.resumed_frames == 2
+    assert_identical(out, serial)
+    assert_one_clean_layer(out, demo)
+
+
+def test_farm_chunks_and_stitch(demo, serial, tmp_path, capsys):
+    """Independent farm jobs write chunks of their frames; stitch checks and combines them."""
+    chunk_dir = tmp_path / "chunks"
+    for spec in ("1:3", "4:8"):
+        assert main(["bake", str(demo), "--frames", spec, "--chunk-output", str(chunk_dir), "--quiet"]) == 0
+    assert not list(chunk_dir.glob(".*tmp*")), "chunk files are renamed into place"
+    layers = sorted(p.name for p in chunk_dir.glob("chunk_*.usdc"))
+    assert layers and all((chunk_dir / name).with_suffix(".json").exists() for name in layers)
+    # Missing frames: one line, no output.
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    for path in chunk_dir.glob("chunk_0001_*"):
+        (partial / path.name).write_bytes(path.read_bytes())
+    bad_out = tmp_path / "partial.usdc"
+    assert main(["stitch", str(partial), "-o", str(bad_out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("warp-ao: error:") and "missing frames" in err and "\n" not in err, err
+    assert not bad_out.exists()
+    out = tmp_path / "stitched.usdc"
+    assert main(["stitch", str(chunk_dir), "-o", str(out)]) == 0
+    assert "stitched" in capsys.readouterr().out
+    assert_identical(out, serial)
+    assert_one_clean_layer(out, demo)
+
+
+def test_bad_scheduler_is_one_line(demo, tmp_path, capsys, monkeypatch):
+    pytest.importorskip("distributed")
+    import warp_ao.distribute
+
+    monkeypatch.setattr(warp_ao.distribute, "DASK_CONNECT_TIMEOUT", "2s")
+    out = tmp_path / "never.usdc"
+    status = main(["bake", str(demo), "-o", str(out), "--scheduler", "tcp://127.0.0.1:9", "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert status == 1 and err.startswith("warp-ao: error:") and "scheduler" in err and "\n" not in err, err
+    assert not out.exists() and not [p for p in tmp_path.iterdir()], "nothing written"
+
+
+@pytest.mark.slow
+def test_dask_cluster_equals_serial_even_when_a_worker_dies(demo, serial, tmp_path):
+    """Chunks as tasks on a loopback LocalCluster; then again while one worker process is killed mid-bake."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        with distributed.Client(cluster, set_as_default=False) as client:
+            pids = list(client.run(os.getpid).values())
+        out = tmp_path / "dask.usdc"
+        summary = warp_ao.bake(demo, out, scheduler=cluster.scheduler_address, chunk_size=2)
+        assert summary.parallel == "dask"
+        assert_identical(out, serial)
+        assert_one_clean_layer(out, demo)
+
+        killed = []
+
+        def kill_one(done, total):
+            if not killed:
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append(pids[0])
+
+        out = tmp_path / "dask_killed.usdc"
+        warp_ao.bake(demo, out, scheduler=cluster.scheduler_address, chunk_size=1, progress=kill_one)
+        assert killed
+        assert_identical(out, serial)
+        assert_one_clean_layer(out, demo)
+
+
+@pytest.mark.slow
+def test_cli_local_cluster(demo, serial, tmp_path):
+    pytest.importorskip("distributed")
+    out = tmp_path / "local.usdc"
+    assert main(["bake", str(demo), "-o", str(out), "--scheduler", "local", "--workers", "2", "--quiet"]) == 0
+    assert_identical(out, serial)

@@ -233,8 +233,7 @@ def _rotation_to_quat_xyzw(rot: np.ndarray) -> np.ndarray:
         im = np.zeros(3)
         if m[0, 0] + m[1, 1] + m[2, 2] > m[i, i]:
             r = 0.5 * np.sqrt(m[0, 0] + m[1, 1] + m[2, 2] + 1.0)
-            im[:] = [(m[1, 2] - m[2, 1]) / (4.0 * r), (m[2, 0] - m[0, 2]) / (4.0 * r),
-                     (m[0, 1] - m[1, 0]) / (4.0 * r)]
+            im[:] = [(m[1, 2] - m[2, 1]) / (4.0 * r), (m[2, 0] - m[0, 2]) / (4.0 * r), (m[0, 1] - m[1, 0]) / (4.0 * r)]
         else:
             j, k = (i + 1) % 3, (i + 2) % 3
             t = 0.5 * np.sqrt(m[i, i] - m[j, j] - m[k, k] + 1.0)
@@ -389,8 +388,9 @@ def transform_points(points, matrix, *, out=None, device="cpu") -> wp.array:
     m = _as_matrices(matrix, "matrix", 1)[0]
     dst = _output_array(out, pts.shape[0], device)
     if pts.shape[0]:
-        wp.launch(transform_points_kernel, dim=pts.shape[0], inputs=[pts, _to_warp_mat44(m)], outputs=[dst],
-                  device=device)
+        wp.launch(
+            transform_points_kernel, dim=pts.shape[0], inputs=[pts, _to_warp_mat44(m)], outputs=[dst], device=device
+        )
     return dst
 
 
@@ -412,8 +412,17 @@ class SkinningData:
         device: Warp device.
     """
 
-    def __init__(self, rest_points, joint_indices, joint_weights, geom_bind_transform, *, method="classicLinear",
-                 blend_shapes=None, device="cpu"):
+    def __init__(
+        self,
+        rest_points,
+        joint_indices,
+        joint_weights,
+        geom_bind_transform,
+        *,
+        method="classicLinear",
+        blend_shapes=None,
+        device="cpu",
+    ):
         if method not in SKINNING_METHODS:
             raise ValueError(f"unknown skinning method {method!r}; expected one of {SKINNING_METHODS}")
         self.device = device
@@ -434,13 +443,16 @@ class SkinningData:
                 idx_host = idx_host.reshape(self.point_count, 0)
                 w_host = w_host.reshape(self.point_count, 0)
             if idx_host.ndim != 2 or idx_host.shape != w_host.shape:
-                raise ValueError(f"joint_indices {idx_host.shape} and joint_weights {w_host.shape} must both have "
-                                 "shape [point_count, influence_count]")
+                raise ValueError(
+                    f"joint_indices {idx_host.shape} and joint_weights {w_host.shape} must both have "
+                    "shape [point_count, influence_count]"
+                )
             self.joint_indices = wp.array(np.ascontiguousarray(idx_host), dtype=wp.int32, device=device)
             self.joint_weights = wp.array(np.ascontiguousarray(w_host), dtype=wp.float32, device=device)
         if self.joint_indices.shape[0] != self.point_count:
-            raise ValueError(f"joint influences cover {self.joint_indices.shape[0]} points, mesh has "
-                             f"{self.point_count}")
+            raise ValueError(
+                f"joint influences cover {self.joint_indices.shape[0]} points, mesh has {self.point_count}"
+            )
         self.influence_count = self.joint_indices.shape[1]
         if idx_host.size and idx_host.min() < 0:
             raise ValueError("joint_indices must be >= 0")
@@ -448,8 +460,9 @@ class SkinningData:
         self.min_joint_count = int(idx_host.max()) + 1 if idx_host.size else 0
 
         if blend_shapes is not None and len(blend_shapes.subshape_start) > 1:
-            start, sub, off = blend_shapes_point_major(blend_shapes.point_indices, blend_shapes.offsets,
-                                                       blend_shapes.subshape_start, self.point_count)
+            start, sub, off = blend_shapes_point_major(
+                blend_shapes.point_indices, blend_shapes.offsets, blend_shapes.subshape_start, self.point_count
+            )
             self.subshape_count = len(blend_shapes.subshape_start) - 1
         else:
             start = np.zeros(self.point_count + 1, dtype=np.int32)
@@ -465,8 +478,15 @@ class SkinningData:
     @classmethod
     def from_binding(cls, rest_points, binding, *, device="cpu") -> SkinningData:
         """Build from a :class:`warp_ao.scene.SkinBinding` and the mesh's rest points."""
-        return cls(rest_points, binding.joint_indices, binding.joint_weights, binding.geom_bind_transform,
-                   method=binding.method, blend_shapes=binding.blend_shapes, device=device)
+        return cls(
+            rest_points,
+            binding.joint_indices,
+            binding.joint_weights,
+            binding.geom_bind_transform,
+            method=binding.method,
+            blend_shapes=binding.blend_shapes,
+            device=device,
+        )
 
     @property
     def has_joints(self) -> bool:
@@ -488,13 +508,15 @@ class SkinningData:
         else:
             w = np.asarray(blend_shape_weights, dtype=np.float32).ravel()
             if w.shape != (self.subshape_count,):
-                raise ValueError(f"blend_shape_weights must have {self.subshape_count} sub-shape weights, "
-                                 f"got {w.shape}")
+                raise ValueError(
+                    f"blend_shape_weights must have {self.subshape_count} sub-shape weights, got {w.shape}"
+                )
             w = np.where(np.abs(w) < BLEND_SHAPE_WEIGHT_EPS, np.float32(0.0), w)
         self._weights.assign(w)
 
-    def skin(self, skinning_transforms, skeleton_to_world, blend_shape_weights=None, *, mesh_to_world=None,
-             out=None) -> wp.array:
+    def skin(
+        self, skinning_transforms, skeleton_to_world, blend_shape_weights=None, *, mesh_to_world=None, out=None
+    ) -> wp.array:
         """World-space points of this mesh for one frame.
 
         Args:
@@ -519,14 +541,21 @@ class SkinningData:
                 raise ValueError("mesh_to_world is required for a mesh without joint influences")
             m = _as_matrices(mesh_to_world, "mesh_to_world", 1)[0]
             if self.point_count:
-                wp.launch(blend_shape_transform_kernel, dim=self.point_count, inputs=[*bs, _to_warp_mat44(m)],
-                          outputs=[dst], device=self.device)
+                wp.launch(
+                    blend_shape_transform_kernel,
+                    dim=self.point_count,
+                    inputs=[*bs, _to_warp_mat44(m)],
+                    outputs=[dst],
+                    device=self.device,
+                )
             return dst
 
         xforms = _as_matrices(skinning_transforms, "skinning_transforms")
         if len(xforms) < self.min_joint_count:
-            raise ValueError(f"joint indices reach joint {self.min_joint_count - 1} but only {len(xforms)} "
-                             "skinning transforms were given")
+            raise ValueError(
+                f"joint indices reach joint {self.min_joint_count - 1} but only {len(xforms)} "
+                "skinning transforms were given"
+            )
         world = _as_matrices(skeleton_to_world, "skeleton_to_world", 1)[0]
         joint_count = len(xforms)
         if self.method == "classicLinear":
@@ -545,17 +574,38 @@ class SkinningData:
                 real_buf.assign(real.astype(np.float32))
                 dual_buf.assign(dual.astype(np.float32))
                 scale_buf.assign(np.ascontiguousarray(np.transpose(scale, (0, 2, 1))))
-            inputs = [*bs, self.joint_indices, self.joint_weights, _to_warp_mat44(self.geom_bind_transform),
-                      real_buf, dual_buf, scale_buf, int(has_scale), _to_warp_mat44(world)]
+            inputs = [
+                *bs,
+                self.joint_indices,
+                self.joint_weights,
+                _to_warp_mat44(self.geom_bind_transform),
+                real_buf,
+                dual_buf,
+                scale_buf,
+                int(has_scale),
+                _to_warp_mat44(world),
+            ]
             kernel = skin_dqs_kernel
         if self.point_count:
             wp.launch(kernel, dim=self.point_count, inputs=inputs, outputs=[dst], device=self.device)
         return dst
 
 
-def skin_points(rest_points, joint_indices, joint_weights, geom_bind_transform, skinning_transforms,
-                skeleton_to_world, *, blend_shapes=None, blend_shape_weights=None, method="classicLinear",
-                mesh_to_world=None, out=None, device="cpu") -> wp.array:
+def skin_points(
+    rest_points,
+    joint_indices,
+    joint_weights,
+    geom_bind_transform,
+    skinning_transforms,
+    skeleton_to_world,
+    *,
+    blend_shapes=None,
+    blend_shape_weights=None,
+    method="classicLinear",
+    mesh_to_world=None,
+    out=None,
+    device="cpu",
+) -> wp.array:
     """One-shot skinning of one mesh to world space (see :class:`SkinningData` for the arguments).
 
     For per-frame use, build a :class:`SkinningData` once and call its ``skin()``; passing ``wp.array`` inputs
@@ -564,7 +614,13 @@ def skin_points(rest_points, joint_indices, joint_weights, geom_bind_transform, 
     Returns:
         World-space points, ``wp.array(dtype=wp.vec3)``, shape [point_count].
     """
-    data = SkinningData(rest_points, joint_indices, joint_weights, geom_bind_transform, method=method,
-                        blend_shapes=blend_shapes, device=device)
-    return data.skin(skinning_transforms, skeleton_to_world, blend_shape_weights, mesh_to_world=mesh_to_world,
-                     out=out)
+    data = SkinningData(
+        rest_points,
+        joint_indices,
+        joint_weights,
+        geom_bind_transform,
+        method=method,
+        blend_shapes=blend_shapes,
+        device=device,
+    )
+    return data.skin(skinning_transforms, skeleton_to_world, blend_shape_weights, mesh_to_world=mesh_to_world, out=out)

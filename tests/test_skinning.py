@@ -42,8 +42,13 @@ def _apply(points, matrix) -> np.ndarray:
 
 
 def _assert_world_close(actual, expected, size, what):
-    np.testing.assert_allclose(np.asarray(actual, np.float64), np.asarray(expected, np.float64), rtol=0,
-                               atol=REL_TOL * size, err_msg=f"{what}: skinned points differ (size {size:.4g})")
+    np.testing.assert_allclose(
+        np.asarray(actual, np.float64),
+        np.asarray(expected, np.float64),
+        rtol=0,
+        atol=REL_TOL * size,
+        err_msg=f"{what}: skinned points differ (size {size:.4g})",
+    )
 
 
 def _mesh_to_world(stage, path, time) -> np.ndarray:
@@ -53,9 +58,12 @@ def _mesh_to_world(stage, path, time) -> np.ndarray:
 def _skin_with_reader(stage, reader, data, path, time) -> np.ndarray:
     binding = reader.bindings[path]
     pose = reader.pose(time)
-    out = data[path].skin(pose.skinning_transforms[binding.skeleton_index],
-                          pose.skeleton_to_world[binding.skeleton_index], pose.blend_shape_weights[path],
-                          mesh_to_world=_mesh_to_world(stage, path, time))
+    out = data[path].skin(
+        pose.skinning_transforms[binding.skeleton_index],
+        pose.skeleton_to_world[binding.skeleton_index],
+        pose.blend_shape_weights[path],
+        mesh_to_world=_mesh_to_world(stage, path, time),
+    )
     return out.numpy()
 
 
@@ -65,8 +73,9 @@ def _rest_points(stage, path) -> np.ndarray:
 
 
 def _skinning_data(stage, reader) -> dict[str, skinning.SkinningData]:
-    return {path: skinning.SkinningData.from_binding(_rest_points(stage, path), b)
-            for path, b in reader.bindings.items()}
+    return {
+        path: skinning.SkinningData.from_binding(_rest_points(stage, path), b) for path, b in reader.bindings.items()
+    }
 
 
 def _usd_reference(stage, path, time) -> np.ndarray:
@@ -83,8 +92,9 @@ def _usd_reference(stage, path, time) -> np.ndarray:
         bsq = UsdSkel.BlendShapeQuery(UsdSkel.BindingAPI(prim))
         weights = query.GetBlendShapeMapper().Remap(anim.ComputeBlendShapeWeights(time))
         sub_w, bs_idx, sub_idx = bsq.ComputeSubShapeWeights(weights)
-        assert bsq.ComputeDeformedPoints(sub_w, bs_idx, sub_idx, bsq.ComputeBlendShapePointIndices(),
-                                         bsq.ComputeSubShapePointOffsets(), points)
+        assert bsq.ComputeDeformedPoints(
+            sub_w, bs_idx, sub_idx, bsq.ComputeBlendShapePointIndices(), bsq.ComputeSubShapePointOffsets(), points
+        )
     if not query.HasJointInfluences():
         return _apply(np.array(points), _mesh_to_world(stage, path, time))
     assert query.ComputeSkinnedPoints(skel_query.ComputeSkinningTransforms(time), points, time)
@@ -146,9 +156,15 @@ def test_skin_points_match_usdskel_skinpoints(method, kind, normalized):
         weights /= weights.sum(axis=1, keepdims=True)
 
     ref = Vt.Vec3fArray.FromNumpy(points)
-    assert UsdSkel.SkinPoints(method, Gf.Matrix4d(*geom_bind.ravel()), Vt.Matrix4dArray.FromNumpy(xforms),
-                              Vt.IntArray.FromNumpy(indices.ravel()), Vt.FloatArray.FromNumpy(weights.ravel()), k,
-                              ref)
+    assert UsdSkel.SkinPoints(
+        method,
+        Gf.Matrix4d(*geom_bind.ravel()),
+        Vt.Matrix4dArray.FromNumpy(xforms),
+        Vt.IntArray.FromNumpy(indices.ravel()),
+        Vt.FloatArray.FromNumpy(weights.ravel()),
+        k,
+        ref,
+    )
     expected = _apply(np.array(ref), to_world)
     out = skinning.skin_points(points, indices, weights, geom_bind, xforms, to_world, method=method).numpy()
     _assert_world_close(out, expected, _size(expected), f"{method}/{kind}")
@@ -164,12 +180,20 @@ def test_dual_quaternion_joints_reconstruct_matrices(kind):
         q = Gf.Quatd(real[j, 3], Gf.Vec3d(*real[j, :3]))
         rot = np.array(Gf.Matrix3d().SetRotate(q))
         np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-12, err_msg=f"{kind}: rotation is proper")
-        np.testing.assert_allclose(scale[j].astype(np.float64) @ rot, m[:3, :3], atol=1e-6,
-                                   err_msg=f"{kind}: scale @ rotation reproduces joint {j}")
+        np.testing.assert_allclose(
+            scale[j].astype(np.float64) @ rot,
+            m[:3, :3],
+            atol=1e-6,
+            err_msg=f"{kind}: scale @ rotation reproduces joint {j}",
+        )
         np.testing.assert_allclose(scale[j], scale[j].T, atol=1e-6, err_msg=f"{kind}: scale/shear is symmetric")
         dq = Gf.DualQuatd(q, Gf.Vec3d(*m[3, :3]))
-        np.testing.assert_allclose([*dq.GetDual().GetImaginary(), dq.GetDual().GetReal()], dual[j], atol=1e-12,
-                                   err_msg=f"{kind}: dual part of joint {j} equals GfDualQuatd(q, t)")
+        np.testing.assert_allclose(
+            [*dq.GetDual().GetImaginary(), dq.GetDual().GetReal()],
+            dual[j],
+            atol=1e-12,
+            err_msg=f"{kind}: dual part of joint {j} equals GfDualQuatd(q, t)",
+        )
 
 
 def test_blend_shapes_match_sequential_sum():
@@ -179,8 +203,11 @@ def test_blend_shapes_match_sequential_sum():
     sizes = [0, 20, 35, 50, 7]  # a null shape, sparse shapes with repeated points, a dense one
     idx = [rng.integers(0, point_count, n) if n != point_count else np.arange(point_count) for n in sizes]
     off = [rng.normal(size=(n, 3)).astype(np.float32) for n in sizes]
-    shapes = BlendShapes(np.concatenate(idx).astype(np.int32), np.concatenate(off),
-                         np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32))
+    shapes = BlendShapes(
+        np.concatenate(idx).astype(np.int32),
+        np.concatenate(off),
+        np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32),
+    )
     weights = np.array([0.3, -0.7, 1.2, 0.5, 5e-7], dtype=np.float32)  # the last is below UsdSkel's 1e-6 cut-off
     expected = rest.copy()
     for s in range(subshape_count):
@@ -189,14 +216,24 @@ def test_blend_shapes_match_sequential_sum():
                 expected[i] += weights[s] * o
     mesh_to_world = np.diag([2.0, 2.0, 2.0, 1.0])
     mesh_to_world[3, :3] = [1.0, 2.0, 3.0]
-    data = skinning.SkinningData(rest, np.zeros((point_count, 0), np.int32), np.zeros((point_count, 0), np.float32),
-                                 np.eye(4), blend_shapes=shapes)
+    data = skinning.SkinningData(
+        rest,
+        np.zeros((point_count, 0), np.int32),
+        np.zeros((point_count, 0), np.float32),
+        np.eye(4),
+        blend_shapes=shapes,
+    )
     assert not data.has_joints
     out = data.skin(None, None, weights, mesh_to_world=mesh_to_world).numpy()
     _assert_world_close(out, _apply(expected, mesh_to_world), _size(expected), "blend shapes only")
     # The same offsets applied before joint skinning (one joint, identity), world transform applied after.
-    data = skinning.SkinningData(rest, np.zeros((point_count, 1), np.int32), np.ones((point_count, 1), np.float32),
-                                 np.eye(4), blend_shapes=shapes)
+    data = skinning.SkinningData(
+        rest,
+        np.zeros((point_count, 1), np.int32),
+        np.ones((point_count, 1), np.float32),
+        np.eye(4),
+        blend_shapes=shapes,
+    )
     out = data.skin(np.eye(4)[None], mesh_to_world, weights).numpy()
     _assert_world_close(out, _apply(expected, mesh_to_world), _size(expected), "blend shapes then LBS")
 
@@ -214,8 +251,9 @@ def test_transform_points_and_reused_output():
 
 
 def test_skin_rejects_too_few_transforms():
-    data = skinning.SkinningData(np.zeros((2, 3), np.float32), np.array([[0], [3]], np.int32),
-                                 np.ones((2, 1), np.float32), np.eye(4))
+    data = skinning.SkinningData(
+        np.zeros((2, 3), np.float32), np.array([[0], [3]], np.int32), np.ones((2, 1), np.float32), np.eye(4)
+    )
     with pytest.raises(ValueError, match="joint 3"):
         data.skin(np.tile(np.eye(4), (2, 1, 1)), np.eye(4))
 
@@ -225,8 +263,18 @@ def test_skin_rejects_too_few_transforms():
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def _make_stage(*, indices, weights, element_size, interpolation="vertex", joints=None, method="classicLinear",
-                typeless_parent=False, nan_rotation=False, skel_root=True):
+def _make_stage(
+    *,
+    indices,
+    weights,
+    element_size,
+    interpolation="vertex",
+    joints=None,
+    method="classicLinear",
+    typeless_parent=False,
+    nan_rotation=False,
+    skel_root=True,
+):
     """SkelRoot (translated) with a 3-joint animated skeleton and a 4-point mesh bound to it."""
     stage = Usd.Stage.CreateInMemory()
     root = UsdSkel.Root.Define(stage, "/Root") if skel_root else UsdGeom.Xform.Define(stage, "/Root")
@@ -274,11 +322,13 @@ SYNTHETIC_VALID = [
 
 
 @pytest.mark.parametrize("method", skinning.SKINNING_METHODS)
-@pytest.mark.parametrize(("case", "indices", "weights", "k", "interp", "joints"), SYNTHETIC_VALID,
-                         ids=[c[0] for c in SYNTHETIC_VALID])
+@pytest.mark.parametrize(
+    ("case", "indices", "weights", "k", "interp", "joints"), SYNTHETIC_VALID, ids=[c[0] for c in SYNTHETIC_VALID]
+)
 def test_reader_matches_compute_skinned_points(method, case, indices, weights, k, interp, joints):
-    stage, path = _make_stage(indices=indices, weights=weights, element_size=k, interpolation=interp,
-                              joints=joints, method=method)
+    stage, path = _make_stage(
+        indices=indices, weights=weights, element_size=k, interpolation=interp, joints=joints, method=method
+    )
     reader = SkelReader(stage)
     assert list(reader.bindings) == [path] and not reader.skipped, case
     binding = reader.bindings[path]
@@ -286,23 +336,31 @@ def test_reader_matches_compute_skinned_points(method, case, indices, weights, k
     data = _skinning_data(stage, reader)
     for time in (1.0, 2.0):
         expected = _usd_reference(stage, path, time)
-        _assert_world_close(_skin_with_reader(stage, reader, data, path, time), expected, _size(expected),
-                            f"{case}/{method} t={time}")
+        _assert_world_close(
+            _skin_with_reader(stage, reader, data, path, time), expected, _size(expected), f"{case}/{method} t={time}"
+        )
 
 
 def test_reader_normalize_weights_option():
     stage, path = _make_stage(indices=[0, 1] * 4, weights=[2, 2, 1, 3, 0, 0, 5, 0], element_size=2)
     weights = SkelReader(stage, normalize_weights=True).bindings[path].joint_weights
-    np.testing.assert_allclose(weights, [[0.5, 0.5], [0.25, 0.75], [0, 0], [1, 0]], atol=1e-7,
-                               err_msg="normalised weights (zero rows stay zero)")
+    np.testing.assert_allclose(
+        weights,
+        [[0.5, 0.5], [0.25, 0.75], [0, 0], [1, 0]],
+        atol=1e-7,
+        err_msg="normalised weights (zero rows stay zero)",
+    )
     raw = SkelReader(stage).bindings[path].joint_weights
     np.testing.assert_array_equal(raw[0], [2, 2], err_msg="weights are kept as authored by default")
 
 
-@pytest.mark.parametrize(("case", "kwargs", "reason"), [
-    ("typeless_parent", dict(typeless_parent=True), "below a typeless prim"),
-    ("no_skel_root", dict(skel_root=False), "no SkelRoot ancestor"),
-])
+@pytest.mark.parametrize(
+    ("case", "kwargs", "reason"),
+    [
+        ("typeless_parent", dict(typeless_parent=True), "below a typeless prim"),
+        ("no_skel_root", dict(skel_root=False), "no SkelRoot ancestor"),
+    ],
+)
 def test_meshes_usdskel_does_not_skin(case, kwargs, reason):
     stage, path = _make_stage(indices=[0] * 4, weights=[1] * 4, element_size=1, **kwargs)
     if kwargs.get("skel_root", True):
@@ -355,8 +413,11 @@ BASELINE_EXTRA = {"lbs": ["/Root/Curves"], "dqs": ["/Root/Curves"], "blendshapes
 def test_against_baked_baseline(scene):
     stage = Usd.Stage.Open(str(_require(TESTENV / f"{scene}.usda")))
     baseline = Usd.Stage.Open(str(_require(TESTENV / f"baseline_{scene}.baked.usda")))
-    meshes = [str(p.GetPath()) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)
-              and not str(p.GetPath()).startswith("/GroundTruth")]
+    meshes = [
+        str(p.GetPath())
+        for p in stage.Traverse()
+        if p.IsA(UsdGeom.Mesh) and not str(p.GetPath()).startswith("/GroundTruth")
+    ]
     reader = SkelReader(stage, meshes + BASELINE_EXTRA[scene])
     assert sorted(reader.bindings) == sorted(meshes + BASELINE_EXTRA[scene]), reader.skipped
     data = _skinning_data(stage, reader)
@@ -364,8 +425,12 @@ def test_against_baked_baseline(scene):
         baked = UsdGeom.PointBased(baseline.GetPrimAtPath(path))
         for time in BASELINE_FRAMES[scene]:
             expected = _apply(np.array(baked.GetPointsAttr().Get(time)), _mesh_to_world(baseline, path, time))
-            _assert_world_close(_skin_with_reader(stage, reader, data, path, time), expected, _size(expected),
-                                f"{scene} {path} t={time}")
+            _assert_world_close(
+                _skin_with_reader(stage, reader, data, path, time),
+                expected,
+                _size(expected),
+                f"{scene} {path} t={time}",
+            )
 
 
 @pytest.mark.parametrize("scene", ["lbs", "dqs"])
@@ -396,8 +461,12 @@ def test_against_compute_skinned_points(scene):
     for path in reader.bindings:
         for time in np.linspace(start, end, 5):
             expected = _usd_reference(stage, path, time)
-            _assert_world_close(_skin_with_reader(stage, reader, data, path, time), expected, _size(expected),
-                                f"{scene} {path} t={time}")
+            _assert_world_close(
+                _skin_with_reader(stage, reader, data, path, time),
+                expected,
+                _size(expected),
+                f"{scene} {path} t={time}",
+            )
 
 
 def test_blendshapes_sub_shapes_and_weights():
@@ -411,7 +480,6 @@ def test_blendshapes_sub_shapes_and_weights():
     assert weights.shape == (17,) and np.count_nonzero(weights) == 2, "targetC at 0.9 lies between 2 sub-shapes"
 
 
-
 def test_blendshapes_against_ground_truth_mesh():
     """blendshapes.usda carries an independently authored /GroundTruth/Mesh with the expected points per frame."""
     stage = Usd.Stage.Open(str(_require(TESTENV / "blendshapes.usda")))
@@ -420,8 +488,13 @@ def test_blendshapes_against_ground_truth_mesh():
     truth = UsdGeom.Mesh(stage.GetPrimAtPath("/GroundTruth/Mesh")).GetPointsAttr()
     for time in (1, 9, 40, 77, 131):
         expected = np.array(truth.Get(time), dtype=np.float64)
-        _assert_world_close(_skin_with_reader(stage, reader, data, "/TestPlane/Mesh", time), expected,
-                            _size(expected), f"GroundTruth t={time}")
+        _assert_world_close(
+            _skin_with_reader(stage, reader, data, "/TestPlane/Mesh", time),
+            expected,
+            _size(expected),
+            f"GroundTruth t={time}",
+        )
+
 
 JOINT_INFLUENCE_ERRORS = [
     # (prim, what UsdSkel does, message) -- "skip": UsdSkel's skinning query drops the influences (no skinning);
@@ -437,8 +510,9 @@ JOINT_INFLUENCE_ERRORS = [
 ]
 
 
-@pytest.mark.parametrize(("name", "outcome", "message"), JOINT_INFLUENCE_ERRORS,
-                         ids=[c[0] for c in JOINT_INFLUENCE_ERRORS])
+@pytest.mark.parametrize(
+    ("name", "outcome", "message"), JOINT_INFLUENCE_ERRORS, ids=[c[0] for c in JOINT_INFLUENCE_ERRORS]
+)
 def test_joint_influence_error_cases(name, outcome, message):
     stage = Usd.Stage.Open(str(_require(TESTENV / "jointInfluences.usda")))
     path = f"/JointInfluences/ErrorCases/{name}"
@@ -456,8 +530,9 @@ def test_joint_influence_error_cases(name, outcome, message):
         assert str(info.value).startswith(path), name
 
 
-@pytest.mark.parametrize(("name", "point_count"), [("RigidWeights", 3), ("NonRigidWeights", 2),
-                                                   ("NonRigidWeightsDQ", 2)])
+@pytest.mark.parametrize(
+    ("name", "point_count"), [("RigidWeights", 3), ("NonRigidWeights", 2), ("NonRigidWeightsDQ", 2)]
+)
 def test_joint_influence_valid_cases(name, point_count):
     stage = Usd.Stage.Open(str(_require(TESTENV / "jointInfluences.usda")))
     path = f"/JointInfluences/{name}"
@@ -489,8 +564,9 @@ def test_characters_against_compute_skinned_points(name):
     start, end = stage.GetStartTimeCode(), stage.GetEndTimeCode()
     for time in np.linspace(start, end, 4):
         expected = _usd_reference(stage, path, time)
-        _assert_world_close(_skin_with_reader(stage, reader, data, path, time), expected, _size(expected),
-                            f"{name} t={time}")
+        _assert_world_close(
+            _skin_with_reader(stage, reader, data, path, time), expected, _size(expected), f"{name} t={time}"
+        )
 
 
 @pytest.mark.parametrize("name", ["CesiumMan", "RiggedSimple"])
@@ -498,19 +574,24 @@ def test_characters_dual_quaternion_against_skinpoints(name):
     """The characters' real joint transforms, skinned with DQS, against UsdSkel.SkinPoints."""
     stage = Usd.Stage.Open(str(_require(CHARACTERS / f"{name}.usdz")))
     reader = SkelReader(stage)
-    (path, binding), = reader.bindings.items()
+    ((path, binding),) = reader.bindings.items()
     rest = _rest_points(stage, path)
-    data = skinning.SkinningData(rest, binding.joint_indices, binding.joint_weights, binding.geom_bind_transform,
-                                 method="dualQuaternion")
+    data = skinning.SkinningData(
+        rest, binding.joint_indices, binding.joint_weights, binding.geom_bind_transform, method="dualQuaternion"
+    )
     k = binding.joint_indices.shape[1]
     for time in np.linspace(stage.GetStartTimeCode(), stage.GetEndTimeCode(), 3):
         pose = reader.pose(time)
         ref = Vt.Vec3fArray.FromNumpy(rest)
-        assert UsdSkel.SkinPoints("dualQuaternion", Gf.Matrix4d(*binding.geom_bind_transform.ravel()),
-                                  Vt.Matrix4dArray.FromNumpy(pose.skinning_transforms[0]),
-                                  Vt.IntArray.FromNumpy(binding.joint_indices.ravel()),
-                                  Vt.FloatArray.FromNumpy(binding.joint_weights.ravel()), k, ref)
+        assert UsdSkel.SkinPoints(
+            "dualQuaternion",
+            Gf.Matrix4d(*binding.geom_bind_transform.ravel()),
+            Vt.Matrix4dArray.FromNumpy(pose.skinning_transforms[0]),
+            Vt.IntArray.FromNumpy(binding.joint_indices.ravel()),
+            Vt.FloatArray.FromNumpy(binding.joint_weights.ravel()),
+            k,
+            ref,
+        )
         expected = _apply(np.array(ref), pose.skeleton_to_world[0])
         out = data.skin(pose.skinning_transforms[0], pose.skeleton_to_world[0]).numpy()
         _assert_world_close(out, expected, _size(expected), f"{name} DQS t={time}")
-

@@ -51,9 +51,7 @@ class SceneGeometry:
             self._skinning = [
                 skinning(m.rest_points, m.skin, device=device) if m.skin is not None else None for m in scene.meshes
             ]
-            self._rest = [
-                wp.array(m.rest_points, dtype=wp.vec3) if m.skin is None else None for m in scene.meshes
-            ]
+            self._rest = [wp.array(m.rest_points, dtype=wp.vec3) if m.skin is None else None for m in scene.meshes]
         self._done_static = False
         self.origin: np.ndarray | None = None
 

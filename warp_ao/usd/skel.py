@@ -88,8 +88,7 @@ def _influence_rejection(query: UsdSkel.SkinningQuery) -> str | None:
     if not ind or not wts or not ind.HasAuthoredValue() or not wts.HasAuthoredValue():
         return "only one of primvars:skel:jointIndices / jointWeights is authored (or has a bad type)"
     if ind.GetElementSize() != wts.GetElementSize():
-        return (f"jointIndices elementSize {ind.GetElementSize()} != jointWeights elementSize "
-                f"{wts.GetElementSize()}")
+        return f"jointIndices elementSize {ind.GetElementSize()} != jointWeights elementSize {wts.GetElementSize()}"
     if ind.GetElementSize() <= 0:
         return f"invalid joint influence elementSize {ind.GetElementSize()}"
     if ind.GetInterpolation() != wts.GetInterpolation():
@@ -118,20 +117,24 @@ def read_joint_influences(query: UsdSkel.SkinningQuery, point_count: int, path: 
     indices = np.asarray(raw_i if raw_i is not None else [], dtype=np.int64).ravel()
     weights = np.asarray(raw_w if raw_w is not None else [], dtype=np.float64).ravel()
     if len(indices) != len(weights):
-        raise InputError(f"{path}: primvars:skel:jointIndices has {len(indices)} entries but jointWeights has "
-                         f"{len(weights)}")
+        raise InputError(
+            f"{path}: primvars:skel:jointIndices has {len(indices)} entries but jointWeights has {len(weights)}"
+        )
     if query.IsRigidlyDeformed():
         if len(indices) != k:
-            raise InputError(f"{path}: constant joint influences need exactly elementSize = {k} entries, "
-                             f"found {len(indices)}")
+            raise InputError(
+                f"{path}: constant joint influences need exactly elementSize = {k} entries, found {len(indices)}"
+            )
         indices = np.tile(indices, (point_count, 1))
         weights = np.tile(weights, (point_count, 1))
     else:
         if len(indices) % k:
             raise InputError(f"{path}: {len(indices)} joint influences is not a multiple of elementSize {k}")
         if len(indices) != point_count * k:
-            raise InputError(f"{path}: {len(indices)} joint influences, expected point count {point_count} x "
-                             f"elementSize {k} = {point_count * k}")
+            raise InputError(
+                f"{path}: {len(indices)} joint influences, expected point count {point_count} x "
+                f"elementSize {k} = {point_count * k}"
+            )
         indices = indices.reshape(point_count, k)
         weights = weights.reshape(point_count, k)
     if not np.all(np.isfinite(weights)):
@@ -152,15 +155,21 @@ def _read_blend_shapes(prim, point_count: int, path: str):
             pass  # null shape, or a shape without offsets: UsdSkel skips it
         elif len(idx) == 0:
             if len(off) != point_count:
-                raise InputError(f"{path}: blend shape {bsq.GetBlendShape(bsq.GetBlendShapeIndex(s)).GetPath()} "
-                                 f"has {len(off)} offsets and no pointIndices, but the prim has {point_count} points")
+                raise InputError(
+                    f"{path}: blend shape {bsq.GetBlendShape(bsq.GetBlendShapeIndex(s)).GetPath()} "
+                    f"has {len(off)} offsets and no pointIndices, but the prim has {point_count} points"
+                )
             idx = np.arange(point_count)
         elif len(idx) != len(off):
-            raise InputError(f"{path}: blend shape {bsq.GetBlendShape(bsq.GetBlendShapeIndex(s)).GetPath()} has "
-                             f"{len(off)} offsets but {len(idx)} pointIndices")
+            raise InputError(
+                f"{path}: blend shape {bsq.GetBlendShape(bsq.GetBlendShapeIndex(s)).GetPath()} has "
+                f"{len(off)} offsets but {len(idx)} pointIndices"
+            )
         elif idx.min() < 0 or idx.max() >= point_count:
-            raise InputError(f"{path}: blend shape {bsq.GetBlendShape(bsq.GetBlendShapeIndex(s)).GetPath()} has a "
-                             f"point index outside [0, {point_count})")
+            raise InputError(
+                f"{path}: blend shape {bsq.GetBlendShape(bsq.GetBlendShapeIndex(s)).GetPath()} has a "
+                f"point index outside [0, {point_count})"
+            )
         if len(off):
             if not np.all(np.isfinite(off)):
                 raise InputError(f"{path}: blend shape offsets contain NaN or infinite values")
@@ -216,21 +225,22 @@ class SkelReader:
             for binding in self._cache.ComputeSkelBindings(root, predicate):
                 skel = binding.GetSkeleton()
                 skel_query = self._cache.GetSkelQuery(skel)
-                targets = [q for q in binding.GetSkinningTargets()
-                           if self._is_wanted(q.GetPrim(), wanted)]
+                targets = [q for q in binding.GetSkinningTargets() if self._is_wanted(q.GetPrim(), wanted)]
                 if not targets:
                     continue
                 if not skel_query:
                     for q in targets:
                         self.skipped[str(q.GetPrim().GetPath())] = (
-                            f"skeleton {skel.GetPath()} is invalid for UsdSkel (bad joint topology?)")
+                            f"skeleton {skel.GetPath()} is invalid for UsdSkel (bad joint topology?)"
+                        )
                     continue
                 anim = skel_query.GetAnimQuery()
                 key = (str(skel.GetPath()), str(anim.GetPrim().GetPath()) if anim else "")
                 if key not in skel_index:
                     skel_index[key] = len(self.skeletons)
-                    self.skeletons.append(Skeleton(path=str(skel.GetPath()),
-                                                   joint_count=len(skel_query.GetJointOrder())))
+                    self.skeletons.append(
+                        Skeleton(path=str(skel.GetPath()), joint_count=len(skel_query.GetJointOrder()))
+                    )
                     self._skel_queries.append(skel_query)
                 for q in targets:
                     path = str(q.GetPrim().GetPath())
@@ -257,8 +267,10 @@ class SkelReader:
                 continue
             root = next((r for r in root_paths if prim.GetPath().HasPrefix(r)), None)
             if root is not None:
-                self.skipped[path] = (f"under SkelRoot {root} but not a UsdSkel skinning target (no skel:skeleton "
-                                      "bound, or below a typeless prim that UsdSkel ignores)")
+                self.skipped[path] = (
+                    f"under SkelRoot {root} but not a UsdSkel skinning target (no skel:skeleton "
+                    "bound, or below a typeless prim that UsdSkel ignores)"
+                )
             elif UsdSkel.BindingAPI(prim).GetJointIndicesPrimvar().HasAuthoredValue():
                 self.skipped[path] = "has joint influences but no SkelRoot ancestor (UsdSkel skins only below one)"
 
@@ -308,8 +320,10 @@ class SkelReader:
             order = query.GetBlendShapeOrder() or []
             blend_shapes, bsq = _read_blend_shapes(prim, point_count, path)
             if len(order) != bsq.GetNumBlendShapes():
-                raise InputError(f"{path}: skel:blendShapes names {len(order)} shapes but skel:blendShapeTargets "
-                                 f"has {bsq.GetNumBlendShapes()} targets")
+                raise InputError(
+                    f"{path}: skel:blendShapes names {len(order)} shapes but skel:blendShapeTargets "
+                    f"has {bsq.GetNumBlendShapes()} targets"
+                )
 
         self.bindings[path] = SkinBinding(
             skeleton_index=skeleton_index,
@@ -345,8 +359,10 @@ class SkelReader:
         missing = (mapped < 0) & (weights != 0)
         if np.any(missing):
             name = binding_joints[int(indices[missing][0])]
-            raise InputError(f"{path}: skel:joints names joint {name!r}, which skeleton "
-                             f"{skel_query.GetSkeleton().GetPath()} does not have")
+            raise InputError(
+                f"{path}: skel:joints names joint {name!r}, which skeleton "
+                f"{skel_query.GetSkeleton().GetPath()} does not have"
+            )
         # Unknown joints with zero weight contribute nothing; any valid index will do.
         return np.where(mapped < 0, 0, mapped).astype(np.int32)
 

@@ -1,10 +1,11 @@
 """Baked outputs validate: every registered UsdValidation validator, primvar lengths, and the asset repair."""
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
 import warp_ao
 from warp_ao.scenes.demo import write_demo
@@ -44,22 +45,50 @@ def _character(name: str) -> Path:
 
 @pytest.mark.parametrize("name", CHARACTER_NAMES)
 def test_character_output_validates(tmp_path, name):
+    """The baker repairs the asset's own error (CesiumMan's token varname) in its layer: 0 errors, nothing added."""
     source = _character(name)
     out = tmp_path / f"{name}.baked.usdc"
     warp_ao.bake(source, out, frames="1:3")
-    errors = validate_stage(out)
     input_errors = validate_stage(source)
-    assert set(errors) <= set(input_errors), f"errors of our own layer: {sorted(set(errors) - set(input_errors))}"
-    expected = [CESIUM_VARNAME_ERROR] if name == "CesiumMan" else []
-    assert errors == expected, "the only error left is the asset's own"
-    assert check_primvar_lengths(out) == []
-
-    # The repair (overs in the output layer) removes the asset's error without adding any.
-    layer = Sdf.Layer.FindOrOpen(str(out))
-    repairs = repair_known_issues(layer, Usd.Stage.Open(str(source)))
-    assert len(repairs) == len(expected)
-    layer.Save()
+    assert input_errors == ([CESIUM_VARNAME_ERROR] if name == "CesiumMan" else [])
     assert validate_stage(out) == []
+    assert check_primvar_lengths(out) == []
+    recorded = json.loads(Sdf.Layer.FindOrOpen(str(out)).customLayerData["warp_ao"])
+    assert len(recorded["repairs"]) == len(input_errors)
+    # Nothing left to repair on the output.
+    assert repair_known_issues(Sdf.Layer.CreateAnonymous(), Usd.Stage.Open(str(out))) == []
+
+
+@pytest.mark.parametrize("name", CHARACTER_NAMES)
+def test_skinned_extents_hint_bounds_the_deformed_points(tmp_path, name):
+    """Each SkelRoot gets an extentsHint sample per frame that bounds the skinned points we baked."""
+    from warp_ao.bake import FrameBaker
+    from warp_ao.usd.reader import StageReader
+
+    source = _character(name)
+    out = tmp_path / f"{name}.baked.usdc"
+    warp_ao.bake(source, out, frames="1:3")
+    stage = Usd.Stage.Open(str(out))
+    roots = [p for p in stage.Traverse() if p.IsA(UsdSkel.Root)]
+    assert roots, "the characters are UsdSkel assets"
+    reader = StageReader(source)
+    baker = FrameBaker(reader.scene, workers=1)
+    for t in (1.0, 2.0, 3.0):
+        baker.frame(reader.pose(t))
+        world = baker._last[0].astype(np.float64) + baker.geometry.origin
+        cache = UsdGeom.XformCache(Usd.TimeCode(t))
+        for root in roots:
+            hint = UsdGeom.ModelAPI(root).GetExtentsHintAttr()
+            assert hint.GetNumTimeSamples() == 3
+            low, high = (np.array(v, dtype=np.float64) for v in hint.Get(Usd.TimeCode(t))[:2])
+            to_local = np.linalg.inv(np.array(cache.GetLocalToWorldTransform(root), dtype=np.float64))
+            local = world @ to_local[:3, :3] + to_local[3, :3]
+            size = np.linalg.norm(high - low)
+            assert (local >= low - 1e-4 * size).all() and (local <= high + 1e-4 * size).all(), (name, t)
+            # Tight: the box is the points' own bounds, within a few per cent.
+            np.testing.assert_allclose(local.min(axis=0), low, atol=0.02 * size)
+            np.testing.assert_allclose(local.max(axis=0), high, atol=0.02 * size)
+    baker.close()
 
 
 # --- The asset's token varname: what an over can and cannot fix --------------------------------------------------

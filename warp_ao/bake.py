@@ -25,8 +25,12 @@ METHODS = ("disk", "raytrace", "embree")
 """Selectable methods: the disk hierarchy, ray tracing through a Warp BVH, or the same estimator through Embree
 (the optional ``embreex`` package, for comparisons)."""
 
-DISPLAY_COLORS = ("ao", "none")
-"""What ``primvars:displayColor`` shows: the accessibility as grey, or nothing (not authored)."""
+DISPLAY_COLORS = ("ao", "lighting", "none")
+"""What ``primvars:displayColor`` shows: the accessibility as grey, the baked lighting (albedo times irradiance over
+pi, the outgoing radiance, clamped to [0, 1]), or nothing (not authored)."""
+
+LIGHTING_MODES = ("auto", "off")
+"""``auto`` bakes lighting when the stage has UsdLux lights; ``off`` never does."""
 
 PARALLEL_MODES = ("auto", "frames", "threads")
 """How ``workers`` are used: frame chunks in worker processes, or each launch sharded across threads; ``auto``
@@ -37,6 +41,9 @@ PRIMVARS = {
     "primvars:ao": ("float[]", "vertex"),
     "primvars:bentNormal": ("normal3f[]", "vertex"),
     "primvars:displayColor": ("color3f[]", "vertex"),
+    "primvars:directIrradiance": ("color3f[]", "vertex"),
+    "primvars:indirectIrradiance": ("color3f[]", "vertex"),
+    "primvars:environmentIrradiance": ("color3f[]", "vertex"),
 }
 """Sdf value type name and interpolation of every primvar :meth:`FrameBaker.primvars` may return; a new output
 adds its entry here and its array in :meth:`FrameBaker.primvars`."""
@@ -95,6 +102,8 @@ class FrameBaker:
         settings: Disk-method settings (``method="disk"``).
         samples: Rays per vertex (``method="raytrace"``).
         seed: Random seed of the ray tracer.
+        lighting: Lighting settings; None bakes no lighting. Lighting needs lights in the scene
+            (:attr:`Scene.light_paths`): the disk transfer for ``method="disk"``, the path tracer otherwise.
         workers: Threads each launch is sharded across; default every core.
         device: Warp device.
     """
@@ -107,6 +116,7 @@ class FrameBaker:
         settings: DiskSettings | None = None,
         samples: int = 256,
         seed: int = 0,
+        lighting=None,
         workers: int | None = None,
         device: str = "cpu",
     ):
@@ -140,6 +150,27 @@ class FrameBaker:
         )
         self._tracer = None
         self.stage_seconds = {"points": 0.0, "elements": 0.0, "occlusion": 0.0}
+        self.lighting = None
+        self._last = None
+        if lighting is not None and scene.light_paths:
+            from warp_ao.lighting import LightingSolver, PathTracedLighting
+
+            albedo = [m.albedo if m.albedo is not None else np.full((m.point_count, 3), 0.5) for m in scene.meshes]
+            if method == "disk":
+                self.lighting = LightingSolver(
+                    g.triangles, self.disk, albedo, settings=lighting, workers=self.workers, device=device
+                )
+            else:
+                self.lighting = PathTracedLighting(
+                    g.triangles,
+                    albedo,
+                    receivers=receivers,
+                    settings=lighting,
+                    vertex_count=scene.vertex_count,
+                    workers=self.workers,
+                    device=device,
+                )
+            self.stage_seconds["lighting"] = 0.0
 
     def frame(self, pose) -> list[tuple[int, np.ndarray, np.ndarray]]:
         """Bake one frame.
@@ -164,6 +195,7 @@ class FrameBaker:
         self.stage_seconds["points"] += t1 - t0
         self.stage_seconds["elements"] += t2 - t1
         self.stage_seconds["occlusion"] += t3 - t2
+        self._last = (host_points, accessibility, bent)
         out = []
         offset = 0
         for index in self.target_meshes:
@@ -181,22 +213,55 @@ class FrameBaker:
             pose: The frame's :class:`warp_ao.scene.FramePose`.
             bent_normals: Include ``primvars:bentNormal``.
             display_color: ``"ao"`` includes ``primvars:displayColor`` (grey levels of the accessibility, [n, 3])
-                on meshes without one of their own.
+                on meshes without one of their own; ``"lighting"`` the baked lighting (albedo times the summed
+                irradiance over pi, clamped to [0, 1]).
 
         Returns:
             Per target mesh prim path: {attribute name (a key of :data:`PRIMVARS`): float32 array, shape
-            [point_count] or [point_count, 3]}.
+            [point_count] or [point_count, 3]}. With lighting: ``primvars:directIrradiance`` (unless
+            ``direct=False``), ``primvars:indirectIrradiance`` (with bounces) and ``primvars:environmentIrradiance``
+            (with a DomeLight), colour per vertex in the stage's units of light.
         """
+        per_mesh = self.frame(pose)
+        lit = self._lighting(pose) if self.lighting is not None else None
         out = {}
-        for index, accessibility, bent in self.frame(pose):
+        offset = 0
+        for index, accessibility, bent in per_mesh:
             mesh = self.scene.meshes[index]
+            n = mesh.point_count
             values = {"primvars:ao": accessibility}
             if bent_normals:
                 values["primvars:bentNormal"] = bent
-            if display_color == "ao" and not mesh.has_display_color:
-                values["primvars:displayColor"] = np.repeat(np.asarray(accessibility, np.float32)[:, None], 3, axis=1)
+            total = None
+            if lit is not None:
+                settings = self.lighting.settings
+                for name, array in lit.items():
+                    if name == "directIrradiance" and not settings.direct:
+                        continue
+                    if name == "indirectIrradiance" and settings.bounces == 0:
+                        continue
+                    part = np.ascontiguousarray(array[offset : offset + n], dtype=np.float32)
+                    total = part.copy() if total is None else total + part
+                    values[f"primvars:{name}"] = part
+            if not mesh.has_display_color:
+                if display_color == "ao":
+                    values["primvars:displayColor"] = np.repeat(np.asarray(accessibility, np.float32)[:, None], 3, 1)
+                elif display_color == "lighting" and total is not None:
+                    albedo = mesh.albedo if mesh.albedo is not None else np.full((n, 3), 0.5, dtype=np.float32)
+                    values["primvars:displayColor"] = np.clip(albedo * total / np.pi, 0.0, 1.0).astype(np.float32)
             out[mesh.path] = values
+            offset += n
         return out
+
+    def _lighting(self, pose) -> dict[str, np.ndarray]:
+        """This frame's lighting of the receivers (after :meth:`frame`), lights moved into the points' frame."""
+        t0 = time.perf_counter()
+        host_points, accessibility, bent = self._last
+        origin = self.geometry.origin
+        lights = [dataclasses.replace(light, position=light.position - origin) for light in pose.lights]
+        lit = self.lighting.solve(host_points, accessibility, bent, lights)
+        self.stage_seconds["lighting"] += time.perf_counter() - t0
+        return lit
 
     def _raytrace(self, host_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._tracer is None:
@@ -219,6 +284,8 @@ class FrameBaker:
     def close(self) -> None:
         """Release worker threads."""
         self.disk.close()
+        if self.lighting is not None and hasattr(self.lighting, "close"):
+            self.lighting.close()
 
 
 def author(layer, primvars: dict[str, dict[str, np.ndarray]], time: float | None) -> None:
@@ -287,6 +354,11 @@ def bake(
     seed: int = 0,
     bent_normals: bool = True,
     display_color: str = "ao",
+    lighting: str = "auto",
+    bounces: int | None = None,
+    direct: bool = True,
+    albedo: float | None = None,
+    light_samples: int | None = None,
     workers: int | None = None,
     parallel: str = "auto",
     chunk_size: int | None = None,
@@ -322,7 +394,14 @@ def bake(
         seed: Random seed for ``method="raytrace"``.
         bent_normals: Also author ``primvars:bentNormal``.
         display_color: ``"ao"`` also authors ``primvars:displayColor`` as grey levels of the accessibility (on
-            meshes whose input has no displayColor of its own, which is never replaced); ``"none"`` does not.
+            meshes whose input has no displayColor of its own, which is never replaced); ``"lighting"`` as the baked
+            lighting (albedo times irradiance over pi, clamped; needs lights); ``"none"`` does not.
+        lighting: ``"auto"`` also bakes direct, indirect and environment irradiance when the stage has UsdLux lights
+            (:mod:`warp_ao.lighting`: the disk transfer, or the path tracer with ``method="raytrace"``); ``"off"``.
+        bounces: Indirect bounces, 0, 1 or 2 (default 1).
+        direct: Author ``primvars:directIrradiance``.
+        albedo: Override every mesh's albedo with this grey level.
+        light_samples: Shadow rays per vertex for each area light (default 16).
         workers: Cores to use; default every core. With a Dask scheduler: the LocalCluster's worker count.
         parallel: ``"frames"`` (chunks of frames in worker processes), ``"threads"`` (each launch sharded across
             threads) or ``"auto"`` (see :data:`PARALLEL_MODES`). Both give bitwise-identical values.
@@ -366,6 +445,13 @@ def bake(
         raise InputError(f"unknown display color {display_color!r}; choose from {', '.join(DISPLAY_COLORS)}")
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    if lighting not in LIGHTING_MODES:
+        raise InputError(f"unknown lighting mode {lighting!r}; choose from {', '.join(LIGHTING_MODES)}")
+    from warp_ao.lighting import LightingSettings
+
+    lighting_settings = LightingSettings().updated(
+        bounces=bounces, direct=direct, albedo=albedo, light_samples=light_samples, samples=samples, seed=seed
+    )
     workers = workers or default_workers()
     from warp_ao.distribute import BakeJob, LocalPool, input_stamp, load_kernels
 
@@ -386,6 +472,10 @@ def bake(
         reader = StageReader(input_path, mesh_paths=meshes)
         times = reader.frames(frames)
         scene = reader.scene
+        lit = lighting == "auto" and bool(scene.light_paths)
+        if display_color == "lighting" and not lit:
+            raise InputError("--display-color lighting needs UsdLux lights in the stage (and lighting not off)")
+        job = dataclasses.replace(job, lighting=lighting_settings if lit else None)
         recorded = {
             "warp_ao_version": __version__,
             "method": method,
@@ -400,8 +490,13 @@ def bake(
             )
         else:
             recorded.update(samples=samples, seed=seed)
+        if lit:
+            recorded["lighting"] = {
+                k: v for k, v in asdict(lighting_settings).items() if k not in ("samples", "seed", "ray_offset")
+            }
+            recorded["lights"] = scene.light_paths
         # Nothing moves in a fully static scene: one evaluation, written as the default value (no time samples).
-        static = all(m.is_static for m in scene.meshes)
+        static = all(m.is_static for m in scene.meshes) and not (lit and scene.lights_animated)
         recorded["static"] = static
         if static:
             times = times[:1]
@@ -416,7 +511,7 @@ def bake(
         if mode == "frames" and scheduler is None and workers >= 2:
             # Kernels are compiled (or loaded) here, once; then the worker processes start, each reading the stage
             # and building its baker from the kernel cache while this process builds its own.
-            load_kernels(method, device=device)
+            load_kernels(method, device=device, lighting=job.lighting is not None)
             pool = LocalPool(workers - 1, dataclasses.replace(job, input_stamp=input_stamp(input_path)), scene)
         size = chunk_size or default_chunk_size(len(times), workers if mode == "frames" or scheduler else 1)
         chunked = mode == "frames" or chunk_output is not None or resume or scheduler is not None
@@ -425,7 +520,7 @@ def bake(
             return _bake_serial(
                 reader, layer, times, scene, started=started, static=static, chunk_size=size, progress=progress,
                 baker_options=dict(method=method, settings=settings, samples=samples, seed=seed, workers=workers,
-                                   device=device),
+                                   device=device, lighting=job.lighting),
                 primvar_options=dict(bent_normals=bent_normals, display_color=display_color),
             )  # fmt: skip
         from warp_ao.distribute import run_chunked
@@ -484,6 +579,7 @@ def _bake_serial(
                 progress(done, len(times))
         loop_seconds = time.perf_counter() - loop_start
         t4 = time.perf_counter()
+        layer.finalize(reader.path)
         written = layer.commit()
         stage_seconds["save"] = time.perf_counter() - t4
     except BaseException:

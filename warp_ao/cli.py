@@ -40,11 +40,23 @@ def _at_least(minimum: float, what: str):
 
 
 _non_negative = _at_least(0.0, "zero or more")
+
+
+def _unit_interval(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number from 0 to 1, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number from 0 to 1, got {text}")
+    return value
+
+
 _refine = _at_least(1.0, "bounding radii")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from warp_ao.bake import DISPLAY_COLORS, METHODS, PARALLEL_MODES
+    from warp_ao.bake import DISPLAY_COLORS, LIGHTING_MODES, METHODS, PARALLEL_MODES
     from warp_ao.occlusion import EMITTER_SIDES, SHADOW_TERMS, DiskSettings
 
     parser = argparse.ArgumentParser(
@@ -93,6 +105,20 @@ def build_parser() -> argparse.ArgumentParser:
         choices=DISPLAY_COLORS,
         default="ao",
         help="author primvars:displayColor from the result (never over the asset's own displayColor)",
+    )
+    bake.add_argument(
+        "--lighting",
+        choices=LIGHTING_MODES,
+        default="auto",
+        help="bake direct, indirect and environment irradiance from the stage's UsdLux lights (auto: when it has any)",
+    )
+    bake.add_argument("--bounces", type=int, choices=(0, 1, 2), default=1, help="indirect bounces")
+    bake.add_argument("--no-direct", action="store_true", help="do not author primvars:directIrradiance")
+    bake.add_argument(
+        "--albedo", type=_unit_interval, default=None, help="override every mesh's albedo (default: from the stage)"
+    )
+    bake.add_argument(
+        "--light-samples", type=_positive_int, default=16, help="shadow rays per vertex for each area light"
     )
     bake.add_argument(
         "--workers", type=_positive_int, default=None, help="cores to use, or Dask LocalCluster workers (default: all)"
@@ -205,6 +231,11 @@ def _run_bake(args) -> int:
             seed=args.seed,
             bent_normals=not args.no_bent_normal,
             display_color=args.display_color,
+            lighting=args.lighting,
+            bounces=args.bounces,
+            direct=not args.no_direct,
+            albedo=args.albedo,
+            light_samples=args.light_samples,
             workers=args.workers,
             parallel=args.parallel,
             chunk_size=args.chunk_size,
@@ -257,6 +288,13 @@ def _run_info(args) -> int:
             kind = "static"
         print(f"  mesh {mesh.path}: {mesh.point_count:,} points, {len(mesh.face_vertex_counts):,} faces, {kind}")
     print(f"  {len(scene.meshes)} meshes, {scene.vertex_count:,} elements")
+    for path in scene.light_paths:
+        print(f"  light {path}{' (animated)' if scene.lights_animated else ''}")
+    from warp_ao.hygiene import report_lines, scene_hygiene
+
+    print("  mesh hygiene (first frame, world space):")
+    for line in report_lines(scene_hygiene(scene, reader.pose(frames[0]))):
+        print(f"    {line}")
     from warp_ao.usd.baked import describe_bake
 
     for line in describe_bake(args.input) or []:

@@ -59,7 +59,7 @@ class BakeJob:
     Attributes:
         input_path: Absolute path of the input stage (every worker must see it).
         meshes: Prim paths to bake, or None for all.
-        method, settings, samples, seed, device: As for :class:`warp_ao.bake.FrameBaker`.
+        method, settings, samples, seed, device, lighting: As for :class:`warp_ao.bake.FrameBaker`.
         bent_normals, display_color: As for :func:`warp_ao.bake.bake`.
         threads: Threads per launch inside each worker.
         recorded: The recorded settings (without the frame range); their hash identifies the bake's chunks. Known
@@ -79,6 +79,7 @@ class BakeJob:
     display_color: str
     device: str
     threads: int
+    lighting: object = None
     recorded: dict = field(default_factory=dict, compare=False)
     static: bool = False
     input_stamp: tuple[int, int] = (0, 0)
@@ -88,7 +89,7 @@ class BakeJob:
         """Identifies the reader and baker a worker may reuse across chunks."""
         text = json.dumps(
             [self.input_path, self.input_stamp, self.meshes, self.method, asdict(self.settings), self.samples,
-             self.seed, self.device, self.threads],
+             self.seed, self.device, self.threads, str(self.lighting)],
             sort_keys=True,
             default=str,
         )  # fmt: skip
@@ -127,10 +128,11 @@ class _WorkerState:
                 settings=job.settings,
                 samples=job.samples,
                 seed=job.seed,
+                lighting=job.lighting,
                 workers=job.threads,
                 device=job.device,
             )
-        load_kernels(job.method, device=job.device)
+        load_kernels(job.method, device=job.device, lighting=job.lighting is not None)
         self.reader = reader
         self.baker = baker
         # Kernel cache folders this process created: every kernel it compiled instead of loading from the cache.
@@ -170,18 +172,23 @@ def _kernel_cache_entries() -> set[str]:
         return set()
 
 
-def load_kernels(method: str, *, device: str = "cpu") -> None:
-    """Load (compile if needed) every Warp module a bake with ``method`` launches, so that later processes find them
-    in the kernel cache."""
+def load_kernels(method: str, *, device: str = "cpu", lighting: bool = False) -> None:
+    """Load (compile if needed) every Warp module a bake with ``method`` (and ``lighting``) launches, so that later
+    processes find them in the kernel cache."""
     import warp as wp
 
     from warp_ao.kernels import elements, hierarchy, occlusion, skinning
 
     modules = [skinning, elements, hierarchy, occlusion]
-    if method == "raytrace":
+    if method == "raytrace" or lighting:
         from warp_ao.kernels import raytrace
 
         modules.append(raytrace)
+    if lighting:
+        from warp_ao.kernels import lighting as lighting_kernels
+        from warp_ao.kernels import pathtrace
+
+        modules += [lighting_kernels, pathtrace]
     for module in modules:
         wp.load_module(module, device=device)
 
@@ -474,12 +481,12 @@ def run_chunked(
             on_done(manifest)
         chunks = plan_chunks(todo, chunk_size)
         if scheduler is not None:
-            load_kernels(job.method, device=job.device)
+            load_kernels(job.method, device=job.device, lighting=job.lighting is not None)
             _run_dask(job, chunks, str(chunk_dir), scheduler=scheduler, workers=workers, on_done=on_done)
         else:
             baker = FrameBaker(
                 scene, method=job.method, settings=job.settings, samples=job.samples, seed=job.seed,
-                workers=job.threads, device=job.device,
+                lighting=job.lighting, workers=job.threads, device=job.device,
             )  # fmt: skip
             adopt_worker_state(job, reader, baker)
             try:
@@ -487,6 +494,8 @@ def run_chunked(
             finally:
                 release_worker_state()
         loop_seconds = time.perf_counter() - loop_start
+        if output is not None:
+            output.finalize(job.input_path)
         written = output.commit() if output is not None else chunk_dir
         succeeded = True
     except BaseException as error:

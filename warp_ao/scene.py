@@ -81,6 +81,8 @@ class Mesh:
         animated_transform: True when the local-to-world transform may change over time.
         target: True when the mesh's primvars are baked.
         has_display_color: True when the input authors the mesh's own ``primvars:displayColor`` (never replaced).
+        albedo: Diffuse albedo per point in [0, 1] (its displayColor, else a bound UsdPreviewSurface's
+            diffuseColor, else 0.5), float32, shape [point_count, 3]; None when not read.
     """
 
     path: str
@@ -93,6 +95,7 @@ class Mesh:
     animated_transform: bool = False
     target: bool = True
     has_display_color: bool = False
+    albedo: np.ndarray | None = None
 
     @property
     def point_count(self) -> int:
@@ -116,6 +119,7 @@ class FramePose:
         blend_shape_weights: Per mesh, sub-shape weights float32 shape [subshape_count], or None.
         points: Per mesh, time-sampled points in mesh space float32 shape [point_count, 3], or None to use
             ``rest_points``.
+        lights: The stage's UsdLux lights at this time, in world space (:class:`warp_ao.lighting.Light`).
     """
 
     skinning_transforms: list[np.ndarray] = field(default_factory=list)
@@ -123,11 +127,16 @@ class FramePose:
     mesh_to_world: list[np.ndarray] = field(default_factory=list)
     blend_shape_weights: list[np.ndarray | None] = field(default_factory=list)
     points: list[np.ndarray | None] = field(default_factory=list)
+    lights: list = field(default_factory=list)
 
 
 @dataclass
 class Scene:
-    """All meshes of a stage and its skeletons, plus stage metadata copied to the output layer."""
+    """All meshes of a stage and its skeletons, plus stage metadata copied to the output layer.
+
+    ``light_paths`` lists the supported UsdLux lights (their values arrive per frame in
+    :attr:`FramePose.lights`); ``lights_animated`` is True when any of them may change over time.
+    """
 
     meshes: list[Mesh]
     skeletons: list[Skeleton] = field(default_factory=list)
@@ -137,6 +146,8 @@ class Scene:
     start_time_code: float = 0.0
     end_time_code: float = 0.0
     default_prim: str | None = None
+    light_paths: list[str] = field(default_factory=list)
+    lights_animated: bool = False
 
     @property
     def vertex_count(self) -> int:

@@ -249,6 +249,7 @@ def stitch(chunk_dir: str | os.PathLike, output_path: str | os.PathLike, *, fram
             merge_chunk(output, manifest)
             if progress is not None:
                 progress(done, len(manifests))
+        output.finalize(input_path)
         written = output.commit()
     except BaseException:
         output.discard()

@@ -91,6 +91,20 @@ class LightReader:
         """Prim paths of the supported lights."""
         return [str(p.GetPath()) for p in self._prims]
 
+    def might_vary(self) -> bool:
+        """True when any supported light's attributes or transform (its own or an ancestor's) may change over
+        time."""
+        for prim in self._prims:
+            if any(attr.ValueMightBeTimeVarying() for attr in prim.GetAttributes()):
+                return True
+            ancestor = prim
+            while ancestor and not ancestor.IsPseudoRoot():
+                xformable = UsdGeom.Xformable(ancestor)
+                if xformable and xformable.TransformMightBeTimeVarying():
+                    return True
+                ancestor = ancestor.GetParent()
+        return False
+
     def lights(self, time: float | None = None, origin: np.ndarray | None = None) -> list[Light]:
         """Every visible supported light at ``time``, in world space minus ``origin``.
 

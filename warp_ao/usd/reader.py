@@ -114,6 +114,11 @@ class StageReader:
         for prim in prims:
             meshes.append(self._read_mesh(prim, str(prim.GetPath()) in targets))
         self._prims = prims
+        from warp_ao.usd.lights import LightReader, read_albedo
+
+        for mesh, albedo in zip(meshes, read_albedo(stage, [m.path for m in meshes]), strict=True):
+            mesh.albedo = albedo
+        self._lights = LightReader(stage, base_path=self.path.parent)
         default_prim = stage.GetDefaultPrim()
         self.scene = Scene(
             meshes=meshes,
@@ -124,6 +129,8 @@ class StageReader:
             start_time_code=float(stage.GetStartTimeCode()),
             end_time_code=float(stage.GetEndTimeCode()),
             default_prim=default_prim.GetName() if default_prim else None,
+            light_paths=self._lights.paths,
+            lights_animated=self._lights.might_vary(),
         )
 
     def _targets(self, prims: list[Usd.Prim], mesh_paths: list[str] | None) -> set[str]:
@@ -216,6 +223,8 @@ class StageReader:
                 pose.points.append(points)
             else:
                 pose.points.append(None)
+        if self.scene.light_paths:
+            pose.lights = self._lights.lights(time)
         return pose
 
 

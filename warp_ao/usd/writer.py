@@ -170,6 +170,22 @@ class OutputLayer:
             self.discard()
             raise InputError(f"could not save {self.output_path}")
 
+    def finalize(self, input_path) -> dict:
+        """What a complete output adds over its frames: ``extentsHint`` time samples for skinned models and repairs
+        of the asset's known validation errors (see :func:`finalize_output`). Call once, before :meth:`commit`.
+
+        Returns:
+            ``{"extents_hint": [prim paths], "repairs": [lines]}``.
+        """
+        done = finalize_output(self.layer, input_path)
+        data = dict(self.layer.customLayerData)
+        if "warp_ao" in data:
+            recorded = json.loads(data["warp_ao"])
+            recorded.update(done)
+            data["warp_ao"] = json.dumps(recorded, sort_keys=True)
+            self.layer.customLayerData = data
+        return done
+
     def commit(self) -> Path:
         """Save the layer and rename it over the output path."""
         self.save()
@@ -191,3 +207,75 @@ class OutputLayer:
             path.unlink()
         except FileNotFoundError:
             pass
+
+
+def finalize_output(layer: Sdf.Layer, input_path) -> dict:
+    """Author what viewers need beyond the baked primvars into an output layer.
+
+    - ``extentsHint`` on every ``SkelRoot`` that has none authored, one sample per baked time code (the default
+      value for a static bake): the bounds of its skinned points (UsdSkel's own skinning) in the root's space, so
+      that viewers frame the deforming character. (UsdSkel's extent plugin pads joint positions instead, which
+      can miss the skin: 1.15 instead of 1.45 high on CesiumMan's first frame.)
+    - Repairs of the asset's own validation errors that a stronger layer can fix
+      (:func:`warp_ao.usd.validate.repair_known_issues`); the asset's materials and bindings stay as they are.
+
+    Args:
+        layer: The output layer (it sublayers the input).
+        input_path: The input stage.
+
+    Returns:
+        ``{"extents_hint": [SkelRoot paths given one], "repairs": [one line per repair]}``.
+    """
+    from pxr import Usd, UsdGeom, UsdSkel
+
+    from warp_ao.usd.validate import repair_known_issues
+
+    stage = Usd.Stage.Open(str(input_path))
+    times = sorted(layer.ListAllTimeSamples())
+    hinted = []
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdSkel.Root) or prim.IsInstanceProxy():
+            continue
+        if UsdGeom.ModelAPI(prim).GetExtentsHintAttr().HasAuthoredValue():
+            continue  # the asset's own hint is kept
+        root = UsdSkel.Root(prim)
+        cache = UsdSkel.Cache()
+        cache.Populate(root, Usd.PrimDefaultPredicate)
+        bindings = cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate)
+        if not bindings:
+            continue
+        samples = {}
+        for t in times or [None]:
+            code = Usd.TimeCode.Default() if t is None else Usd.TimeCode(t)
+            xforms = UsdGeom.XformCache(code)
+            to_root = np.linalg.inv(np.array(xforms.GetLocalToWorldTransform(prim), dtype=np.float64))
+            low, high = np.full(3, np.inf), np.full(3, -np.inf)
+            for binding in bindings:
+                skel_query = cache.GetSkelQuery(binding.GetSkeleton())
+                transforms = skel_query.ComputeSkinningTransforms(code)
+                skel_to_root = (
+                    np.array(xforms.GetLocalToWorldTransform(binding.GetSkeleton().GetPrim()), dtype=np.float64)
+                    @ to_root
+                )
+                for query in binding.GetSkinningTargets():
+                    points = UsdGeom.PointBased(query.GetPrim()).GetPointsAttr().Get(code)
+                    if not points or not query.ComputeSkinnedPoints(transforms, points, code):
+                        continue
+                    p = np.asarray(points, dtype=np.float64) @ skel_to_root[:3, :3] + skel_to_root[3, :3]
+                    low, high = np.minimum(low, p.min(axis=0)), np.maximum(high, p.max(axis=0))
+            if np.isfinite(low).all():
+                samples[t] = Vt.Vec3fArray([tuple(map(float, low)), tuple(map(float, high))])
+        if not samples:
+            continue
+        spec_prim = Sdf.CreatePrimInLayer(layer, prim.GetPath())
+        spec = spec_prim.attributes.get("extentsHint") or Sdf.AttributeSpec(
+            spec_prim, "extentsHint", Sdf.ValueTypeNames.Float3Array, Sdf.VariabilityVarying
+        )
+        for t, value in samples.items():
+            if t is None:
+                spec.default = value
+            else:
+                layer.SetTimeSample(spec.path, float(t), value)
+        hinted.append(str(prim.GetPath()))
+    repairs = repair_known_issues(layer, stage)
+    return {"extents_hint": hinted, "repairs": repairs}

@@ -6,6 +6,7 @@ ground removed) inside a room of open, inward-facing quad sheets under ``/World/
 +X), each with a constant ``primvars:displayColor``. The ceiling has an opening through which ``/World/Lights/Sun``
 (a DistantLight with a small angle) lights a patch of the floor and the foot of the red wall; ``/World/Lights/Bulb``
 (a small SphereLight) hangs near the green wall. Light bounced off the coloured walls tints the figure.
+``/World/Camera`` looks at the figure from inside the room, by the front wall.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ BULB_PATH = "/World/Lights/Bulb"
 #: Room extent: x and z in [-HALF, HALF], y in [0, HEIGHT] (scene units).
 HALF = 2.0
 HEIGHT = 3.0
+#: Overlap and inset at the room's seams (scene units).
+EPS = 0.01
 #: Skylight opening in the ceiling: (x0, x1, z0, z1).
 OPENING = (-1.2, 0.0, -0.6, 0.6)
 SUN_DIRECTION = np.array([-0.5, -1.0, 0.12]) / np.linalg.norm([-0.5, -1.0, 0.12])
@@ -33,6 +36,9 @@ SUN_ANGLE = 1.0
 BULB_POSITION = np.array([1.4, 1.6, 0.6])
 BULB_RADIUS = 0.05
 BULB_RADIANCE = 300.0
+CAMERA_PATH = "/World/Camera"
+CAMERA_POSITION = (0.3, 1.5, 1.9)
+CAMERA_TARGET = (-0.2, 0.9, -0.4)
 COLORS = {
     "Floor": (0.7, 0.7, 0.7),
     "Ceiling": (0.7, 0.7, 0.7),
@@ -71,13 +77,17 @@ def room_sheets(cells_per_unit: float = 5.0) -> dict:
     def outside_opening(c):
         return not (x0 < c[0] < x1 and z0 < c[2] < z1)
 
+    # No vertex lies on another sheet: the floor and ceiling stop EPS short of the walls, the walls reach EPS past
+    # the floor and ceiling, and the side walls stop EPS short of the back and front walls, which reach past them.
+    # (A vertex exactly on a wall's plane has rays that start on the wall, and light leaks in along the seams.)
+    e = EPS
     return {
-        "Floor": _sheet((-h, 0, -h), (0, 0, 2 * h), (2 * h, 0, 0), n, n),
-        "Ceiling": _sheet((-h, y, -h), (2 * h, 0, 0), (0, 0, 2 * h), n, n, keep=outside_opening),
-        "BackWall": _sheet((-h, 0, -h), (2 * h, 0, 0), (0, y, 0), n, ny),
-        "FrontWall": _sheet((-h, 0, h), (0, y, 0), (2 * h, 0, 0), ny, n),
-        "LeftWall": _sheet((-h, 0, -h), (0, y, 0), (0, 0, 2 * h), ny, n),
-        "RightWall": _sheet((h, 0, -h), (0, 0, 2 * h), (0, y, 0), n, ny),
+        "Floor": _sheet((-h + e, 0, -h + e), (0, 0, 2 * (h - e)), (2 * (h - e), 0, 0), n, n),
+        "Ceiling": _sheet((-h + e, y, -h + e), (2 * (h - e), 0, 0), (0, 0, 2 * (h - e)), n, n, keep=outside_opening),
+        "BackWall": _sheet((-h - e, -e, -h), (2 * (h + e), 0, 0), (0, y + 2 * e, 0), n, ny),
+        "FrontWall": _sheet((-h - e, -e, h), (0, y + 2 * e, 0), (2 * (h + e), 0, 0), ny, n),
+        "LeftWall": _sheet((-h, -e, -h + e), (0, y + 2 * e, 0), (0, 0, 2 * (h - e)), ny, n),
+        "RightWall": _sheet((h, -e, -h + e), (0, 0, 2 * (h - e)), (0, y + 2 * e, 0), n, ny),
     }
 
 
@@ -129,6 +139,13 @@ def write_room(
         bulb.CreateIntensityAttr(BULB_RADIANCE)
         bulb.CreateColorAttr(Gf.Vec3f(1.0, 0.9, 0.75))
         bulb.AddTranslateOp().Set(Gf.Vec3d(*BULB_POSITION.tolist()))
+        # A wide camera inside the room, by the front wall, looking at the figure (previews use it).
+        camera = UsdGeom.Camera.Define(stage, CAMERA_PATH)
+        camera.CreateFocalLengthAttr(14.0)
+        camera.CreateHorizontalApertureAttr(36.0)
+        camera.CreateVerticalApertureAttr(27.0)
+        eye = np.array(CAMERA_POSITION)
+        camera.AddTransformOp().Set(Gf.Matrix4d(*_look_along(np.array(CAMERA_TARGET) - eye, eye).ravel().tolist()))
         return export_stage(stage, path)
 
 

@@ -28,7 +28,7 @@ STAGES = ("pose", "points", "elements", "occlusion", "author", "save")
 
 
 def run(input_path: Path, output_path: Path, *, workers: int, method: str, samples: int) -> warp_ao.BakeSummary:
-    return warp_ao.bake(input_path, output_path, workers=workers, method=method, samples=samples)
+    return warp_ao.bake(input_path, output_path, workers=workers, method=method, samples=samples, parallel="threads")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -381,6 +381,23 @@ class PreviewRenderer:
         Raises:
             InputError: No mesh has the primvar, or a mesh's value count does not match its interpolation.
         """
+        if "+" in primvar:
+            # A sum of primvars (such as directIrradiance+indirectIrradiance): each must exist somewhere.
+            total, components = None, 1
+            for name in primvar.split("+"):
+                values, width = self.corner_values(name.strip(), time, source=source)
+                values = np.where(np.isfinite(values), values, 0.0) if total is not None else values
+                total = values if total is None else np.where(np.isfinite(total), total, 0.0) + values
+                components = max(components, width)
+            return total.astype(np.float32), components
+        if "*" in primvar:
+            # A product, such as displayColor*directIrradiance (albedo times irradiance: what the surface reflects).
+            product, components = None, 1
+            for name in primvar.split("*"):
+                values, width = self.corner_values(name.strip(), time, source=source)
+                product = values if product is None else product * values
+                components = max(components, width)
+            return product.astype(np.float32), components
         from warp_ao.usd.baked import read_primvar
 
         stage = self._stage(source)
@@ -508,7 +525,9 @@ def inferno(x: np.ndarray) -> np.ndarray:
     return _INFERNO[low] * (1.0 - frac) + _INFERNO[low + 1] * frac
 
 
-def shade(image: RayImage, *, primvar: str = "ao", lambert: float = 0.25, value_range=None) -> np.ndarray:
+def shade(
+    image: RayImage, *, primvar: str = "ao", lambert: float = 0.25, value_range=None, exposure: float = 0.0
+) -> np.ndarray:
     """Colour a :class:`RayImage`: float RGB in [0, 1], shape [height, width, 3].
 
     Args:
@@ -517,6 +536,7 @@ def shade(image: RayImage, *, primvar: str = "ao", lambert: float = 0.25, value_
         lambert: Weight of the |cos| term; the primvar's grey level is scaled by ``(1 - lambert) + lambert |cos|``.
         value_range: ``(low, high)`` mapped to black and white for a scalar; None: (0, 1) when the values lie in
             it, else their range.
+        exposure: Colours (such as irradiance) are scaled by ``2 ** exposure`` before they are clipped to [0, 1].
     """
     height, width = image.face.shape
     rgb = background(height, width)
@@ -537,7 +557,7 @@ def shade(image: RayImage, *, primvar: str = "ao", lambert: float = 0.25, value_
     elif "normal" in primvar.lower():
         colour = np.clip(0.5 + 0.5 * values, 0.0, 1.0)
     else:
-        colour = np.clip(values, 0.0, 1.0)
+        colour = np.clip(values * 2.0**exposure, 0.0, 1.0)
     colour[missing] = NO_DATA
     light = (1.0 - lambert) + lambert * image.facing[hit].astype(np.float64)
     rgb[hit] = colour * light[:, None]
@@ -660,6 +680,7 @@ def _compose(
     reference=None,
     antialias: int = 1,
     lambert: float = 0.25,
+    exposure: float = 0.0,
     error_scale: float | None = None,
     fit: str = "animated",
     labels: bool = True,
@@ -673,14 +694,14 @@ def _compose(
     sub_w, sub_h = width * antialias, height * antialias
     values, components = renderer.corner_values(primvar, time)
     baked = renderer.cast(points, values, camera, sub_w, sub_h, components=components)
-    panel = to_uint8(_downsample(shade(baked, primvar=primvar, lambert=lambert), antialias))
+    panel = to_uint8(_downsample(shade(baked, primvar=primvar, lambert=lambert, exposure=exposure), antialias))
     if reference is None:
         return panel, camera, None
     ref_values, ref_components = renderer.corner_values(primvar, time, source=reference)
     if ref_components != components:
         raise InputError(f"primvars:{primvar} has {components} components in the bake, {ref_components} in {reference}")
     ref = renderer.cast(points, ref_values, camera, sub_w, sub_h, components=components)
-    ref_panel = to_uint8(_downsample(shade(ref, primvar=primvar, lambert=lambert), antialias))
+    ref_panel = to_uint8(_downsample(shade(ref, primvar=primvar, lambert=lambert, exposure=exposure), antialias))
     heat, scale = error_map(baked, ref, scale=error_scale)
     heat_panel = to_uint8(_downsample(heat, antialias))
     if labels:
@@ -719,6 +740,7 @@ def render_frame(
     reference: str | os.PathLike | None = None,
     antialias: int = 1,
     lambert: float = 0.25,
+    exposure: float = 0.0,
     error_scale: float | None = None,
     fit: str = "animated",
     labels: bool = True,
@@ -765,6 +787,7 @@ def render_frame(
         reference=reference,
         antialias=antialias,
         lambert=lambert,
+        exposure=exposure,
         error_scale=error_scale,
         fit=fit,
         labels=labels,
@@ -796,6 +819,7 @@ def render_animation(
     fps: float | None = None,
     antialias: int = 1,
     lambert: float = 0.25,
+    exposure: float = 0.0,
     error_scale: float | None = None,
     fit: str = "animated",
     device: str = "cpu",
@@ -859,6 +883,7 @@ def render_animation(
             reference=reference,
             antialias=antialias,
             lambert=lambert,
+            exposure=exposure,
             error_scale=error_scale,
             fit=fit,
             points=points,
@@ -923,7 +948,14 @@ def add_preview_arguments(parser) -> None:
     parser.add_argument("--animation", metavar="FILE", help="write the frame range (.gif, .png, .mp4)")
     parser.add_argument("--frames", metavar="SPEC", help="frame spec for --animation (default: stage range)")
     parser.add_argument("--fps", type=float, default=None, help="playback rate of --animation (default: stage)")
-    parser.add_argument("--primvar", default="ao", help="primvar to show (ao, bentNormal, displayColor)")
+    parser.add_argument(
+        "--primvar",
+        default="ao",
+        help="primvar to show (ao, bentNormal, displayColor, directIrradiance, ...); A+B shows a sum, A*B a product",
+    )
+    parser.add_argument(
+        "--exposure", type=float, default=0.0, help="scale colours such as irradiance by 2^EV before clipping"
+    )
     parser.add_argument("--compare", metavar="REFERENCE", help="baked | reference | error heat map side by side")
     parser.add_argument("--error-scale", type=float, default=None, help="error at the top of the heat map")
     parser.add_argument("--width", type=int, default=640, help="image width in pixels (per panel)")
@@ -950,6 +982,7 @@ def preview_command(args, *, progress: Callable[[int, int], None] | None = None)
         reference=args.compare,
         antialias=args.antialias,
         error_scale=args.error_scale,
+        exposure=args.exposure,
         fit=args.fit,
         device=args.device,
     )

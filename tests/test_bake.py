@@ -197,6 +197,7 @@ def _write_broken(tmp_path: Path, kind: str) -> Path:
         ("good", ["--frames", "3:1:x"], "frame spec"),
         ("good", ["--mesh", "/World/Nothing"], "/World/Nothing"),
         ("good", ["--mesh", "not a path"], "mesh path"),
+        ("good", ["--resolution", "20"], "resolution"),
     ],
 )
 def test_bad_input_is_one_line_and_leaves_no_file(tmp_path, capsys, case, extra, message):
@@ -322,3 +323,18 @@ def test_host_points_outlive_the_next_frame(demo):
     later = geometry.check_finite()
     np.testing.assert_array_equal(first, kept, err_msg="frame 1's points changed when frame 24 was computed")
     assert np.abs(later - first).max() > 0.05, "the figure moves between frames 1 and 24"
+
+
+@pytest.mark.parametrize("visibility", ["microbuffer", "sum"])
+def test_visibility_flag_is_recorded(tmp_path, visibility):
+    """``--visibility`` picks the disk method's occluder combination; it is recorded with the output."""
+    import json
+
+    src = write_demo(tmp_path / "demo.usda", frames=2, detail=0.3)
+    out = tmp_path / f"{visibility}.usdc"
+    assert main(["bake", str(src), "-o", str(out), "--visibility", visibility, "--quiet"]) == 0
+    recorded = json.loads(Sdf.Layer.FindOrOpen(str(out)).customLayerData["warp_ao"])
+    assert recorded["visibility"] == visibility and recorded["resolution"] == 16
+    ao = warp_ao.usd.reader.read_baked_primvar(out, "ao")
+    torso = ao["/World/Figure/Body/Torso"][1.0]
+    assert np.isfinite(torso).all() and 0.0 <= torso.min() and torso.max() <= 1.0

@@ -344,6 +344,8 @@ def bake(
     meshes: list[str] | None = None,
     method: str = "disk",
     settings: DiskSettings | None = None,
+    visibility: str | None = None,
+    resolution: int | None = None,
     passes: int | None = None,
     shadow_term: str | None = None,
     refine: float | None = None,
@@ -384,7 +386,9 @@ def bake(
             rays through Embree; needs ``pip install warp-ao[embree]``).
         settings: Every setting of the disk method (default :class:`DiskSettings()`); the options below, when
             given, override single fields of it.
-        passes: Occlusion passes of the disk method.
+        visibility: ``"microbuffer"`` (default) or ``"sum"`` (see :class:`warp_ao.occlusion.DiskSettings`).
+        resolution: Microbuffer cells per side.
+        passes: Occlusion passes of the disk method (``visibility="sum"``).
         shadow_term: ``"form-factor"`` or ``"listing-14-1"``.
         refine: Descend into a group closer than this many bounding radii.
         max_solid_angle: Also descend into a group whose area over squared distance exceeds this (steradians).
@@ -434,6 +438,8 @@ def bake(
     if chunk_size is not None and chunk_size < 1:
         raise InputError(f"chunk size must be at least 1, got {chunk_size}")
     settings = (settings or DiskSettings()).updated(
+        visibility=visibility,
+        resolution=resolution,
         passes=passes,
         shadow_term=shadow_term,
         refine=refine,

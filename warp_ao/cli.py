@@ -57,7 +57,7 @@ _refine = _at_least(1.0, "bounding radii")
 
 def build_parser() -> argparse.ArgumentParser:
     from warp_ao.bake import DISPLAY_COLORS, LIGHTING_MODES, METHODS, PARALLEL_MODES
-    from warp_ao.occlusion import EMITTER_SIDES, SHADOW_TERMS, DiskSettings
+    from warp_ao.occlusion import EMITTER_SIDES, MAX_RESOLUTION, SHADOW_TERMS, VISIBILITIES, DiskSettings
 
     parser = argparse.ArgumentParser(
         prog="warp-ao",
@@ -76,7 +76,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bake.add_argument("--method", choices=METHODS, default="disk", help="disk hierarchy or ray tracing")
     disk = DiskSettings()
-    bake.add_argument("--passes", type=_positive_int, default=disk.passes, help="occlusion passes of the disk method")
+    bake.add_argument(
+        "--visibility",
+        choices=VISIBILITIES,
+        default=disk.visibility,
+        help="how occluders combine: a per-receiver hemisphere raster (microbuffer) or Bunnell's summed shadows",
+    )
+    bake.add_argument(
+        "--resolution",
+        type=_positive_int,
+        default=disk.resolution,
+        help=f"microbuffer cells per side (2 to {MAX_RESOLUTION})",
+    )
+    bake.add_argument("--passes", type=_positive_int, default=disk.passes, help="occlusion passes of --visibility sum")
     bake.add_argument("--shadow-term", choices=list(SHADOW_TERMS), default=disk.shadow_term, help="element shadow term")
     bake.add_argument(
         "--refine", type=_refine, default=disk.refine, help="descend into groups closer than this many bounding radii"
@@ -221,6 +233,8 @@ def _run_bake(args) -> int:
             frames=args.frames,
             meshes=args.mesh,
             method=args.method,
+            visibility=args.visibility,
+            resolution=args.resolution,
             passes=args.passes,
             shadow_term=args.shadow_term,
             refine=args.refine,

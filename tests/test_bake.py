@@ -290,7 +290,11 @@ def test_display_color_and_recorded_settings(demo, demo_baked):
     ao = np.asarray(primvars.GetPrimvar("ao").Get(12))
     color = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
     assert color.GetInterpolation() == UsdGeom.Tokens.vertex
-    np.testing.assert_allclose(np.asarray(color.Get(12)), np.repeat(ao[:, None], 3, axis=1))
+    # Indexed: 256 greys and an index per vertex, the AO quantised to within half a level.
+    assert color.IsIndexed() and len(color.Get(12)) == 256
+    np.testing.assert_allclose(
+        np.asarray(color.ComputeFlattened(12)), np.repeat(ao[:, None], 3, axis=1), atol=0.5 / 255 + 1e-6
+    )
     settings = json.loads(Sdf.Layer.FindOrOpen(str(out)).customLayerData["warp_ao"])
     assert settings["method"] == "disk" and settings["passes"] == 2 and settings["shadow_term"] == "form-factor"
 

@@ -41,12 +41,19 @@ PRIMVARS = {
     "primvars:ao": ("float[]", "vertex"),
     "primvars:bentNormal": ("normal3f[]", "vertex"),
     "primvars:displayColor": ("color3f[]", "vertex"),
+    "primvars:displayColor:indices": ("int[]", ""),
     "primvars:directIrradiance": ("color3f[]", "vertex"),
     "primvars:indirectIrradiance": ("color3f[]", "vertex"),
     "primvars:environmentIrradiance": ("color3f[]", "vertex"),
 }
 """Sdf value type name and interpolation of every primvar :meth:`FrameBaker.primvars` may return; a new output
 adds its entry here and its array in :meth:`FrameBaker.primvars`."""
+
+GREY_LEVELS = 256
+"""The AO display colour is an indexed primvar: this many greys, authored once, and an index per vertex and frame
+(which crate files compress to a byte or two, against 12 bytes for a colour)."""
+
+GREY_PALETTE = np.repeat(np.linspace(0.0, 1.0, GREY_LEVELS, dtype=np.float32)[:, None], 3, axis=1)
 
 
 @dataclass
@@ -245,7 +252,9 @@ class FrameBaker:
                     values[f"primvars:{name}"] = part
             if not mesh.has_display_color:
                 if display_color == "ao":
-                    values["primvars:displayColor"] = np.repeat(np.asarray(accessibility, np.float32)[:, None], 3, 1)
+                    levels = np.rint(np.clip(accessibility, 0.0, 1.0) * (GREY_LEVELS - 1)).astype(np.int32)
+                    values["primvars:displayColor"] = GREY_PALETTE
+                    values["primvars:displayColor:indices"] = levels
                 elif display_color == "lighting" and total is not None:
                     albedo = mesh.albedo if mesh.albedo is not None else np.full((n, 3), 0.5, dtype=np.float32)
                     values["primvars:displayColor"] = np.clip(albedo * total / np.pi, 0.0, 1.0).astype(np.float32)
@@ -291,9 +300,14 @@ class FrameBaker:
 def author(layer, primvars: dict[str, dict[str, np.ndarray]], time: float | None) -> None:
     """Author one frame's :meth:`FrameBaker.primvars` into an output layer at ``time`` (None: default values)."""
     for prim_path, values in primvars.items():
+        indexed = {name[: -len(":indices")] for name in values if name.endswith(":indices")}
         for name, array in values.items():
             sdf_type, interpolation = PRIMVARS[name]
-            layer.set_primvar(prim_path, name, sdf_type, interpolation, time, array)
+            # An indexed primvar's values (a fixed palette) are its default; its indices carry the frames (and a
+            # default too, so that the primvar is complete at the default time as well).
+            layer.set_primvar(prim_path, name, sdf_type, interpolation, None if name in indexed else time, array)
+            if name.endswith(":indices") and time is not None:
+                layer.set_primvar(prim_path, name, sdf_type, interpolation, None, array)
 
 
 def default_chunk_size(frame_count: int, workers: int) -> int:

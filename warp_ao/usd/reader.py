@@ -250,10 +250,11 @@ def read_baked_primvar(path: str | os.PathLike, name: str = "ao") -> dict[str, d
         primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
         if not primvar or not primvar.HasAuthoredValue():
             continue
-        times = primvar.GetAttr().GetTimeSamples()
+        times = sorted(set(primvar.GetAttr().GetTimeSamples()) | set(primvar.GetIndicesAttr().GetTimeSamples()))
         samples = {}
         for t in times or [math.nan]:
-            value = primvar.Get(Usd.TimeCode(t) if not math.isnan(t) else Usd.TimeCode.Default())
+            # Flattened: an indexed primvar (the baked AO display colour) comes back as one value per element.
+            value = primvar.ComputeFlattened(Usd.TimeCode(t) if not math.isnan(t) else Usd.TimeCode.Default())
             samples[float(t)] = np.asarray(value, dtype=np.float32)
         result[str(prim.GetPath())] = samples
     if not result:

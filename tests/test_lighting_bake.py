@@ -39,7 +39,8 @@ def test_room_bake_authors_lighting_like_the_solver(room, tmp_path):
     display = read_baked_primvar(out, "displayColor")
     # The same frame through the solver directly.
     reader = StageReader(room)
-    baker = FrameBaker(reader.scene, workers=1)
+    # Grouped by the stage's first frame, as the baker does.
+    baker = FrameBaker(reader.scene, workers=1, grouping_pose=reader.pose(reader.frames()[0]))
     pose = reader.pose(2.0)
     baker.frame(pose)
     host_points, accessibility, bent = baker._last

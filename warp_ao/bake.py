@@ -111,6 +111,9 @@ class FrameBaker:
         seed: Random seed of the ray tracer.
         lighting: Lighting settings; None bakes no lighting. Lighting needs lights in the scene
             (:attr:`Scene.light_paths`): the disk transfer for ``method="disk"``, the path tracer otherwise.
+        grouping_pose: The :class:`warp_ao.scene.FramePose` whose world points the hierarchy groups and the
+            welded parts are found in (the stage's first frame); None for the meshes' rest points. Posed points
+            keep skinned copies of one character, which all rest in one place, apart.
         workers: Threads each launch is sharded across; default every core.
         device: Warp device.
     """
@@ -124,6 +127,7 @@ class FrameBaker:
         samples: int = 256,
         seed: int = 0,
         lighting=None,
+        grouping_pose=None,
         workers: int | None = None,
         device: str = "cpu",
     ):
@@ -146,9 +150,13 @@ class FrameBaker:
         ]
         self.target_meshes = [i for i, m in enumerate(scene.meshes) if m.target]
         receivers = np.concatenate(target_ranges) if target_ranges else np.zeros(0, dtype=np.int64)
+        grouping_points = g.rest_points
+        if grouping_pose is not None:
+            g.update(grouping_pose)
+            grouping_points = g.check_finite()
         self.disk = DiskOcclusion(
             g.triangles,
-            g.rest_points,
+            grouping_points,
             g.mesh_vertex_start,
             receivers=receivers,
             settings=settings,
@@ -495,7 +503,11 @@ def bake(
         lit = lighting == "auto" and bool(scene.light_paths)
         if display_color == "lighting" and not lit:
             raise InputError("--display-color lighting needs UsdLux lights in the stage (and lighting not off)")
-        job = dataclasses.replace(job, lighting=lighting_settings if lit else None)
+        # Group by the stage's first frame, whatever frames this bake covers, so that farm chunks of one shot group
+        # alike and combine into exactly what one serial bake writes.
+        job = dataclasses.replace(
+            job, lighting=lighting_settings if lit else None, grouping_pose=reader.pose(reader.frames()[0])
+        )
         recorded = {
             "warp_ao_version": __version__,
             "method": method,
@@ -540,7 +552,7 @@ def bake(
             return _bake_serial(
                 reader, layer, times, scene, started=started, static=static, chunk_size=size, progress=progress,
                 baker_options=dict(method=method, settings=settings, samples=samples, seed=seed, workers=workers,
-                                   device=device, lighting=job.lighting),
+                                   device=device, lighting=job.lighting, grouping_pose=job.grouping_pose),
                 primvar_options=dict(bent_normals=bent_normals, display_color=display_color),
             )  # fmt: skip
         from warp_ao.distribute import run_chunked

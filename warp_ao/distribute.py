@@ -59,7 +59,7 @@ class BakeJob:
     Attributes:
         input_path: Absolute path of the input stage (every worker must see it).
         meshes: Prim paths to bake, or None for all.
-        method, settings, samples, seed, device, lighting: As for :class:`warp_ao.bake.FrameBaker`.
+        method, settings, samples, seed, device, lighting, grouping_pose: As for :class:`warp_ao.bake.FrameBaker`.
         bent_normals, display_color: As for :func:`warp_ao.bake.bake`.
         threads: Threads per launch inside each worker.
         recorded: The recorded settings (without the frame range); their hash identifies the bake's chunks. Known
@@ -80,6 +80,7 @@ class BakeJob:
     device: str
     threads: int
     lighting: object = None
+    grouping_pose: object = field(default=None, compare=False)
     recorded: dict = field(default_factory=dict, compare=False)
     static: bool = False
     input_stamp: tuple[int, int] = (0, 0)
@@ -129,6 +130,7 @@ class _WorkerState:
                 samples=job.samples,
                 seed=job.seed,
                 lighting=job.lighting,
+                grouping_pose=job.grouping_pose,
                 workers=job.threads,
                 device=job.device,
             )
@@ -486,7 +488,7 @@ def run_chunked(
         else:
             baker = FrameBaker(
                 scene, method=job.method, settings=job.settings, samples=job.samples, seed=job.seed,
-                lighting=job.lighting, workers=job.threads, device=job.device,
+                lighting=job.lighting, grouping_pose=job.grouping_pose, workers=job.threads, device=job.device,
             )  # fmt: skip
             adopt_worker_state(job, reader, baker)
             try:

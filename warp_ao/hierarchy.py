@@ -3,8 +3,7 @@
 Topology never changes, so the grouping is built once per mesh and only the node values are refitted each
 frame (:mod:`warp_ao.kernels.hierarchy`). Nodes are stored in depth-first preorder: a node's first child is
 ``node + 1`` and ``skip[node]`` is the node after its subtree, which gives the seed's stackless
-``next``/``child`` walk. The per-mesh trees are laid one after another, so the last skip of one mesh's root is the
-next mesh's root and one walk covers every mesh.
+``next``/``child`` walk. One tree covers every mesh: groups of whole parts above each part's own subtree.
 """
 
 from __future__ import annotations
@@ -79,13 +78,15 @@ def build_hierarchy(
     leaf_size: int = 4,
     branching: int = 4,
 ) -> Hierarchy:
-    """Group every mesh's elements by recursive median splits of their rest positions.
+    """Group the elements of all meshes by recursive median splits of their positions.
 
-    Groups never mix meshes. With ``part`` they also keep connected parts apart for as long as a group holds more
-    than one part, so every part is a whole subtree (a receiver can tell its own part from others').
+    Parts stay apart for as long as a group holds more than one: upper groups gather whole parts (by their centres
+    along the longest axis, balanced by element count), so every part is a whole subtree (a receiver can tell its own
+    part from others'). Without ``part`` every mesh is one part.
 
     Args:
-        rest_positions: Rest-pose element positions (world units), shape [vertex_count, 3].
+        rest_positions: Element positions to group by (world units; the baker uses the first frame's), shape
+            [vertex_count, 3].
         mesh_vertex_start: First vertex of each mesh plus the end, shape [mesh_count + 1].
         part: Connected-part label per vertex, shape [vertex_count]; None treats each mesh as one part.
         leaf_size: Largest group whose children are the elements themselves.
@@ -129,11 +130,11 @@ def build_hierarchy(
             emit(child, level + 1)
         skip[index] = len(skip)
 
-    for m in range(len(starts) - 1):
-        ids = np.arange(starts[m], starts[m + 1])
-        if len(ids) == 0:
-            continue
-        emit(ids, 0)
+    # One tree over every mesh: groups of whole parts above the parts' own groups, so that a receiver passes a distant
+    # crowd of meshes in a few nodes instead of visiting every mesh's root. (Group posed points, not a shared rest
+    # pose: skinned copies of one character all rest in the same place.)
+    if vertex_count:
+        emit(np.arange(vertex_count), 0)
 
     node_skip = np.asarray(skip, dtype=np.int32)
     node_vertex_arr = np.asarray(node_vertex, dtype=np.int32)

@@ -100,18 +100,19 @@ def measured(tmp_path_factory):
 
 
 # scene: (MAE bound, P95 bound, temporal bound, pass-2-over-pass-1 allowance), every frame, default settings,
-# DETAIL/FRAMES/SAMPLES above; each a little above what the default measured on 2026-12-13 (DiskSettings(
-# visibility="microbuffer", refine=3), comments). Issue 4 targets for every scene: MAE <= 0.02 and P95 <= 0.08 on every
-# frame (against 1024 rays), temporal error below the reference's own noise, allowance 0 (issue 8: passes never raise
-# pass 1's error); issue 8 for the shells: MAE <= 0.05, P95 <= 0.20.
+# DETAIL/FRAMES/SAMPLES above (the 256-ray reference's own noise is in these errors); each about 25% above what the
+# defaults measured on 2026-12-13 (microbuffer, near field 4, one tree grouped by the first frame; comments).
+# Issue 4 targets for every scene: MAE <= 0.02 and P95 <= 0.08 on every frame (against 1024 rays), temporal error
+# below the reference's own noise, allowance 0 (issue 8: passes never raise pass 1's error); issue 8 for the shells:
+# MAE <= 0.05, P95 <= 0.20.
 BOUNDS = {
-    "open_surfaces": (0.017, 0.050, 0.011, 0.002),  # measured MAE 0.0113, P95 0.0374, temporal 0.0079
-    "near_contact": (0.021, 0.070, 0.013, 0.002),  # 0.0148, 0.0523, 0.0096
-    "coarse_tessellation": (0.014, 0.042, 0.008, 0.002),  # 0.0088, 0.0295, 0.0051
-    "pass_oscillation": (0.042, 0.155, 0.018, 0.002),  # 0.0318, 0.1236, 0.0137: the worst scene
-    "temporal_stability": (0.016, 0.040, 0.013, 0.002),  # 0.0104, 0.0282, 0.0096
-    "shells": (0.021, 0.078, 0.012, 0.002),  # 0.0153, 0.0594, 0.0090
-    "demo": (0.017, 0.045, 0.013, 0.002),  # 0.0117, 0.0320, 0.0096
+    "open_surfaces": (0.012, 0.036, 0.009, 0.002),  # measured MAE 0.0095, P95 0.0282, temporal 0.0071
+    "near_contact": (0.016, 0.053, 0.011, 0.002),  # 0.0124, 0.0424, 0.0085
+    "coarse_tessellation": (0.011, 0.034, 0.006, 0.002),  # 0.0081, 0.0264, 0.0043
+    "pass_oscillation": (0.031, 0.110, 0.015, 0.002),  # 0.0245, 0.0867, 0.0117: the worst scene at this size
+    "temporal_stability": (0.014, 0.036, 0.012, 0.002),  # 0.0109, 0.0283, 0.0092
+    "shells": (0.017, 0.058, 0.011, 0.002),  # 0.0133, 0.0462, 0.0082
+    "demo": (0.014, 0.038, 0.011, 0.002),  # 0.0109, 0.0298, 0.0088
 }
 
 

@@ -61,12 +61,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(
         prog="warp-ao",
-        description="Bake dynamic ambient occlusion for animated, skinned USD characters with NVIDIA Warp.",
+        description=(
+            "Bake dynamic ambient occlusion and indirect lighting for animated, skinned USD characters with NVIDIA "
+            "Warp."
+        ),
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     fmt = argparse.ArgumentDefaultsHelpFormatter
 
-    bake = commands.add_parser("bake", help="bake primvars:ao and primvars:bentNormal", formatter_class=fmt)
+    bake = commands.add_parser(
+        "bake", help="bake ao, bent normals and, with UsdLux lights, irradiance", formatter_class=fmt
+    )
     bake.add_argument("input", metavar="INPUT", help="input USD file (never modified)")
     bake.add_argument(
         "-o", "--output", metavar="OUTPUT", help="output layer (.usdc, .usda, .usd); optional with --chunk-output"

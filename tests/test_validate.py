@@ -262,3 +262,12 @@ def test_primvar_lengths_of_the_input_only_with_all_layers(tmp_path):
     assert problems == [
         "/Strip.primvars:st at default: 11 values, expected 12 (faceVarying, 12 face vertices, elementSize 1)"
     ]
+
+
+def test_no_repair_leaves_the_asset_error(tmp_path):
+    """``repair=False`` (``--no-repair``) leaves the asset's shaders alone: CesiumMan's own error remains."""
+    source = _character("CesiumMan")
+    out = tmp_path / "unrepaired.usdc"
+    warp_ao.bake(source, out, frames="1:2", repair=False)
+    assert validate_stage(out) == [CESIUM_VARNAME_ERROR]
+    assert json.loads(Sdf.Layer.FindOrOpen(str(out)).customLayerData["warp_ao"])["repairs"] == []

@@ -383,6 +383,7 @@ def bake(
     direct: bool = True,
     albedo: float | None = None,
     light_samples: int | None = None,
+    repair: bool = True,
     workers: int | None = None,
     parallel: str = "auto",
     chunk_size: int | None = None,
@@ -428,6 +429,8 @@ def bake(
         direct: Author ``primvars:directIrradiance``.
         albedo: Override every mesh's albedo with this grey level.
         light_samples: Shadow rays per vertex for each area light (default 16).
+        repair: Repair the asset's validation errors that a stronger layer can fix (a primvar reader's ``varname``
+            authored as a token: the reader is replaced by a corrected sibling in the output layer).
         workers: Cores to use; default every core. With a Dask scheduler: the LocalCluster's worker count.
         parallel: ``"frames"`` (chunks of frames in worker processes), ``"threads"`` (each launch sharded across
             threads) or ``"auto"`` (see :data:`PARALLEL_MODES`). Both give bitwise-identical values.
@@ -506,7 +509,10 @@ def bake(
         # Group by the stage's first frame, whatever frames this bake covers, so that farm chunks of one shot group
         # alike and combine into exactly what one serial bake writes.
         job = dataclasses.replace(
-            job, lighting=lighting_settings if lit else None, grouping_pose=reader.pose(reader.frames()[0])
+            job,
+            lighting=lighting_settings if lit else None,
+            grouping_pose=reader.pose(reader.frames()[0]),
+            repair=repair,
         )
         recorded = {
             "warp_ao_version": __version__,
@@ -553,7 +559,7 @@ def bake(
                 reader, layer, times, scene, started=started, static=static, chunk_size=size, progress=progress,
                 baker_options=dict(method=method, settings=settings, samples=samples, seed=seed, workers=workers,
                                    device=device, lighting=job.lighting, grouping_pose=job.grouping_pose),
-                primvar_options=dict(bent_normals=bent_normals, display_color=display_color),
+                primvar_options=dict(bent_normals=bent_normals, display_color=display_color), repair=repair,
             )  # fmt: skip
         from warp_ao.distribute import run_chunked
 
@@ -588,7 +594,7 @@ def bake(
 
 
 def _bake_serial(
-    reader, layer, times, scene, *, started, static, chunk_size, progress, baker_options, primvar_options
+    reader, layer, times, scene, *, started, static, chunk_size, progress, baker_options, primvar_options, repair=True
 ) -> BakeSummary:
     """Every frame in this process, launches sharded across threads; the layer is saved every ``chunk_size``."""
     stage_seconds = {"pose": 0.0, "author": 0.0, "save": 0.0}
@@ -611,7 +617,7 @@ def _bake_serial(
                 progress(done, len(times))
         loop_seconds = time.perf_counter() - loop_start
         t4 = time.perf_counter()
-        layer.finalize(reader.path)
+        layer.finalize(reader.path, repair=repair)
         written = layer.commit()
         stage_seconds["save"] = time.perf_counter() - t4
     except BaseException:

@@ -135,6 +135,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--albedo", type=_unit_interval, default=None, help="override every mesh's albedo (default: from the stage)"
     )
     bake.add_argument(
+        "--no-repair",
+        action="store_true",
+        help="do not repair the asset's own validation errors (CesiumMan's token varname) in the output layer",
+    )
+    bake.add_argument(
         "--light-samples", type=_positive_int, default=16, help="shadow rays per vertex for each area light"
     )
     bake.add_argument(
@@ -255,6 +260,7 @@ def _run_bake(args) -> int:
             direct=not args.no_direct,
             albedo=args.albedo,
             light_samples=args.light_samples,
+            repair=not args.no_repair,
             workers=args.workers,
             parallel=args.parallel,
             chunk_size=args.chunk_size,

@@ -81,6 +81,7 @@ class BakeJob:
     threads: int
     lighting: object = None
     grouping_pose: object = field(default=None, compare=False)
+    repair: bool = True
     recorded: dict = field(default_factory=dict, compare=False)
     static: bool = False
     input_stamp: tuple[int, int] = (0, 0)
@@ -497,7 +498,7 @@ def run_chunked(
                 release_worker_state()
         loop_seconds = time.perf_counter() - loop_start
         if output is not None:
-            output.finalize(job.input_path)
+            output.finalize(job.input_path, repair=job.repair)
         written = output.commit() if output is not None else chunk_dir
         succeeded = True
     except BaseException as error:

@@ -170,14 +170,14 @@ class OutputLayer:
             self.discard()
             raise InputError(f"could not save {self.output_path}")
 
-    def finalize(self, input_path) -> dict:
+    def finalize(self, input_path, *, repair: bool = True) -> dict:
         """What a complete output adds over its frames: ``extentsHint`` time samples for skinned models and repairs
         of the asset's known validation errors (see :func:`finalize_output`). Call once, before :meth:`commit`.
 
         Returns:
             ``{"extents_hint": [prim paths], "repairs": [lines]}``.
         """
-        done = finalize_output(self.layer, input_path)
+        done = finalize_output(self.layer, input_path, repair=repair)
         data = dict(self.layer.customLayerData)
         if "warp_ao" in data:
             recorded = json.loads(data["warp_ao"])
@@ -209,7 +209,7 @@ class OutputLayer:
             pass
 
 
-def finalize_output(layer: Sdf.Layer, input_path) -> dict:
+def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dict:
     """Author what viewers need beyond the baked primvars into an output layer.
 
     - ``extentsHint`` on every ``SkelRoot`` that has none authored, one sample per baked time code (the default
@@ -222,6 +222,7 @@ def finalize_output(layer: Sdf.Layer, input_path) -> dict:
     Args:
         layer: The output layer (it sublayers the input).
         input_path: The input stage.
+        repair: Also repair the asset's known validation errors.
 
     Returns:
         ``{"extents_hint": [SkelRoot paths given one], "repairs": [one line per repair]}``.
@@ -277,5 +278,5 @@ def finalize_output(layer: Sdf.Layer, input_path) -> dict:
             else:
                 layer.SetTimeSample(spec.path, float(t), value)
         hinted.append(str(prim.GetPath()))
-    repairs = repair_known_issues(layer, stage)
+    repairs = repair_known_issues(layer, stage) if repair else []
     return {"extents_hint": hinted, "repairs": repairs}

@@ -28,6 +28,7 @@ def compute_elements_kernel(
     node_area: wp.array(dtype=wp.float32),
     node_radius: wp.array(dtype=wp.float32),
     node_dipole: wp.array(dtype=wp.vec3),
+    node_flux: wp.array(dtype=wp.vec3),
 ):
     vertex = wp.tid()
     normal_sum = wp.vec3(0.0)
@@ -55,6 +56,8 @@ def compute_elements_kernel(
     # Area-weighted outward normal (a third of each adjacent triangle's), oriented so that closed parts enclose
     # positively; open parts bound nothing and carry none. Summed up the tree it gives winding numbers.
     node_dipole[node] = vertex_orientation[vertex] * normal_sum / 6.0
+    # The disk's vector area: what the groups above sum into their projected areas.
+    node_flux[node] = area * node_normal[node]
 
 
 def vertex_triangle_table(triangles: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -90,6 +93,7 @@ def compute_elements(
     node_area: wp.array,
     node_radius: wp.array,
     node_dipole: wp.array,
+    node_flux: wp.array,
     *,
     device: str = "cpu",
 ) -> None:
@@ -109,12 +113,13 @@ def compute_elements(
         node_radius: Output bounding radii, sqrt(area / pi) for a leaf, float32, shape [node_count].
         node_dipole: Output oriented area vector (orientation x area x normal) of closed parts, vec3,
             shape [node_count].
+        node_flux: Output vector area (area x unit normal), vec3, shape [node_count].
         device: Warp device.
     """
     wp.launch(
         compute_elements_kernel,
         dim=points.shape[0],
         inputs=[points, triangles, vertex_triangle_start, vertex_triangles, vertex_node, vertex_orientation],
-        outputs=[node_position, node_normal, node_area, node_radius, node_dipole],
+        outputs=[node_position, node_normal, node_area, node_radius, node_dipole, node_flux],
         device=device,
     )

@@ -40,10 +40,7 @@ def refit_nodes_kernel(
         mean_position += node_position[child]
         normal_sum += a * node_normal[child]
         dipole += node_dipole[child]
-        if node_skip[child] == child + 1:
-            flux += a * node_normal[child]
-        else:
-            flux += node_flux[child]
+        flux += node_flux[child]
         count += 1.0
         child = node_skip[child]
     position = mean_position / count
@@ -108,7 +105,7 @@ def refit_nodes(
         node_radius: Radius that covers the children's spheres, float32, shape [node_count]; inner entries written.
         node_dipole: Summed oriented area vectors, vec3, shape [node_count]; inner entries written.
         node_flux: Summed vector area (area times normal of every leaf below; shorter than the area where normals
-            disagree), vec3, shape [node_count]; inner entries written.
+            disagree), vec3, shape [node_count]; leaf entries (from the elements) are read, inner entries written.
         device: Warp device.
     """
     for level in levels:

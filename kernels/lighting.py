@@ -314,18 +314,13 @@ def direct_kernel(
 @wp.kernel
 def leaf_values_kernel(
     vertex_node: wp.array(dtype=wp.int32),
-    node_area: wp.array(dtype=wp.float32),
-    node_normal: wp.array(dtype=wp.vec3),
     albedo: wp.array(dtype=wp.vec3),
     irradiance: wp.array(dtype=wp.vec3),
-    node_projected: wp.array(dtype=wp.vec3),
     node_value: wp.array(dtype=wp.vec3),
 ):
-    """Leaf area vectors and values ``albedo * irradiance`` (an all-ones albedo passes irradiance through)."""
+    """Leaf values ``albedo * irradiance`` (an all-ones albedo passes irradiance through)."""
     i = wp.tid()
-    node = vertex_node[i]
-    node_projected[node] = node_area[node] * node_normal[node]
-    node_value[node] = wp.cw_mul(albedo[i], irradiance[i])
+    node_value[vertex_node[i]] = wp.cw_mul(albedo[i], irradiance[i])
 
 
 @wp.kernel
@@ -333,14 +328,12 @@ def refit_values_kernel(
     level_nodes: wp.array(dtype=wp.int32),
     node_skip: wp.array(dtype=wp.int32),
     node_area: wp.array(dtype=wp.float32),
-    node_projected: wp.array(dtype=wp.vec3),
     node_value: wp.array(dtype=wp.vec3),
 ):
-    """Inner node: summed area vector and area-weighted mean value of its children."""
+    """Inner node: area-weighted mean value of its children."""
     node = level_nodes[wp.tid()]
     end = node_skip[node]
     area = float(0.0)
-    projected = wp.vec3(0.0)
     weighted = wp.vec3(0.0)
     plain = wp.vec3(0.0)
     count = float(0.0)
@@ -348,12 +341,10 @@ def refit_values_kernel(
     while child < end:
         a = node_area[child]
         area += a
-        projected += node_projected[child]
         weighted += a * node_value[child]
         plain += node_value[child]
         count += 1.0
         child = node_skip[child]
-    node_projected[node] = projected
     if area > 0.0:
         node_value[node] = weighted / area
     else:
@@ -538,33 +529,29 @@ def refit_values(
     node_skip,
     vertex_node,
     node_area,
-    node_normal,
     albedo,
     irradiance,
-    node_projected,
     node_value,
     *,
     device="cpu",
 ) -> None:
-    """Leaf values ``albedo * irradiance`` and area vectors, then every inner node from its children.
+    """Leaf values ``albedo * irradiance``, then every inner node's area-weighted mean of its children.
 
     Args:
         levels: Inner-node indices per depth, deepest first, int32 arrays.
         node_skip: Preorder skip index per node, shape [node_count].
         vertex_node: Leaf node per vertex, shape [vertex_count].
         node_area: Node areas (stage units squared), shape [node_count].
-        node_normal: Node unit normals, shape [node_count].
         albedo: Per-vertex multiplier, vec3, shape [vertex_count].
         irradiance: Per-vertex irradiance, vec3, shape [vertex_count].
-        node_projected: Output summed area vectors, vec3, shape [node_count].
         node_value: Output area-weighted mean values, vec3, shape [node_count].
         device: Warp device.
     """
     wp.launch(
         leaf_values_kernel,
         dim=vertex_node.shape[0],
-        inputs=[vertex_node, node_area, node_normal, albedo, irradiance],
-        outputs=[node_projected, node_value],
+        inputs=[vertex_node, albedo, irradiance],
+        outputs=[node_value],
         device=device,
     )
     for level in levels:
@@ -572,7 +559,7 @@ def refit_values(
             refit_values_kernel,
             dim=level.shape[0],
             inputs=[level, node_skip, node_area],
-            outputs=[node_projected, node_value],
+            outputs=[node_value],
             device=device,
         )
 
@@ -608,7 +595,8 @@ def gather(
         node_normal: Node unit normals, vec3, shape [node_count].
         node_area: Node areas (stage units squared), float32, shape [node_count].
         node_radius: Node bounding radii (stage units), float32, shape [node_count].
-        node_projected: Summed area vectors (:func:`refit_values`), vec3, shape [node_count].
+        node_projected: Vector areas of elements and groups (the disk's ``node_flux``, refitted with the
+            hierarchy), vec3, shape [node_count].
         node_value: Reflected (``GATHER_EMITTED``) or blocked (``GATHER_BLOCKED``) light per node, ``pi`` times a
             radiance (irradiance units), vec3, shape [node_count].
         node_vertex: Vertex of each leaf node (-1 inner), int32, shape [node_count].

@@ -470,8 +470,6 @@ def microbuffer_pass_kernel(
             cos_r = wp.dot(n, v)
             area = node_area[node]
             flux = node_flux[node]
-            if leaf:
-                flux = area * node_normal[node]
             flux_length = wp.length(flux)
             # Projected area of the side that can be seen from here. A closed part is seen once, through the
             # surface that shows the receiver its back (its front surface hides the same directions); an open sheet
@@ -758,8 +756,8 @@ def microbuffer_pass(
         node_skip, node_position, node_normal, node_area, node_radius, node_side, node_part, node_dipole,
             node_vertex, vertex_node, triangles, vertex_triangle_start, vertex_triangles: As in
             :func:`occlusion_pass`.
-        node_flux: Summed vector area of each group (see :func:`warp_ao.kernels.hierarchy.refit_nodes`), vec3,
-            shape [node_count]; leaf entries are not read.
+        node_flux: Vector area of each element and group (see :func:`warp_ao.kernels.hierarchy.refit_nodes`), vec3,
+            shape [node_count].
         cell_weight: Share of the cosine-weighted hemisphere per cell (sums to 1), float32, shape
             [resolution * resolution]; see :func:`cell_table`.
         cell_point: Representative unit direction per cell in the tangent frame (x, y in the disk, z up), vec3,

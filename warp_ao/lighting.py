@@ -339,7 +339,6 @@ class LightingSolver:
             self._node_vertex = wp.array(h.node_vertex, dtype=wp.int32)
             self._node_skip = wp.array(h.node_skip, dtype=wp.int32)
             self._levels = [wp.array(level, dtype=wp.int32) for level in h.levels]
-            self._node_projected = wp.zeros(h.node_count, dtype=wp.vec3)
             self._node_value = wp.zeros(h.node_count, dtype=wp.vec3)
             self._positions = wp.zeros(n, dtype=wp.vec3)
             self._normals = wp.zeros(n, dtype=wp.vec3)
@@ -378,10 +377,8 @@ class LightingSolver:
                 self._node_skip,
                 self._vertex_node,
                 d.node_area,
-                d.node_normal,
                 multiplier,
                 value_source,
-                self._node_projected,
                 self._node_value,
                 device=self.device,
             )
@@ -394,7 +391,7 @@ class LightingSolver:
                     d.node_normal,
                     d.node_area,
                     d.node_radius,
-                    self._node_projected,
+                    d.node_flux,
                     self._node_value,
                     self._node_vertex,
                     self._triangles,

@@ -276,6 +276,7 @@ class DiskOcclusion:
             self.node_area,
             self.node_radius,
             self.node_dipole,
+            self.node_flux,
             device=self.device,
         )
         hierarchy_kernels.refit_nodes(

@@ -8,6 +8,8 @@ area, ``n_e``/``n_r`` the emitter/receiver normals. An emitter whose normal poin
 import numpy as np
 import warp as wp
 
+from warp_ao.kernels.raytrace import frame_tangent
+
 wp.set_module_options({"enable_backward": False})
 
 MAX_CELLS = 256
@@ -224,19 +226,6 @@ def occlusion_pass_kernel(
 
 
 @wp.func
-def tangent_frame(n: wp.vec3):
-    """Two unit tangents that make a right-handed frame with the unit normal n (Duff et al. 2017)."""
-    s = wp.sign(n[2])
-    if n[2] == 0.0:
-        s = 1.0
-    a = -1.0 / (s + n[2])
-    b = n[0] * n[1] * a
-    t = wp.vec3(1.0 + s * n[0] * n[0] * a, s * b, -s * n[0])
-    bb = wp.vec3(b, s + n[1] * n[1] * a, -n[1])
-    return t, bb
-
-
-@wp.func
 def ray_triangle(w: wp.vec3, qa: wp.vec3, e1: wp.vec3, e2: wp.vec3):
     """Whether the ray from the origin along w hits the triangle (qa, qa + e1, qa + e2) (Moller-Trumbore)."""
     pvec = wp.cross(w, e2)
@@ -348,7 +337,8 @@ def microbuffer_pass_kernel(
         return
     # The buffer's orientation follows the surface (an edge of the receiver's first triangle), so a rigid motion of
     # the mesh moves the cells with it and gives the same result.
-    tx, ty = tangent_frame(n)
+    tx = frame_tangent(n)
+    ty = wp.cross(n, tx)
     my_vertex = node_vertex[me]
     if vertex_triangle_start[my_vertex] < vertex_triangle_start[my_vertex + 1]:
         first_triangle = vertex_triangles[vertex_triangle_start[my_vertex]]

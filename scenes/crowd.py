@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from warp_ao.scenes.demo import FIGURE_PATH, GROUND_PATH, write_demo
-from warp_ao.scenes.primitives import define_mesh, export_stage, grid_plane
+from warp_ao.scenes.primitives import animated_stage, define_mesh, export_stage, grid_plane
 
 CROWD_PATH = "/World/Crowd"
 SPACING = 1.1
@@ -100,15 +100,7 @@ def write_crowd(
     columns, size = _layout(characters)
     with tempfile.TemporaryDirectory() as tmp:
         figure = write_demo(Path(tmp) / "figure.usdc", frames=frames, detail=detail, fps=fps)
-        stage = Usd.Stage.CreateInMemory()
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-        stage.SetStartTimeCode(1)
-        stage.SetEndTimeCode(frames)
-        stage.SetTimeCodesPerSecond(fps)
-        stage.SetFramesPerSecond(fps)
-        world = UsdGeom.Xform.Define(stage, "/World")
-        stage.SetDefaultPrim(world.GetPrim())
+        stage, world = animated_stage(frames, fps)
         define_mesh(stage, GROUND_PATH, *grid_plane(size, max(2, round(size / GROUND_CELL)), 0.0))
         UsdGeom.Xform.Define(stage, CROWD_PATH)
         origin = -0.5 * (columns - 1) * SPACING

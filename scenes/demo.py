@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from warp_ao.scenes.primitives import define_mesh, export_stage, grid_plane, revolve, uv_sphere
+from warp_ao.scenes.primitives import animated_stage, define_mesh, export_stage, grid_plane, revolve, uv_sphere
 
 FIGURE_PATH = "/World/Figure"
 SKELETON_PATH = "/World/Figure/Skel"
@@ -504,15 +504,7 @@ def write_demo(path: str | Path, *, frames: int = 48, detail: float = 1.0, fps: 
     rest_local = _local_from_world(bind, parents)
     translations, rotations, scales, _ = _animation(frames, bind, orient, parents)
 
-    stage = Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    stage.SetStartTimeCode(1)
-    stage.SetEndTimeCode(frames)
-    stage.SetTimeCodesPerSecond(fps)
-    stage.SetFramesPerSecond(fps)
-    world = UsdGeom.Xform.Define(stage, "/World")
-    stage.SetDefaultPrim(world.GetPrim())
+    stage, world = animated_stage(frames, fps)
 
     ground_size = 4.0
     define_mesh(stage, GROUND_PATH, *grid_plane(ground_size, max(2, int(round(16 * detail))), 0.0))

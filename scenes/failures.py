@@ -43,7 +43,15 @@ from warp_ao.scenes.demo import (
     _tube,
     write_demo,
 )
-from warp_ao.scenes.primitives import box, define_mesh, export_stage, grid_plane, revolve, uv_sphere
+from warp_ao.scenes.primitives import (
+    animated_stage,
+    box,
+    define_mesh,
+    export_stage,
+    grid_plane,
+    revolve,
+    uv_sphere,
+)
 
 FIGURE_PATH = "/World/Figure"
 SKELETON_PATH = "/World/Figure/Skel"
@@ -293,18 +301,10 @@ def write_skinned_stage(
     Returns:
         The written path.
     """
-    from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
+    from pxr import Gf, Sdf, Usd, UsdSkel, Vt
 
     frames = len(frame_locals)
-    stage = Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    stage.SetStartTimeCode(1)
-    stage.SetEndTimeCode(frames)
-    stage.SetTimeCodesPerSecond(fps)
-    stage.SetFramesPerSecond(fps)
-    world = UsdGeom.Xform.Define(stage, "/World")
-    stage.SetDefaultPrim(world.GetPrim())
+    stage, world = animated_stage(frames, fps)
     for name, mesh in (static or {}).items():
         define_mesh(stage, f"/World/{name}", *mesh)
 

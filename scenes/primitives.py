@@ -237,6 +237,27 @@ def write_static_stage(
     return export_stage(stage, path)
 
 
+def animated_stage(frames: int, fps: float):
+    """An in-memory Y-up stage (metersPerUnit 1) with time codes 1..``frames`` at ``fps`` and ``/World`` (an Xform,
+    the default prim), as the generated scenes start.
+
+    Returns:
+        ``(stage, world)``: the ``Usd.Stage`` and the ``/World`` ``UsdGeom.Xform``.
+    """
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(frames)
+    stage.SetTimeCodesPerSecond(fps)
+    stage.SetFramesPerSecond(fps)
+    world = UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(world.GetPrim())
+    return stage, world
+
+
 def define_mesh(stage, prim_path: str, points: np.ndarray, counts: np.ndarray, indices: np.ndarray):
     """Define a polygonal (``subdivisionScheme = none``), right-handed Mesh prim with points, topology and extent.
 

@@ -94,16 +94,12 @@ class LightReader:
     def might_vary(self) -> bool:
         """True when any supported light's attributes or transform (its own or an ancestor's) may change over
         time."""
-        for prim in self._prims:
-            if any(attr.ValueMightBeTimeVarying() for attr in prim.GetAttributes()):
-                return True
-            ancestor = prim
-            while ancestor and not ancestor.IsPseudoRoot():
-                xformable = UsdGeom.Xformable(ancestor)
-                if xformable and xformable.TransformMightBeTimeVarying():
-                    return True
-                ancestor = ancestor.GetParent()
-        return False
+        from warp_ao.usd.reader import transform_might_vary
+
+        return any(
+            transform_might_vary(prim) or any(attr.ValueMightBeTimeVarying() for attr in prim.GetAttributes())
+            for prim in self._prims
+        )
 
     def lights(self, time: float | None = None, origin: np.ndarray | None = None) -> list[Light]:
         """Every visible supported light at ``time``, in world space minus ``origin``.

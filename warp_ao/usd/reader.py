@@ -50,7 +50,8 @@ def _is_taking_part(prim: Usd.Prim) -> bool:
     return imageable.ComputePurpose() in (UsdGeom.Tokens.default_, UsdGeom.Tokens.render)
 
 
-def _transform_might_vary(prim: Usd.Prim) -> bool:
+def transform_might_vary(prim: Usd.Prim) -> bool:
+    """True when the local-to-world transform of ``prim`` (its own or an ancestor's) may change over time."""
     while prim and not prim.IsPseudoRoot():
         xformable = UsdGeom.Xformable(prim)
         if xformable and xformable.TransformMightBeTimeVarying():
@@ -178,7 +179,7 @@ class StageReader:
             left_handed=mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded,
             skin=skin,
             animated_points=skin is None and points_attr.ValueMightBeTimeVarying(),
-            animated_transform=skin is None and _transform_might_vary(prim),
+            animated_transform=skin is None and transform_might_vary(prim),
             target=target,
             has_display_color=mesh.GetDisplayColorPrimvar().HasAuthoredValue(),
         )

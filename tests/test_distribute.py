@@ -95,6 +95,14 @@ def test_workers_give_serial_values(demo, serial, tmp_path, parallel):
             assert report["compiled_modules"] == [], "workers load kernels from the cache, they do not compile"
 
 
+def test_sharded_launches_give_serial_values(demo, tmp_path):
+    """Fewer than two frames per worker: one baker shards each launch across the threads, bit for bit serial."""
+    one, two = tmp_path / "one.usdc", tmp_path / "two.usdc"
+    warp_ao.bake(demo, one, workers=1, frames="1:3")
+    warp_ao.bake(demo, two, workers=2, parallel="threads", frames="1:3")
+    assert_identical(two, one)
+
+
 def test_usda_output_and_progress(demo, serial, tmp_path):
     out = tmp_path / "frames.usda"
     seen = []

@@ -8,8 +8,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import queue
 import time
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -596,25 +599,69 @@ def bake(
 def _bake_serial(
     reader, layer, times, scene, *, started, static, chunk_size, progress, baker_options, primvar_options, repair=True
 ) -> BakeSummary:
-    """Every frame in this process, launches sharded across threads; the layer is saved every ``chunk_size``."""
+    """Every frame in this process; the layer is saved every ``chunk_size`` frames.
+
+    With several workers on the CPU and at least two frames per worker, each worker thread bakes whole frames with
+    a baker of its own (launches release the GIL), so skinning, elements and refit run in parallel too and no
+    thread waits at the end of each frame's last launch; the frames are authored in order here. Otherwise one
+    baker shards each launch across the threads.
+    """
     stage_seconds = {"pose": 0.0, "author": 0.0, "save": 0.0}
-    baker = None
+    workers = baker_options.get("workers") or default_workers()
+    cpu = str(baker_options.get("device", "cpu")).startswith("cpu")
+    in_flight = workers if workers >= 2 and cpu and len(times) >= 2 * workers else 1
+    bakers: list[FrameBaker] = []
     try:
-        baker = FrameBaker(scene, **baker_options)
+        options = dict(baker_options, workers=1) if in_flight > 1 else baker_options
+        bakers = [FrameBaker(scene, **options) for _ in range(in_flight)]
+        idle: queue.SimpleQueue[FrameBaker] = queue.SimpleQueue()
+        for baker in bakers:
+            idle.put(baker)
+
+        def bake_frame(pose) -> dict:
+            baker = idle.get()
+            try:
+                return baker.primvars(pose, **primvar_options)
+            finally:
+                idle.put(baker)
+
         loop_start = time.perf_counter()
-        for done, t in enumerate(times, start=1):
-            t0 = time.perf_counter()
-            pose = reader.pose(t)
-            t1 = time.perf_counter()
-            primvars = baker.primvars(pose, **primvar_options)
-            t2 = time.perf_counter()
-            author(layer, primvars, None if static else t)
-            if done % chunk_size == 0 and done < len(times):
-                layer.save()  # saved samples are file-backed: memory stays flat
-            stage_seconds["pose"] += t1 - t0
-            stage_seconds["author"] += time.perf_counter() - t2
-            if progress is not None:
-                progress(done, len(times))
+        pool = ThreadPoolExecutor(in_flight) if in_flight > 1 else None
+        try:
+            pending: deque = deque()
+            done = 0
+
+            def write_oldest() -> None:
+                nonlocal done
+                t, future = pending.popleft()
+                primvars = future.result()
+                t2 = time.perf_counter()
+                author(layer, primvars, None if static else t)
+                done += 1
+                if done % chunk_size == 0 and done < len(times):
+                    layer.save()  # saved samples are file-backed: memory stays flat
+                stage_seconds["author"] += time.perf_counter() - t2
+                if progress is not None:
+                    progress(done, len(times))
+
+            for t in times:
+                t0 = time.perf_counter()
+                pose = reader.pose(t)
+                stage_seconds["pose"] += time.perf_counter() - t0
+                if pool is None:
+                    future = Future()
+                    future.set_result(bake_frame(pose))
+                else:
+                    future = pool.submit(bake_frame, pose)
+                pending.append((t, future))
+                # One frame queued per worker beyond those running bounds the poses and results held here.
+                while len(pending) > 2 * in_flight - 1:
+                    write_oldest()
+            while pending:
+                write_oldest()
+        finally:
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)
         loop_seconds = time.perf_counter() - loop_start
         t4 = time.perf_counter()
         layer.finalize(reader.path, repair=repair)
@@ -624,9 +671,12 @@ def _bake_serial(
         layer.discard()
         raise
     finally:
-        if baker is not None:
+        for baker in bakers:
             baker.close()
-    stage_seconds.update(baker.stage_seconds)
+    baker = bakers[0]
+    for other in bakers:
+        for key, seconds in other.stage_seconds.items():
+            stage_seconds[key] = stage_seconds.get(key, 0.0) + seconds
     return BakeSummary(
         output_path=str(written),
         frame_count=len(times),

@@ -226,6 +226,18 @@ def occlusion_pass_kernel(
 
 
 @wp.func
+def triangle_winding(qa: wp.vec3, qb: wp.vec3, qc: wp.vec3):
+    """Solid angle / 4 pi of the triangle (qa, qb, qc) seen from the origin, signed by its winding: positive when
+    its normal (qb - qa) x (qc - qa) points away from the origin (Van Oosterom and Strackee)."""
+    la = wp.length(qa)
+    lb = wp.length(qb)
+    lc = wp.length(qc)
+    numerator = wp.dot(qa, wp.cross(qb, qc))
+    denominator = la * lb * lc + wp.dot(qa, qb) * lc + wp.dot(qa, qc) * lb + wp.dot(qb, qc) * la
+    return wp.atan2(numerator, denominator) / (2.0 * wp.pi)
+
+
+@wp.func
 def ray_triangle(w: wp.vec3, qa: wp.vec3, e1: wp.vec3, e2: wp.vec3):
     """Whether the ray from the origin along w hits the triangle (qa, qa + e1, qa + e2) (Moller-Trumbore)."""
     pvec = wp.cross(w, e2)
@@ -309,6 +321,7 @@ def microbuffer_pass_kernel(
     node_dipole: wp.array(dtype=wp.vec3),
     node_vertex: wp.array(dtype=wp.int32),
     vertex_node: wp.array(dtype=wp.int32),
+    vertex_orientation: wp.array(dtype=wp.float32),
     triangles: wp.array(dtype=wp.int32),
     vertex_triangle_start: wp.array(dtype=wp.int32),
     vertex_triangles: wp.array(dtype=wp.int32),
@@ -377,13 +390,17 @@ def microbuffer_pass_kernel(
             # Too close for the group's footprint: descend into its children (the next node in preorder).
             node = node + 1
             continue
-        # Winding number of the other closed parts, as in occlusion_pass_kernel.
-        if node_part[node] != my_part and r2 > 0.0:
+        near = leaf and node != me and r2 < near_squared * rad * rad
+        other = node_part[node] != my_part
+        # Winding number of the other closed parts, as in occlusion_pass_kernel; near elements add their triangles'
+        # exact share below instead (a dipole's, even softened, climbs to a half just outside a surface).
+        if other and r2 > 0.0 and not near:
             inside += winding_term(node_dipole[node], d, r2, node_area[node], leaf)
-        if leaf and node != me and r2 < near_squared * rad * rad:
+        if near:
             # Near field: the exact triangles of a close element, one ray per cell centre. A triangle seen through
             # several of its corners is rasterised again, which the union leaves unchanged.
             emitter = node_vertex[node]
+            orientation = vertex_orientation[emitter]
             for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
                 tri = vertex_triangles[k]
                 ia = triangles[3 * tri]
@@ -392,6 +409,10 @@ def microbuffer_pass_kernel(
                 qa = node_position[vertex_node[ia]] - origin
                 qb = node_position[vertex_node[ib]] - origin
                 qc = node_position[vertex_node[ic]] - origin
+                if other and orientation != 0.0:
+                    # A third per corner: each triangle is met once through each of its vertices' elements, as
+                    # the element dipoles hold a third of each adjacent triangle.
+                    inside += orientation * triangle_winding(qa, qb, qc) / 3.0
                 ha = wp.dot(qa, n)
                 hb = wp.dot(qb, n)
                 hc = wp.dot(qc, n)
@@ -713,6 +734,7 @@ def microbuffer_pass(
     node_dipole,
     node_vertex,
     vertex_node,
+    vertex_orientation,
     triangles,
     vertex_triangle_start,
     vertex_triangles,
@@ -746,6 +768,8 @@ def microbuffer_pass(
         node_skip, node_position, node_normal, node_area, node_radius, node_side, node_part, node_dipole,
             node_vertex, vertex_node, triangles, vertex_triangle_start, vertex_triangles: As in
             :func:`occlusion_pass`.
+        vertex_orientation: +1 on closed outward parts, -1 on closed inward parts, 0 on open parts, float32,
+            shape [vertex_count].
         node_flux: Vector area of each element and group (see :func:`warp_ao.kernels.hierarchy.refit_nodes`), vec3,
             shape [node_count].
         cell_weight: Share of the cosine-weighted hemisphere per cell (sums to 1), float32, shape
@@ -791,6 +815,7 @@ def microbuffer_pass(
             node_dipole,
             node_vertex,
             vertex_node,
+            vertex_orientation,
             triangles,
             vertex_triangle_start,
             vertex_triangles,

@@ -370,3 +370,23 @@ def test_microbuffer_default_close_to_exact():
     # Same grouping (built from the rest pose), points moved: the buffer's cells follow the surface.
     again, _ = DiskOcclusion(triangles, points, start).compute(moved)
     np.testing.assert_allclose(again, got, atol=2e-3, err_msg="a rigid motion changed the microbuffer result")
+
+
+@pytest.mark.parametrize(("gap", "expected"), [(0.02, 1.0), (-0.02, 0.0), (0.05, 1.0), (-0.05, 0.0)])
+def test_patch_just_outside_a_closed_box_is_not_buried(gap, expected):
+    """A small patch facing up a hair above (gap > 0) or below (gap < 0) a closed box's top face.
+
+    Above, the box lies under the patch's horizon: every ray escapes (1). Below, the patch is inside: none does (0).
+    The gap is a tenth of the box's disk radius or less, where a (softened) dipole winding number reads about a half
+    on either side and half-buried the outside patch; the near elements' exact triangle solid angles do not.
+    """
+    from warp_ao.scenes.primitives import box, grid_plane
+
+    bp, bc, bi = box(2.0, subdivisions=8)  # top face at y = 1, element spacing 0.25
+    pp, pc, pi = grid_plane(0.2, 2, height=1.0 + gap)
+    points = np.concatenate([pp, bp]).astype(np.float32)
+    triangles = np.concatenate([triangulate(pc, pi), triangulate(bc, bi) + len(pp)])
+    start = np.array([0, len(pp), len(points)])
+    centre = int(np.argmin(np.linalg.norm(pp[:, [0, 2]], axis=1)))
+    got, _ = DiskOcclusion(triangles, points, start, receivers=[centre]).compute(points)
+    np.testing.assert_allclose(got[0], expected, atol=0.02, err_msg=f"patch at gap {gap}")

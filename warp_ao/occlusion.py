@@ -306,6 +306,7 @@ class DiskOcclusion:
                 self.node_dipole,
                 self._node_vertex,
                 self._vertex_node,
+                self._vertex_orientation,
                 self._triangles,
                 self._tri_start,
                 self._tri_ids,

@@ -193,6 +193,30 @@ def _flat(path: Path) -> dict[float, np.ndarray]:
     return {t: np.concatenate([data[m][t].reshape(-1) for m in meshes]).astype(np.float64) for t in times}
 
 
+def temporal_rms(
+    baked: dict[float, np.ndarray], a: dict[float, np.ndarray], b: dict[float, np.ndarray] | None
+) -> tuple[float, float]:
+    """Frame-to-frame error in RMS terms, with the reference's own noise taken out.
+
+    The raw temporal error compares the bake's change with reference A's, whose sampling noise it contains: an exact
+    method scores that noise, so it cannot come out below it. Noise adds in quadrature, so with a second reference B
+    (independent noise of the same size) ``rms(dO - dA)^2 - rms(dA - dB)^2 / 2`` estimates the bake's own squared
+    error against the true change.
+
+    Returns:
+        ``(estimate against the truth, one reference's noise)``: RMS over vertices and frame pairs, or NaN without B.
+    """
+    if b is None:
+        return math.nan, math.nan
+    times = sorted(set(baked) & set(a) & set(b))
+    pairs = list(zip(times, times[1:], strict=False))
+    if not pairs:
+        return math.nan, math.nan
+    own = np.mean([np.mean(((baked[t] - baked[s]) - (a[t] - a[s])) ** 2) for s, t in pairs])
+    noise = np.mean([np.mean(((a[t] - a[s]) - (b[t] - b[s])) ** 2) for s, t in pairs]) / 2.0
+    return float(math.sqrt(max(own - noise, 0.0))), float(math.sqrt(noise))
+
+
 def reference_noise(a: dict[float, np.ndarray], b: dict[float, np.ndarray] | None, samples: int) -> dict:
     """Sampling noise of a reference: per-frame MAE and temporal error an exact method would score against it.
 
@@ -250,6 +274,8 @@ class Row:
     pass1_p95_worst: float
     worst_frame: float
     noise: dict = field(default_factory=dict)
+    temporal_truth_rms: float = math.nan
+    noise_temporal_rms: float = math.nan
 
     @property
     def meets_target(self) -> bool:
@@ -298,7 +324,8 @@ def measure(scene: SceneInput, methods: list[Method], cache: Path, *, samples: i
     ref_a = reference(scene, cache, samples, REFERENCE_SEED, say)
     ref_b = reference(scene, cache, samples, SECOND_SEED, say) if second else None
     a = _flat(ref_a)
-    noise = reference_noise(a, _flat(ref_b) if ref_b else None, samples)
+    b = _flat(ref_b) if ref_b else None
+    noise = reference_noise(a, b, samples)
     noise_temporal = noise.get("seed_temporal", noise["binomial_temporal"])
     rows = []
     for method in methods:
@@ -335,6 +362,7 @@ def measure(scene: SceneInput, methods: list[Method], cache: Path, *, samples: i
             worst_frame=worst,
             noise=noise,
         )
+        row.temporal_truth_rms, row.noise_temporal_rms = temporal_rms(baked, a, b)
         rows.append(row)
         say(
             f"{scene.name} {method.name}: MAE worst {row.mae_worst:.4f} (frame {worst:g}), P95 worst "
@@ -350,7 +378,10 @@ def markdown(rows: list[Row], methods: list[Method], *, samples: int, load: tupl
         "",
         f"Reference: Warp ray tracing, {samples} rays per vertex (seed {REFERENCE_SEED}); noise from a second seed "
         f"({SECOND_SEED}) where baked. Target (issue 4): MAE <= {TARGET_MAE} and P95 <= {TARGET_P95} on every frame, "
-        "no NaN, temporal error below the reference's own noise. s/frame: points + elements + occlusion per frame "
+        "no NaN, temporal error below the reference's own noise. The raw temporal error holds reference A's noise "
+        "(an exact method scores the 'ref noise' column), so the RMS column also estimates the bake's own temporal "
+        "error against the true change (A's noise removed in quadrature, from the second seed) next to one "
+        "reference's noise in RMS. s/frame: points + elements + occlusion per frame "
         "(bake loop with USD reading and authoring in brackets). Load average before "
         f"{load[0][0]:.2f}/{load[0][1]:.2f}/{load[0][2]:.2f}, after {load[1][0]:.2f}/{load[1][1]:.2f}/"
         f"{load[1][2]:.2f} on {os.cpu_count()} cores"
@@ -363,8 +394,9 @@ def markdown(rows: list[Row], methods: list[Method], *, samples: int, load: tupl
         "Methods: " + "; ".join(f"`{m.name}` = {m.options or 'DiskSettings()'}" for m in methods),
         "",
         "| scene | method | verts | frames | MAE worst (frame) | MAE mean | P95 worst | pass-1 MAE / P95 worst "
-        "| temporal (worst) | ref change | ref noise (temporal / MAE) | NaN | s/frame | target |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---:|",
+        "| temporal (worst) | ref change | ref noise (temporal / MAE) | temporal RMS: own (est.) / ref noise "
+        "| NaN | s/frame | target |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---:|",
     ]
     for r in rows:
         noise_mae = r.noise.get("seed_mae", r.noise.get("binomial_mae", math.nan))
@@ -372,7 +404,8 @@ def markdown(rows: list[Row], methods: list[Method], *, samples: int, load: tupl
             f"| {r.scene} | {r.method} | {r.vertices:,} | {r.frames} | {r.mae_worst:.4f} ({r.worst_frame:g}) "
             f"| {r.mae_mean:.4f} | {r.p95_worst:.4f} | {r.pass1_mae_worst:.4f} / {r.pass1_p95_worst:.4f} "
             f"| {r.temporal:.4f} ({r.temporal_worst:.4f}) | {r.reference_change:.4f} "
-            f"| {r.noise_temporal:.4f} / {noise_mae:.4f} | {r.nan_count} "
+            f"| {r.noise_temporal:.4f} / {noise_mae:.4f} | {r.temporal_truth_rms:.4f} / {r.noise_temporal_rms:.4f} "
+            f"| {r.nan_count} "
             f"| {r.seconds_per_frame:.3f} ({r.loop_seconds_per_frame:.3f}) | {'yes' if r.meets_target else '**no**'} |"
         )
     return "\n".join(lines) + "\n"

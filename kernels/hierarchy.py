@@ -22,6 +22,7 @@ def refit_nodes_kernel(
     node_radius: wp.array(dtype=wp.float32),
     node_dipole: wp.array(dtype=wp.vec3),
     node_flux: wp.array(dtype=wp.vec3),
+    node_reach: wp.array(dtype=wp.float32),
 ):
     node = level_nodes[wp.tid()]
     end = node_skip[node]
@@ -48,9 +49,12 @@ def refit_nodes_kernel(
         position = weighted_position / area
     # Bounding radius: a sphere about the new centre that covers every child's sphere.
     radius = float(0.0)
+    reach = float(0.0)
     child = node + 1
     while child < end:
-        radius = wp.max(radius, wp.length(node_position[child] - position) + node_radius[child])
+        offset = wp.length(node_position[child] - position)
+        radius = wp.max(radius, offset + node_radius[child])
+        reach = wp.max(reach, offset + node_reach[child])
         child = node_skip[child]
     length = wp.length(normal_sum)
     if length > 0.0:
@@ -62,6 +66,7 @@ def refit_nodes_kernel(
     node_radius[node] = radius
     node_dipole[node] = dipole
     node_flux[node] = flux
+    node_reach[node] = reach
 
 
 @wp.kernel
@@ -92,7 +97,17 @@ def refit_weights_kernel(
 
 
 def refit_nodes(
-    levels, node_skip, node_position, node_normal, node_area, node_radius, node_dipole, node_flux, *, device="cpu"
+    levels,
+    node_skip,
+    node_position,
+    node_normal,
+    node_area,
+    node_radius,
+    node_dipole,
+    node_flux,
+    node_reach,
+    *,
+    device="cpu",
 ) -> None:
     """Recompute every inner node from its children, deepest level first.
 
@@ -106,6 +121,8 @@ def refit_nodes(
         node_dipole: Summed oriented area vectors, vec3, shape [node_count]; inner entries written.
         node_flux: Summed vector area (area times normal of every leaf below; shorter than the area where normals
             disagree), vec3, shape [node_count]; leaf entries (from the elements) are read, inner entries written.
+        node_reach: Radius about the node's position that covers every triangle of its elements (world units),
+            float32, shape [node_count]; leaf entries are read, inner entries written.
         device: Warp device.
     """
     for level in levels:
@@ -113,7 +130,7 @@ def refit_nodes(
             refit_nodes_kernel,
             dim=level.shape[0],
             inputs=[level, node_skip],
-            outputs=[node_position, node_normal, node_area, node_radius, node_dipole, node_flux],
+            outputs=[node_position, node_normal, node_area, node_radius, node_dipole, node_flux, node_reach],
             device=device,
         )
 

@@ -316,6 +316,7 @@ def microbuffer_pass_kernel(
     node_area: wp.array(dtype=wp.float32),
     node_radius: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
+    node_reach: wp.array(dtype=wp.float32),
     node_side: wp.array(dtype=wp.int32),
     node_part: wp.array(dtype=wp.int32),
     node_dipole: wp.array(dtype=wp.vec3),
@@ -386,11 +387,17 @@ def microbuffer_pass_kernel(
             node = skip
             continue
         # Below the horizon, a group only adds its winding number, for which the distance criterion suffices.
-        if not leaf and (r2 < refine_squared * rad * rad or (not below and node_area[node] > max_solid_angle * r2)):
+        # Within a group's reach, its elements' triangles (a sliver's far corners included) may pass close by.
+        reach = node_reach[node]
+        if not leaf and (
+            r2 < refine_squared * rad * rad
+            or r2 < reach * reach
+            or (not below and node_area[node] > max_solid_angle * r2)
+        ):
             # Too close for the group's footprint: descend into its children (the next node in preorder).
             node = node + 1
             continue
-        near = leaf and node != me and r2 < near_squared * rad * rad
+        near = leaf and node != me and (r2 < near_squared * rad * rad or r2 < reach * reach)
         other = node_part[node] != my_part
         # Winding number of the other closed parts, as in occlusion_pass_kernel; near elements add their triangles'
         # exact share below instead (a dipole's, even softened, climbs to a half just outside a surface).
@@ -729,6 +736,7 @@ def microbuffer_pass(
     node_area,
     node_radius,
     node_flux,
+    node_reach,
     node_side,
     node_part,
     node_dipole,
@@ -772,6 +780,9 @@ def microbuffer_pass(
             shape [vertex_count].
         node_flux: Vector area of each element and group (see :func:`warp_ao.kernels.hierarchy.refit_nodes`), vec3,
             shape [node_count].
+        node_reach: Radius about each node's position that covers its elements' triangles (see
+            :func:`warp_ao.kernels.hierarchy.refit_nodes`): a receiver within it opens the group, and rasterises a
+            leaf's triangles exactly, however far its disk, float32, shape [node_count].
         cell_weight: Share of the cosine-weighted hemisphere per cell (sums to 1), float32, shape
             [resolution * resolution]; see :func:`cell_table`.
         cell_point: Representative unit direction per cell in the tangent frame (x, y in the disk, z up), vec3,
@@ -810,6 +821,7 @@ def microbuffer_pass(
             node_area,
             node_radius,
             node_flux,
+            node_reach,
             node_side,
             node_part,
             node_dipole,

@@ -390,3 +390,23 @@ def test_patch_just_outside_a_closed_box_is_not_buried(gap, expected):
     centre = int(np.argmin(np.linalg.norm(pp[:, [0, 2]], axis=1)))
     got, _ = DiskOcclusion(triangles, points, start, receivers=[centre]).compute(points)
     np.testing.assert_allclose(got[0], expected, atol=0.02, err_msg=f"patch at gap {gap}")
+
+
+def test_slivers_far_from_their_corners_still_shadow():
+    """A patch facing down a hair above a strip of 20-unit-long slivers whose corners are all 10 units away.
+
+    Every element's disk is small (the slivers are thin) and far, so only the triangles' reach tells that they pass
+    right under the patch: the rays from it all hit (the strip is 2 units deep; the directions that escape past its
+    long edges are within 0.6 degrees of the horizon).
+    """
+    from warp_ao.scenes.primitives import grid_plane
+
+    sp, sc, si = grid_plane((20.0, 2.0), (1, 20))
+    pp, pc, pi = grid_plane(0.02, 2, height=0.01)
+    pi = pi.reshape(-1, 4)[:, ::-1].ravel()  # facing down
+    points = np.concatenate([pp, sp]).astype(np.float32)
+    triangles = np.concatenate([triangulate(pc, pi), triangulate(sc, si) + len(pp)])
+    start = np.array([0, len(pp), len(points)])
+    centre = int(np.argmin(np.linalg.norm(pp[:, [0, 2]], axis=1)))
+    got, _ = DiskOcclusion(triangles, points, start, receivers=[centre]).compute(points)
+    np.testing.assert_allclose(got[0], 0.0, atol=0.03, err_msg="slivers under the patch")

@@ -195,6 +195,7 @@ class DiskOcclusion:
             self.node_normal = wp.zeros(node_count, dtype=wp.vec3)
             self.node_area = wp.zeros(node_count, dtype=wp.float32)
             self.node_radius = wp.zeros(node_count, dtype=wp.float32)
+            self.node_reach = wp.zeros(node_count, dtype=wp.float32)
             self._ones = wp.ones(node_count, dtype=wp.float32)
             self._node_weight = wp.ones(node_count, dtype=wp.float32)
             self._node_weight_back = wp.ones(node_count, dtype=wp.float32)
@@ -277,6 +278,7 @@ class DiskOcclusion:
             self.node_radius,
             self.node_dipole,
             self.node_flux,
+            self.node_reach,
             device=self.device,
         )
         hierarchy_kernels.refit_nodes(
@@ -288,6 +290,7 @@ class DiskOcclusion:
             self.node_radius,
             self.node_dipole,
             self.node_flux,
+            self.node_reach,
             device=self.device,
         )
 
@@ -301,6 +304,7 @@ class DiskOcclusion:
                 self.node_area,
                 self.node_radius,
                 self.node_flux,
+                self.node_reach,
                 self._node_side,
                 self._node_part,
                 self.node_dipole,

@@ -65,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
             f"scene: {source.name if args.input else 'demo'}, {first.element_count:,} elements in "
             f"{first.mesh_count} meshes, {first.frame_count} frames, method {args.method}"
         )
+        print("stages: seconds per frame, summed over the threads that bake frames; total: wall seconds per frame")
         print("| workers | " + " | ".join(STAGES) + " | total s/frame |")
         print("|---" * (len(STAGES) + 2) + "|")
         for workers, summary in rows:

@@ -16,10 +16,10 @@ worst-frame and mean per-frame mean absolute error, worst-frame P95, NaN count, 
 pairs of the mean |disk change - reference change|, and its worst pair) next to the reference's own mean change and
 the temporal error the reference's sampling noise alone gives (what an exact method would score: from the two
 seeds, the mean |change of A - change of B| / sqrt(2); and the binomial bound ``sqrt(2/pi (s_t^2 + s_t-1^2))``,
-``s^2 = a (1 - a) / N``), seconds per frame of the per-frame compute (points + elements + occlusion, from the bake's
-stage times; the bake's whole loop, USD reading and authoring included, next to it), and the pass-1 worst-frame
-MAE and P95 beside the final ones. Rows that miss the issue 4 target (MAE <= 0.02 and P95 <= 0.08 on every frame,
-temporal error below the reference's noise) are flagged.
+``s^2 = a (1 - a) / N``), the same in RMS with reference A's noise removed in quadrature, wall seconds per frame of
+the bake's loop (USD reading and authoring included; the thread-seconds of points + elements + occlusion next to
+it), and the pass-1 worst-frame MAE and P95 beside the final ones. Rows that miss the issue 4 target (MAE <= 0.02
+and P95 <= 0.08 on every frame, temporal error below the reference's noise) are flagged.
 
 ``--chart`` also runs :func:`speed_accuracy.sweep` (from tools/speed_accuracy.py, imported) on a few frames of each
 scene and writes its speed-accuracy chart, table and equal-error speed-ups to ``--charts``/<scene>/ (default
@@ -381,8 +381,9 @@ def markdown(rows: list[Row], methods: list[Method], *, samples: int, load: tupl
         "no NaN, temporal error below the reference's own noise. The raw temporal error holds reference A's noise "
         "(an exact method scores the 'ref noise' column), so the RMS column also estimates the bake's own temporal "
         "error against the true change (A's noise removed in quadrature, from the second seed) next to one "
-        "reference's noise in RMS. s/frame: points + elements + occlusion per frame "
-        "(bake loop with USD reading and authoring in brackets). Load average before "
+        "reference's noise in RMS. s/frame: wall seconds per frame of the bake loop (every core, USD reading and "
+        "authoring included); in brackets the thread-seconds per frame of points + elements + occlusion. Load average "
+        "before "
         f"{load[0][0]:.2f}/{load[0][1]:.2f}/{load[0][2]:.2f}, after {load[1][0]:.2f}/{load[1][1]:.2f}/"
         f"{load[1][2]:.2f} on {os.cpu_count()} cores"
         + (
@@ -406,7 +407,7 @@ def markdown(rows: list[Row], methods: list[Method], *, samples: int, load: tupl
             f"| {r.temporal:.4f} ({r.temporal_worst:.4f}) | {r.reference_change:.4f} "
             f"| {r.noise_temporal:.4f} / {noise_mae:.4f} | {r.temporal_truth_rms:.4f} / {r.noise_temporal_rms:.4f} "
             f"| {r.nan_count} "
-            f"| {r.seconds_per_frame:.3f} ({r.loop_seconds_per_frame:.3f}) | {'yes' if r.meets_target else '**no**'} |"
+            f"| {r.loop_seconds_per_frame:.3f} ({r.seconds_per_frame:.3f}) | {'yes' if r.meets_target else '**no**'} |"
         )
     return "\n".join(lines) + "\n"
 

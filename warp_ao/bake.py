@@ -73,8 +73,9 @@ class BakeSummary:
         method: ``"disk"`` or ``"raytrace"``.
         stage_seconds: Accumulated seconds per stage: ``pose`` (reading USD), ``points`` (skinning and transforms),
             ``elements`` (elements and hierarchy refit), ``occlusion`` (passes or rays), ``author`` (time samples),
-            ``save``; a chunked bake adds ``bake`` (pose to primvars in the workers, all processes summed) and
-            ``merge`` (chunks into the output).
+            ``save``; points, elements and occlusion are summed over the threads that bake frames (thread-seconds,
+            up to ``workers`` times the wall time); a chunked bake adds ``bake`` (pose to primvars in the workers,
+            all processes summed) and ``merge`` (chunks into the output).
         parallel: ``"threads"`` or ``"frames"``, or ``"dask"`` with a scheduler.
         workers: Per worker process started for this bake: its pid, its start-up seconds and any kernel module
             it compiled (none when the kernel cache is warm).
@@ -330,11 +331,11 @@ def default_chunk_size(frame_count: int, workers: int) -> int:
 MIN_FRAME_PARALLEL_WORK = 500_000
 """Element-frames (elements times frames) from which ``parallel="auto"`` bakes frame chunks in worker processes.
 
-Measured with ``tools/workers.py`` on 2 cores (bake wall time, speed-up over one worker): the 5k-vertex demo at 48
-frames (246k element-frames) gains 1.6x either way; CesiumMan at 48 frames (157k) 1.7x with threads, 1.4x with
-processes; the demo at 240 frames (1.2M) 2.1x with processes, 1.75x with threads. A worker process costs about
-0.5 s to start (Python, Warp, its baker), which only a long enough bake pays back; below that, sharding every
-launch across threads is as fast or faster."""
+Measured with ``tools/workers.py`` on 2 cores (bake wall time, speed-up over one worker), threads baking whole
+frames: the 5k-vertex demo at 48 frames (246k element-frames) 1.88x with threads, 1.63x with processes; CesiumMan
+at 48 frames (157k) 1.76x and 1.49x; the demo at 240 frames (1.2M) about even (18.5-19.3 s against 18.4-19.4 s).
+A worker process costs about 0.5 s to start (Python, Warp, its baker), which only a long bake pays back; below that,
+threads are faster."""
 
 
 def choose_parallel(

@@ -336,6 +336,7 @@ def microbuffer_pass_kernel(
     ray_offset: float,
     buried_low: float,
     buried_high: float,
+    disk_cells: wp.int32,
     receiver_offset: wp.int32,
     accessibility: wp.array(dtype=wp.float32),
     bent_normal: wp.array(dtype=wp.vec3),
@@ -372,9 +373,11 @@ def microbuffer_pass_kernel(
     cover = _microbuffer_t()
     my_part = node_part[me]
     inside = float(0.0)
+    # Cells covered in full: once every cell of the disk is, nothing further changes the result (0).
+    full = int(0)
     node_count = node_skip.shape[0]
     node = int(0)
-    while node < node_count:
+    while node < node_count and full < disk_cells:
         d = node_position[node] - p
         r2 = wp.dot(d, d)
         skip = node_skip[node]
@@ -480,8 +483,9 @@ def microbuffer_pass_kernel(
                         if cell_weight[cell] > 0.0:
                             cp = cell_point[cell]
                             w = cp[0] * tx + cp[1] * ty + cp[2] * n
-                            if ray_triangle(w, qa, e1, e2):
+                            if cover[cell] < 1.0 and ray_triangle(w, qa, e1, e2):
                                 cover[cell] = 1.0
+                                full += 1
         elif node != me and r2 > 0.0:
             r = wp.sqrt(r2)
             v = d / r
@@ -531,7 +535,10 @@ def microbuffer_pass_kernel(
                             if cell_weight[cell] > 0.0:
                                 # Divided by the cell's own share of the disk: rim cells are only partly inside.
                                 share = bilinear_share(corner, fx, fy) / share_sum
-                                cover[cell] = cover[cell] + share * footprint / (wp.pi * cell_weight[cell])
+                                before = cover[cell]
+                                cover[cell] = before + share * footprint / (wp.pi * cell_weight[cell])
+                                if before < 1.0 and cover[cell] >= 1.0:
+                                    full += 1
                 else:
                     # A small cap of directions maps to an ellipse in the disk: its radial axis shrinks by
                     # cos(theta), which keeps footprints near the horizon inside the disk.
@@ -569,7 +576,10 @@ def microbuffer_pass_kernel(
                             if sq > 1.0e-6:
                                 edge = (1.0 - sq) * offset / sq
                             coverage = wp.clamp(edge / h + 0.5, 0.0, 1.0)
-                            cover[cell] = cover[cell] + coverage
+                            before = cover[cell]
+                            cover[cell] = before + coverage
+                            if cell_weight[cell] > 0.0 and before < 1.0 and cover[cell] >= 1.0:
+                                full += 1
         node = skip
     visible = float(0.0)
     weight_sum = float(0.0)
@@ -758,6 +768,7 @@ def microbuffer_pass(
     max_solid_angle: float = 1.0e30,
     isotropic: float = 0.25,
     buried: tuple[float, float] | None = (0.3, 0.6),
+    disk_cells: int | None = None,
     receiver_start: int = 0,
     receiver_count: int | None = None,
     device: str = "cpu",
@@ -799,6 +810,8 @@ def microbuffer_pass(
             quarter of its area from every direction).
         buried: Winding numbers of other closed parts over which a receiver fades to buried (accessibility 0);
             None turns it off.
+        disk_cells: Cells with weight > 0 in ``cell_weight``; counted here when None. A receiver whose every cell
+            is covered in full stops walking (its accessibility is 0 whatever else it would meet).
         receiver_start: First receiver of this launch.
         receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
         device: Warp device.
@@ -841,6 +854,7 @@ def microbuffer_pass(
             float(ray_offset),
             float(low),
             float(high),
+            int(np.count_nonzero(cell_weight.numpy() > 0.0)) if disk_cells is None else int(disk_cells),
             int(receiver_start),
         ],
         outputs=[accessibility, bent_normal],

@@ -191,6 +191,7 @@ class DiskOcclusion:
             cell_weight, cell_point = occlusion_kernels.cell_table(self.settings.resolution)
             self._cell_weight = wp.array(cell_weight, dtype=wp.float32)
             self._cell_point = wp.array(cell_point, dtype=wp.vec3)
+            self._disk_cells = int(np.count_nonzero(cell_weight > 0.0))
             self.node_position = wp.zeros(node_count, dtype=wp.vec3)
             self.node_normal = wp.zeros(node_count, dtype=wp.vec3)
             self.node_area = wp.zeros(node_count, dtype=wp.float32)
@@ -325,6 +326,7 @@ class DiskOcclusion:
                 ray_offset=self.ray_offset,
                 isotropic=ISOTROPIC,
                 buried=BURIED_WINDING if self.settings.buried else None,
+                disk_cells=self._disk_cells,
                 receiver_start=first,
                 receiver_count=n,
                 device=self.device,

@@ -9,6 +9,7 @@ import dataclasses
 import math
 import os
 import queue
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -614,17 +615,23 @@ def _bake_serial(
     bakers: list[FrameBaker] = []
     try:
         options = dict(baker_options, workers=1) if in_flight > 1 else baker_options
-        bakers = [FrameBaker(scene, **options) for _ in range(in_flight)]
-        idle: queue.SimpleQueue[FrameBaker] = queue.SimpleQueue()
-        for baker in bakers:
-            idle.put(baker)
+        # The first baker is built here; each further worker thread builds its own as it takes its first frame,
+        # while the first thread's launches (which release the GIL) already run.
+        bakers.append(FrameBaker(scene, **options))
+        prebuilt: queue.SimpleQueue[FrameBaker] = queue.SimpleQueue()
+        prebuilt.put(bakers[0])
+        own = threading.local()
 
         def bake_frame(pose) -> dict:
-            baker = idle.get()
-            try:
-                return baker.primvars(pose, **primvar_options)
-            finally:
-                idle.put(baker)
+            baker = getattr(own, "baker", None)
+            if baker is None:
+                try:
+                    baker = prebuilt.get_nowait()
+                except queue.Empty:
+                    baker = FrameBaker(scene, **options)
+                    bakers.append(baker)
+                own.baker = baker
+            return baker.primvars(pose, **primvar_options)
 
         loop_start = time.perf_counter()
         pool = ThreadPoolExecutor(in_flight) if in_flight > 1 else None

@@ -30,12 +30,14 @@ def compute_elements_kernel(
     node_dipole: wp.array(dtype=wp.vec3),
     node_flux: wp.array(dtype=wp.vec3),
     node_reach: wp.array(dtype=wp.float32),
+    node_centroid_offset: wp.array(dtype=wp.vec3),
 ):
     vertex = wp.tid()
     normal_sum = wp.vec3(0.0)
     area_sum = float(0.0)
     here = points[vertex]
     reach = float(0.0)
+    moment = wp.vec3(0.0)
     for k in range(vertex_triangle_start[vertex], vertex_triangle_start[vertex + 1]):
         t = vertex_triangles[k]
         p0 = points[triangles[3 * t + 0]]
@@ -45,6 +47,8 @@ def compute_elements_kernel(
         c = wp.cross(p1 - p0, p2 - p0)
         normal_sum += c
         area_sum += wp.length(c)
+        # The vertex's third of a triangle has its centroid 7/36 of the way along both edges from the vertex.
+        moment += wp.length(c) * (7.0 / 36.0) * (p0 + p1 + p2 - 3.0 * here)
         reach = wp.max(reach, wp.max(wp.length(p0 - here), wp.max(wp.length(p1 - here), wp.length(p2 - here))))
     node = vertex_node[vertex]
     node_position[node] = points[vertex]
@@ -59,6 +63,10 @@ def compute_elements_kernel(
     node_radius[node] = wp.sqrt(area / wp.pi)
     # How far the element's own triangles reach: a sliver's far corners lie well outside its disk.
     node_reach[node] = reach
+    if area_sum > 0.0:
+        node_centroid_offset[node] = moment / area_sum
+    else:
+        node_centroid_offset[node] = wp.vec3(0.0)
     # Area-weighted outward normal (a third of each adjacent triangle's), oriented so that closed parts enclose
     # positively; open parts bound nothing and carry none. Summed up the tree it gives winding numbers.
     node_dipole[node] = vertex_orientation[vertex] * normal_sum / 6.0
@@ -101,6 +109,7 @@ def compute_elements(
     node_dipole: wp.array,
     node_flux: wp.array,
     node_reach: wp.array,
+    node_centroid_offset: wp.array,
     *,
     device: str = "cpu",
 ) -> None:
@@ -123,12 +132,23 @@ def compute_elements(
         node_flux: Output vector area (area x unit normal), vec3, shape [node_count].
         node_reach: Output distance from each element to the farthest corner of its triangles (world units),
             float32, shape [node_count].
+        node_centroid_offset: Output offset from each vertex to the centroid of its element's area (its third of
+            every adjacent triangle; world units), vec3, shape [node_count]; inner entries are left as they are.
         device: Warp device.
     """
     wp.launch(
         compute_elements_kernel,
         dim=points.shape[0],
         inputs=[points, triangles, vertex_triangle_start, vertex_triangles, vertex_node, vertex_orientation],
-        outputs=[node_position, node_normal, node_area, node_radius, node_dipole, node_flux, node_reach],
+        outputs=[
+            node_position,
+            node_normal,
+            node_area,
+            node_radius,
+            node_dipole,
+            node_flux,
+            node_reach,
+            node_centroid_offset,
+        ],
         device=device,
     )

@@ -16,6 +16,7 @@ wp.set_module_options({"enable_backward": False})
 def refit_nodes_kernel(
     level_nodes: wp.array(dtype=wp.int32),
     node_skip: wp.array(dtype=wp.int32),
+    node_centroid_offset: wp.array(dtype=wp.vec3),
     node_position: wp.array(dtype=wp.vec3),
     node_normal: wp.array(dtype=wp.vec3),
     node_area: wp.array(dtype=wp.float32),
@@ -37,7 +38,8 @@ def refit_nodes_kernel(
     while child < end:
         a = node_area[child]
         area += a
-        weighted_position += a * node_position[child]
+        # A group sits at the centroid of its area: its leaves' element centroids, not their vertices.
+        weighted_position += a * (node_position[child] + node_centroid_offset[child])
         mean_position += node_position[child]
         normal_sum += a * node_normal[child]
         dipole += node_dipole[child]
@@ -106,6 +108,7 @@ def refit_nodes(
     node_dipole,
     node_flux,
     node_reach,
+    node_centroid_offset,
     *,
     device="cpu",
 ) -> None:
@@ -114,7 +117,8 @@ def refit_nodes(
     Args:
         levels: Inner-node indices per depth, deepest first, each an int32 ``wp.array``.
         node_skip: Preorder skip ("next") index per node, int32, shape [node_count].
-        node_position: Area-weighted mean position (world units), vec3, shape [node_count]; inner entries written.
+        node_position: Vertex position of a leaf; area-weighted mean of its elements' centroids for a group (world
+            units), vec3, shape [node_count]; inner entries written.
         node_normal: Normalised area-weighted normal, vec3, shape [node_count]; inner entries written.
         node_area: Summed area (world units squared), float32, shape [node_count]; inner entries written.
         node_radius: Radius that covers the children's spheres, float32, shape [node_count]; inner entries written.
@@ -123,13 +127,16 @@ def refit_nodes(
             disagree), vec3, shape [node_count]; leaf entries (from the elements) are read, inner entries written.
         node_reach: Radius about the node's position that covers every triangle of its elements (world units),
             float32, shape [node_count]; leaf entries are read, inner entries written.
+        node_centroid_offset: Offset from each leaf's vertex to its element's centroid (see
+            :func:`warp_ao.kernels.elements.compute_elements`), vec3, shape [node_count]; leaf entries are read.
+            Groups are placed at the area-weighted mean of their elements' centroids.
         device: Warp device.
     """
     for level in levels:
         wp.launch(
             refit_nodes_kernel,
             dim=level.shape[0],
-            inputs=[level, node_skip],
+            inputs=[level, node_skip, node_centroid_offset],
             outputs=[node_position, node_normal, node_area, node_radius, node_dipole, node_flux, node_reach],
             device=device,
         )

@@ -359,6 +359,7 @@ def gather_kernel(
     node_normal: wp.array(dtype=wp.vec3),
     node_area: wp.array(dtype=wp.float32),
     node_radius: wp.array(dtype=wp.float32),
+    node_centroid_offset: wp.array(dtype=wp.vec3),
     node_projected: wp.array(dtype=wp.vec3),
     node_value: wp.array(dtype=wp.vec3),
     node_vertex: wp.array(dtype=wp.int32),
@@ -409,6 +410,10 @@ def gather_kernel(
                         if closest > same_point and wanted:
                             total += node_value[node] * (clipped_triangle_form_factor(n, qa, qb, qc) / 3.0)
             elif node != me and r2 > 0.0:
+                if skip == node + 1:
+                    # An element's disk sits at the centroid of the area it stands for.
+                    d = d + node_centroid_offset[node]
+                    r2 = wp.dot(d, d)
                 r = wp.sqrt(r2)
                 v = d / r
                 cos_r = wp.dot(n, v)
@@ -571,6 +576,7 @@ def gather(
     node_normal,
     node_area,
     node_radius,
+    node_centroid_offset,
     node_projected,
     node_value,
     node_vertex,
@@ -595,6 +601,8 @@ def gather(
         node_normal: Node unit normals, vec3, shape [node_count].
         node_area: Node areas (stage units squared), float32, shape [node_count].
         node_radius: Node bounding radii (stage units), float32, shape [node_count].
+        node_centroid_offset: Offset from each leaf's vertex to its element's centroid, where its disk sits
+            (stage units), vec3, shape [node_count].
         node_projected: Vector areas of elements and groups (the disk's ``node_flux``, refitted with the
             hierarchy), vec3, shape [node_count].
         node_value: Reflected (``GATHER_EMITTED``) or blocked (``GATHER_BLOCKED``) light per node, ``pi`` times a
@@ -624,6 +632,7 @@ def gather(
             node_normal,
             node_area,
             node_radius,
+            node_centroid_offset,
             node_projected,
             node_value,
             node_vertex,

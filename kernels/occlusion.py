@@ -122,6 +122,7 @@ def occlusion_pass_kernel(
     node_normal: wp.array(dtype=wp.vec3),
     node_area: wp.array(dtype=wp.float32),
     node_radius: wp.array(dtype=wp.float32),
+    node_centroid_offset: wp.array(dtype=wp.vec3),
     node_side: wp.array(dtype=wp.int32),
     node_weight: wp.array(dtype=wp.float32),
     node_weight_back: wp.array(dtype=wp.float32),
@@ -195,6 +196,10 @@ def occlusion_pass_kernel(
                             total += s
                             bent -= s * wp.normalize(centre)
             elif node != me and r2 > 0.0:
+                if skip == node + 1:
+                    # An element's disk sits at the centroid of the area it stands for.
+                    d = d + node_centroid_offset[node]
+                    r2 = wp.dot(d, d)
                 v = d / wp.sqrt(r2)
                 side = node_side[node]
                 facing = wp.dot(node_normal[node], v)
@@ -317,6 +322,7 @@ def microbuffer_pass_kernel(
     node_radius: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
     node_reach: wp.array(dtype=wp.float32),
+    node_centroid_offset: wp.array(dtype=wp.vec3),
     node_side: wp.array(dtype=wp.int32),
     node_part: wp.array(dtype=wp.int32),
     node_dipole: wp.array(dtype=wp.vec3),
@@ -487,6 +493,10 @@ def microbuffer_pass_kernel(
                                 cover[cell] = 1.0
                                 full += 1
         elif node != me and r2 > 0.0:
+            if leaf:
+                # A disk sits at the centroid of the area it stands for (a boundary vertex's lies inside the sheet).
+                d = d + node_centroid_offset[node]
+                r2 = wp.dot(d, d)
             r = wp.sqrt(r2)
             v = d / r
             cos_r = wp.dot(n, v)
@@ -618,6 +628,7 @@ def occlusion_pass(
     node_normal,
     node_area,
     node_radius,
+    node_centroid_offset,
     node_side,
     node_weight,
     node_weight_back,
@@ -651,6 +662,8 @@ def occlusion_pass(
         node_normal: Node unit normals, vec3, shape [node_count].
         node_area: Node areas (world units squared), float32, shape [node_count].
         node_radius: Node bounding radii (world units), float32, shape [node_count].
+        node_centroid_offset: Offset from each leaf's vertex to its element's centroid, where the element's disk
+            sits (see :func:`warp_ao.kernels.elements.compute_elements`; world units), vec3, shape [node_count].
         node_side: Which side of each node casts shadows (``SIDE_*``), int32, shape [node_count].
         node_weight: Emitter weight per node (previous pass accessibility of its normal side; 1 in pass 1),
             shape [node_count].
@@ -696,6 +709,7 @@ def occlusion_pass(
             node_normal,
             node_area,
             node_radius,
+            node_centroid_offset,
             node_side,
             node_weight,
             node_weight_back,
@@ -747,6 +761,7 @@ def microbuffer_pass(
     node_radius,
     node_flux,
     node_reach,
+    node_centroid_offset,
     node_side,
     node_part,
     node_dipole,
@@ -794,6 +809,8 @@ def microbuffer_pass(
         node_reach: Radius about each node's position that covers its elements' triangles (see
             :func:`warp_ao.kernels.hierarchy.refit_nodes`): a receiver within it opens the group, and rasterises a
             leaf's triangles exactly, however far its disk, float32, shape [node_count].
+        node_centroid_offset: As in :func:`occlusion_pass`: a far element's footprint is that of a disk at its
+            centroid.
         cell_weight: Share of the cosine-weighted hemisphere per cell (sums to 1), float32, shape
             [resolution * resolution]; see :func:`cell_table`.
         cell_point: Representative unit direction per cell in the tangent frame (x, y in the disk, z up), vec3,
@@ -835,6 +852,7 @@ def microbuffer_pass(
             node_radius,
             node_flux,
             node_reach,
+            node_centroid_offset,
             node_side,
             node_part,
             node_dipole,
@@ -877,20 +895,23 @@ def cell_table(resolution: int, *, supersample: int = 16) -> tuple[np.ndarray, n
     """
     h = 2.0 / resolution
     s = (np.arange(supersample) + 0.5) / supersample
-    weight = np.zeros(resolution * resolution)
-    point = np.zeros((resolution * resolution, 3))
-    for iy in range(resolution):
-        for ix in range(resolution):
-            x, y = np.meshgrid(-1.0 + (ix + s) * h, -1.0 + (iy + s) * h, indexing="ij")
-            inside = x * x + y * y < 1.0
-            cell = iy * resolution + ix
-            weight[cell] = inside.mean()
-            if inside.any():
-                cx, cy = x[inside].mean(), y[inside].mean()
-            else:
-                cx, cy = -1.0 + (ix + 0.5) * h, -1.0 + (iy + 0.5) * h
-                scale = 0.999 / np.hypot(cx, cy)
-                cx, cy = cx * scale, cy * scale
-            point[cell] = (cx, cy, np.sqrt(max(0.0, 1.0 - cx * cx - cy * cy)))
+    # Sample coordinates of every cell, shape [resolution (y), resolution (x), supersample (x), supersample (y)].
+    cx = -1.0 + (np.arange(resolution)[:, None] + s[None, :]) * h
+    x = np.broadcast_to(cx[None, :, :, None], (resolution, resolution, supersample, supersample))
+    y = np.broadcast_to(cx[:, None, None, :], (resolution, resolution, supersample, supersample))
+    inside = x * x + y * y < 1.0
+    count = inside.sum(axis=(2, 3)).reshape(-1)
+    weight = count / float(supersample * supersample)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_x = np.where(inside, x, 0.0).sum(axis=(2, 3)).reshape(-1) / count
+        mean_y = np.where(inside, y, 0.0).sum(axis=(2, 3)).reshape(-1) / count
+    # Cells wholly outside the disk get their centre pulled onto the horizon.
+    centre = -1.0 + (np.arange(resolution) + 0.5) * h
+    centre_x = np.tile(centre, resolution)
+    centre_y = np.repeat(centre, resolution)
+    scale = 0.999 / np.hypot(centre_x, centre_y)
+    px = np.where(count > 0, mean_x, centre_x * scale)
+    py = np.where(count > 0, mean_y, centre_y * scale)
+    point = np.stack([px, py, np.sqrt(np.maximum(0.0, 1.0 - px * px - py * py))], axis=1)
     weight /= weight.sum()
     return weight.astype(np.float32), point.astype(np.float32)

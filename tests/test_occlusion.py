@@ -140,6 +140,39 @@ def test_elements_area_and_normal():
     assert corner_area in (pytest.approx(1 / 16 / 2 / 3, rel=1e-5), pytest.approx(1 / 16 / 3, rel=1e-5))
 
 
+def test_element_disks_sit_at_area_centroids():
+    """Each element's disk sits at the centroid of its vertex's share of the adjacent triangles (for each triangle
+    the quadrilateral from the vertex through both edge midpoints and the triangle's centroid), and each group at the
+    area-weighted mean of its elements' centroids; receivers stay at the vertices."""
+    rng = np.random.default_rng(11)
+    points, counts, indices = grid(6, size=2.0)
+    points = points + rng.normal(scale=0.05, size=points.shape)
+    tris = triangulate(counts, indices)
+    disk = DiskOcclusion(tris, points, workers=1)
+    disk.update(points)
+    p = points.astype(np.float64)
+    moment = np.zeros_like(p)
+    area = np.zeros(len(p))
+    for tri in tris:
+        for k in range(3):
+            a, b, c = p[tri[k]], p[tri[(k + 1) % 3]], p[tri[(k + 2) % 3]]
+            mid_ab, mid_ac, centre = (a + b) / 2, (a + c) / 2, (a + b + c) / 3
+            for q0, q1, q2 in ((a, mid_ab, centre), (a, centre, mid_ac)):
+                part = np.linalg.norm(np.cross(q1 - q0, q2 - q0)) / 2
+                moment[tri[k]] += part * (q0 + q1 + q2) / 3
+                area[tri[k]] += part
+    centroid = moment / area[:, None]
+    h = disk.hierarchy
+    offset = disk.node_centroid_offset.numpy()[h.vertex_node]
+    np.testing.assert_allclose(p + offset, centroid, atol=1e-5, err_msg="element disk != centroid of its area")
+    np.testing.assert_allclose(disk.node_position.numpy()[h.vertex_node], p, atol=1e-6, err_msg="leaves are vertices")
+    # The root holds every element: it sits at their area-weighted centroid.
+    np.testing.assert_allclose(
+        disk.node_position.numpy()[0], (centroid * area[:, None]).sum(axis=0) / area.sum(), atol=1e-5
+    )
+    assert np.abs(offset).max() > 0.05, "boundary elements' centroids lie well inside the sheet"
+
+
 def test_left_handed_flips_normals():
     points, counts, indices = grid(5)
     right = DiskOcclusion(triangulate(counts, indices), points, workers=1)
@@ -150,7 +183,8 @@ def test_left_handed_flips_normals():
 
 
 def brute_force(points, triangles, *, passes, shadow, side):
-    """All-pairs disk sum in float64 numpy, independent of the kernels (per-vertex elements, no hierarchy)."""
+    """All-pairs disk sum in float64 numpy, independent of the kernels (per-vertex elements at their area
+    centroids, no hierarchy)."""
     p = points.astype(np.float64)
     tri = triangles
     cross = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])
@@ -160,7 +194,18 @@ def brute_force(points, triangles, *, passes, shadow, side):
         np.add.at(normal_sum, tri[:, k], cross)
         np.add.at(area, tri[:, k], np.linalg.norm(cross, axis=1) / 6.0)
     normal = normal_sum / np.maximum(np.linalg.norm(normal_sum, axis=1, keepdims=True), 1e-300)
-    d = p[None, :, :] - p[:, None, :]  # receiver i -> emitter j
+    # Each disk sits at the centroid of its vertex's third of every adjacent triangle, which lies 7/36 of the way
+    # along both of the triangle's edges from that vertex; receivers stay at the vertices.
+    twice_area = np.linalg.norm(cross, axis=1)
+    moment = np.zeros_like(p)
+    for k in range(3):
+        others = p[tri[:, (k + 1) % 3]] + p[tri[:, (k + 2) % 3]] - 2.0 * p[tri[:, k]]
+        np.add.at(moment, tri[:, k], twice_area[:, None] * (7.0 / 36.0) * others)
+    weight = np.zeros(len(p))
+    for k in range(3):
+        np.add.at(weight, tri[:, k], twice_area)
+    centroid = p + moment / np.maximum(weight, 1e-300)[:, None]
+    d = centroid[None, :, :] - p[:, None, :]  # receiver i -> emitter j's disk
     r2 = np.einsum("ijk,ijk->ij", d, d)
     np.fill_diagonal(r2, np.inf)
     v = d / np.sqrt(r2)[..., None]
@@ -350,10 +395,11 @@ def test_microbuffer_under_a_disk(height):
     start = np.array([0, len(receiver), len(points)])
     centre = np.argmin(np.linalg.norm(receiver, axis=1))
     expected = height**2 / (radius**2 + height**2)
-    # Measured: within 0.032 at h = 0.25, where the open directions are a band within 14 degrees of the horizon,
-    # narrower than a rim cell of the 16 x 16 buffer; within 0.023 elsewhere. (The 96-gon is 0.07 % short.)
+    # Measured: within 0.036 at h = 0.25, where the open directions are a band within 14 degrees of the horizon,
+    # narrower than a rim cell of the 16 x 16 buffer (the rim elements' disks sit at their centroids, inside the
+    # rim); within 0.023 elsewhere. (The 96-gon is 0.07 % short.)
     got, _ = DiskOcclusion(triangles, points, start, receivers=[centre]).compute(points)
-    np.testing.assert_allclose(got[0], expected, atol=0.035, err_msg=f"under a disk at h={height}")
+    np.testing.assert_allclose(got[0], expected, atol=0.04, err_msg=f"under a disk at h={height}")
 
 
 def test_microbuffer_default_close_to_exact():

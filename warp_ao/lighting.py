@@ -391,6 +391,7 @@ class LightingSolver:
                     d.node_normal,
                     d.node_area,
                     d.node_radius,
+                    d.node_centroid_offset,
                     d.node_flux,
                     self._node_value,
                     self._node_vertex,

@@ -197,6 +197,7 @@ class DiskOcclusion:
             self.node_area = wp.zeros(node_count, dtype=wp.float32)
             self.node_radius = wp.zeros(node_count, dtype=wp.float32)
             self.node_reach = wp.zeros(node_count, dtype=wp.float32)
+            self.node_centroid_offset = wp.zeros(node_count, dtype=wp.vec3)
             self._ones = wp.ones(node_count, dtype=wp.float32)
             self._node_weight = wp.ones(node_count, dtype=wp.float32)
             self._node_weight_back = wp.ones(node_count, dtype=wp.float32)
@@ -280,6 +281,7 @@ class DiskOcclusion:
             self.node_dipole,
             self.node_flux,
             self.node_reach,
+            self.node_centroid_offset,
             device=self.device,
         )
         hierarchy_kernels.refit_nodes(
@@ -292,6 +294,7 @@ class DiskOcclusion:
             self.node_dipole,
             self.node_flux,
             self.node_reach,
+            self.node_centroid_offset,
             device=self.device,
         )
 
@@ -306,6 +309,7 @@ class DiskOcclusion:
                 self.node_radius,
                 self.node_flux,
                 self.node_reach,
+                self.node_centroid_offset,
                 self._node_side,
                 self._node_part,
                 self.node_dipole,
@@ -346,6 +350,7 @@ class DiskOcclusion:
                 self.node_normal,
                 self.node_area,
                 self.node_radius,
+                self.node_centroid_offset,
                 self._node_side,
                 weight,
                 weight_back,

@@ -426,7 +426,8 @@ def chart(scene: SceneInput, out: Path, *, samples: int, say) -> list[str]:
         passes=(DiskSettings().passes,),
         refines=(1.5, 2.0, 3.0, 4.0, math.inf),
         shadow_terms=("form-factor",),
-        samples=(4, 16, 64, 256),
+        # Up to the reference's own count: near it, rays' error is two references' noise, what the disk must beat.
+        samples=(4, 16, 64, 256, 1024),
         embree=False,
         repeats=3,
         throughput_samples=None,

@@ -356,11 +356,17 @@ def microbuffer_pass_kernel(
         accessibility[i] = 1.0
         bent_normal[i] = n
         return
+    my_vertex = node_vertex[me]
+    if vertex_orientation[my_vertex] < 0.0:
+        # On a closed part that winds inward the hemisphere faces the enclosed volume: every ray from there meets
+        # the part again, so nothing is open (far footprints would leave their few per cent of gaps).
+        accessibility[i] = 0.0
+        bent_normal[i] = n
+        return
     # The buffer's orientation follows the surface (an edge of the receiver's first triangle), so a rigid motion of
     # the mesh moves the cells with it and gives the same result.
     tx = frame_tangent(n)
     ty = wp.cross(n, tx)
-    my_vertex = node_vertex[me]
     if vertex_triangle_start[my_vertex] < vertex_triangle_start[my_vertex + 1]:
         first_triangle = vertex_triangles[vertex_triangle_start[my_vertex]]
         neighbour = triangles[3 * first_triangle]
@@ -796,6 +802,8 @@ def microbuffer_pass(
     then shadow once, which is what removes Bunnell's double shadowing without extra passes. Near elements are
     rasterised as their exact triangles, one ray per cell; distant elements and groups as the footprint of their
     visible projected area.
+    A receiver on a closed part that winds inward (``vertex_orientation`` -1) faces the volume it encloses, where
+    every ray meets the part again: it is 0 without a walk.
 
     Args:
         receiver_node: Leaf node of each receiver, int32, shape [receiver_count].

@@ -438,6 +438,24 @@ def test_patch_just_outside_a_closed_box_is_not_buried(gap, expected):
     np.testing.assert_allclose(got[0], expected, atol=0.02, err_msg=f"patch at gap {gap}")
 
 
+def test_inside_of_an_inward_closed_shell_is_shut():
+    """A closed sphere wound inward (normals into its volume, like a flipped shell of a real asset): every ray
+    from its surface stays inside and meets it again, so the microbuffer gives exactly 0 there; the far footprints
+    alone leave a few per cent of gaps. The same sphere wound outward over a floor keeps its open values, and an
+    open hemisphere wound inward (a bowl, which light enters) is not shut."""
+    sp, st = sphere(0.5, (0.0, 0.6, 0.0))
+    inward = st[:, ::-1]
+    start = np.array([0, len(sp)])
+    got, _ = DiskOcclusion(inward, sp, start).compute(sp)
+    np.testing.assert_array_equal(got, 0.0)
+    outward, _ = DiskOcclusion(st, sp, start).compute(sp)
+    np.testing.assert_allclose(outward, 1.0, atol=0.02, err_msg="a lone convex sphere is open")
+    bowl = st[sp[st].mean(axis=1)[:, 1] < 0.6][:, ::-1]
+    used = np.unique(bowl)
+    got, _ = DiskOcclusion(bowl, sp, start, receivers=used).compute(sp)
+    assert got.max() > 0.4, "the inside of an open bowl sees the sky"
+
+
 def test_slivers_far_from_their_corners_still_shadow():
     """A patch facing down a hair above a strip of 20-unit-long slivers whose corners are all 10 units away.
 

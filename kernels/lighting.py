@@ -219,20 +219,35 @@ def direct_light(
     return color * (unshadowed * seen / total)
 
 
+@wp.struct
+class Lights:
+    """The stage's non-dome lights (see :func:`warp_ao.lighting.pack_lights`), each field of shape [light_count]."""
+
+    kind: wp.array(dtype=wp.int32)
+    """``LIGHT_*`` kind."""
+    position: wp.array(dtype=wp.vec3)
+    """Centre (stage units)."""
+    direction: wp.array(dtype=wp.vec3)
+    """Unit -Z axis of the light: where a distant light travels, where an area light emits."""
+    axis_u: wp.array(dtype=wp.vec3)
+    """Half-width vector of a rect, radius vector along X of a disk (stage units)."""
+    axis_v: wp.array(dtype=wp.vec3)
+    """Half-height vector of a rect, radius vector along Y of a disk (stage units)."""
+    radius: wp.array(dtype=wp.float32)
+    """Sphere radius (stage units)."""
+    cos_half: wp.array(dtype=wp.float32)
+    """Cosine of a distant light's angular radius (1 for the others)."""
+    color: wp.array(dtype=wp.vec3)
+    """Irradiance of distant and point lights, radiance of area lights, per channel."""
+
+
 @wp.func
 def all_lights(
     mesh: wp.uint64,
     p: wp.vec3,
     n: wp.vec3,
     origin: wp.vec3,
-    light_kind: wp.array(dtype=wp.int32),
-    light_position: wp.array(dtype=wp.vec3),
-    light_direction: wp.array(dtype=wp.vec3),
-    light_u: wp.array(dtype=wp.vec3),
-    light_v: wp.array(dtype=wp.vec3),
-    light_radius: wp.array(dtype=wp.float32),
-    light_cos_half: wp.array(dtype=wp.float32),
-    light_color: wp.array(dtype=wp.vec3),
+    lights: Lights,
     samples: int,
     rows: int,
     seed: int,
@@ -240,21 +255,21 @@ def all_lights(
 ) -> wp.vec3:
     """Sum of :func:`direct_light` over every light; light ``k`` draws from ``(seed, offset * light_count + k)``."""
     total = wp.vec3(0.0)
-    count = light_kind.shape[0]
+    count = lights.kind.shape[0]
     for k in range(count):
         total += direct_light(
             mesh,
             p,
             n,
             origin,
-            light_kind[k],
-            light_position[k],
-            light_direction[k],
-            light_u[k],
-            light_v[k],
-            light_radius[k],
-            light_cos_half[k],
-            light_color[k],
+            lights.kind[k],
+            lights.position[k],
+            lights.direction[k],
+            lights.axis_u[k],
+            lights.axis_v[k],
+            lights.radius[k],
+            lights.cos_half[k],
+            lights.color[k],
             samples,
             rows,
             seed,
@@ -268,14 +283,7 @@ def direct_kernel(
     mesh: wp.uint64,
     positions: wp.array(dtype=wp.vec3),
     normals: wp.array(dtype=wp.vec3),
-    light_kind: wp.array(dtype=wp.int32),
-    light_position: wp.array(dtype=wp.vec3),
-    light_direction: wp.array(dtype=wp.vec3),
-    light_u: wp.array(dtype=wp.vec3),
-    light_v: wp.array(dtype=wp.vec3),
-    light_radius: wp.array(dtype=wp.float32),
-    light_cos_half: wp.array(dtype=wp.float32),
-    light_color: wp.array(dtype=wp.vec3),
+    lights: Lights,
     samples: int,
     rows: int,
     seed: int,
@@ -296,14 +304,7 @@ def direct_kernel(
         p,
         n,
         p + n * ray_offset,
-        light_kind,
-        light_position,
-        light_direction,
-        light_u,
-        light_v,
-        light_radius,
-        light_cos_half,
-        light_color,
+        lights,
         samples,
         rows,
         seed,
@@ -499,7 +500,7 @@ def direct(
         mesh_id: ``wp.Mesh`` id of the occluders.
         positions: Receiver positions (stage units), vec3, shape [receiver_count].
         normals: Receiver normals (zero: no light), vec3, shape [receiver_count].
-        lights: The packed light arrays ``(kind, position, direction, axis_u, axis_v, radius, cos_half, color)``.
+        lights: The stage's non-dome lights, a :class:`Lights`.
         irradiance: Output irradiance, vec3, shape [receiver_count].
         samples: Shadow rays per area light or angled DistantLight.
         rows: Stratification rows for ``samples``.
@@ -517,7 +518,7 @@ def direct(
             mesh_id,
             positions,
             normals,
-            *lights,
+            lights,
             int(samples),
             int(rows),
             int(seed),

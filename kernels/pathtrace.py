@@ -14,7 +14,7 @@ texel in the ray's direction. Dome light is not bounced (it is the separate envi
 
 import warp as wp
 
-from warp_ao.kernels.lighting import all_lights, stratum
+from warp_ao.kernels.lighting import Lights, all_lights, stratum
 from warp_ao.kernels.raytrace import concentric_disk, frame_tangent
 
 wp.set_module_options({"enable_backward": False})
@@ -116,14 +116,7 @@ def pathtrace_kernel(
     vertex_normal: wp.array(dtype=wp.vec3),
     vertex_albedo: wp.array(dtype=wp.vec3),
     receivers: wp.array(dtype=wp.int32),
-    light_kind: wp.array(dtype=wp.int32),
-    light_position: wp.array(dtype=wp.vec3),
-    light_direction: wp.array(dtype=wp.vec3),
-    light_u: wp.array(dtype=wp.vec3),
-    light_v: wp.array(dtype=wp.vec3),
-    light_radius: wp.array(dtype=wp.float32),
-    light_cos_half: wp.array(dtype=wp.float32),
-    light_color: wp.array(dtype=wp.vec3),
+    lights: Lights,
     dome: int,
     dome_color: wp.vec3,
     dome_rotation: wp.mat33,
@@ -164,14 +157,7 @@ def pathtrace_kernel(
                     h.position,
                     h.shading,
                     y_origin,
-                    light_kind,
-                    light_position,
-                    light_direction,
-                    light_u,
-                    light_v,
-                    light_radius,
-                    light_cos_half,
-                    light_color,
+                    lights,
                     1,
                     1,
                     wp.randi(state),
@@ -188,14 +174,7 @@ def pathtrace_kernel(
                                 h2.position,
                                 h2.shading,
                                 h2.position + h2.geometric * ray_offset,
-                                light_kind,
-                                light_position,
-                                light_direction,
-                                light_u,
-                                light_v,
-                                light_radius,
-                                light_cos_half,
-                                light_color,
+                                lights,
                                 1,
                                 1,
                                 wp.randi(state),
@@ -239,7 +218,7 @@ def pathtrace(
         vertex_normal: Unit vertex normals, vec3, shape [vertex_count].
         vertex_albedo: Vertex albedo, vec3, shape [vertex_count].
         receivers: Receiver vertex indices, int32, shape [receiver_count].
-        lights: Packed light arrays (see :func:`warp_ao.kernels.lighting.direct`).
+        lights: The stage's non-dome lights, a :class:`warp_ao.kernels.lighting.Lights`.
         dome: ``(on, color vec3, rotation mat33, texture array2d vec3, textured)``.
         bounce1: Output first-bounce irradiance, vec3, shape [receiver_count].
         bounce2: Output second-bounce irradiance (zero unless ``bounces`` is 2), vec3, shape [receiver_count].
@@ -266,7 +245,7 @@ def pathtrace(
             vertex_normal,
             vertex_albedo,
             receivers,
-            *lights,
+            lights,
             *dome,
             int(bounces),
             int(samples),

@@ -167,9 +167,9 @@ def dome_sh(light: Light) -> np.ndarray:
     return sh.astype(np.float32)
 
 
-def pack_lights(lights: list[Light], device: str = "cpu") -> tuple[wp.array, ...]:
-    """The non-dome lights as the kernels' arrays ``(kind, position, direction, axis_u, axis_v, radius, cos_half,
-    color)``, each of shape [light_count]."""
+def pack_lights(lights: list[Light], device: str = "cpu") -> lighting_kernels.Lights:
+    """The non-dome lights as the kernels' :class:`warp_ao.kernels.lighting.Lights`, each field of shape
+    [light_count]."""
     lights = [light for light in lights if light.kind != "dome"]
     for light in lights:
         if light.kind not in LIGHT_KINDS:
@@ -179,19 +179,23 @@ def pack_lights(lights: list[Light], device: str = "cpu") -> tuple[wp.array, ...
         values = [np.asarray(getattr(light, name), dtype=np.float32).reshape(3) for light in lights]
         return wp.array(np.array(values, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
 
-    cos_half = [math.cos(math.radians(0.5 * light.angle)) if light.kind == "distant" else 1.0 for light in lights]
-    return (
-        wp.array(
-            np.array([int(LIGHT_KINDS[light.kind]) for light in lights], dtype=np.int32), dtype=wp.int32, device=device
-        ),
-        vec("position"),
-        vec("direction"),
-        vec("axis_u"),
-        vec("axis_v"),
-        wp.array(np.array([light.radius for light in lights], dtype=np.float32), dtype=wp.float32, device=device),
-        wp.array(np.array(cos_half, dtype=np.float32), dtype=wp.float32, device=device),
-        vec("color"),
+    def scalar(values, dtype):
+        return wp.array(
+            np.array(values, dtype=np.float32 if dtype == wp.float32 else np.int32), dtype=dtype, device=device
+        )
+
+    packed = lighting_kernels.Lights()
+    packed.kind = scalar([int(LIGHT_KINDS[light.kind]) for light in lights], wp.int32)
+    packed.position = vec("position")
+    packed.direction = vec("direction")
+    packed.axis_u = vec("axis_u")
+    packed.axis_v = vec("axis_v")
+    packed.radius = scalar([light.radius for light in lights], wp.float32)
+    packed.cos_half = scalar(
+        [math.cos(math.radians(0.5 * light.angle)) if light.kind == "distant" else 1.0 for light in lights], wp.float32
     )
+    packed.color = vec("color")
+    return packed
 
 
 @dataclass(frozen=True)
@@ -454,7 +458,7 @@ class LightingSolver:
         offset = _ray_offset(s, host)
         packed = pack_lights(lights, self.device)
         rows = stratification_rows(s.light_samples)
-        if packed[0].shape[0] == 0 or self.tracer.mesh is None:
+        if packed.kind.shape[0] == 0 or self.tracer.mesh is None:
             self._direct.zero_()
         else:
             mesh_id = self.tracer.mesh.id
@@ -602,7 +606,7 @@ class PathTracedLighting:
         if mesh is None:
             return result
         rows = stratification_rows(s.reference_light_samples)
-        if packed[0].shape[0] > 0:
+        if packed.kind.shape[0] > 0:
 
             def launch_direct(first, n):
                 lighting_kernels.direct(
@@ -624,7 +628,7 @@ class PathTracedLighting:
         t1 = time.perf_counter()
         dome = _dome(list(lights))
         dome_args = self._dome_args(dome)
-        bounces = s.bounces if packed[0].shape[0] > 0 else 0
+        bounces = s.bounces if packed.kind.shape[0] > 0 else 0
         if bounces > 0 or dome is not None:
             path_rows = stratification_rows(s.samples)
 

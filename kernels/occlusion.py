@@ -789,7 +789,7 @@ def microbuffer_pass(
     max_solid_angle: float = 1.0e30,
     isotropic: float = 0.25,
     buried: tuple[float, float] | None = (0.3, 0.6),
-    disk_cells: int | None = None,
+    disk_cells: int,
     receiver_start: int = 0,
     receiver_count: int | None = None,
     device: str = "cpu",
@@ -835,8 +835,8 @@ def microbuffer_pass(
             quarter of its area from every direction).
         buried: Winding numbers of other closed parts over which a receiver fades to buried (accessibility 0);
             None turns it off.
-        disk_cells: Cells with weight > 0 in ``cell_weight``; counted here when None. A receiver whose every cell
-            is covered in full stops walking (its accessibility is 0 whatever else it would meet).
+        disk_cells: Cells with weight > 0 in ``cell_weight``. A receiver whose every cell is covered in full stops
+            walking (its accessibility is 0 whatever else it would meet).
         receiver_start: First receiver of this launch.
         receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
         device: Warp device.
@@ -880,7 +880,7 @@ def microbuffer_pass(
             float(ray_offset),
             float(low),
             float(high),
-            int(np.count_nonzero(cell_weight.numpy() > 0.0)) if disk_cells is None else int(disk_cells),
+            int(disk_cells),
             int(receiver_start),
         ],
         outputs=[accessibility, bent_normal],

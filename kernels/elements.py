@@ -70,8 +70,10 @@ def compute_elements_kernel(
     # Area-weighted outward normal (a third of each adjacent triangle's), oriented so that closed parts enclose
     # positively; open parts bound nothing and carry none. Summed up the tree it gives winding numbers.
     node_dipole[node] = vertex_orientation[vertex] * normal_sum / 6.0
-    # The disk's vector area: what the groups above sum into their projected areas.
-    node_flux[node] = area * node_normal[node]
+    # The element's vector area (a third of each adjacent triangle's): shorter than its area where the triangles
+    # fold over a crease, so that its projected area comes out as a group's does (directed plus isotropic share) and
+    # a box edge's element does not show both faces' area at once. The groups above sum it.
+    node_flux[node] = normal_sum / 6.0
 
 
 def vertex_triangle_table(triangles: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +131,8 @@ def compute_elements(
         node_radius: Output bounding radii, sqrt(area / pi) for a leaf, float32, shape [node_count].
         node_dipole: Output oriented area vector (orientation x area x normal) of closed parts, vec3,
             shape [node_count].
-        node_flux: Output vector area (area x unit normal), vec3, shape [node_count].
+        node_flux: Output vector area (a third of each adjacent triangle's area times its normal; shorter than the
+            area where the triangles fold over a crease), vec3, shape [node_count].
         node_reach: Output distance from each element to the farthest corner of its triangles (world units),
             float32, shape [node_count].
         node_centroid_offset: Output offset from each vertex to the centroid of its element's area (its third of

@@ -123,8 +123,8 @@ def refit_nodes(
         node_area: Summed area (world units squared), float32, shape [node_count]; inner entries written.
         node_radius: Radius that covers the children's spheres, float32, shape [node_count]; inner entries written.
         node_dipole: Summed oriented area vectors, vec3, shape [node_count]; inner entries written.
-        node_flux: Summed vector area (area times normal of every leaf below; shorter than the area where normals
-            disagree), vec3, shape [node_count]; leaf entries (from the elements) are read, inner entries written.
+        node_flux: Summed vector area of every element below (shorter than the area where normals disagree),
+            vec3, shape [node_count]; leaf entries (from the elements) are read, inner entries written.
         node_reach: Radius about the node's position that covers every triangle of its elements (world units),
             float32, shape [node_count]; leaf entries are read, inner entries written.
         node_centroid_offset: Offset from each leaf's vertex to its element's centroid (see

@@ -173,6 +173,29 @@ def test_element_disks_sit_at_area_centroids():
     assert np.abs(offset).max() > 0.05, "boundary elements' centroids lie well inside the sheet"
 
 
+def test_element_vector_area_folds_at_creases():
+    """An element's vector area is a third of each adjacent triangle's area times its normal: the area itself on a
+    flat sheet, and shorter over a box's edges and corners (where the old disk showed both faces at once)."""
+    from warp_ao.scenes.primitives import box
+
+    bp, bc, bi = box(2.0, subdivisions=4)
+    tris = triangulate(bc, bi)
+    disk = DiskOcclusion(tris, bp, workers=1)
+    disk.update(bp)
+    p = bp.astype(np.float64)
+    cross = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
+    expected = np.zeros_like(p)
+    for k in range(3):
+        np.add.at(expected, tris[:, k], cross / 6.0)
+    h = disk.hierarchy
+    flux = disk.node_flux.numpy()[h.vertex_node]
+    area = disk.node_area.numpy()[h.vertex_node]
+    np.testing.assert_allclose(flux, expected, atol=1e-6)
+    ratio = np.linalg.norm(flux, axis=1) / area
+    np.testing.assert_allclose(ratio.max(), 1.0, atol=1e-6, err_msg="face interiors are flat")
+    assert ratio.min() < 0.75, "a cube corner's three faces fold: |vector area| / area = 1 / sqrt(3) or so"
+
+
 def test_left_handed_flips_normals():
     points, counts, indices = grid(5)
     right = DiskOcclusion(triangulate(counts, indices), points, workers=1)

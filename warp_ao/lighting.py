@@ -179,20 +179,19 @@ def pack_lights(lights: list[Light], device: str = "cpu") -> lighting_kernels.Li
         values = [np.asarray(getattr(light, name), dtype=np.float32).reshape(3) for light in lights]
         return wp.array(np.array(values, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
 
-    def scalar(values, dtype):
-        return wp.array(
-            np.array(values, dtype=np.float32 if dtype == wp.float32 else np.int32), dtype=dtype, device=device
-        )
+    def floats(values):
+        return wp.array(np.array(values, dtype=np.float32), dtype=wp.float32, device=device)
 
     packed = lighting_kernels.Lights()
-    packed.kind = scalar([int(LIGHT_KINDS[light.kind]) for light in lights], wp.int32)
+    kinds = np.array([int(LIGHT_KINDS[light.kind]) for light in lights], dtype=np.int32)
+    packed.kind = wp.array(kinds, dtype=wp.int32, device=device)
     packed.position = vec("position")
     packed.direction = vec("direction")
     packed.axis_u = vec("axis_u")
     packed.axis_v = vec("axis_v")
-    packed.radius = scalar([light.radius for light in lights], wp.float32)
-    packed.cos_half = scalar(
-        [math.cos(math.radians(0.5 * light.angle)) if light.kind == "distant" else 1.0 for light in lights], wp.float32
+    packed.radius = floats([light.radius for light in lights])
+    packed.cos_half = floats(
+        [math.cos(math.radians(0.5 * light.angle)) if light.kind == "distant" else 1.0 for light in lights]
     )
     packed.color = vec("color")
     return packed

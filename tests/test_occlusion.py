@@ -296,6 +296,19 @@ def test_threads_match_single_thread():
     np.testing.assert_array_equal(bent_one, bent_two)
 
 
+def test_template_shares_grouping_and_gives_the_same_values():
+    """A second instance built from a template shares its hierarchy and matches it bit for bit on a moved pose."""
+    points, triangles, start = sphere_over_plane()
+    first = DiskOcclusion(triangles, points, start, workers=1)
+    second = DiskOcclusion(triangles, points, start, workers=1, template=first)
+    assert second.hierarchy is first.hierarchy
+    moved = points.copy()
+    moved[: start[1]] += np.array([0.1, -0.05, 0.0], dtype=np.float32)
+    np.testing.assert_array_equal(first.compute(moved)[0], second.compute(moved)[0])
+    with pytest.raises(ValueError, match="same settings"):
+        DiskOcclusion(triangles, points, start, settings=DiskSettings(refine=2.0), template=first)
+
+
 def test_bent_normal_points_away_from_occluder():
     """Under a sphere, the ground's bent normal tilts away from the sphere's centre."""
     points, triangles, start = sphere_over_plane()

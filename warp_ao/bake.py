@@ -121,6 +121,8 @@ class FrameBaker:
             keep skinned copies of one character, which all rest in one place, apart.
         workers: Threads each launch is sharded across; default every core.
         device: Warp device.
+        template: A baker of the same scene, method, settings and grouping pose whose host-side grouping this one
+            shares instead of building it again (the further worker threads' bakers).
     """
 
     def __init__(
@@ -135,6 +137,7 @@ class FrameBaker:
         grouping_pose=None,
         workers: int | None = None,
         device: str = "cpu",
+        template: FrameBaker | None = None,
     ):
         if method not in METHODS:
             raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
@@ -156,7 +159,7 @@ class FrameBaker:
         self.target_meshes = [i for i, m in enumerate(scene.meshes) if m.target]
         receivers = np.concatenate(target_ranges) if target_ranges else np.zeros(0, dtype=np.int64)
         grouping_points = g.rest_points
-        if grouping_pose is not None:
+        if grouping_pose is not None and template is None:
             g.update(grouping_pose)
             grouping_points = g.check_finite()
         self.disk = DiskOcclusion(
@@ -167,6 +170,7 @@ class FrameBaker:
             settings=settings,
             workers=self.workers,
             device=device,
+            template=template.disk if template is not None else None,
         )
         self._tracer = None
         self.stage_seconds = {"points": 0.0, "elements": 0.0, "occlusion": 0.0}
@@ -483,7 +487,7 @@ def bake(
         raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     if lighting not in LIGHTING_MODES:
         raise InputError(f"unknown lighting mode {lighting!r}; choose from {', '.join(LIGHTING_MODES)}")
-    from warp_ao.lighting import LightingSettings
+    from warp_ao.lights import LightingSettings
 
     lighting_settings = LightingSettings().updated(
         bounces=bounces, direct=direct, albedo=albedo, light_samples=light_samples, samples=samples, seed=seed
@@ -628,7 +632,7 @@ def _bake_serial(
                 try:
                     baker = prebuilt.get_nowait()
                 except queue.Empty:
-                    baker = FrameBaker(scene, **options)
+                    baker = FrameBaker(scene, **options, template=bakers[0])
                     bakers.append(baker)
                 own.baker = baker
             return baker.primvars(pose, **primvar_options)

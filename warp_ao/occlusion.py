@@ -136,6 +136,9 @@ class DiskOcclusion:
         settings: Disk-method settings.
         workers: Threads one pass is sharded across; default every core.
         device: Warp device.
+        template: Another instance over the same triangles, grouping points and settings whose host-side parts,
+            hierarchy and triangle tables this one shares (read-only) instead of building them again: the second
+            and later bakers of a multi-threaded bake.
     """
 
     def __init__(
@@ -148,6 +151,7 @@ class DiskOcclusion:
         settings: DiskSettings | None = None,
         workers: int | None = None,
         device: str = "cpu",
+        template: DiskOcclusion | None = None,
     ):
         self.settings = settings or DiskSettings()
         self.settings.validate()
@@ -158,21 +162,29 @@ class DiskOcclusion:
         self.vertex_count = len(rest)
         if mesh_vertex_start is None:
             mesh_vertex_start = np.array([0, self.vertex_count])
-        # Welded connected parts: closed outward, closed inward, or open; the grouping keeps parts apart.
-        part, self.vertex_orientation = surface_parts(rest, tris)
-        self.hierarchy = build_hierarchy(
-            rest,
-            mesh_vertex_start,
-            part=part,
-            leaf_size=self.settings.leaf_size,
-            branching=self.settings.branching,
-        )
+        if template is not None:
+            if template.settings != self.settings or template.vertex_count != self.vertex_count:
+                raise ValueError("a template must have the same settings and vertex count")
+            self.vertex_orientation, self.hierarchy = template.vertex_orientation, template.hierarchy
+            tri_start, tri_ids = template._tri_table
+            self.ray_offset = template.ray_offset
+        else:
+            # Welded connected parts: closed outward, closed inward, or open; the grouping keeps parts apart.
+            part, self.vertex_orientation = surface_parts(rest, tris)
+            self.hierarchy = build_hierarchy(
+                rest,
+                mesh_vertex_start,
+                part=part,
+                leaf_size=self.settings.leaf_size,
+                branching=self.settings.branching,
+            )
+            tri_start, tri_ids = elements_kernels.vertex_triangle_table(tris, self.vertex_count)
+            # Near-field rays start this far above the surface: the ray tracer's default offset for the same scene.
+            extent = np.ptp(rest, axis=0) if len(rest) else np.zeros(3)
+            self.ray_offset = 1.0e-4 * max(float(np.linalg.norm(extent)), 1.0e-12)
+        self._tri_table = (tri_start, tri_ids)
         h = self.hierarchy
         node_count = h.node_count
-        tri_start, tri_ids = elements_kernels.vertex_triangle_table(tris, self.vertex_count)
-        # Near-field rays start this far above the surface: the ray tracer's default offset for the same scene.
-        extent = np.ptp(rest, axis=0) if len(rest) else np.zeros(3)
-        self.ray_offset = 1.0e-4 * max(float(np.linalg.norm(extent)), 1.0e-12)
 
         side = self._node_sides()
         with wp.ScopedDevice(device):

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Usd, UsdGeom, UsdLux, UsdShade
 
-from warp_ao.lighting import DEFAULT_ALBEDO, Light, load_latlong
+from warp_ao.lights import DEFAULT_ALBEDO, Light, load_latlong
 from warp_ao.scene import InputError
 
 _SUPPORTED = ("DistantLight", "SphereLight", "RectLight", "DiskLight", "DomeLight")

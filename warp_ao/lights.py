@@ -1,0 +1,200 @@
+"""Lights and lighting settings as plain data: what reading a stage and parsing options need, without the lighting
+kernels (importing those parses their source: about 0.05 s that a bake without lights need not pay).
+
+:mod:`warp_ao.lighting` re-exports all of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from warp_ao.scene import InputError
+
+DEFAULT_ALBEDO = 0.5
+"""Albedo of a mesh with neither a displayColor nor a UsdPreviewSurface diffuseColor."""
+
+PRIMVARS = ("directIrradiance", "indirectIrradiance", "environmentIrradiance")
+"""Primvar names (without ``primvars:``) of the outputs, color3f per vertex."""
+
+
+@dataclass
+class Light:
+    """One light in world space minus the scene origin (stage units).
+
+    Attributes:
+        kind: ``"distant"``, ``"point"``, ``"sphere"``, ``"rect"``, ``"disk"`` or ``"dome"``.
+        path: Prim path.
+        color: ``intensity * 2^exposure * color`` (times blackbody): irradiance for distant and point lights,
+            radiance for area lights and domes; float64, shape [3].
+        position: Centre, shape [3].
+        direction: Unit -Z axis of the transform: where a DistantLight travels, where an area light emits.
+        axis_u: Half-width vector (rect) or radius vector along X (disk), shape [3].
+        axis_v: Half-height vector (rect) or radius vector along Y (disk), shape [3].
+        radius: Sphere radius (and the disk's mean radius), stage units.
+        angle: DistantLight angular diameter, degrees.
+        rotation: Dome orientation (rows: the dome's X, Y, Z axes in world space), float64, shape [3, 3].
+        texture: Dome lat-long radiance multipliers, float32, shape [height, width, 3], or None for constant.
+    """
+
+    kind: str
+    path: str
+    color: np.ndarray
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    direction: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -1.0]))
+    axis_u: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    axis_v: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    radius: float = 0.0
+    angle: float = 0.0
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    texture: np.ndarray | None = None
+
+
+def load_latlong(path: str) -> np.ndarray:
+    """Read a lat-long environment image as linear float RGB.
+
+    OpenImageIO (``pip install OpenImageIO``) reads every format, HDR and EXR included; without it imageio reads what
+    its installed plugins can (8-bit images are taken as sRGB and linearised).
+
+    Returns:
+        Float32, shape [height, width, 3].
+
+    Raises:
+        InputError: No library could read the file.
+    """
+    try:
+        import OpenImageIO as oiio  # noqa: N813
+
+        image = oiio.ImageInput.open(path)
+        if image is None:
+            raise InputError(f"cannot read dome texture {path}: {oiio.geterror()}")
+        pixels = np.asarray(image.read_image(format="float"), dtype=np.float32)
+        image.close()
+    except ImportError:
+        try:
+            import imageio.v3 as iio
+
+            raw = iio.imread(path)
+        except Exception as error:  # imageio raises many kinds
+            raise InputError(f"cannot read dome texture {path} ({error}); pip install OpenImageIO") from None
+        pixels = np.asarray(raw, dtype=np.float32)
+        if np.issubdtype(raw.dtype, np.integer):
+            pixels = pixels / float(np.iinfo(raw.dtype).max)
+            pixels = np.where(pixels <= 0.04045, pixels / 12.92, ((pixels + 0.055) / 1.055) ** 2.4)
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    if pixels.shape[2] == 1:
+        pixels = np.repeat(pixels, 3, axis=2)
+    return np.ascontiguousarray(pixels[:, :, :3], dtype=np.float32)
+
+
+def latlong_directions(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Texel-centre directions of a lat-long map (OpenEXR: top row +Y, longitude +pi at the left, 0 along +Z).
+
+    Returns:
+        ``(directions [height, width, 3], solid angle per texel [height, 1])``, float64.
+    """
+    latitude = 0.5 * math.pi - math.pi * (np.arange(height) + 0.5) / height
+    longitude = math.pi - 2.0 * math.pi * (np.arange(width) + 0.5) / width
+    lat, lon = np.meshgrid(latitude, longitude, indexing="ij")
+    d = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], axis=-1)
+    solid = (2.0 * math.pi / width) * (math.pi / height) * np.cos(latitude)[:, None]
+    return d, solid
+
+
+def sh_basis(d: np.ndarray) -> np.ndarray:
+    """The 9 real SH basis functions (order 2, Ramamoorthi & Hanrahan's order) at unit directions [..., 3]."""
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    return np.stack(
+        [
+            np.full_like(x, 0.282095),
+            0.488603 * y,
+            0.488603 * z,
+            0.488603 * x,
+            1.092548 * x * y,
+            1.092548 * y * z,
+            0.315392 * (3.0 * z * z - 1.0),
+            1.092548 * x * z,
+            0.546274 * (x * x - y * y),
+        ],
+        axis=-1,
+    )
+
+
+def dome_sh(light: Light) -> np.ndarray:
+    """Order-2 SH coefficients of a dome's radiance in world space, float32, shape [9, 3].
+
+    A constant dome has only the constant term (``2 sqrt(pi) L``), for which the SH irradiance is exactly ``pi L``.
+    """
+    color = np.asarray(light.color, dtype=np.float64)
+    sh = np.zeros((9, 3))
+    if light.texture is None:
+        sh[0] = 2.0 * math.sqrt(math.pi) * color
+        return sh.astype(np.float32)
+    texture = np.asarray(light.texture, dtype=np.float64)
+    local, solid = latlong_directions(*texture.shape[:2])
+    world = local @ np.asarray(light.rotation, dtype=np.float64)
+    basis = sh_basis(world) * solid[..., None]
+    sh = np.einsum("hwk,hwc->kc", basis, texture) * color
+    return sh.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class LightingSettings:
+    """Settings of the lighting solvers.
+
+    Attributes:
+        bounces: Indirect bounces, 0, 1 or 2; ``indirectIrradiance`` is their sum.
+        direct: Output ``directIrradiance`` (it is computed either way: it is what bounces).
+        light_samples: Shadow rays per vertex for each area light and each DistantLight with an angle (point lights
+            and sharp DistantLights take one).
+        shadow_passes: Disk method: shadow passes per bounce (0 ignores visibility; each further pass uses the
+            previous pass's result as the light that back-facing elements block).
+        refine: Disk method: descend into a group closer than this many bounding radii.
+        near_field: Disk method: elements closer than this many disk radii transfer light with the exact form
+            factors of their triangles.
+        albedo: Override every mesh's albedo with this grey level or RGB triple; None keeps what the stage says.
+        samples: Path tracer: paths per vertex.
+        reference_light_samples: Path tracer: shadow rays per area light for ``directIrradiance``.
+        seed: Random seed of every ray.
+        ray_offset: Ray origins move this far off the surface (stage units); None for 1e-4 of the scene diagonal.
+    """
+
+    bounces: int = 1
+    direct: bool = True
+    light_samples: int = 16
+    shadow_passes: int = 1
+    refine: float = 3.0
+    near_field: float = 3.0
+    albedo: float | tuple[float, float, float] | None = None
+    samples: int = 256
+    reference_light_samples: int = 256
+    seed: int = 0
+    ray_offset: float | None = None
+
+    def updated(self, **options) -> LightingSettings:
+        """A copy with the options that are not None replaced, validated."""
+        settings = dataclasses.replace(self, **{k: v for k, v in options.items() if v is not None})
+        settings.validate()
+        return settings
+
+    def validate(self) -> None:
+        """Raise :class:`InputError` for out-of-range settings."""
+        if self.bounces not in (0, 1, 2):
+            raise InputError(f"bounces must be 0, 1 or 2, got {self.bounces}")
+        for name in ("light_samples", "samples", "reference_light_samples"):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.shadow_passes < 0:
+            raise InputError(f"shadow_passes must be >= 0, got {self.shadow_passes}")
+        if not self.refine >= 1.0:
+            raise InputError(f"refine must be >= 1 bounding radius, got {self.refine}")
+        if not self.near_field >= 0.0:
+            raise InputError(f"near_field must be >= 0 disk radii, got {self.near_field}")
+        if self.albedo is not None:
+            a = np.broadcast_to(np.asarray(self.albedo, dtype=np.float64), (3,))
+            if not ((a >= 0.0) & (a <= 1.0)).all():
+                raise InputError(f"albedo must lie in [0, 1], got {self.albedo}")

@@ -161,3 +161,46 @@ def refit_weights(levels, node_skip, node_area, node_weight, *, device="cpu") ->
             outputs=[node_weight],
             device=device,
         )
+
+
+@wp.kernel
+def bury_emitters_kernel(
+    vertex_node: wp.array(dtype=wp.int32),
+    winding: wp.array(dtype=wp.float32),
+    buried_low: float,
+    buried_high: float,
+    node_area: wp.array(dtype=wp.float32),
+    node_flux: wp.array(dtype=wp.vec3),
+):
+    v = wp.tid()
+    leaf = vertex_node[v]
+    # Seen from outside, an element buried in another closed part hides behind that part's surface, which already
+    # shadows every direction it would: it casts nothing of its own.
+    open_share = 1.0 - wp.smoothstep(buried_low, buried_high, winding[v])
+    node_area[leaf] = node_area[leaf] * open_share
+    node_flux[leaf] = node_flux[leaf] * open_share
+
+
+def bury_emitters(vertex_node, winding, node_area, node_flux, *, buried: tuple[float, float], device="cpu") -> None:
+    """Fade the emitted area of elements buried inside other closed parts to 0 (before :func:`refit_nodes`).
+
+    Every ray from outside that meets a buried element crosses the enclosing part's surface first, so that surface
+    already blocks what the element would; counting both over-occludes what stands outside (the ground around an
+    assembly of interpenetrating shells). Receivers inside are buried themselves.
+
+    Args:
+        vertex_node: Leaf node of each vertex, int32, shape [vertex_count].
+        winding: Winding number of the other closed parts at each vertex
+            (:func:`warp_ao.kernels.occlusion.burial_pass`), float32, shape [vertex_count].
+        node_area: Element areas, float32, shape [node_count]; leaf entries scaled in place.
+        node_flux: Element vector areas, vec3, shape [node_count]; leaf entries scaled in place.
+        buried: Winding numbers ``(low, high)`` over which an element fades from emitting in full to not at all.
+        device: Warp device.
+    """
+    wp.launch(
+        bury_emitters_kernel,
+        dim=vertex_node.shape[0],
+        inputs=[vertex_node, winding, float(buried[0]), float(buried[1])],
+        outputs=[node_area, node_flux],
+        device=device,
+    )

@@ -21,6 +21,11 @@ SHADOW_LISTING_14_1 = wp.constant(0)
 SHADOW_FORM_FACTOR = wp.constant(1)
 """Cosine form factor of a disk: ``A cos_e cos_r / (pi r^2 + A)``."""
 
+BURIAL_CLOSED = wp.constant(1)
+"""Node flag: a closed part has elements below the node (open parts add no winding number)."""
+BURIAL_WHOLE = wp.constant(2)
+"""Node flag: every element of each part below the node is below it (it holds whole parts)."""
+
 SIDE_BACK = wp.constant(0)
 """The emitter shadows receivers that see its back (Bunnell; right for closed surfaces)."""
 SIDE_FRONT = wp.constant(1)
@@ -325,10 +330,10 @@ def microbuffer_pass_kernel(
     node_centroid_offset: wp.array(dtype=wp.vec3),
     node_side: wp.array(dtype=wp.int32),
     node_part: wp.array(dtype=wp.int32),
-    node_dipole: wp.array(dtype=wp.vec3),
     node_vertex: wp.array(dtype=wp.int32),
     vertex_node: wp.array(dtype=wp.int32),
     vertex_orientation: wp.array(dtype=wp.float32),
+    vertex_winding: wp.array(dtype=wp.float32),
     triangles: wp.array(dtype=wp.int32),
     vertex_triangle_start: wp.array(dtype=wp.int32),
     vertex_triangles: wp.array(dtype=wp.int32),
@@ -363,6 +368,14 @@ def microbuffer_pass_kernel(
         accessibility[i] = 0.0
         bent_normal[i] = n
         return
+    # A receiver buried inside another closed part sees only that part's inside: every ray is blocked. The smooth
+    # step (over the winding number of the other closed parts, see burial_kernel) keeps receivers near the boundary
+    # from popping between frames; a receiver buried in full needs no walk.
+    buried = wp.smoothstep(buried_low, buried_high, vertex_winding[my_vertex])
+    if buried >= 1.0:
+        accessibility[i] = 0.0
+        bent_normal[i] = n
+        return
     # The buffer's orientation follows the surface (an edge of the receiver's first triangle), so a rigid motion of
     # the mesh moves the cells with it and gives the same result.
     tx = frame_tangent(n)
@@ -384,7 +397,6 @@ def microbuffer_pass_kernel(
     # Covered share of each cell of the receiver's hemisphere, summed over occluders and capped at 1 when read.
     cover = _microbuffer_t()
     my_part = node_part[me]
-    inside = float(0.0)
     # Cells covered in full: once every cell of the disk is, nothing further changes the result (0).
     full = int(0)
     node_count = node_skip.shape[0]
@@ -395,15 +407,15 @@ def microbuffer_pass_kernel(
         skip = node_skip[node]
         rad = node_radius[node]
         leaf = skip == node + 1
-        below = wp.dot(d, n) < -rad
-        if below and node_part[node] == my_part:
-            # Wholly below the horizon and of the receiver's own part (which adds no winding number): nothing in it
+        # Within a group's reach, its elements' triangles (a sliver's far corners included) may pass close by.
+        reach = node_reach[node]
+        height = wp.dot(d, n)
+        below = height < -rad
+        if height < -wp.max(rad, reach) or (below and node_part[node] == my_part):
+            # Wholly below the horizon, triangles and all (or, on the receiver's own part, its disks): nothing in it
             # can block the hemisphere.
             node = skip
             continue
-        # Below the horizon, a group only adds its winding number, for which the distance criterion suffices.
-        # Within a group's reach, its elements' triangles (a sliver's far corners included) may pass close by.
-        reach = node_reach[node]
         if not leaf and (
             r2 < refine_squared * rad * rad
             or r2 < reach * reach
@@ -413,16 +425,10 @@ def microbuffer_pass_kernel(
             node = node + 1
             continue
         near = leaf and node != me and (r2 < near_squared * rad * rad or r2 < reach * reach)
-        other = node_part[node] != my_part
-        # Winding number of the other closed parts, as in occlusion_pass_kernel; near elements add their triangles'
-        # exact share below instead (a dipole's, even softened, climbs to a half just outside a surface).
-        if other and r2 > 0.0 and not near:
-            inside += winding_term(node_dipole[node], d, r2, node_area[node], leaf)
         if near:
             # Near field: the exact triangles of a close element, one ray per cell centre. A triangle seen through
             # several of its corners is rasterised again, which the union leaves unchanged.
             emitter = node_vertex[node]
-            orientation = vertex_orientation[emitter]
             for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
                 tri = vertex_triangles[k]
                 ia = triangles[3 * tri]
@@ -431,10 +437,6 @@ def microbuffer_pass_kernel(
                 qa = node_position[vertex_node[ia]] - origin
                 qb = node_position[vertex_node[ib]] - origin
                 qc = node_position[vertex_node[ic]] - origin
-                if other and orientation != 0.0:
-                    # A third per corner: each triangle is met once through each of its vertices' elements, as
-                    # the element dipoles hold a third of each adjacent triangle.
-                    inside += orientation * triangle_winding(qa, qb, qc) / 3.0
                 ha = wp.dot(qa, n)
                 hb = wp.dot(qb, n)
                 hc = wp.dot(qc, n)
@@ -606,15 +608,85 @@ def microbuffer_pass_kernel(
         weight_sum += cell_weight[cell]
         cp = cell_point[cell]
         bent += open_share * (cp[0] * tx + cp[1] * ty + cp[2] * n)
-    # A receiver buried inside another closed part sees only its inside; the buffer's far footprints leave a few
-    # per cent of gaps between them there, which the winding number closes.
-    buried = wp.smoothstep(buried_low, buried_high, inside)
+    # (Inside another closed part the buffer's far footprints would leave a few per cent of gaps: the fade closes them.)
     accessibility[i] = wp.clamp(visible / weight_sum, 0.0, 1.0) * (1.0 - buried)
     length = wp.length(bent)
     if length > 0.0:
         bent_normal[i] = bent / length
     else:
         bent_normal[i] = n
+
+
+@wp.kernel
+def burial_kernel(
+    vertex_node: wp.array(dtype=wp.int32),
+    node_skip: wp.array(dtype=wp.int32),
+    node_position: wp.array(dtype=wp.vec3),
+    node_normal: wp.array(dtype=wp.vec3),
+    node_area: wp.array(dtype=wp.float32),
+    node_radius: wp.array(dtype=wp.float32),
+    node_reach: wp.array(dtype=wp.float32),
+    node_dipole: wp.array(dtype=wp.vec3),
+    node_part: wp.array(dtype=wp.int32),
+    node_burial_flags: wp.array(dtype=wp.int32),
+    node_vertex: wp.array(dtype=wp.int32),
+    vertex_orientation: wp.array(dtype=wp.float32),
+    triangles: wp.array(dtype=wp.int32),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    refine_squared: float,
+    near_squared: float,
+    ray_offset: float,
+    vertex_offset: wp.int32,
+    winding: wp.array(dtype=wp.float32),
+):
+    v = wp.tid() + vertex_offset
+    me = vertex_node[v]
+    p = node_position[me]
+    # Measured where the microbuffer's near-field rays start, so that a receiver and its rays agree on the side.
+    origin = p + ray_offset * node_normal[me]
+    my_part = node_part[me]
+    inside = float(0.0)
+    node_count = node_skip.shape[0]
+    node = int(0)
+    while node < node_count:
+        skip = node_skip[node]
+        flags = node_burial_flags[node]
+        if node_part[node] == my_part or (flags & BURIAL_CLOSED) == 0:
+            # The receiver's own part is left out (on a coarse shell its disks' winding number strays from the
+            # half a smooth surface has), and open parts bound nothing.
+            node = skip
+            continue
+        d = node_position[node] - p
+        r2 = wp.dot(d, d)
+        rad = node_radius[node]
+        reach = wp.max(node_reach[node], rad)
+        if (flags & BURIAL_WHOLE) != 0 and r2 > reach * reach:
+            # Whole closed parts seen from outside every triangle's reach: their winding number is exactly 0.
+            node = skip
+            continue
+        leaf = skip == node + 1
+        if not leaf and r2 < refine_squared * rad * rad:
+            node = node + 1
+            continue
+        if not leaf and r2 < reach * reach:
+            node = node + 1
+            continue
+        if leaf and (r2 < near_squared * rad * rad or r2 < reach * reach):
+            # Near elements add their triangles' exact share (a dipole's, even softened, climbs to a half just
+            # outside a surface): a third per corner, as the element dipoles hold a third of each triangle.
+            emitter = node_vertex[node]
+            orientation = vertex_orientation[emitter]
+            for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
+                tri = vertex_triangles[k]
+                qa = node_position[vertex_node[triangles[3 * tri]]] - origin
+                qb = node_position[vertex_node[triangles[3 * tri + 1]]] - origin
+                qc = node_position[vertex_node[triangles[3 * tri + 2]]] - origin
+                inside += orientation * triangle_winding(qa, qb, qc) / 3.0
+        elif r2 > 0.0:
+            inside += winding_term(node_dipole[node], d, r2, node_area[node], leaf)
+        node = skip
+    winding[v] = inside
 
 
 @wp.kernel
@@ -770,10 +842,10 @@ def microbuffer_pass(
     node_centroid_offset,
     node_side,
     node_part,
-    node_dipole,
     node_vertex,
     vertex_node,
     vertex_orientation,
+    vertex_winding,
     triangles,
     vertex_triangle_start,
     vertex_triangles,
@@ -807,10 +879,11 @@ def microbuffer_pass(
 
     Args:
         receiver_node: Leaf node of each receiver, int32, shape [receiver_count].
-        node_skip, node_position, node_normal, node_area, node_radius, node_side, node_part, node_dipole,
-            node_vertex, vertex_node, triangles, vertex_triangle_start, vertex_triangles: As in
-            :func:`occlusion_pass`.
+        node_skip, node_position, node_normal, node_area, node_radius, node_side, node_part, node_vertex,
+            vertex_node, triangles, vertex_triangle_start, vertex_triangles: As in :func:`occlusion_pass`.
         vertex_orientation: +1 on closed outward parts, -1 on closed inward parts, 0 on open parts, float32,
+            shape [vertex_count].
+        vertex_winding: Winding number of the other closed parts at each vertex (:func:`burial_pass`), float32,
             shape [vertex_count].
         node_flux: Vector area of each element and group (see :func:`warp_ao.kernels.hierarchy.refit_nodes`), vec3,
             shape [node_count].
@@ -863,10 +936,10 @@ def microbuffer_pass(
             node_centroid_offset,
             node_side,
             node_part,
-            node_dipole,
             node_vertex,
             vertex_node,
             vertex_orientation,
+            vertex_winding,
             triangles,
             vertex_triangle_start,
             vertex_triangles,
@@ -884,6 +957,116 @@ def microbuffer_pass(
             int(receiver_start),
         ],
         outputs=[accessibility, bent_normal],
+        device=device,
+    )
+
+
+def burial_flags(
+    node_skip: np.ndarray, node_vertex: np.ndarray, node_part: np.ndarray, vertex_orientation
+) -> np.ndarray:
+    """``BURIAL_CLOSED | BURIAL_WHOLE`` flags of every node of a threaded hierarchy (see :func:`burial_pass`).
+
+    Args:
+        node_skip: Preorder skip index per node, shape [node_count].
+        node_vertex: Vertex of each leaf, -1 for groups, shape [node_count].
+        node_part: Part of every element below each node, -1 for several parts, shape [node_count].
+        vertex_orientation: +1 / -1 on closed parts, 0 on open ones, shape [vertex_count].
+
+    Returns:
+        Int32 flags, shape [node_count].
+    """
+    node_skip = np.asarray(node_skip, dtype=np.int64)
+    node_vertex = np.asarray(node_vertex, dtype=np.int64)
+    node_part = np.asarray(node_part, dtype=np.int64)
+    nodes = np.arange(len(node_skip))
+    leaf = node_vertex >= 0
+    closed_leaf = leaf & (np.asarray(vertex_orientation)[np.maximum(node_vertex, 0)] != 0)
+    leaves_below = np.concatenate([[0], np.cumsum(leaf)])
+    closed_below = np.concatenate([[0], np.cumsum(closed_leaf)])
+    part_leaves = np.bincount(node_part[leaf], minlength=int(node_part.max(initial=0)) + 1)
+    count = leaves_below[node_skip] - leaves_below[nodes]
+    whole = (node_part < 0) | (count == part_leaves[np.maximum(node_part, 0)])
+    flags = np.where(closed_below[node_skip] > closed_below[nodes], int(BURIAL_CLOSED), 0)
+    flags |= np.where(whole, int(BURIAL_WHOLE), 0)
+    return flags.astype(np.int32)
+
+
+def burial_pass(
+    vertex_node,
+    node_skip,
+    node_position,
+    node_normal,
+    node_area,
+    node_radius,
+    node_reach,
+    node_dipole,
+    node_part,
+    node_burial_flags,
+    node_vertex,
+    vertex_orientation,
+    triangles,
+    vertex_triangle_start,
+    vertex_triangles,
+    winding,
+    *,
+    refine: float,
+    near_field: float,
+    ray_offset: float,
+    vertex_start: int = 0,
+    vertex_count: int | None = None,
+    device: str = "cpu",
+) -> None:
+    """Winding number of the other closed parts at every vertex: about 1 inside one of them, 0 outside.
+
+    The walk accepts a group's dipole (its summed oriented area) beyond ``refine`` bounding radii and uses the
+    exact solid angles of the triangles of elements within ``near_field`` disk radii. Nodes of the vertex's own
+    part and of open parts are skipped, and so are whole closed parts whose triangles all lie farther than their
+    reach: seen from outside, a closed surface's winding number is 0, so a vertex far from every other part walks
+    almost nothing.
+
+    Args:
+        vertex_node, node_skip, node_position, node_normal, node_area, node_radius, node_dipole, node_part,
+            node_vertex, triangles, vertex_triangle_start, vertex_triangles: As in :func:`occlusion_pass`.
+        node_reach: As in :func:`microbuffer_pass`.
+        node_burial_flags: :func:`burial_flags`, int32, shape [node_count].
+        vertex_orientation: As in :func:`microbuffer_pass`.
+        winding: Output winding number per vertex, float32, shape [vertex_count].
+        refine: Accept a group's dipole beyond this many bounding radii.
+        near_field: Sum the exact triangles of elements closer than this many disk radii.
+        ray_offset: Measure from this far above the surface along the vertex normal (world units).
+        vertex_start: First vertex of this launch.
+        vertex_count: Vertices in this launch; default all from ``vertex_start``.
+        device: Warp device.
+    """
+    if vertex_count is None:
+        vertex_count = vertex_node.shape[0] - vertex_start
+    if vertex_count <= 0:
+        return
+    wp.launch(
+        burial_kernel,
+        dim=vertex_count,
+        inputs=[
+            vertex_node,
+            node_skip,
+            node_position,
+            node_normal,
+            node_area,
+            node_radius,
+            node_reach,
+            node_dipole,
+            node_part,
+            node_burial_flags,
+            node_vertex,
+            vertex_orientation,
+            triangles,
+            vertex_triangle_start,
+            vertex_triangles,
+            float(min(refine * refine, 3.0e38)),
+            float(min(near_field * near_field, 3.0e38)),
+            float(ray_offset),
+            int(vertex_start),
+        ],
+        outputs=[winding],
         device=device,
     )
 

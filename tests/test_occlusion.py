@@ -510,3 +510,99 @@ def test_slivers_far_from_their_corners_still_shadow():
     centre = int(np.argmin(np.linalg.norm(pp[:, [0, 2]], axis=1)))
     got, _ = DiskOcclusion(triangles, points, start, receivers=[centre]).compute(points)
     np.testing.assert_allclose(got[0], 0.0, atol=0.03, err_msg="slivers under the patch")
+
+
+def nested_spheres_over_plane():
+    """An outer sphere on a ground plane with a small sphere wholly inside it and one pushed halfway through it."""
+    outer, ot = sphere(0.5, (0.0, 0.5, 0.0))
+    inner, it = sphere(0.2, (0.05, 0.5, 0.0), segments=12, rings=6)
+    through, tt = sphere(0.15, (0.5, 0.5, 0.0), segments=12, rings=6)
+    gp, gc, gi = grid(16, size=3.0)
+    gt = triangulate(gc, gi)
+    parts = [(outer, ot), (inner, it), (through, tt), (gp, gt)]
+    points, triangles, start = [], [], [0]
+    for p, t in parts:
+        triangles.append(t + start[-1])
+        points.append(p)
+        start.append(start[-1] + len(p))
+    return np.concatenate(points).astype(np.float32), np.concatenate(triangles), np.array(start)
+
+
+@pytest.mark.parametrize(("near_field", "mean_tol", "max_tol"), [(4.0, 0.01, 0.15), (math.inf, 0.005, 0.03)])
+def test_burial_winding_numbers_match_brute_force(near_field, mean_tol, max_tol):
+    """The hierarchy's winding number of the other closed parts at every vertex, against the exact sum of every
+    other closed part's triangle solid angles (warp_ao.hygiene.winding_numbers), with far whole parts culled.
+
+    Measured where the near-field rays start (the ray offset above the vertex), as the kernel does. The default near
+    field leaves group dipoles 4 disk radii from a coarse sphere's vertices inside it (0.12 off at most there);
+    every vertex still falls on the right side of a half."""
+    from warp_ao.hygiene import winding_numbers
+
+    points, triangles, start = nested_spheres_over_plane()
+    disk = DiskOcclusion(triangles, points, start, settings=DiskSettings(near_field=near_field))
+    disk.update(points)
+    got = disk._vertex_winding.numpy()
+    normal = disk.node_normal.numpy()[disk.hierarchy.vertex_node]
+    queries = points.astype(np.float64) + disk.ray_offset * normal
+    expected = np.zeros(len(points))
+    for k in range(3):  # the closed spheres; the ground is open and adds nothing
+        mine = np.arange(start[k], start[k + 1])
+        tris = triangles[(triangles >= start[k]).all(axis=1) & (triangles < start[k + 1]).all(axis=1)]
+        others = np.setdiff1d(np.arange(len(points)), mine)
+        expected[others] += winding_numbers(points, tris, queries[others])
+    error = np.abs(got - expected)
+    assert error.mean() < mean_tol and error.max() < max_tol, (error.mean(), error.max())
+    np.testing.assert_array_equal(got > 0.5, expected > 0.5)
+    inner = slice(start[1], start[2])
+    np.testing.assert_allclose(got[inner], 1.0, atol=0.02, err_msg="the inner sphere is inside the outer one")
+    assert np.abs(got[start[3] :]).max() < 0.02, "the ground (which the outer sphere touches) is outside every sphere"
+
+
+def test_buried_elements_cast_no_shadow():
+    """A sphere wholly inside another is buried (accessibility 0) and casts nothing: the ground and the outer sphere
+    read the same with it and without it, while its own vertices read 0. The sphere pushed halfway through still
+    shadows with its outer half."""
+    points, triangles, start = nested_spheres_over_plane()
+    got, _ = DiskOcclusion(triangles, points, start).compute(points)
+    np.testing.assert_array_equal(got[start[1] : start[2]], 0.0)
+    keep = np.r_[0 : start[1], start[2] : start[4]]
+    remap = np.full(len(points), -1)
+    remap[keep] = np.arange(len(keep))
+    without_inner = remap[triangles[(remap[triangles] >= 0).all(axis=1)]]
+    shift = start[2] - start[1]
+    start_without = np.array([0, start[1], start[3] - shift, start[4] - shift])
+    alone, _ = DiskOcclusion(without_inner, points[keep], start_without).compute(points[keep])
+    ground = slice(start[3], start[4])
+    np.testing.assert_allclose(got[ground], alone[start_without[2] :], atol=2e-3, err_msg="the buried sphere shadows")
+    np.testing.assert_allclose(got[: start[1]], alone[: start[1]], atol=5e-3, err_msg="outer sphere changed")
+    # The sphere pushed halfway through keeps emitting where it is outside.
+    winding = DiskOcclusion(triangles, points, start)
+    winding.update(points)
+    area = winding.node_area.numpy()[winding.hierarchy.vertex_node]
+    through = slice(start[2], start[3])
+    outside = winding._vertex_winding.numpy()[through] < 0.3
+    assert 0 < outside.sum() < start[3] - start[2], "the through sphere is partly outside"
+    assert (area[through][outside] > 0).all() and (
+        area[through][~outside & (winding._vertex_winding.numpy()[through] > 0.6)] == 0
+    ).all()
+
+
+def test_burial_flags_mark_whole_closed_parts():
+    """BURIAL_WHOLE on nodes that hold whole parts (each part's root and every mixed group), BURIAL_CLOSED on nodes
+    with closed elements below."""
+    points, triangles, start = nested_spheres_over_plane()
+    disk = DiskOcclusion(triangles, points, start)
+    h = disk.hierarchy
+    flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, disk.vertex_orientation)
+    closed = (flags & int(occlusion_kernels.BURIAL_CLOSED)) != 0
+    whole = (flags & int(occlusion_kernels.BURIAL_WHOLE)) != 0
+    leaves = h.node_vertex >= 0
+    np.testing.assert_array_equal(closed[leaves], disk.vertex_orientation[h.node_vertex[leaves]] != 0)
+    assert whole[0] and closed[0], "the root holds every part"
+    for part in np.unique(h.node_part[leaves]):
+        roots = np.flatnonzero(whole & (h.node_part == part))
+        assert len(roots) == 1, f"part {part} has one root"
+        below = np.arange(roots[0], h.node_skip[roots[0]])
+        np.testing.assert_array_equal(
+            np.sort(h.node_vertex[below][leaves[below]]), np.sort(h.node_vertex[leaves & (h.node_part == part)])
+        )

@@ -1,8 +1,10 @@
 """The disk method on the host: elements, hierarchy refit and occlusion passes for one frame of points.
 
 :class:`DiskOcclusion` holds everything that is fixed for a scene (topology, the grouping, which parts are
-open) and, per frame, runs ``elements -> refit -> visibility`` on the Warp device. One pass is sharded across
-threads: Warp CPU launches run on one thread each and release the GIL.
+open) and, per frame, runs ``elements -> refit -> burial -> visibility`` on the Warp device. Burial (when a closed
+part and another part exist) finds each vertex's winding number of the other closed parts: buried receivers are 0
+and buried elements stop emitting. One pass is sharded across threads: Warp CPU launches run on one thread each
+and release the GIL.
 
 Two ways to turn the hierarchy into visibility (:attr:`DiskSettings.visibility`):
 
@@ -75,7 +77,9 @@ class DiskSettings:
         branching: Children per inner node.
         buried: Fade receivers inside other closed parts (winding number 0.3 to 0.6) to accessibility 0, which is
             what every ray from there finds (with the sum it also stops them shadowing others twice; with the
-            microbuffer it closes the few per cent of gaps its far footprints leave in an enclosure).
+            microbuffer it closes the few per cent of gaps its far footprints leave in an enclosure, and a receiver
+            buried in full is not walked), and fade the emitted area of elements there to 0 (the enclosing surface
+            already shadows every ray from outside that would meet them).
         near_field: Elements closer than this many disk radii shadow with their exact triangles: rasterised one ray
             per cell (microbuffer), or as horizon-clipped form factors (sum; Hoberock & Jia's near field); 0 keeps
             disks everywhere.
@@ -223,6 +227,14 @@ class DiskOcclusion:
             self._all_accessibility = wp.zeros(self.vertex_count, dtype=wp.float32)
             self._all_bent = wp.zeros(self.vertex_count, dtype=wp.vec3)
             self._all_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
+            # Burial needs a closed part and another part that it could enclose (or be enclosed by).
+            leaf_parts = h.node_part[h.node_vertex >= 0]
+            self._burial = bool(
+                self.settings.buried and (self.vertex_orientation != 0).any() and len(np.unique(leaf_parts)) > 1
+            )
+            flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
+            self._node_burial_flags = wp.array(flags, dtype=wp.int32)
+            self._vertex_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
             if receivers is None:
                 self.receivers = np.arange(self.vertex_count)
                 self._receiver_node = self._vertex_node
@@ -309,6 +321,61 @@ class DiskOcclusion:
             self.node_centroid_offset,
             device=self.device,
         )
+        if self._burial:
+            self._bury()
+
+    def _bury(self) -> None:
+        """Winding numbers of the other closed parts at every vertex; buried elements stop emitting."""
+
+        def launch(first: int, n: int) -> None:
+            occlusion_kernels.burial_pass(
+                self._vertex_node,
+                self._node_skip,
+                self.node_position,
+                self.node_normal,
+                self.node_area,
+                self.node_radius,
+                self.node_reach,
+                self.node_dipole,
+                self._node_part,
+                self._node_burial_flags,
+                self._node_vertex,
+                self._vertex_orientation,
+                self._triangles,
+                self._tri_start,
+                self._tri_ids,
+                self._vertex_winding,
+                refine=self.settings.refine,
+                near_field=self.settings.near_field,
+                ray_offset=self.ray_offset,
+                vertex_start=first,
+                vertex_count=n,
+                device=self.device,
+            )
+
+        run_sharded(launch, self.vertex_count, workers=self.workers, device=self.device, pool=self._pool)
+        hierarchy_kernels.bury_emitters(
+            self._vertex_node,
+            self._vertex_winding,
+            self.node_area,
+            self.node_flux,
+            buried=BURIED_WINDING,
+            device=self.device,
+        )
+        # Groups again, from the elements that still emit (bounds and winding dipoles are unchanged).
+        hierarchy_kernels.refit_nodes(
+            self._levels,
+            self._node_skip,
+            self.node_position,
+            self.node_normal,
+            self.node_area,
+            self.node_radius,
+            self.node_dipole,
+            self.node_flux,
+            self.node_reach,
+            self.node_centroid_offset,
+            device=self.device,
+        )
 
     def _microbuffer(self) -> None:
         def launch(first: int, n: int) -> None:
@@ -324,10 +391,10 @@ class DiskOcclusion:
                 self.node_centroid_offset,
                 self._node_side,
                 self._node_part,
-                self.node_dipole,
                 self._node_vertex,
                 self._vertex_node,
                 self._vertex_orientation,
+                self._vertex_winding,
                 self._triangles,
                 self._tri_start,
                 self._tri_ids,

@@ -248,26 +248,6 @@ def triangle_winding(qa: wp.vec3, qb: wp.vec3, qc: wp.vec3):
 
 
 @wp.func
-def ray_triangle(w: wp.vec3, qa: wp.vec3, e1: wp.vec3, e2: wp.vec3):
-    """Whether the ray from the origin along w hits the triangle (qa, qa + e1, qa + e2) (Moller-Trumbore)."""
-    pvec = wp.cross(w, e2)
-    det = wp.dot(e1, pvec)
-    if wp.abs(det) < 1.0e-20:
-        return False
-    inv = 1.0 / det
-    tvec = -qa
-    u = wp.dot(tvec, pvec) * inv
-    if u < 0.0 or u > 1.0:
-        return False
-    qvec = wp.cross(tvec, e1)
-    v = wp.dot(w, qvec) * inv
-    if v < 0.0 or u + v > 1.0:
-        return False
-    t = wp.dot(e2, qvec) * inv
-    return t > 0.0
-
-
-@wp.func
 def bilinear_share(corner: int, fx: float, fy: float):
     """Bilinear weight of corner 0..3 ((0,0), (1,0), (0,1), (1,1)) for fractional offsets fx, fy."""
     wx = 1.0 - fx
@@ -280,24 +260,23 @@ def bilinear_share(corner: int, fx: float, fy: float):
 
 
 @wp.func
-def axis_extremes(e1: wp.vec3, e2: wp.vec3, span: float, axis: wp.vec3, low: float, high: float):
-    """Extend [low, high] by the range of dot(w, axis) over the arc w = cos(f) e1 + sin(f) e2, f in [0, span]."""
+def axis_extremes(e1: wp.vec3, e2: wp.vec3, cos_span: float, sin_span: float, axis: wp.vec3, low: float, high: float):
+    """Extend [low, high] by the range of dot(w, axis) over the arc w = cos(f) e1 + sin(f) e2, f in [0, span].
+
+    ``dot(w, axis) = a cos f + b sin f`` peaks at the angle of (a, b) and dips opposite; each counts when that angle
+    lies within the arc, which sign tests against (cos span, sin span) decide without trigonometry.
+    """
     a = wp.dot(e1, axis)
     b = wp.dot(e2, axis)
-    end = wp.cos(span) * a + wp.sin(span) * b
+    end = cos_span * a + sin_span * b
     low = wp.min(low, wp.min(a, end))
     high = wp.max(high, wp.max(a, end))
-    peak = wp.atan2(b, a)
-    if peak < 0.0:
-        peak += 2.0 * wp.pi
-    amplitude = wp.sqrt(a * a + b * b)
-    if peak <= span:
-        high = wp.max(high, amplitude)
-    trough = peak + wp.pi
-    if trough >= 2.0 * wp.pi:
-        trough -= 2.0 * wp.pi
-    if trough <= span:
-        low = wp.min(low, -amplitude)
+    if sin_span > 0.0:
+        amplitude = wp.sqrt(a * a + b * b)
+        if b >= 0.0 and a * sin_span - b * cos_span >= 0.0:
+            high = wp.max(high, amplitude)
+        if b <= 0.0 and b * cos_span - a * sin_span >= 0.0:
+            low = wp.min(low, -amplitude)
     return wp.vec2(low, high)
 
 
@@ -308,12 +287,16 @@ def arc_bounds(u0: wp.vec3, u1: wp.vec3, tx: wp.vec3, ty: wp.vec3, bounds: wp.ve
     perpendicular = u1 - c * u0
     length = wp.length(perpendicular)
     e2 = wp.vec3(0.0)
-    span = float(0.0)
+    cos_span = float(1.0)
+    sin_span = float(0.0)
     if length > 1.0e-9:
         e2 = perpendicular / length
-        span = wp.atan2(length, c)
-    x = axis_extremes(u0, e2, span, tx, bounds[0], bounds[1])
-    y = axis_extremes(u0, e2, span, ty, bounds[2], bounds[3])
+        # The arc's angle, as (cos, sin): c and the perpendicular's length, renormalised.
+        norm = wp.sqrt(c * c + length * length)
+        cos_span = c / norm
+        sin_span = length / norm
+    x = axis_extremes(u0, e2, cos_span, sin_span, tx, bounds[0], bounds[1])
+    y = axis_extremes(u0, e2, cos_span, sin_span, ty, bounds[2], bounds[3])
     return wp.vec4(x[0], x[1], y[0], y[1])
 
 
@@ -489,17 +472,26 @@ def microbuffer_pass_kernel(
                 x1 = wp.clamp(int((hi[0] + 1.0) / h + 0.5), 0, grid - 1)
                 y0 = wp.clamp(int((lo[1] + 1.0) / h - 0.5), 0, grid - 1)
                 y1 = wp.clamp(int((hi[1] + 1.0) / h + 0.5), 0, grid - 1)
-                e1 = qb - qa
-                e2 = qc - qa
-                for cy in range(y0, y1 + 1):
-                    for cx in range(x0, x1 + 1):
-                        cell = cy * grid + cx
-                        if cell_weight[cell] > 0.0:
-                            cp = cell_point[cell]
-                            w = cp[0] * tx + cp[1] * ty + cp[2] * n
-                            if cover[cell] < 1.0 and ray_triangle(w, qa, e1, e2):
-                                cover[cell] = 1.0
-                                full += 1
+                # A cell's ray hits the triangle when its direction lies in the cone of the three corners: on the
+                # inner side of each edge's plane through the origin. The planes' normals, turned into the disk's
+                # frame once, make each cell's test three dot products.
+                det = wp.dot(qa, wp.cross(qb, qc))
+                if det != 0.0:
+                    side_sign = wp.sign(det)
+                    nab = side_sign * wp.cross(qa, qb)
+                    nbc = side_sign * wp.cross(qb, qc)
+                    nca = side_sign * wp.cross(qc, qa)
+                    lab = wp.vec3(wp.dot(nab, tx), wp.dot(nab, ty), wp.dot(nab, n))
+                    lbc = wp.vec3(wp.dot(nbc, tx), wp.dot(nbc, ty), wp.dot(nbc, n))
+                    lca = wp.vec3(wp.dot(nca, tx), wp.dot(nca, ty), wp.dot(nca, n))
+                    for cy in range(y0, y1 + 1):
+                        for cx in range(x0, x1 + 1):
+                            cell = cy * grid + cx
+                            if cell_weight[cell] > 0.0 and cover[cell] < 1.0:
+                                cp = cell_point[cell]
+                                if wp.dot(cp, lab) >= 0.0 and wp.dot(cp, lbc) >= 0.0 and wp.dot(cp, lca) >= 0.0:
+                                    cover[cell] = 1.0
+                                    full += 1
         elif node != me and r2 > 0.0:
             if leaf:
                 # A disk sits at the centroid of the area it stands for (a boundary vertex's lies inside the sheet).

@@ -42,6 +42,14 @@ SHADOW_TERMS = {
 BURIED_WINDING = (0.3, 0.6)
 """Winding numbers of other closed parts over which a receiver fades from open to buried."""
 
+BURIAL_REFINE = 2.0
+"""The burial walk accepts a group's dipole beyond this many bounding radii (the occlusion walk's ``refine`` is 3)."""
+
+BURIAL_NEAR_FIELD = 2.0
+"""The burial walk sums exact triangle solid angles within this many disk radii (the occlusion walk's 4). A
+winding number only has to fall on the right side of the fade: with (2, 2) the failure scenes' errors are unchanged
+to 1e-4 against (3, 4), and the shells' burial pass takes half the time (12 against 24 ms a frame)."""
+
 COMBINES = ("last", "blend", "weighted-min")
 """How the last two passes are combined into the result."""
 
@@ -345,8 +353,8 @@ class DiskOcclusion:
                 self._tri_start,
                 self._tri_ids,
                 self._vertex_winding,
-                refine=self.settings.refine,
-                near_field=self.settings.near_field,
+                refine=BURIAL_REFINE,
+                near_field=BURIAL_NEAR_FIELD,
                 ray_offset=self.ray_offset,
                 vertex_start=first,
                 vertex_count=n,

@@ -417,6 +417,25 @@ def microbuffer_pass_kernel(
                 ia = triangles[3 * tri]
                 ib = triangles[3 * tri + 1]
                 ic = triangles[3 * tri + 2]
+                # Each triangle is met through each corner whose element is near: rasterise it once. Leave it to a
+                # lower-numbered corner (not the receiver's own) whose element the walk is sure to reach as near:
+                # the receiver lies within that element's reach, so every group above it holds the receiver
+                # within its reach too and is opened, and its disk is not wholly below the horizon, so no group
+                # above it is skipped as below.
+                deferred = bool(False)
+                for c in range(3):
+                    corner = triangles[3 * tri + c]
+                    if corner < emitter:
+                        corner_node = vertex_node[corner]
+                        if corner_node != me:
+                            to_corner = node_position[corner_node] - p
+                            corner_reach = node_reach[corner_node]
+                            if wp.dot(to_corner, to_corner) < corner_reach * corner_reach and wp.dot(
+                                to_corner, n
+                            ) >= -wp.min(node_radius[corner_node], corner_reach):
+                                deferred = True
+                if deferred:
+                    continue
                 qa = node_position[vertex_node[ia]] - origin
                 qb = node_position[vertex_node[ib]] - origin
                 qc = node_position[vertex_node[ic]] - origin

@@ -316,6 +316,12 @@ class DiskOcclusion:
             self.node_centroid_offset,
             device=self.device,
         )
+        self._refit()
+        if self._burial:
+            self._bury()
+
+    def _refit(self) -> None:
+        """Every group from its children, deepest level first."""
         hierarchy_kernels.refit_nodes(
             self._levels,
             self._node_skip,
@@ -329,8 +335,6 @@ class DiskOcclusion:
             self.node_centroid_offset,
             device=self.device,
         )
-        if self._burial:
-            self._bury()
 
     def _bury(self) -> None:
         """Winding numbers of the other closed parts at every vertex; buried elements stop emitting."""
@@ -371,19 +375,7 @@ class DiskOcclusion:
             device=self.device,
         )
         # Groups again, from the elements that still emit (bounds and winding dipoles are unchanged).
-        hierarchy_kernels.refit_nodes(
-            self._levels,
-            self._node_skip,
-            self.node_position,
-            self.node_normal,
-            self.node_area,
-            self.node_radius,
-            self.node_dipole,
-            self.node_flux,
-            self.node_reach,
-            self.node_centroid_offset,
-            device=self.device,
-        )
+        self._refit()
 
     def _microbuffer(self) -> None:
         def launch(first: int, n: int) -> None:

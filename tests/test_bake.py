@@ -104,6 +104,20 @@ def test_subprocess_run(demo, tmp_path):
     assert out.exists()
 
 
+def test_bake_without_lights_does_not_import_the_lighting_kernels(demo, tmp_path):
+    """Importing the lighting and path-tracing kernel modules parses their source (about 0.05 s of start-up): a
+    stage without UsdLux lights bakes without them."""
+    out = tmp_path / "unlit.usdc"
+    code = (
+        "import sys, warp_ao; "
+        f"warp_ao.bake({str(demo)!r}, {str(out)!r}, frames='1:2', workers=1); "
+        "print(sorted(m for m in sys.modules if m.startswith('warp_ao') and ('light' in m or 'pathtrace' in m)))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines()[-1] == "['warp_ao.lights', 'warp_ao.usd.lights']"
+
+
 def write_moving_stage(path: Path, *, time_codes_per_second=30.0, end=5.5, mode="transform"):
     """A sphere that moves down towards a plane over the frames, by transform or by time-sampled points."""
     stage = Usd.Stage.CreateInMemory()

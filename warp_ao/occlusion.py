@@ -10,8 +10,8 @@ Two ways to turn the hierarchy into visibility (:attr:`DiskSettings.visibility`)
 
 - ``"microbuffer"`` (default): every receiver rasterises its occluders into a small grid over its cosine-weighted
   hemisphere (Christensen's point-based occlusion), with the exact triangles of close elements. Overlapping
-  occluders shadow once, so one pass is right where Bunnell's sum double-shadows, and open, inverted and buried
-  parts need no special case.
+  occluders shadow once, so one pass is right where Bunnell's sum double-shadows, and open parts need no special
+  case (inward-wound and buried receivers are 0 without a walk).
 - ``"sum"``: Bunnell's sum of element shadow terms, with extra passes that weight each emitter by its own
   accessibility (GPU Gems 2, ch. 14), Hoberock and Jia's exact near field, and winding-number burial.
 """

@@ -409,8 +409,7 @@ def microbuffer_pass_kernel(
             continue
         near = leaf and node != me and (r2 < near_squared * rad * rad or r2 < reach * reach)
         if near:
-            # Near field: the exact triangles of a close element, one ray per cell centre. A triangle seen through
-            # several of its corners is rasterised again, which the union leaves unchanged.
+            # Near field: the exact triangles of a close element, one ray per cell centre.
             emitter = node_vertex[node]
             for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
                 tri = vertex_triangles[k]
@@ -677,10 +676,7 @@ def burial_kernel(
             node = skip
             continue
         leaf = skip == node + 1
-        if not leaf and r2 < refine_squared * rad * rad:
-            node = node + 1
-            continue
-        if not leaf and r2 < reach * reach:
+        if not leaf and (r2 < refine_squared * rad * rad or r2 < reach * reach):
             node = node + 1
             continue
         if leaf and (r2 < near_squared * rad * rad or r2 < reach * reach):

@@ -240,8 +240,9 @@ class DiskOcclusion:
             self._burial = bool(
                 self.settings.buried and (self.vertex_orientation != 0).any() and len(np.unique(leaf_parts)) > 1
             )
-            flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
-            self._node_burial_flags = wp.array(flags, dtype=wp.int32)
+            if self._burial:
+                flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
+                self._node_burial_flags = wp.array(flags, dtype=wp.int32)
             self._vertex_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
             if receivers is None:
                 self.receivers = np.arange(self.vertex_count)

@@ -5,6 +5,8 @@ area, ``n_e``/``n_r`` the emitter/receiver normals. An emitter whose normal poin
 (``dot(n_e, v) > 0``) shows the receiver its back side, which is what casts shadows in Bunnell's method.
 """
 
+import functools
+
 import numpy as np
 import warp as wp
 
@@ -15,6 +17,9 @@ wp.set_module_options({"enable_backward": False})
 MAX_CELLS = 256
 """Cells of the largest microbuffer (16 x 16)."""
 _microbuffer_t = wp.types.vector(length=MAX_CELLS, dtype=wp.float32)
+_cell_mask_t = wp.types.vector(length=MAX_CELLS, dtype=wp.int32)
+MAX_CELL_SAMPLES = 16
+"""Near-field rays per cell at most: one bit each of the cell's int32 mask of blocked rays."""
 
 SHADOW_LISTING_14_1 = wp.constant(0)
 """GPU Gems 2 listing 14-1: ``(1 - 1/sqrt(1 + A/(pi r^2))) * sat(dot(n_e, v)) * sat(4 dot(n_r, v))``."""
@@ -322,6 +327,8 @@ def microbuffer_pass_kernel(
     vertex_triangles: wp.array(dtype=wp.int32),
     cell_weight: wp.array(dtype=wp.float32),
     cell_point: wp.array(dtype=wp.vec3),
+    cell_sample_start: wp.array(dtype=wp.int32),
+    cell_sample: wp.array(dtype=wp.vec3),
     grid: wp.int32,
     refine_squared: float,
     max_solid_angle: float,
@@ -379,6 +386,9 @@ def microbuffer_pass_kernel(
     origin = p + ray_offset * n
     # Covered share of each cell of the receiver's hemisphere, summed over occluders and capped at 1 when read.
     cover = _microbuffer_t()
+    # Near-field rays of each cell that some exact triangle blocks, one bit per ray: a union, so triangles that
+    # share an edge or overlap (a closed part's front and back) block each ray once.
+    blocked = _cell_mask_t()
     my_part = node_part[me]
     # Cells covered in full: once every cell of the disk is, nothing further changes the result (0).
     full = int(0)
@@ -409,7 +419,7 @@ def microbuffer_pass_kernel(
             continue
         near = leaf and node != me and (r2 < near_squared * rad * rad or r2 < reach * reach)
         if near:
-            # Near field: the exact triangles of a close element, one ray per cell centre.
+            # Near field: the exact triangles of a close element, through each cell's rays (see cell_samples).
             emitter = node_vertex[node]
             for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
                 tri = vertex_triangles[k]
@@ -506,10 +516,20 @@ def microbuffer_pass_kernel(
                         for cx in range(x0, x1 + 1):
                             cell = cy * grid + cx
                             if cell_weight[cell] > 0.0 and cover[cell] < 1.0:
-                                cp = cell_point[cell]
-                                if wp.dot(cp, lab) >= 0.0 and wp.dot(cp, lbc) >= 0.0 and wp.dot(cp, lca) >= 0.0:
-                                    cover[cell] = 1.0
-                                    full += 1
+                                first_sample = cell_sample_start[cell]
+                                count = cell_sample_start[cell + 1] - first_sample
+                                mask = blocked[cell]
+                                for k in range(count):
+                                    bit = 1 << k
+                                    if (mask & bit) == 0:
+                                        cp = cell_sample[first_sample + k]
+                                        if wp.dot(cp, lab) >= 0.0 and wp.dot(cp, lbc) >= 0.0 and wp.dot(cp, lca) >= 0.0:
+                                            mask = mask | bit
+                                if mask != blocked[cell]:
+                                    blocked[cell] = mask
+                                    if mask == (1 << count) - 1:
+                                        cover[cell] = 1.0
+                                        full += 1
         elif node != me and r2 > 0.0:
             if leaf:
                 # A disk sits at the centroid of the area it stands for (a boundary vertex's lies inside the sheet).
@@ -614,6 +634,15 @@ def microbuffer_pass_kernel(
     bent = wp.vec3(0.0)
     for cell in range(grid * grid):
         open_share = cell_weight[cell] * (1.0 - wp.min(cover[cell], 1.0))
+        mask = blocked[cell]
+        if mask != 0 and cover[cell] < 1.0:
+            # Far footprints cover the rays that no exact triangle blocks as they cover the cell.
+            count = cell_sample_start[cell + 1] - cell_sample_start[cell]
+            hit = int(0)
+            for k in range(count):
+                if (mask & (1 << k)) != 0:
+                    hit += 1
+            open_share *= 1.0 - float(hit) / float(count)
         visible += open_share
         weight_sum += cell_weight[cell]
         cp = cell_point[cell]
@@ -858,6 +887,8 @@ def microbuffer_pass(
     vertex_triangles,
     cell_weight,
     cell_point,
+    cell_sample_start,
+    cell_sample,
     accessibility,
     bent_normal,
     *,
@@ -879,8 +910,10 @@ def microbuffer_pass(
     cells of a ``resolution x resolution`` grid over the unit disk of its tangent plane (Nusselt's analogue: equal
     areas there are equal shares of the cosine-weighted hemisphere) that each occluder covers. Overlapping occluders
     then shadow once, which is what removes Bunnell's double shadowing without extra passes. Near elements are
-    rasterised as their exact triangles, one ray per cell; distant elements and groups as the footprint of their
-    visible projected area.
+    rasterised as their exact triangles, through each cell's rays (one, or more in the cells by the rim that span a
+    wide range of elevations: :func:`cell_samples`); a cell's rays that a triangle blocks stay blocked (a union),
+    and far footprints cover the rest of the cell as they cover it. Distant elements and groups add the footprint
+    of their visible projected area.
     A receiver on a closed part that winds inward (``vertex_orientation`` -1) faces the volume it encloses, where
     every ray meets the part again: it is 0 without a walk.
 
@@ -903,6 +936,8 @@ def microbuffer_pass(
             [resolution * resolution]; see :func:`cell_table`.
         cell_point: Representative unit direction per cell in the tangent frame (x, y in the disk, z up), vec3,
             shape [resolution * resolution].
+        cell_sample_start, cell_sample: Near-field rays of each cell, from :func:`cell_samples`: int32, shape
+            [resolution * resolution + 1], and vec3, shape [ray_count] (at most MAX_CELL_SAMPLES per cell).
         accessibility: Output per-receiver accessibility in [0, 1], float32, shape [receiver_count].
         bent_normal: Output per-receiver unit bent normal (mean open direction, world space), vec3,
             shape [receiver_count].
@@ -952,6 +987,8 @@ def microbuffer_pass(
             vertex_triangles,
             cell_weight,
             cell_point,
+            cell_sample_start,
+            cell_sample,
             int(resolution),
             float(min(refine * refine, 3.0e38)),
             float(max_solid_angle),
@@ -1076,6 +1113,57 @@ def burial_pass(
         outputs=[winding],
         device=device,
     )
+
+
+@functools.lru_cache(maxsize=16)
+def cell_samples(resolution: int, elevation_step: float, *, supersample: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Near-field ray directions of every microbuffer cell.
+
+    A cell is a square of the unit disk, so the directions it stands for span a range of elevations that grows
+    towards the rim: an outermost cell reaches from the horizon to 29 degrees (sine 0.48). One ray through its centroid
+    misses occluders near the horizon (a surface that curves up just beside the receiver). Such cells get one ray
+    per ``elevation_step`` of their span in sine of elevation, each through the centroid of an equal share of the
+    cell's part of the disk (equal shares of the cosine-weighted hemisphere), split by distance from the centre.
+
+    Args:
+        resolution: Cells per side.
+        elevation_step: Largest span of sine of elevation one ray stands for; ``math.inf`` gives every cell the one
+            ray through its :func:`cell_table` direction.
+        supersample: Samples per cell side used to measure each cell's part of the disk.
+
+    Returns:
+        ``(sample_start, sample_point)``: where each cell's rays start (rays of cell c are ``sample_start[c]`` to
+        ``sample_start[c + 1] - 1``; none for cells outside the disk), int32, shape [resolution^2 + 1]; and the unit
+        ray directions in the tangent frame (x, y in the disk, z up), float32, shape [ray_count, 3]. Both are
+        read-only: one table serves every baker of the same settings (building it takes about 10 ms).
+    """
+    weight, point = cell_table(resolution)
+    h = 2.0 / resolution
+    s = (np.arange(supersample) + 0.5) / supersample
+    counts = np.zeros(resolution * resolution, dtype=np.int64)
+    rays = []
+    for cell in np.flatnonzero(weight > 0.0):
+        cy, cx = divmod(int(cell), resolution)
+        x = np.tile(-1.0 + (cx + s) * h, supersample)
+        y = np.repeat(-1.0 + (cy + s) * h, supersample)
+        inside = x * x + y * y < 1.0
+        x, y = x[inside], y[inside]
+        r = np.hypot(x, y)
+        z = np.sqrt(np.maximum(0.0, 1.0 - r * r))
+        split = int(np.clip(np.ceil((z.max() - z.min()) / elevation_step), 1, MAX_CELL_SAMPLES)) if len(x) else 1
+        if split == 1:
+            rays.append(point[cell])
+        else:
+            for share in np.array_split(np.argsort(r), split):
+                px, py = x[share].mean(), y[share].mean()
+                rays.append([px, py, np.sqrt(max(0.0, 1.0 - px * px - py * py))])
+        counts[cell] = split
+    start = np.zeros(resolution * resolution + 1, dtype=np.int32)
+    np.cumsum(counts, out=start[1:])
+    rays = np.asarray(rays, dtype=np.float32).reshape(-1, 3)
+    start.flags.writeable = False
+    rays.flags.writeable = False
+    return start, rays
 
 
 def cell_table(resolution: int, *, supersample: int = 16) -> tuple[np.ndarray, np.ndarray]:

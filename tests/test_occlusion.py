@@ -345,8 +345,9 @@ def test_triangulate_polygons():
     np.testing.assert_array_equal(triangulate(counts, indices, left_handed=True)[:, [0, 2, 1]], tris)
 
 
-def microbuffer_reference(points, triangles, *, resolution, ray_offset):
-    """The microbuffer with every triangle exact, in float64 numpy: one any-hit ray per cell against all triangles.
+def microbuffer_reference(points, triangles, *, resolution, ray_offset, elevation_step):
+    """The microbuffer with every triangle exact, in float64 numpy: each cell's any-hit rays (:func:`cell_samples`)
+    against all triangles, the cell open in the share of its rays that hit nothing.
 
     Elements and the buffer's orientation follow the kernels' definitions (area-weighted vertex normal; first
     tangent along the first edge of the vertex's first triangle), independently of the kernels.
@@ -358,8 +359,11 @@ def microbuffer_reference(points, triangles, *, resolution, ray_offset):
     for k in range(3):
         np.add.at(normal_sum, tri[:, k], cross)
     normal = normal_sum / np.linalg.norm(normal_sum, axis=1, keepdims=True)
-    weight, point = occlusion_kernels.cell_table(resolution)
+    weight, _ = occlusion_kernels.cell_table(resolution)
     weight = weight.astype(np.float64)
+    start, point = occlusion_kernels.cell_samples(resolution, elevation_step)
+    ray_cell = np.repeat(np.arange(len(weight)), np.diff(start))
+    ray_weight = weight[ray_cell] / np.diff(start)[ray_cell]
     a, e1, e2 = p[tri[:, 0]], p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]
     result = np.zeros(len(p))
     for i in range(len(p)):
@@ -369,7 +373,7 @@ def microbuffer_reference(points, triangles, *, resolution, ray_offset):
         along = (p[other] - p[i]) - np.dot(p[other] - p[i], n) * n
         tx = along / np.linalg.norm(along)
         ty = np.cross(n, tx)
-        w = point[:, :1] * tx + point[:, 1:2] * ty + point[:, 2:3] * n  # [cells, 3]
+        w = point[:, :1] * tx + point[:, 1:2] * ty + point[:, 2:3] * n  # [rays, 3]
         origin = p[i] + ray_offset * n
         # Moller-Trumbore, every cell against every triangle.
         pvec = np.cross(w[:, None, :], e2[None, :, :])
@@ -382,7 +386,7 @@ def microbuffer_reference(points, triangles, *, resolution, ray_offset):
         v = np.einsum("ck,tk->ct", w, qvec) * inv
         t = np.einsum("tk,tk->t", e2, qvec)[None, :] * inv
         hit = (ok & (u >= 0) & (u <= 1) & (v >= 0) & (u + v <= 1) & (t > 0)).any(axis=1)
-        result[i] = (weight * ~hit).sum() / weight.sum()
+        result[i] = (ray_weight * ~hit).sum() / weight.sum()
     return result
 
 
@@ -396,12 +400,18 @@ def small_scene():
 
 
 def test_microbuffer_without_hierarchy_equals_ray_casting():
-    """Descending everywhere and rasterising every triangle exactly, the buffer is one ray per cell."""
+    """Descending everywhere and rasterising every triangle exactly, the buffer is its cells' rays."""
     points, triangles, start = small_scene()
     settings = DiskSettings(refine=math.inf, max_solid_angle=math.inf, near_field=math.inf, buried=False)
     disk = DiskOcclusion(triangles, points, start, settings=settings)
     got, _ = disk.compute(points)
-    expected = microbuffer_reference(points, triangles, resolution=settings.resolution, ray_offset=disk.ray_offset)
+    expected = microbuffer_reference(
+        points,
+        triangles,
+        resolution=settings.resolution,
+        ray_offset=disk.ray_offset,
+        elevation_step=settings.elevation_step,
+    )
     # A ray that grazes an edge may round either way in float32: one cell is at most 0.7 per cent.
     np.testing.assert_allclose(got, expected, atol=0.015, err_msg="exact microbuffer != ray casting per cell")
     assert np.abs(got - expected).mean() < 1e-3
@@ -436,6 +446,64 @@ def test_microbuffer_under_a_disk(height):
     # rim); within 0.023 elsewhere. (The 96-gon is 0.07 % short.)
     got, _ = DiskOcclusion(triangles, points, start, receivers=[centre]).compute(points)
     np.testing.assert_allclose(got[0], expected, atol=0.04, err_msg=f"under a disk at h={height}")
+
+
+def test_cell_samples_cover_their_cells():
+    """Near-field rays: unit directions inside their own cell's part of the disk, more of them only by the rim."""
+    resolution = 16
+    weight, point = occlusion_kernels.cell_table(resolution)
+    start, rays = occlusion_kernels.cell_samples(resolution, math.inf)
+    np.testing.assert_array_equal(np.diff(start), (weight > 0).astype(int))
+    np.testing.assert_allclose(rays, point[weight > 0], atol=1e-7)
+    start, rays = occlusion_kernels.cell_samples(resolution, 0.2)
+    counts = np.diff(start)
+    h = 2.0 / resolution
+    np.testing.assert_allclose(np.linalg.norm(rays, axis=1), 1.0, atol=1e-6)
+    for cell in np.flatnonzero(weight > 0):
+        cy, cx = divmod(cell, resolution)
+        mine = rays[start[cell] : start[cell + 1]]
+        assert np.all((mine[:, 0] >= -1 + cx * h - 1e-6) & (mine[:, 0] <= -1 + (cx + 1) * h + 1e-6))
+        assert np.all((mine[:, 1] >= -1 + cy * h - 1e-6) & (mine[:, 1] <= -1 + (cy + 1) * h + 1e-6))
+        # Split by distance from the centre: each further ray is lower (closer to the horizon).
+        assert np.all(np.diff(mine[:, 2]) < 0)
+    radius = np.hypot(point[:, 0], point[:, 1])
+    assert counts[(weight > 0) & (radius < 0.6)].max() == 1, "cells well inside the rim span little elevation"
+    assert counts.max() == 3 and counts.sum() > (weight > 0).sum()
+
+
+def ring_wall(elevation, *, segments=64):
+    """A receiver at the centre of a small ground patch inside an open ring wall of radius 1 whose top is seen at
+    ``elevation`` (radians) above the horizon. Returns points, triangles, mesh starts and the receiver index."""
+    height = math.tan(elevation)
+    angle = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
+    bottom = np.stack([np.cos(angle), np.zeros(segments), np.sin(angle)], axis=1)
+    top = bottom + np.array([0.0, height, 0.0])
+    wall = np.concatenate([bottom, top])
+    faces = []
+    for k in range(segments):
+        k1 = (k + 1) % segments
+        faces += [[k, k1, segments + k1], [k, segments + k1, segments + k]]
+    ground, gc, gi = grid(2, size=0.2)
+    points = np.concatenate([ground, wall])
+    triangles = np.concatenate([triangulate(gc, gi), np.array(faces) + len(ground)])
+    start = np.array([0, len(ground), len(points)])
+    return points, triangles, start, int(np.argmin(np.linalg.norm(ground, axis=1)))
+
+
+@pytest.mark.parametrize("degrees", [5.0, 10.0, 15.0, 20.0, 30.0])
+def test_microbuffer_near_field_sees_a_low_wall_all_around(degrees):
+    """A ring wall whose top stands ``e`` above the horizon all around blocks sin^2(e) of the cosine-weighted
+    hemisphere, a band by the horizon that the rim cells' rays must resolve (every triangle exact here).
+
+    Measured: errors of 0.008, 0.010, 0.003, 0.002 and 0.004 at 5 to 30 degrees with rays split by elevation (the
+    default 0.2); with one ray per cell (``elevation_step=inf``) 0.008, 0.025, 0.030, 0.010 and 0.016.
+    """
+    elevation = math.radians(degrees)
+    points, triangles, start, centre = ring_wall(elevation)
+    expected = 1.0 - math.sin(elevation) ** 2
+    settings = DiskSettings(refine=math.inf, max_solid_angle=math.inf, near_field=math.inf)
+    got, _ = DiskOcclusion(triangles, points, start, receivers=[centre], settings=settings).compute(points)
+    np.testing.assert_allclose(got[0], expected, atol=0.012, err_msg=f"inside a wall {degrees} degrees high")
 
 
 def test_microbuffer_default_close_to_exact():

@@ -90,10 +90,11 @@ SETTING_FIELDS = (
     "branching",
     "buried",
     "combine",
+    "elevation_step",
 )
 """Every :class:`DiskSettings` field, in the order of the CSV columns."""
 
-IGNORED_FIELDS = {"microbuffer": ("passes", "shadow_term", "combine"), "sum": ("resolution",)}
+IGNORED_FIELDS = {"microbuffer": ("passes", "shadow_term", "combine"), "sum": ("resolution", "elevation_step")}
 """Settings a visibility mode does not read: blank in the CSV, left out of labels, not told apart when deduplicating."""
 
 
@@ -360,7 +361,7 @@ def disk_label(settings: DiskSettings) -> str:
     if settings.visibility == "microbuffer" or settings.near_field != base.near_field:
         parts.append(f"near {settings.near_field:g}")
     ignored = IGNORED_FIELDS.get(settings.visibility, ())
-    for name in ("emitter_side", "leaf_size", "branching", "buried", "combine"):
+    for name in ("emitter_side", "leaf_size", "branching", "buried", "combine", "elevation_step"):
         value = getattr(settings, name)
         if name not in ignored and value != getattr(base, name):
             parts.append(f"{name.replace('_', ' ')} {value}")

@@ -88,9 +88,13 @@ class DiskSettings:
             microbuffer it closes the few per cent of gaps its far footprints leave in an enclosure, and a receiver
             buried in full is not walked), and fade the emitted area of elements there to 0 (the enclosing surface
             already shadows every ray from outside that would meet them).
-        near_field: Elements closer than this many disk radii shadow with their exact triangles: rasterised one ray
-            per cell (microbuffer), or as horizon-clipped form factors (sum; Hoberock & Jia's near field); 0 keeps
-            disks everywhere.
+        near_field: Elements closer than this many disk radii shadow with their exact triangles: rasterised through
+            each cell's rays (microbuffer, see ``elevation_step``), or as horizon-clipped form factors (sum;
+            Hoberock & Jia's near field); 0 keeps disks everywhere.
+        elevation_step: Microbuffer near field: a cell whose directions span more than this in sine of elevation
+            (towards the rim; the outermost reach from the horizon to 0.48) gets one ray per step of its span
+            instead of one ray through its centroid, which misses occluders near the horizon; ``math.inf`` gives
+            every cell one ray.
         combine: ``visibility="sum"``: how the last two passes make the result: ``"last"`` (the last pass), ``"blend"``
             (0.6 last + 0.4 previous, the GPU Gems 2 CD), ``"weighted-min"`` (0.7 min + 0.3 max, GPU Gems 3).
     """
@@ -107,6 +111,7 @@ class DiskSettings:
     near_field: float = 4.0
     combine: str = "last"
     max_solid_angle: float = 0.1
+    elevation_step: float = 0.2
 
     def updated(self, **options) -> DiskSettings:
         """A copy with the options that are not None replaced, validated."""
@@ -130,6 +135,8 @@ class DiskSettings:
             raise InputError(f"max_solid_angle must be >= 0 steradians, got {self.max_solid_angle}")
         if not self.near_field >= 0.0:
             raise InputError(f"near_field must be >= 0 disk radii, got {self.near_field}")
+        if not self.elevation_step > 0.0:
+            raise InputError(f"elevation_step must be > 0, got {self.elevation_step}")
         if self.combine not in COMBINES:
             raise InputError(f"unknown pass combination {self.combine!r}; choose from {', '.join(COMBINES)}")
         if self.emitter_side not in EMITTER_SIDES:
@@ -215,6 +222,11 @@ class DiskOcclusion:
             cell_weight, cell_point = occlusion_kernels.cell_table(self.settings.resolution)
             self._cell_weight = wp.array(cell_weight, dtype=wp.float32)
             self._cell_point = wp.array(cell_point, dtype=wp.vec3)
+            sample_start, sample_point = occlusion_kernels.cell_samples(
+                self.settings.resolution, self.settings.elevation_step
+            )
+            self._cell_sample_start = wp.array(sample_start, dtype=wp.int32)
+            self._cell_sample = wp.array(sample_point, dtype=wp.vec3)
             self._disk_cells = int(np.count_nonzero(cell_weight > 0.0))
             self.node_position = wp.zeros(node_count, dtype=wp.vec3)
             self.node_normal = wp.zeros(node_count, dtype=wp.vec3)
@@ -401,6 +413,8 @@ class DiskOcclusion:
                 self._tri_ids,
                 self._cell_weight,
                 self._cell_point,
+                self._cell_sample_start,
+                self._cell_sample,
                 self._accessibility,
                 self._bent,
                 resolution=self.settings.resolution,

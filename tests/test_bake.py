@@ -356,3 +356,22 @@ def test_visibility_flag_is_recorded(tmp_path, visibility):
     ao = warp_ao.usd.reader.read_baked_primvar(out, "ao")
     torso = ao["/World/Figure/Body/Torso"][1.0]
     assert np.isfinite(torso).all() and 0.0 <= torso.min() and torso.max() <= 1.0
+
+
+def test_elevation_step_flag_is_recorded_and_used(tmp_path):
+    """``--elevation-step inf`` gives every microbuffer cell one near-field ray; it is recorded with the output and
+    changes only what the rim cells' extra rays see (a few thousandths)."""
+    import json
+
+    src = write_demo(tmp_path / "demo.usda", frames=2, detail=0.3)
+    results = {}
+    for step in ("inf", "0.2"):
+        out = tmp_path / f"step_{step}.usdc"
+        assert main(["bake", str(src), "-o", str(out), "--elevation-step", step, "--quiet"]) == 0
+        recorded = json.loads(Sdf.Layer.FindOrOpen(str(out)).customLayerData["warp_ao"])
+        assert float(recorded["elevation_step"]) == float(step)  # infinite values are recorded as "inf"
+        ao = warp_ao.usd.reader.read_baked_primvar(out, "ao")
+        results[step] = np.concatenate([ao[path][1.0] for path in sorted(ao)])
+    difference = np.abs(results["inf"] - results["0.2"])
+    assert difference.max() > 1e-3, "the rim cells' rays must change some vertex"
+    assert difference.mean() < 5e-3, difference.mean()

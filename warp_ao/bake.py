@@ -382,6 +382,7 @@ def bake(
     refine: float | None = None,
     max_solid_angle: float | None = None,
     near_field: float | None = None,
+    elevation_step: float | None = None,
     emitter_side: str | None = None,
     samples: int = 256,
     seed: int = 0,
@@ -425,6 +426,8 @@ def bake(
         refine: Descend into a group closer than this many bounding radii.
         max_solid_angle: Also descend into a group whose area over squared distance exceeds this (steradians).
         near_field: Use exact triangle form factors for elements closer than this many disk radii.
+        elevation_step: Microbuffer near field: one ray per this span of sine of elevation in the cells by the rim
+            (``math.inf``: one ray per cell); see :class:`warp_ao.occlusion.DiskSettings`.
         emitter_side: ``"auto"``, ``"back"``, ``"front"`` or ``"both"``.
         samples: Rays per vertex for ``method="raytrace"``.
         seed: Random seed for ``method="raytrace"``.
@@ -479,6 +482,7 @@ def bake(
         refine=refine,
         max_solid_angle=max_solid_angle,
         near_field=near_field,
+        elevation_step=elevation_step,
         emitter_side=emitter_side,
     )
     if display_color not in DISPLAY_COLORS:

@@ -55,6 +55,13 @@ def _unit_interval(text: str) -> float:
 _refine = _at_least(1.0, "bounding radii")
 
 
+def _elevation_step(text: str) -> float:
+    value = _non_negative(text)
+    if value == 0.0:
+        raise argparse.ArgumentTypeError("expected more than 0 (sine of elevation per ray, or 'inf'), got 0")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     from warp_ao.bake import DISPLAY_COLORS, LIGHTING_MODES, METHODS, PARALLEL_MODES
     from warp_ao.occlusion import EMITTER_SIDES, MAX_RESOLUTION, SHADOW_TERMS, VISIBILITIES, DiskSettings
@@ -109,6 +116,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=_non_negative,
         default=disk.near_field,
         help="exact triangle form factors for disks closer than this many radii (0: disks only)",
+    )
+    bake.add_argument(
+        "--elevation-step",
+        type=_elevation_step,
+        default=disk.elevation_step,
+        help="microbuffer near field: one ray per this much sine of elevation in the cells by the rim (inf: one ray "
+        "per cell)",
     )
     bake.add_argument(
         "--emitter-side", choices=EMITTER_SIDES, default=disk.emitter_side, help="which side of a disk shadows"
@@ -250,6 +264,7 @@ def _run_bake(args) -> int:
             refine=args.refine,
             max_solid_angle=args.max_solid_angle,
             near_field=args.near_field,
+            elevation_step=args.elevation_step,
             emitter_side=args.emitter_side,
             samples=args.samples,
             seed=args.seed,

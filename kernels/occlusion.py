@@ -903,7 +903,8 @@ def microbuffer_pass(
     receiver_start: int = 0,
     receiver_count: int | None = None,
     device: str = "cpu",
-) -> None:
+    record_cmd: bool = False,
+):
     """Accessibility by rasterising occluders into a per-receiver hemisphere buffer (Christensen's microbuffer).
 
     Each receiver walks the hierarchy as in :func:`occlusion_pass`, but instead of summing shadow terms it marks the
@@ -955,6 +956,11 @@ def microbuffer_pass(
         receiver_start: First receiver of this launch.
         receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
         device: Warp device.
+        record_cmd: Pack the launch without running it and return it (a ``wp.Launch``, run with its ``launch()``):
+            every later call of it reads the same arrays, whatever they then hold.
+
+    Returns:
+        The recorded launch with ``record_cmd``, else None.
     """
     if not 1 <= resolution * resolution <= MAX_CELLS:
         raise ValueError(f"microbuffer resolution must be 1 to 16, got {resolution}")
@@ -963,7 +969,7 @@ def microbuffer_pass(
         receiver_count = receiver_node.shape[0] - receiver_start
     if receiver_count <= 0:
         return
-    wp.launch(
+    return wp.launch(
         microbuffer_pass_kernel,
         dim=receiver_count,
         inputs=[
@@ -1002,6 +1008,7 @@ def microbuffer_pass(
         ],
         outputs=[accessibility, bent_normal],
         device=device,
+        record_cmd=record_cmd,
     )
 
 

@@ -296,6 +296,22 @@ def test_threads_match_single_thread():
     np.testing.assert_array_equal(bent_one, bent_two)
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_replayed_launches_see_each_new_pose(workers):
+    """The microbuffer's launches are recorded on the first frame and replayed: a later frame's result equals that of
+    an instance that computes only that frame."""
+    points, triangles, start = sphere_over_plane()
+    moved = points.copy()
+    moved[: start[1]] += np.array([0.15, -0.05, 0.0], dtype=np.float32)
+    disk = DiskOcclusion(triangles, points, start, workers=workers)
+    before, _ = disk.compute(points)
+    after, bent = disk.compute(moved)
+    fresh, fresh_bent = DiskOcclusion(triangles, points, start, workers=workers).compute(moved)
+    np.testing.assert_array_equal(after, fresh)
+    np.testing.assert_array_equal(bent, fresh_bent)
+    assert np.abs(after - before).max() > 0.01, "the move must change the result"
+
+
 def test_template_shares_grouping_and_gives_the_same_values():
     """A second instance built from a template shares its hierarchy and matches it bit for bit on a moved pose."""
     points, triangles, start = sphere_over_plane()

@@ -375,3 +375,13 @@ def test_elevation_step_flag_is_recorded_and_used(tmp_path):
     difference = np.abs(results["inf"] - results["0.2"])
     assert difference.max() > 1e-3, "the rim cells' rays must change some vertex"
     assert difference.mean() < 5e-3, difference.mean()
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan", "wide"])
+def test_elevation_step_must_be_positive(tmp_path, capsys, value):
+    with pytest.raises(SystemExit) as stop:
+        main(["bake", str(tmp_path / "in.usda"), "-o", str(tmp_path / "out.usdc"), "--elevation-step", value])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("warp-ao bake: error: argument --elevation-step:"), err
+    assert not (tmp_path / "out.usdc").exists()

@@ -56,9 +56,12 @@ _refine = _at_least(1.0, "bounding radii")
 
 
 def _elevation_step(text: str) -> float:
-    value = _non_negative(text)
-    if value == 0.0:
-        raise argparse.ArgumentTypeError("expected more than 0 (sine of elevation per ray, or 'inf'), got 0")
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'inf', got {text!r}") from None
+    if not value > 0.0:
+        raise argparse.ArgumentTypeError(f"expected more than 0 (sine of elevation per ray, or 'inf'), got {text}")
     return value
 
 

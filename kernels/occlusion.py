@@ -1144,17 +1144,13 @@ def cell_samples(resolution: int, elevation_step: float, *, supersample: int = 1
         ray directions in the tangent frame (x, y in the disk, z up), float32, shape [ray_count, 3]. Both are
         read-only: one table serves every baker of the same settings (building it takes about 10 ms).
     """
-    weight, point = cell_table(resolution)
-    h = 2.0 / resolution
-    s = (np.arange(supersample) + 0.5) / supersample
+    weight, point = cell_table(resolution, supersample=supersample)
+    sample_x, sample_y, sample_inside = _cell_supersamples(resolution, supersample)
     counts = np.zeros(resolution * resolution, dtype=np.int64)
     rays = []
     for cell in np.flatnonzero(weight > 0.0):
-        cy, cx = divmod(int(cell), resolution)
-        x = np.tile(-1.0 + (cx + s) * h, supersample)
-        y = np.repeat(-1.0 + (cy + s) * h, supersample)
-        inside = x * x + y * y < 1.0
-        x, y = x[inside], y[inside]
+        inside = sample_inside[cell]
+        x, y = sample_x[cell][inside], sample_y[cell][inside]
         r = np.hypot(x, y)
         z = np.sqrt(np.maximum(0.0, 1.0 - r * r))
         split = int(np.clip(np.ceil((z.max() - z.min()) / elevation_step), 1, MAX_CELL_SAMPLES)) if len(x) else 1
@@ -1173,6 +1169,19 @@ def cell_samples(resolution: int, elevation_step: float, *, supersample: int = 1
     return start, rays
 
 
+def _cell_supersamples(resolution: int, supersample: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A ``supersample x supersample`` grid of points in every cell (cells row by row, points row by row within a
+    cell): x and y in the disk, float64, and whether each lies inside the unit disk, each shape
+    [resolution^2, supersample^2]."""
+    h = 2.0 / resolution
+    s = (np.arange(supersample) + 0.5) / supersample
+    along = -1.0 + (np.arange(resolution)[:, None] + s[None, :]) * h  # [cell column or row, sample]
+    shape = (resolution, resolution, supersample, supersample)  # cell row, cell column, sample row, sample column
+    x = np.broadcast_to(along[None, :, None, :], shape).reshape(resolution * resolution, -1)
+    y = np.broadcast_to(along[:, None, :, None], shape).reshape(resolution * resolution, -1)
+    return x, y, x * x + y * y < 1.0
+
+
 def cell_table(resolution: int, *, supersample: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """Cells of a microbuffer: a ``resolution x resolution`` grid over [-1, 1]^2 clipped to the unit disk.
 
@@ -1187,17 +1196,12 @@ def cell_table(resolution: int, *, supersample: int = 16) -> tuple[np.ndarray, n
         horizon), float32, shape [resolution^2, 3].
     """
     h = 2.0 / resolution
-    s = (np.arange(supersample) + 0.5) / supersample
-    # Sample coordinates of every cell, shape [resolution (y), resolution (x), supersample (x), supersample (y)].
-    cx = -1.0 + (np.arange(resolution)[:, None] + s[None, :]) * h
-    x = np.broadcast_to(cx[None, :, :, None], (resolution, resolution, supersample, supersample))
-    y = np.broadcast_to(cx[:, None, None, :], (resolution, resolution, supersample, supersample))
-    inside = x * x + y * y < 1.0
-    count = inside.sum(axis=(2, 3)).reshape(-1)
+    x, y, inside = _cell_supersamples(resolution, supersample)
+    count = inside.sum(axis=1)
     weight = count / float(supersample * supersample)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean_x = np.where(inside, x, 0.0).sum(axis=(2, 3)).reshape(-1) / count
-        mean_y = np.where(inside, y, 0.0).sum(axis=(2, 3)).reshape(-1) / count
+        mean_x = np.where(inside, x, 0.0).sum(axis=1) / count
+        mean_y = np.where(inside, y, 0.0).sum(axis=1) / count
     # Cells wholly outside the disk get their centre pulled onto the horizon.
     centre = -1.0 + (np.arange(resolution) + 0.5) * h
     centre_x = np.tile(centre, resolution)

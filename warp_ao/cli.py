@@ -24,16 +24,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _at_least(minimum: float, what: str):
-    """An argparse type: a float (or 'inf') that is at least ``minimum``."""
+def _at_least(minimum: float, what: str, *, strict: bool = False):
+    """An argparse type: a float (or 'inf') that is at least ``minimum`` (more than it with ``strict``)."""
 
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number or 'inf', got {text!r}") from None
-        if not value >= minimum:
-            raise argparse.ArgumentTypeError(f"expected at least {minimum:g} ({what}), got {text}")
+        if not (value > minimum if strict else value >= minimum):
+            bound = "more than" if strict else "at least"
+            raise argparse.ArgumentTypeError(f"expected {bound} {minimum:g} ({what}), got {text}")
         return value
 
     return parse
@@ -54,15 +55,7 @@ def _unit_interval(text: str) -> float:
 
 _refine = _at_least(1.0, "bounding radii")
 
-
-def _elevation_step(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number or 'inf', got {text!r}") from None
-    if not value > 0.0:
-        raise argparse.ArgumentTypeError(f"expected more than 0 (sine of elevation per ray, or 'inf'), got {text}")
-    return value
+_elevation_step = _at_least(0.0, "sine of elevation per ray, or 'inf'", strict=True)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -29,7 +29,7 @@ from warp_ao.hierarchy import build_hierarchy
 from warp_ao.kernels import elements as elements_kernels
 from warp_ao.kernels import hierarchy as hierarchy_kernels
 from warp_ao.kernels import occlusion as occlusion_kernels
-from warp_ao.parallel import default_workers, run_sharded, shard_ranges
+from warp_ao.parallel import default_workers, run_sharded
 from warp_ao.scene import InputError
 from warp_ao.topology import surface_parts
 
@@ -269,7 +269,8 @@ class DiskOcclusion:
         for module in (elements_kernels, hierarchy_kernels, occlusion_kernels):
             wp.load_module(module, device=device)
         self._pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
-        self._recorded_microbuffer = None
+        # The microbuffer's packed launches, by shard (first receiver, count).
+        self._recorded_microbuffer: dict[tuple[int, int], wp.Launch] = {}
 
     def _node_sides(self) -> np.ndarray:
         """Shadow-casting side of every node (``SIDE_*``), decided per welded connected part."""
@@ -388,11 +389,11 @@ class DiskOcclusion:
             buried=BURIED_WINDING,
             device=self.device,
         )
-        # Groups again, from the elements that still emit (bounds and winding dipoles are unchanged).
+        # Groups again, from the elements that still emit (the winding dipoles stay as the burial walk used them).
         self._refit()
 
     def _microbuffer(self) -> None:
-        def launch(first: int, n: int, record: bool = False):
+        def record(first: int, n: int):
             return occlusion_kernels.microbuffer_pass(
                 self._receiver_node,
                 self._node_skip,
@@ -429,20 +430,18 @@ class DiskOcclusion:
                 receiver_start=first,
                 receiver_count=n,
                 device=self.device,
-                record_cmd=record,
+                record_cmd=True,
             )
 
-        if self._recorded_microbuffer is None:
+        def launch(first: int, n: int) -> None:
             # Every argument stays the same from frame to frame (the arrays are refilled in place), so each shard's
-            # launch is packed once and replayed: packing 40 arguments costs about 60 us of Python per launch.
-            ranges = shard_ranges(self._receiver_node.shape[0], workers=self.workers, device=self.device)
-            self._recorded_microbuffer = [launch(first, n, record=True) for first, n in ranges]
-        recorded = self._recorded_microbuffer
-        if self._pool is None or len(recorded) == 1:
-            for command in recorded:
-                command.launch()
-        else:
-            list(self._pool.map(lambda command: command.launch(), recorded))
+            # launch is packed on the first frame and replayed: packing 40 arguments costs about 60 us of Python.
+            command = self._recorded_microbuffer.get((first, n))
+            if command is None:
+                command = self._recorded_microbuffer[(first, n)] = record(first, n)
+            command.launch()
+
+        run_sharded(launch, self._receiver_node.shape[0], workers=self.workers, device=self.device, pool=self._pool)
 
     def _pass(self, receiver_node, weight, weight_back, accessibility, bent, winding, normal_sign=1.0) -> None:
         count = receiver_node.shape[0]

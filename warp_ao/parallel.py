@@ -43,32 +43,19 @@ def run_sharded(
         min_chunk: Smallest range worth its own launch.
         pool: A thread pool to reuse; default a pool for this call.
     """
-    ranges = shard_ranges(
-        count, workers=workers, device=device, chunks_per_worker=chunks_per_worker, min_chunk=min_chunk
-    )
-    if len(ranges) == 1:
-        launch(*ranges[0])
+    if count <= 0:
         return
+    if workers <= 1 or count <= min_chunk or not wp.get_device(device).is_cpu:
+        launch(0, count)
+        return
+    chunk = max(min_chunk, -(-count // (workers * chunks_per_worker)))
+    starts = range(0, count, chunk)
 
-    def run(item: tuple[int, int]) -> None:
-        launch(*item)
+    def run(first: int) -> None:
+        launch(first, min(chunk, count - first))
 
     if pool is not None:
-        list(pool.map(run, ranges))  # map re-raises a launch's exception here
+        list(pool.map(run, starts))  # map re-raises a launch's exception here
     else:
         with ThreadPoolExecutor(max_workers=workers) as own:
-            list(own.map(run, ranges))
-
-
-def shard_ranges(
-    count: int, *, workers: int, device="cpu", chunks_per_worker: int = 8, min_chunk: int = 64
-) -> list[tuple[int, int]]:
-    """The ``(first, n)`` ranges :func:`run_sharded` launches over ``[0, count)``: one range for one worker, a
-    GPU, or fewer than ``min_chunk`` items; else about ``chunks_per_worker`` ranges per worker, none under
-    ``min_chunk`` items."""
-    if count <= 0:
-        return []
-    if workers <= 1 or count <= min_chunk or not wp.get_device(device).is_cpu:
-        return [(0, count)]
-    chunk = max(min_chunk, -(-count // (workers * chunks_per_worker)))
-    return [(first, min(chunk, count - first)) for first in range(0, count, chunk)]
+            list(own.map(run, starts))

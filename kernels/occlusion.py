@@ -656,6 +656,73 @@ def microbuffer_pass_kernel(
         bent_normal[i] = n
 
 
+@wp.func
+def closed_winding(
+    p: wp.vec3,
+    origin: wp.vec3,
+    my_part: wp.int32,
+    own_only: bool,
+    node_skip: wp.array(dtype=wp.int32),
+    node_position: wp.array(dtype=wp.vec3),
+    node_area: wp.array(dtype=wp.float32),
+    node_radius: wp.array(dtype=wp.float32),
+    node_reach: wp.array(dtype=wp.float32),
+    node_dipole: wp.array(dtype=wp.vec3),
+    node_part: wp.array(dtype=wp.int32),
+    node_burial_flags: wp.array(dtype=wp.int32),
+    node_vertex: wp.array(dtype=wp.int32),
+    vertex_node: wp.array(dtype=wp.int32),
+    vertex_orientation: wp.array(dtype=wp.float32),
+    triangles: wp.array(dtype=wp.int32),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    refine_squared: float,
+    near_squared: float,
+):
+    """Winding number at ``origin`` of the closed parts other than ``my_part`` or, with ``own_only``, of
+    ``my_part`` alone (groups of several parts are then opened, not taken as dipoles)."""
+    inside = float(0.0)
+    node_count = node_skip.shape[0]
+    node = int(0)
+    while node < node_count:
+        skip = node_skip[node]
+        flags = node_burial_flags[node]
+        part = node_part[node]
+        same_part = part == my_part
+        if (flags & BURIAL_CLOSED) == 0 or (own_only and not same_part and part >= 0) or (not own_only and same_part):
+            # Open parts bound nothing; the walk of the other parts leaves the receiver's own out, and that of the
+            # own part every other part.
+            node = skip
+            continue
+        d = node_position[node] - p
+        r2 = wp.dot(d, d)
+        rad = node_radius[node]
+        reach = wp.max(node_reach[node], rad)
+        if (flags & BURIAL_WHOLE) != 0 and r2 > reach * reach:
+            # Whole closed parts seen from outside every triangle's reach: their winding number is exactly 0.
+            node = skip
+            continue
+        leaf = skip == node + 1
+        if not leaf and (r2 < refine_squared * rad * rad or r2 < reach * reach or (own_only and part < 0)):
+            node = node + 1
+            continue
+        if leaf and (r2 < near_squared * rad * rad or r2 < reach * reach):
+            # Near elements add their triangles' exact share (a dipole's, even softened, climbs to a half just
+            # outside a surface): a third per corner, as the element dipoles hold a third of each triangle.
+            emitter = node_vertex[node]
+            orientation = vertex_orientation[emitter]
+            for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
+                tri = vertex_triangles[k]
+                qa = node_position[vertex_node[triangles[3 * tri]]] - origin
+                qb = node_position[vertex_node[triangles[3 * tri + 1]]] - origin
+                qc = node_position[vertex_node[triangles[3 * tri + 2]]] - origin
+                inside += orientation * triangle_winding(qa, qb, qc) / 3.0
+        elif r2 > 0.0:
+            inside += winding_term(node_dipole[node], d, r2, node_area[node], leaf)
+        node = skip
+    return inside
+
+
 @wp.kernel
 def burial_kernel(
     vertex_node: wp.array(dtype=wp.int32),
@@ -683,46 +750,96 @@ def burial_kernel(
     me = vertex_node[v]
     p = node_position[me]
     # Measured where the microbuffer's near-field rays start, so that a receiver and its rays agree on the side.
-    origin = p + ray_offset * node_normal[me]
-    my_part = node_part[me]
-    inside = float(0.0)
-    node_count = node_skip.shape[0]
-    node = int(0)
-    while node < node_count:
-        skip = node_skip[node]
-        flags = node_burial_flags[node]
-        if node_part[node] == my_part or (flags & BURIAL_CLOSED) == 0:
-            # The receiver's own part is left out (on a coarse shell its disks' winding number strays from the
-            # half a smooth surface has), and open parts bound nothing.
-            node = skip
-            continue
-        d = node_position[node] - p
-        r2 = wp.dot(d, d)
-        rad = node_radius[node]
-        reach = wp.max(node_reach[node], rad)
-        if (flags & BURIAL_WHOLE) != 0 and r2 > reach * reach:
-            # Whole closed parts seen from outside every triangle's reach: their winding number is exactly 0.
-            node = skip
-            continue
-        leaf = skip == node + 1
-        if not leaf and (r2 < refine_squared * rad * rad or r2 < reach * reach):
-            node = node + 1
-            continue
-        if leaf and (r2 < near_squared * rad * rad or r2 < reach * reach):
-            # Near elements add their triangles' exact share (a dipole's, even softened, climbs to a half just
-            # outside a surface): a third per corner, as the element dipoles hold a third of each triangle.
-            emitter = node_vertex[node]
-            orientation = vertex_orientation[emitter]
-            for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
-                tri = vertex_triangles[k]
-                qa = node_position[vertex_node[triangles[3 * tri]]] - origin
-                qb = node_position[vertex_node[triangles[3 * tri + 1]]] - origin
-                qc = node_position[vertex_node[triangles[3 * tri + 2]]] - origin
-                inside += orientation * triangle_winding(qa, qb, qc) / 3.0
-        elif r2 > 0.0:
-            inside += winding_term(node_dipole[node], d, r2, node_area[node], leaf)
-        node = skip
-    winding[v] = inside
+    # The receiver's own part is left out: its winding number there is about 0 unless the part folds into itself,
+    # which self_burial_kernel finds for the receivers that need it.
+    winding[v] = closed_winding(
+        p,
+        p + ray_offset * node_normal[me],
+        node_part[me],
+        False,
+        node_skip,
+        node_position,
+        node_area,
+        node_radius,
+        node_reach,
+        node_dipole,
+        node_part,
+        node_burial_flags,
+        node_vertex,
+        vertex_node,
+        vertex_orientation,
+        triangles,
+        vertex_triangle_start,
+        vertex_triangles,
+        refine_squared,
+        near_squared,
+    )
+
+
+@wp.kernel
+def self_burial_kernel(
+    receiver_node: wp.array(dtype=wp.int32),
+    node_skip: wp.array(dtype=wp.int32),
+    node_position: wp.array(dtype=wp.vec3),
+    node_normal: wp.array(dtype=wp.vec3),
+    node_area: wp.array(dtype=wp.float32),
+    node_radius: wp.array(dtype=wp.float32),
+    node_reach: wp.array(dtype=wp.float32),
+    node_dipole: wp.array(dtype=wp.vec3),
+    node_part: wp.array(dtype=wp.int32),
+    node_burial_flags: wp.array(dtype=wp.int32),
+    node_vertex: wp.array(dtype=wp.int32),
+    vertex_node: wp.array(dtype=wp.int32),
+    vertex_orientation: wp.array(dtype=wp.float32),
+    vertex_winding: wp.array(dtype=wp.float32),
+    triangles: wp.array(dtype=wp.int32),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    refine_squared: float,
+    near_squared: float,
+    ray_offset: float,
+    buried_low: float,
+    buried_high: float,
+    gate: float,
+    receiver_offset: wp.int32,
+    accessibility: wp.array(dtype=wp.float32),
+):
+    i = wp.tid() + receiver_offset
+    me = receiver_node[i]
+    my_vertex = node_vertex[me]
+    if accessibility[i] >= gate or accessibility[i] <= 0.0 or vertex_orientation[my_vertex] <= 0.0:
+        # Inside a fold a receiver's walk finds little open (under a fifth on every scene measured): only those
+        # need the test. Open parts enclose nothing and inward ones are 0 already.
+        return
+    p = node_position[me]
+    own = closed_winding(
+        p,
+        p + ray_offset * node_normal[me],
+        node_part[me],
+        True,
+        node_skip,
+        node_position,
+        node_area,
+        node_radius,
+        node_reach,
+        node_dipole,
+        node_part,
+        node_burial_flags,
+        node_vertex,
+        vertex_node,
+        vertex_orientation,
+        triangles,
+        vertex_triangle_start,
+        vertex_triangles,
+        refine_squared,
+        near_squared,
+    )
+    other = vertex_winding[my_vertex]
+    faded = wp.smoothstep(buried_low, buried_high, other)
+    total = wp.smoothstep(buried_low, buried_high, other + own)
+    if total > faded:
+        # The walk's result holds the other parts' fade already; add the rest.
+        accessibility[i] = accessibility[i] * (1.0 - total) / (1.0 - faded)
 
 
 @wp.kernel
@@ -1119,6 +1236,98 @@ def burial_pass(
         ],
         outputs=[winding],
         device=device,
+    )
+
+
+def self_burial_pass(
+    receiver_node,
+    node_skip,
+    node_position,
+    node_normal,
+    node_area,
+    node_radius,
+    node_reach,
+    node_dipole,
+    node_part,
+    node_burial_flags,
+    node_vertex,
+    vertex_node,
+    vertex_orientation,
+    vertex_winding,
+    triangles,
+    vertex_triangle_start,
+    vertex_triangles,
+    accessibility,
+    *,
+    refine: float,
+    near_field: float,
+    ray_offset: float,
+    buried: tuple[float, float],
+    gate: float,
+    receiver_start: int = 0,
+    receiver_count: int | None = None,
+    device: str = "cpu",
+    record_cmd: bool = False,
+):
+    """Fade receivers that lie inside their own closed part (a part folded into itself, a tight elbow) to 0.
+
+    Runs after :func:`microbuffer_pass`, on the receivers whose accessibility it found under ``gate``: the winding
+    number of the receiver's own part at the point its near-field rays start (exact triangles near, dipoles far;
+    about 0 on an unfolded surface) is added to that of the other parts (``vertex_winding``) and the fade over
+    ``buried`` is applied to the rest.
+
+    Args:
+        receiver_node, node_skip, node_position, node_normal, node_area, node_radius, node_reach, node_dipole,
+            node_part, node_burial_flags, node_vertex, vertex_node, vertex_orientation, triangles,
+            vertex_triangle_start, vertex_triangles: As in :func:`burial_pass` and :func:`microbuffer_pass`.
+        vertex_winding: Winding number of the other closed parts per vertex (:func:`burial_pass`), float32,
+            shape [vertex_count].
+        accessibility: Per-receiver accessibility from :func:`microbuffer_pass`, updated in place, float32,
+            shape [receiver_count].
+        refine, near_field, ray_offset: As in :func:`burial_pass`.
+        buried: Winding numbers over which a receiver fades to 0, as in :func:`microbuffer_pass`.
+        gate: Receivers at or above this accessibility are left as they are.
+        receiver_start, receiver_count, device, record_cmd: As in :func:`microbuffer_pass`.
+
+    Returns:
+        The recorded launch with ``record_cmd``, else None.
+    """
+    if receiver_count is None:
+        receiver_count = receiver_node.shape[0] - receiver_start
+    if receiver_count <= 0:
+        return
+    return wp.launch(
+        self_burial_kernel,
+        dim=receiver_count,
+        inputs=[
+            receiver_node,
+            node_skip,
+            node_position,
+            node_normal,
+            node_area,
+            node_radius,
+            node_reach,
+            node_dipole,
+            node_part,
+            node_burial_flags,
+            node_vertex,
+            vertex_node,
+            vertex_orientation,
+            vertex_winding,
+            triangles,
+            vertex_triangle_start,
+            vertex_triangles,
+            float(min(refine * refine, 3.0e38)),
+            float(min(near_field * near_field, 3.0e38)),
+            float(ray_offset),
+            float(buried[0]),
+            float(buried[1]),
+            float(gate),
+            int(receiver_start),
+        ],
+        outputs=[accessibility],
+        device=device,
+        record_cmd=record_cmd,
     )
 
 

@@ -118,6 +118,27 @@ def test_buried_vertices_are_dark():
     assert error.mean() < np.abs(plain - ray).mean(), "fading buried vertices lowers the mean error"
 
 
+def test_part_folded_into_itself_is_dark():
+    """A closed sausage folded back on itself (165 degrees, one welded part) has vertices inside its own volume: every
+    ray from them hits, and they read 0 as rays find them, while the rest reads as without the burial test."""
+    points, counts, indices = primitives.uv_sphere(1.0, (0.0, 0.0, 0.0), segments=48, rings=24)
+    points = points * np.array([0.8, 0.12, 0.12], np.float32)
+    t = np.clip((points[:, 0] + 0.04) / 0.08, 0.0, 1.0)
+    angle = np.radians(165.0) * t * t * (3.0 - 2.0 * t)  # a smooth fold about the z axis, as skinning bends
+    folded = points.copy()
+    folded[:, 0] = np.cos(angle) * points[:, 0] - np.sin(angle) * points[:, 1]
+    folded[:, 1] = np.sin(angle) * points[:, 0] + np.cos(angle) * points[:, 1]
+    points, triangles, start = combine((folded.astype(np.float32), counts, indices))
+    disk, ray = compare(points, triangles, start, samples=256)
+    plain, _ = compare(points, triangles, start, samples=4, buried=False)
+    inside = ray == 0.0
+    assert inside.sum() > 100, "a third of the vertices lie inside the fold"
+    np.testing.assert_allclose(disk[inside], 0.0, atol=0.02, err_msg="vertices inside their own part are dark")
+    assert plain[inside].max() > 0.1, "the walk alone leaves them partly open"
+    np.testing.assert_allclose(disk[~inside], plain[~inside], atol=1e-6, err_msg="outside the fold nothing changes")
+    assert np.abs(disk - ray).mean() < 0.005 < np.abs(plain - ray).mean()
+
+
 def test_inward_box_is_a_dark_room():
     """A closed box with inward normals (a room): receivers on its walls see only walls, shadowing from the front."""
     room = primitives.box(2.0, (0.0, 0.0, 0.0), subdivisions=8, inward=True)

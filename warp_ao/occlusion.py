@@ -2,8 +2,9 @@
 
 :class:`DiskOcclusion` holds everything that is fixed for a scene (topology, the grouping, which parts are
 open) and, per frame, runs ``elements -> refit -> burial -> visibility`` on the Warp device. Burial (when a closed
-part and another part exist) finds each vertex's winding number of the other closed parts: buried receivers are 0
-and buried elements stop emitting. One pass is sharded across threads: Warp CPU launches run on one thread each
+part exists) finds each vertex's winding number of the other closed parts: buried receivers are 0 and buried
+elements stop emitting; after the microbuffer walk, receivers it finds mostly shut also add their own part's winding
+number (a part folded into itself). One pass is sharded across threads: Warp CPU launches run on one thread each
 and release the GIL.
 
 Two ways to turn the hierarchy into visibility (:attr:`DiskSettings.visibility`):
@@ -50,6 +51,11 @@ BURIAL_NEAR_FIELD = 2.0
 winding number only has to fall on the right side of the fade: with (2, 2) the failure scenes' errors are unchanged
 to 1e-4 against (3, 4), and the shells' burial pass takes half the time (12 against 24 ms a frame)."""
 
+SELF_BURIAL_GATE = 0.5
+"""Receivers whose walk finds less open than this are tested for lying inside their own part (see
+:func:`warp_ao.kernels.occlusion.self_burial_pass`): inside a fold the walk leaves at most 0.19 open on the scenes
+measured (0.40 once). From 4 (CesiumMan) to 30 (the demo) per cent of receivers take the walk."""
+
 COMBINES = ("last", "blend", "weighted-min")
 """How the last two passes are combined into the result."""
 
@@ -87,7 +93,8 @@ class DiskSettings:
             what every ray from there finds (with the sum it also stops them shadowing others twice; with the
             microbuffer it closes the few per cent of gaps its far footprints leave in an enclosure, and a receiver
             buried in full is not walked), and fade the emitted area of elements there to 0 (the enclosing surface
-            already shadows every ray from outside that would meet them).
+            already shadows every ray from outside that would meet them). With the microbuffer a receiver inside its
+            own part (a fold) fades as well (:data:`SELF_BURIAL_GATE`); its element keeps emitting.
         near_field: Elements closer than this many disk radii shadow with their exact triangles: rasterised through
             each cell's rays (microbuffer, see ``elevation_step``), or as horizon-clipped form factors (sum;
             Hoberock & Jia's near field); 0 keeps disks everywhere.
@@ -247,11 +254,8 @@ class DiskOcclusion:
             self._all_accessibility = wp.zeros(self.vertex_count, dtype=wp.float32)
             self._all_bent = wp.zeros(self.vertex_count, dtype=wp.vec3)
             self._all_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
-            # Burial needs a closed part and another part that it could enclose (or be enclosed by).
-            leaf_parts = h.node_part[h.node_vertex >= 0]
-            self._burial = bool(
-                self.settings.buried and (self.vertex_orientation != 0).any() and len(np.unique(leaf_parts)) > 1
-            )
+            # Burial needs a closed part: one that could enclose another part, or fold into itself.
+            self._burial = bool(self.settings.buried and (self.vertex_orientation != 0).any())
             if self._burial:
                 flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
                 self._node_burial_flags = wp.array(flags, dtype=wp.int32)
@@ -433,13 +437,48 @@ class DiskOcclusion:
                 record_cmd=True,
             )
 
+        def record_self_burial(first: int, n: int):
+            return occlusion_kernels.self_burial_pass(
+                self._receiver_node,
+                self._node_skip,
+                self.node_position,
+                self.node_normal,
+                self.node_area,
+                self.node_radius,
+                self.node_reach,
+                self.node_dipole,
+                self._node_part,
+                self._node_burial_flags,
+                self._node_vertex,
+                self._vertex_node,
+                self._vertex_orientation,
+                self._vertex_winding,
+                self._triangles,
+                self._tri_start,
+                self._tri_ids,
+                self._accessibility,
+                refine=BURIAL_REFINE,
+                near_field=BURIAL_NEAR_FIELD,
+                ray_offset=self.ray_offset,
+                buried=BURIED_WINDING,
+                gate=SELF_BURIAL_GATE,
+                receiver_start=first,
+                receiver_count=n,
+                device=self.device,
+                record_cmd=True,
+            )
+
         def launch(first: int, n: int) -> None:
             # Every argument stays the same from frame to frame (the arrays are refilled in place), so each shard's
-            # launch is packed on the first frame and replayed: packing 40 arguments costs about 60 us of Python.
-            command = self._recorded_microbuffer.get((first, n))
-            if command is None:
-                command = self._recorded_microbuffer[(first, n)] = record(first, n)
-            command.launch()
+            # launches are packed on the first frame and replayed: packing 40 arguments costs about 60 us of Python.
+            commands = self._recorded_microbuffer.get((first, n))
+            if commands is None:
+                commands = [record(first, n)]
+                if self._burial:
+                    commands.append(record_self_burial(first, n))
+                self._recorded_microbuffer[(first, n)] = commands
+            for command in commands:
+                command.launch()
 
         run_sharded(launch, self._receiver_node.shape[0], workers=self.workers, device=self.device, pool=self._pool)
 

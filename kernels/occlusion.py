@@ -305,6 +305,87 @@ def arc_bounds(u0: wp.vec3, u1: wp.vec3, tx: wp.vec3, ty: wp.vec3, bounds: wp.ve
     return wp.vec4(x[0], x[1], y[0], y[1])
 
 
+@wp.func
+def surface_step(
+    p: wp.vec3,
+    n: wp.vec3,
+    vertex: wp.int32,
+    node_position: wp.array(dtype=wp.vec3),
+    vertex_node: wp.array(dtype=wp.int32),
+    triangles: wp.array(dtype=wp.int32),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+):
+    """Unit direction along the surface from a vertex towards the middle of its own triangles (0 where there is
+    none): ray origins step along it as well as along the normal (see receiver_origin)."""
+    toward = wp.vec3(0.0)
+    scale = float(0.0)
+    for k in range(vertex_triangle_start[vertex], vertex_triangle_start[vertex + 1]):
+        tri = vertex_triangles[k]
+        offset = (
+            node_position[vertex_node[triangles[3 * tri]]]
+            + node_position[vertex_node[triangles[3 * tri + 1]]]
+            + node_position[vertex_node[triangles[3 * tri + 2]]]
+        ) / 3.0 - p
+        toward += offset
+        scale += wp.length(offset)
+    along = toward - wp.dot(toward, n) * n
+    length = wp.length(along)
+    if length <= 1.0e-3 * scale:
+        # Triangles all round (an inner vertex of a regular mesh): no side to step to, and rounding would pick one.
+        return wp.vec3(0.0)
+    along = along / length
+    # Once more, as the first projection cancels most of a nearly normal ``toward``.
+    return wp.normalize(along - wp.dot(along, n) * n)
+
+
+@wp.func
+def receiver_origin(
+    p: wp.vec3,
+    n: wp.vec3,
+    vertex: wp.int32,
+    node_position: wp.array(dtype=wp.vec3),
+    vertex_node: wp.array(dtype=wp.int32),
+    triangles: wp.array(dtype=wp.int32),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    ray_offset: float,
+):
+    """Where a receiver's near-field rays and inside tests start: ``ray_offset`` above the vertex and as far again
+    along its surface_step.
+
+    At a box's inner corner a split vertex's normal lies in the plane of the wall that rises there, so a point
+    straight above the vertex sits on that wall within float rounding and either side can win (a receiver that reads
+    0.22 reads 0 on the next frame). The step along the surface moves it off the wall to the side its own face is on.
+    """
+    step = surface_step(p, n, vertex, node_position, vertex_node, triangles, vertex_triangle_start, vertex_triangles)
+    return p + ray_offset * (n + step)
+
+
+@wp.kernel
+def surface_step_kernel(
+    vertex_node: wp.array(dtype=wp.int32),
+    node_position: wp.array(dtype=wp.vec3),
+    node_normal: wp.array(dtype=wp.vec3),
+    triangles: wp.array(dtype=wp.int32),
+    vertex_triangle_start: wp.array(dtype=wp.int32),
+    vertex_triangles: wp.array(dtype=wp.int32),
+    step: wp.array(dtype=wp.vec3),
+):
+    v = wp.tid()
+    me = vertex_node[v]
+    step[v] = surface_step(
+        node_position[me],
+        node_normal[me],
+        v,
+        node_position,
+        vertex_node,
+        triangles,
+        vertex_triangle_start,
+        vertex_triangles,
+    )
+
+
 @wp.kernel
 def microbuffer_pass_kernel(
     receiver_node: wp.array(dtype=wp.int32),
@@ -383,7 +464,9 @@ def microbuffer_pass_kernel(
     h = 2.0 / float(grid)
     # Near-field rays leave from just above the surface, as the ray tracer's do: the receiver's own triangles and
     # those of vertices split at seams then block what they block a ray.
-    origin = p + ray_offset * n
+    origin = receiver_origin(
+        p, n, my_vertex, node_position, vertex_node, triangles, vertex_triangle_start, vertex_triangles, ray_offset
+    )
     # Covered share of each cell of the receiver's hemisphere, summed over occluders and capped at 1 when read.
     cover = _microbuffer_t()
     # Near-field rays of each cell that some exact triangle blocks, one bit per ray: a union, so triangles that
@@ -752,9 +835,20 @@ def burial_kernel(
     # Measured where the microbuffer's near-field rays start, so that a receiver and its rays agree on the side.
     # The receiver's own part is left out: its winding number there is about 0 unless the part folds into itself,
     # which self_burial_kernel finds for the receivers that need it.
+    origin = receiver_origin(
+        p,
+        node_normal[me],
+        v,
+        node_position,
+        vertex_node,
+        triangles,
+        vertex_triangle_start,
+        vertex_triangles,
+        ray_offset,
+    )
     winding[v] = closed_winding(
         p,
-        p + ray_offset * node_normal[me],
+        origin,
         node_part[me],
         False,
         node_skip,
@@ -812,9 +906,20 @@ def self_burial_kernel(
         # need the test. Open parts enclose nothing and inward ones are 0 already.
         return
     p = node_position[me]
+    origin = receiver_origin(
+        p,
+        node_normal[me],
+        my_vertex,
+        node_position,
+        vertex_node,
+        triangles,
+        vertex_triangle_start,
+        vertex_triangles,
+        ray_offset,
+    )
     own = closed_winding(
         p,
-        p + ray_offset * node_normal[me],
+        origin,
         node_part[me],
         True,
         node_skip,
@@ -1328,6 +1433,27 @@ def self_burial_pass(
         outputs=[accessibility],
         device=device,
         record_cmd=record_cmd,
+    )
+
+
+def surface_steps(
+    vertex_node, node_position, node_normal, triangles, vertex_triangle_start, vertex_triangles, step, *, device="cpu"
+) -> None:
+    """Every vertex's step along the surface that ray origins take (see ``receiver_origin``).
+
+    Args:
+        vertex_node, node_position, node_normal, triangles, vertex_triangle_start, vertex_triangles: As in
+            :func:`microbuffer_pass`.
+        step: Output unit directions perpendicular to the vertex normals (0 where a vertex has no triangle), vec3,
+            shape [vertex_count].
+        device: Warp device.
+    """
+    wp.launch(
+        surface_step_kernel,
+        dim=vertex_node.shape[0],
+        inputs=[vertex_node, node_position, node_normal, triangles, vertex_triangle_start, vertex_triangles],
+        outputs=[step],
+        device=device,
     )
 
 

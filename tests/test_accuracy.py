@@ -153,3 +153,44 @@ def test_inward_box_is_a_dark_room():
     assert np.median(summed) < 0.02 and np.percentile(summed, 90) < 0.25, np.percentile(summed, [50, 90])
     back_only, _ = compare(points, triangles, start, samples=4, visibility="sum", emitter_side="back")
     assert back_only.mean() > 0.99, "treated as an outward shell, the room would be wide open"
+
+
+def _corner_scene(rotation, translation):
+    """A floor (z = 0, x in [0, 1]) meeting a closed box that stands on x < 0: the floor vertex at (0, 0.5, 0) lies
+    on the foot of the box's x = 0 wall, so its normal (+z) lies in the wall's plane."""
+    cells = 4
+    u = np.linspace(0.0, 1.0, cells + 1)
+    x, y = np.meshgrid(u, u, indexing="ij")
+    floor = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    ids = np.arange(floor.shape[0]).reshape(cells + 1, cells + 1)
+    quads = np.stack([ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]], axis=-1).reshape(-1, 4)
+    floor_mesh = (floor, np.full(len(quads), 4), quads.ravel())
+    box = primitives.box(1.0, (-0.5, 0.5, 0.5), subdivisions=4)
+    points, triangles, start = combine(floor_mesh, box)
+    points = (points @ rotation.T + translation).astype(np.float32)
+    corner = int(np.flatnonzero((floor[:, 0] == 0.0) & (floor[:, 1] == 0.5))[0])
+    return points, triangles, start, corner
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_receiver_on_the_foot_of_a_wall_reads_the_open_side(seed):
+    """A receiver whose normal lies in the plane of a wall rising beside it (a box's inner corner) reads what the
+    points of its own face next to it read: half the hemisphere is behind the wall, 0.5. Straight above the vertex
+    the ray origin sits on the wall within float rounding, so either side could win from pose to pose; origins
+    also step along the surface towards the receiver's own triangles (both the disk method and the ray tracer).
+    Each seed turns and moves the scene, which changes the rounding."""
+    rng = np.random.default_rng(seed)
+    rotation, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    points, triangles, start, corner = _corner_scene(rotation, rng.uniform(-50.0, 50.0, size=3))
+    disk = DiskOcclusion(triangles, points, start)
+    accessibility, _ = disk.compute(points)
+    position, normal, _ = disk.elements()
+    steps = disk.surface_steps()
+    np.testing.assert_allclose(np.linalg.norm(steps[corner]), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.sum(steps * normal, axis=1), 0.0, atol=1e-5, err_msg="steps lie along the surface")
+    assert np.dot(steps[corner], rotation[:, 0]) > 0.8, "the step points into the floor, away from the wall"
+    traced, _ = RayTracer(points, triangles).accessibility(
+        position[[corner]], normal[[corner]], samples=1024, seed=seed, receiver_steps=steps[[corner]]
+    )
+    np.testing.assert_allclose(traced[0], 0.5, atol=0.04, err_msg="ray traced")
+    np.testing.assert_allclose(accessibility[corner], 0.5, atol=0.04, err_msg="disk method")

@@ -303,8 +303,17 @@ class FrameBaker:
             self._tracer.update(host_points)
         position, normal, _ = self.disk.elements()
         receivers = self.disk.receivers
+        steps = self.disk.surface_steps()
         return self._tracer.accessibility(
-            position[receivers], normal[receivers], samples=self.samples, seed=self.seed, workers=self.workers
+            position[receivers],
+            normal[receivers],
+            samples=self.samples,
+            seed=self.seed,
+            workers=self.workers,
+            # The disk method's offset (from the grouping pose, the same every frame): both methods then start their
+            # rays from the same points, so a receiver that touches another part finds itself on the same side.
+            ray_offset=self.disk.ray_offset,
+            receiver_steps=steps[receivers],
         )
 
     def close(self) -> None:

@@ -256,6 +256,7 @@ class EmbreeTracer:
         seed: int = 0,
         workers: int | None = None,
         ray_offset: float | None = None,
+        receiver_steps=None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Ray-traced accessibility and bent normal per receiver (the estimator of ``RayTracer.accessibility``).
 
@@ -268,6 +269,9 @@ class EmbreeTracer:
             workers: Threads tracing chunks of receivers; None for every core this process may run on.
             ray_offset: Ray origins are moved this far along the normal (world units); None for ``1e-4`` times
                 the larger bounding-box diagonal of the occluders and the receivers.
+            receiver_steps: Unit directions along the surface per receiver, shape [receiver_count, 3], or None: origins
+                also move ``ray_offset`` along them (:func:`warp_ao.geometry.surface_steps`, off a wall that rises at
+                a receiver's corner).
 
         Returns:
             ``(accessibility, bent_normal)``: per-receiver unoccluded fraction in [0, 1], float32, shape
@@ -305,6 +309,11 @@ class EmbreeTracer:
         workers = max(1, int(workers))
         seed32 = (int(seed) + 2**31) % 2**32 - 2**31  # as the Warp tracer wraps it
         origins = positions + unit * np.float32(ray_offset)
+        if receiver_steps is not None:
+            steps = _as_points(receiver_steps, "receiver_steps")
+            if steps.shape != positions.shape:
+                raise InputError(f"receiver_steps must have shape {positions.shape}, got {steps.shape}")
+            origins = origins + np.float32(ray_offset) * steps
         inv_samples = np.float32(1.0) / np.float32(samples)
 
         rays = count * samples

@@ -205,7 +205,8 @@ class DiskOcclusion:
                 branching=self.settings.branching,
             )
             tri_start, tri_ids = elements_kernels.vertex_triangle_table(tris, self.vertex_count)
-            # Near-field rays start this far above the surface: the ray tracer's default offset for the same scene.
+            # Near-field rays start this far above the surface (the ray tracer's default for the same scene); the
+            # baker's ray-traced methods take it too, so that both start from the same points every frame.
             extent = np.ptp(rest, axis=0) if len(rest) else np.zeros(3)
             self.ray_offset = 1.0e-4 * max(float(np.linalg.norm(extent)), 1.0e-12)
         self._tri_table = (tri_start, tri_ids)
@@ -260,6 +261,7 @@ class DiskOcclusion:
                 flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
                 self._node_burial_flags = wp.array(flags, dtype=wp.int32)
             self._vertex_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
+            self._surface_step = None
             if receivers is None:
                 self.receivers = np.arange(self.vertex_count)
                 self._receiver_node = self._vertex_node
@@ -576,6 +578,29 @@ class DiskOcclusion:
                 low, high = np.minimum(accessibility, previous), np.maximum(accessibility, previous)
                 accessibility = 0.7 * low + 0.3 * high  # GPU Gems 3 weighted minimum
         return accessibility, self._bent.numpy().copy()
+
+    def surface_steps(self) -> np.ndarray:
+        """This frame's step along the surface of every vertex, which ray origins take as well as ``ray_offset``
+        along the normal (the near field's and a ray tracer's alike; see
+        :func:`warp_ao.kernels.occlusion.surface_steps`).
+
+        Returns:
+            Unit directions perpendicular to the element normals (0 where a vertex has no triangle), float32,
+            shape [vertex_count, 3].
+        """
+        if self._surface_step is None:
+            self._surface_step = wp.zeros(self.vertex_count, dtype=wp.vec3, device=self.device)
+        occlusion_kernels.surface_steps(
+            self._vertex_node,
+            self.node_position,
+            self.node_normal,
+            self._triangles,
+            self._tri_start,
+            self._tri_ids,
+            self._surface_step,
+            device=self.device,
+        )
+        return self._surface_step.numpy().copy()
 
     def elements(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """This frame's disk elements in vertex order.

@@ -190,6 +190,7 @@ class RayTracer:
         seed: int = 0,
         workers: int | None = None,
         ray_offset: float | None = None,
+        receiver_steps=None,
         max_distance: float | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Ray-traced accessibility and bent normal per receiver.
@@ -207,6 +208,9 @@ class RayTracer:
             ray_offset: Ray origins are moved this far along the normal (world units) to avoid hitting the surface
                 the receiver lies on; None for ``1e-4`` times the scene's bounding-box diagonal.
             max_distance: Occluders farther than this along a ray are ignored (world units); None for unbounded.
+            receiver_steps: Unit directions along the surface per receiver, shape [receiver_count, 3], or None: origins
+                also move ``ray_offset`` along them (:func:`warp_ao.geometry.surface_steps`, off a wall that rises at
+                a receiver's corner).
 
         Returns:
             ``(accessibility, bent_normal)``: per-receiver accessibility in [0, 1] (1 = open), float32, shape
@@ -234,6 +238,11 @@ class RayTracer:
         if ray_offset is None:
             ray_offset = DEFAULT_RELATIVE_RAY_OFFSET * max(self.diagonal, _diagonal(positions))
         max_distance = math.inf if max_distance is None else float(max_distance)
+        if receiver_steps is not None:
+            steps = _as_points(receiver_steps, "receiver_steps")
+            if steps.shape != positions.shape:
+                raise InputError(f"receiver_steps must have shape {positions.shape}, got {steps.shape}")
+            positions = positions + np.float32(ray_offset) * steps
         if workers is None:
             workers = default_workers()
         workers = max(1, int(workers))

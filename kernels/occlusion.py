@@ -317,7 +317,13 @@ def surface_step(
     vertex_triangles: wp.array(dtype=wp.int32),
 ):
     """Unit direction along the surface from a vertex towards the middle of its own triangles (0 where there is
-    none): ray origins step along it as well as along the normal (see receiver_origin)."""
+    none). Ray origins (near-field rays, inside tests, a ray tracer's) start ``ray_offset`` above the vertex and as
+    far again along this step.
+
+    At a box's inner corner a split vertex's normal lies in the plane of the wall that rises there, so a point
+    straight above the vertex sits on that wall within float rounding and either side can win (a receiver that reads
+    0.22 reads 0 on the next frame). The step moves it off the wall to the side its own face is on.
+    """
     toward = wp.vec3(0.0)
     scale = float(0.0)
     for k in range(vertex_triangle_start[vertex], vertex_triangle_start[vertex + 1]):
@@ -337,29 +343,6 @@ def surface_step(
     along = along / length
     # Once more, as the first projection cancels most of a nearly normal ``toward``.
     return wp.normalize(along - wp.dot(along, n) * n)
-
-
-@wp.func
-def receiver_origin(
-    p: wp.vec3,
-    n: wp.vec3,
-    vertex: wp.int32,
-    node_position: wp.array(dtype=wp.vec3),
-    vertex_node: wp.array(dtype=wp.int32),
-    triangles: wp.array(dtype=wp.int32),
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
-    ray_offset: float,
-):
-    """Where a receiver's near-field rays and inside tests start: ``ray_offset`` above the vertex and as far again
-    along its surface_step.
-
-    At a box's inner corner a split vertex's normal lies in the plane of the wall that rises there, so a point
-    straight above the vertex sits on that wall within float rounding and either side can win (a receiver that reads
-    0.22 reads 0 on the next frame). The step along the surface moves it off the wall to the side its own face is on.
-    """
-    step = surface_step(p, n, vertex, node_position, vertex_node, triangles, vertex_triangle_start, vertex_triangles)
-    return p + ray_offset * (n + step)
 
 
 @wp.kernel
@@ -403,6 +386,7 @@ def microbuffer_pass_kernel(
     vertex_node: wp.array(dtype=wp.int32),
     vertex_orientation: wp.array(dtype=wp.float32),
     vertex_winding: wp.array(dtype=wp.float32),
+    vertex_step: wp.array(dtype=wp.vec3),
     triangles: wp.array(dtype=wp.int32),
     vertex_triangle_start: wp.array(dtype=wp.int32),
     vertex_triangles: wp.array(dtype=wp.int32),
@@ -464,9 +448,7 @@ def microbuffer_pass_kernel(
     h = 2.0 / float(grid)
     # Near-field rays leave from just above the surface, as the ray tracer's do: the receiver's own triangles and
     # those of vertices split at seams then block what they block a ray.
-    origin = receiver_origin(
-        p, n, my_vertex, node_position, vertex_node, triangles, vertex_triangle_start, vertex_triangles, ray_offset
-    )
+    origin = p + ray_offset * (n + vertex_step[my_vertex])
     # Covered share of each cell of the receiver's hemisphere, summed over occluders and capped at 1 when read.
     cover = _microbuffer_t()
     # Near-field rays of each cell that some exact triangle blocks, one bit per ray: a union, so triangles that
@@ -820,6 +802,7 @@ def burial_kernel(
     node_burial_flags: wp.array(dtype=wp.int32),
     node_vertex: wp.array(dtype=wp.int32),
     vertex_orientation: wp.array(dtype=wp.float32),
+    vertex_step: wp.array(dtype=wp.vec3),
     triangles: wp.array(dtype=wp.int32),
     vertex_triangle_start: wp.array(dtype=wp.int32),
     vertex_triangles: wp.array(dtype=wp.int32),
@@ -835,17 +818,7 @@ def burial_kernel(
     # Measured where the microbuffer's near-field rays start, so that a receiver and its rays agree on the side.
     # The receiver's own part is left out: its winding number there is about 0 unless the part folds into itself,
     # which self_burial_kernel finds for the receivers that need it.
-    origin = receiver_origin(
-        p,
-        node_normal[me],
-        v,
-        node_position,
-        vertex_node,
-        triangles,
-        vertex_triangle_start,
-        vertex_triangles,
-        ray_offset,
-    )
+    origin = p + ray_offset * (node_normal[me] + vertex_step[v])
     winding[v] = closed_winding(
         p,
         origin,
@@ -886,6 +859,7 @@ def self_burial_kernel(
     vertex_node: wp.array(dtype=wp.int32),
     vertex_orientation: wp.array(dtype=wp.float32),
     vertex_winding: wp.array(dtype=wp.float32),
+    vertex_step: wp.array(dtype=wp.vec3),
     triangles: wp.array(dtype=wp.int32),
     vertex_triangle_start: wp.array(dtype=wp.int32),
     vertex_triangles: wp.array(dtype=wp.int32),
@@ -906,17 +880,7 @@ def self_burial_kernel(
         # need the test. Open parts enclose nothing and inward ones are 0 already.
         return
     p = node_position[me]
-    origin = receiver_origin(
-        p,
-        node_normal[me],
-        my_vertex,
-        node_position,
-        vertex_node,
-        triangles,
-        vertex_triangle_start,
-        vertex_triangles,
-        ray_offset,
-    )
+    origin = p + ray_offset * (node_normal[me] + vertex_step[my_vertex])
     own = closed_winding(
         p,
         origin,
@@ -1104,6 +1068,7 @@ def microbuffer_pass(
     vertex_node,
     vertex_orientation,
     vertex_winding,
+    vertex_step,
     triangles,
     vertex_triangle_start,
     vertex_triangles,
@@ -1148,6 +1113,8 @@ def microbuffer_pass(
             shape [vertex_count].
         vertex_winding: Winding number of the other closed parts at each vertex (:func:`burial_pass`), float32,
             shape [vertex_count].
+        vertex_step: Each vertex's step along the surface (:func:`surface_steps`): near-field rays start at
+            ``p + ray_offset * (n + step)``, vec3, shape [vertex_count].
         node_flux: Vector area of each element and group (see :func:`warp_ao.kernels.hierarchy.refit_nodes`), vec3,
             shape [node_count].
         node_reach: Radius about each node's position that covers its elements' triangles (see
@@ -1210,6 +1177,7 @@ def microbuffer_pass(
             vertex_node,
             vertex_orientation,
             vertex_winding,
+            vertex_step,
             triangles,
             vertex_triangle_start,
             vertex_triangles,
@@ -1277,6 +1245,7 @@ def burial_pass(
     node_burial_flags,
     node_vertex,
     vertex_orientation,
+    vertex_step,
     triangles,
     vertex_triangle_start,
     vertex_triangles,
@@ -1303,6 +1272,7 @@ def burial_pass(
         node_reach: As in :func:`microbuffer_pass`.
         node_burial_flags: :func:`burial_flags`, int32, shape [node_count].
         vertex_orientation: As in :func:`microbuffer_pass`.
+        vertex_step: As in :func:`microbuffer_pass`: the winding number is measured where the rays start.
         winding: Output winding number per vertex, float32, shape [vertex_count].
         refine: Accept a group's dipole beyond this many bounding radii.
         near_field: Sum the exact triangles of elements closer than this many disk radii.
@@ -1331,6 +1301,7 @@ def burial_pass(
             node_burial_flags,
             node_vertex,
             vertex_orientation,
+            vertex_step,
             triangles,
             vertex_triangle_start,
             vertex_triangles,
@@ -1359,6 +1330,7 @@ def self_burial_pass(
     vertex_node,
     vertex_orientation,
     vertex_winding,
+    vertex_step,
     triangles,
     vertex_triangle_start,
     vertex_triangles,
@@ -1387,6 +1359,7 @@ def self_burial_pass(
             vertex_triangle_start, vertex_triangles: As in :func:`burial_pass` and :func:`microbuffer_pass`.
         vertex_winding: Winding number of the other closed parts per vertex (:func:`burial_pass`), float32,
             shape [vertex_count].
+        vertex_step: As in :func:`microbuffer_pass`.
         accessibility: Per-receiver accessibility from :func:`microbuffer_pass`, updated in place, float32,
             shape [receiver_count].
         refine, near_field, ray_offset: As in :func:`burial_pass`.
@@ -1419,6 +1392,7 @@ def self_burial_pass(
             vertex_node,
             vertex_orientation,
             vertex_winding,
+            vertex_step,
             triangles,
             vertex_triangle_start,
             vertex_triangles,

@@ -261,7 +261,7 @@ class DiskOcclusion:
                 flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
                 self._node_burial_flags = wp.array(flags, dtype=wp.int32)
             self._vertex_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
-            self._surface_step = None
+            self._surface_step = wp.zeros(self.vertex_count, dtype=wp.vec3)
             if receivers is None:
                 self.receivers = np.arange(self.vertex_count)
                 self._receiver_node = self._vertex_node
@@ -337,6 +337,16 @@ class DiskOcclusion:
             self.node_centroid_offset,
             device=self.device,
         )
+        occlusion_kernels.surface_steps(
+            self._vertex_node,
+            self.node_position,
+            self.node_normal,
+            self._triangles,
+            self._tri_start,
+            self._tri_ids,
+            self._surface_step,
+            device=self.device,
+        )
         self._refit()
         if self._burial:
             self._bury()
@@ -374,6 +384,7 @@ class DiskOcclusion:
                 self._node_burial_flags,
                 self._node_vertex,
                 self._vertex_orientation,
+                self._surface_step,
                 self._triangles,
                 self._tri_start,
                 self._tri_ids,
@@ -416,6 +427,7 @@ class DiskOcclusion:
                 self._vertex_node,
                 self._vertex_orientation,
                 self._vertex_winding,
+                self._surface_step,
                 self._triangles,
                 self._tri_start,
                 self._tri_ids,
@@ -455,6 +467,7 @@ class DiskOcclusion:
                 self._vertex_node,
                 self._vertex_orientation,
                 self._vertex_winding,
+                self._surface_step,
                 self._triangles,
                 self._tri_start,
                 self._tri_ids,
@@ -588,18 +601,6 @@ class DiskOcclusion:
             Unit directions perpendicular to the element normals (0 where a vertex has no triangle), float32,
             shape [vertex_count, 3].
         """
-        if self._surface_step is None:
-            self._surface_step = wp.zeros(self.vertex_count, dtype=wp.vec3, device=self.device)
-        occlusion_kernels.surface_steps(
-            self._vertex_node,
-            self.node_position,
-            self.node_normal,
-            self._triangles,
-            self._tri_start,
-            self._tri_ids,
-            self._surface_step,
-            device=self.device,
-        )
         return self._surface_step.numpy().copy()
 
     def elements(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1413,7 +1413,7 @@ def self_burial_pass(
 def surface_steps(
     vertex_node, node_position, node_normal, triangles, vertex_triangle_start, vertex_triangles, step, *, device="cpu"
 ) -> None:
-    """Every vertex's step along the surface that ray origins take (see ``receiver_origin``).
+    """Every vertex's step along the surface that ray origins take (see ``surface_step``).
 
     Args:
         vertex_node, node_position, node_normal, triangles, vertex_triangle_start, vertex_triangles: As in

@@ -194,3 +194,8 @@ def test_receiver_on_the_foot_of_a_wall_reads_the_open_side(seed):
     )
     np.testing.assert_allclose(traced[0], 0.5, atol=0.04, err_msg="ray traced")
     np.testing.assert_allclose(accessibility[corner], 0.5, atol=0.04, err_msg="disk method")
+    # The bake's ray-traced method takes the same steps (and the disk method's offset) by itself.
+    baked = warp_ao.ambient_occlusion(
+        points, np.full(len(triangles), 3), triangles.ravel(), method="raytrace", samples=1024, seed=seed
+    )
+    np.testing.assert_allclose(baked[corner], 0.5, atol=0.04, err_msg="ray-traced bake")

@@ -138,13 +138,17 @@ def small_scene():
     return points, tris, points.copy(), normals
 
 
+@pytest.mark.parametrize("stepped", [False, True])
 @pytest.mark.parametrize("samples", [1, 7, 64])
-def test_same_rays_as_the_warp_tracer(embree, small_scene, samples):
+def test_same_rays_as_the_warp_tracer(embree, small_scene, samples, stepped):
     from warp_ao.raytrace import RayTracer
 
     points, tris, pos, nrm = small_scene
-    warp_acc, warp_bent = RayTracer(points, tris).accessibility(pos, nrm, samples=samples, seed=5, workers=2)
-    acc, bent = embree.EmbreeTracer(points, tris).accessibility(pos, nrm, samples=samples, seed=5, workers=2)
+    # With steps, both move every origin the same way along them as well as along the normal.
+    steps = np.random.default_rng(11).normal(size=pos.shape).astype(np.float32) if stepped else None
+    options = dict(samples=samples, seed=5, workers=2, ray_offset=0.01, receiver_steps=steps)
+    warp_acc, warp_bent = RayTracer(points, tris).accessibility(pos, nrm, **options)
+    acc, bent = embree.EmbreeTracer(points, tris).accessibility(pos, nrm, **options)
     # Same seed, same rays: only rays grazing an edge may go the other way (rounding), one in a few hundred.
     differ = np.abs(acc - warp_acc) > 1e-6
     assert differ.mean() <= 0.01, f"{differ.sum()} of {len(acc)} receivers differ from the Warp tracer"

@@ -334,3 +334,19 @@ def test_update_refit_and_rebuild_agree(occluded_scene):
     assert rebuild.stats["builds"] == 3
     with pytest.raises(ValueError):
         refit.update(points[:-1])
+
+
+def test_receiver_steps_move_the_origins(occluded_scene):
+    """``receiver_steps`` moves each origin ``ray_offset`` along it: the same as tracing from positions moved there,
+    and a shape that does not match the receivers is an input error."""
+    from warp_ao.scene import InputError
+
+    points, triangles, positions, normals = occluded_scene
+    tracer = RayTracer(points, triangles)
+    steps = np.random.default_rng(4).normal(size=positions.shape).astype(np.float32)
+    offset = 0.05
+    stepped, _ = tracer.accessibility(positions, normals, samples=64, seed=2, ray_offset=offset, receiver_steps=steps)
+    moved, _ = tracer.accessibility(positions + offset * steps, normals, samples=64, seed=2, ray_offset=offset)
+    np.testing.assert_array_equal(stepped, moved)
+    with pytest.raises(InputError, match="receiver_steps"):
+        tracer.accessibility(positions, normals, samples=4, receiver_steps=steps[:-1])

@@ -27,7 +27,14 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from warp_ao.parallel import default_workers
-from warp_ao.raytrace import DEFAULT_RELATIVE_RAY_OFFSET, _as_points, _as_triangles, _diagonal, stratification_rows
+from warp_ao.raytrace import (
+    DEFAULT_RELATIVE_RAY_OFFSET,
+    _as_points,
+    _as_triangles,
+    _diagonal,
+    _origin_steps,
+    stratification_rows,
+)
 from warp_ao.scene import InputError
 
 # Chunks of receivers, of nearly equal size: _CHUNKS_PER_WORKER per thread for load balance (a chunk is traced
@@ -269,9 +276,9 @@ class EmbreeTracer:
             workers: Threads tracing chunks of receivers; None for every core this process may run on.
             ray_offset: Ray origins are moved this far along the normal (world units); None for ``1e-4`` times
                 the larger bounding-box diagonal of the occluders and the receivers.
-            receiver_steps: Unit directions along the surface per receiver, shape [receiver_count, 3], or None: origins
-                also move ``ray_offset`` along them (:func:`warp_ao.geometry.surface_steps`, off a wall that rises at
-                a receiver's corner).
+            receiver_steps: Unit directions along the surface per receiver, shape [receiver_count, 3], or None:
+                origins also move ``ray_offset`` along them (:meth:`warp_ao.occlusion.DiskOcclusion.surface_steps`,
+                off a wall that rises at a receiver's corner).
 
         Returns:
             ``(accessibility, bent_normal)``: per-receiver unoccluded fraction in [0, 1], float32, shape
@@ -310,10 +317,7 @@ class EmbreeTracer:
         seed32 = (int(seed) + 2**31) % 2**32 - 2**31  # as the Warp tracer wraps it
         origins = positions + unit * np.float32(ray_offset)
         if receiver_steps is not None:
-            steps = _as_points(receiver_steps, "receiver_steps")
-            if steps.shape != positions.shape:
-                raise InputError(f"receiver_steps must have shape {positions.shape}, got {steps.shape}")
-            origins = origins + np.float32(ray_offset) * steps
+            origins = origins + _origin_steps(receiver_steps, positions, ray_offset)
         inv_samples = np.float32(1.0) / np.float32(samples)
 
         rays = count * samples

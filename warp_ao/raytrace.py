@@ -42,6 +42,15 @@ def _as_points(array, name: str) -> np.ndarray:
     return a
 
 
+def _origin_steps(receiver_steps, positions: np.ndarray, ray_offset: float) -> np.ndarray:
+    """``ray_offset`` times each receiver's step along the surface (``receiver_steps`` of the tracers), float32,
+    shape of ``positions``: what the origins move besides ``ray_offset`` along the normal."""
+    steps = _as_points(receiver_steps, "receiver_steps")
+    if steps.shape != positions.shape:
+        raise InputError(f"receiver_steps must have shape {positions.shape}, got {steps.shape}")
+    return np.float32(ray_offset) * steps
+
+
 def _as_triangles(array, point_count: int) -> np.ndarray:
     t = np.asarray(array)
     if t.size == 0:
@@ -208,9 +217,9 @@ class RayTracer:
             ray_offset: Ray origins are moved this far along the normal (world units) to avoid hitting the surface
                 the receiver lies on; None for ``1e-4`` times the scene's bounding-box diagonal.
             max_distance: Occluders farther than this along a ray are ignored (world units); None for unbounded.
-            receiver_steps: Unit directions along the surface per receiver, shape [receiver_count, 3], or None: origins
-                also move ``ray_offset`` along them (:func:`warp_ao.geometry.surface_steps`, off a wall that rises at
-                a receiver's corner).
+            receiver_steps: Unit directions along the surface per receiver, shape [receiver_count, 3], or None:
+                origins also move ``ray_offset`` along them (:meth:`warp_ao.occlusion.DiskOcclusion.surface_steps`,
+                off a wall that rises at a receiver's corner).
 
         Returns:
             ``(accessibility, bent_normal)``: per-receiver accessibility in [0, 1] (1 = open), float32, shape
@@ -239,10 +248,7 @@ class RayTracer:
             ray_offset = DEFAULT_RELATIVE_RAY_OFFSET * max(self.diagonal, _diagonal(positions))
         max_distance = math.inf if max_distance is None else float(max_distance)
         if receiver_steps is not None:
-            steps = _as_points(receiver_steps, "receiver_steps")
-            if steps.shape != positions.shape:
-                raise InputError(f"receiver_steps must have shape {positions.shape}, got {steps.shape}")
-            positions = positions + np.float32(ray_offset) * steps
+            positions = positions + _origin_steps(receiver_steps, positions, ray_offset)
         if workers is None:
             workers = default_workers()
         workers = max(1, int(workers))

@@ -2,10 +2,10 @@
 
 :class:`DiskOcclusion` holds everything that is fixed for a scene (topology, the grouping, which parts are
 open) and, per frame, runs ``elements -> refit -> burial -> visibility`` on the Warp device. Burial (when a closed
-part exists) finds each vertex's winding number of the other closed parts: buried receivers are 0 and buried
-elements stop emitting; after the microbuffer walk, receivers it finds mostly shut also add their own part's winding
-number (a part folded into itself). One pass is sharded across threads: Warp CPU launches run on one thread each
-and release the GIL.
+part and another part exist) finds each vertex's winding number of the other closed parts: buried receivers are 0
+and buried elements stop emitting; after the microbuffer walk, receivers it finds mostly shut also add their own
+closed part's winding number (a part folded into itself), which needs no other part. One pass is sharded across
+threads: Warp CPU launches run on one thread each and release the GIL.
 
 Two ways to turn the hierarchy into visibility (:attr:`DiskSettings.visibility`):
 
@@ -255,9 +255,13 @@ class DiskOcclusion:
             self._all_accessibility = wp.zeros(self.vertex_count, dtype=wp.float32)
             self._all_bent = wp.zeros(self.vertex_count, dtype=wp.vec3)
             self._all_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
-            # Burial needs a closed part: one that could enclose another part, or fold into itself.
-            self._burial = bool(self.settings.buried and (self.vertex_orientation != 0).any())
-            if self._burial:
+            # Burial by other parts needs a closed part and another part that it could enclose (or be enclosed by);
+            # a closed part alone can still fold into itself (the self-burial pass after the walk).
+            closed = self.settings.buried and bool((self.vertex_orientation != 0).any())
+            leaf_parts = h.node_part[h.node_vertex >= 0]
+            self._burial = closed and len(np.unique(leaf_parts)) > 1
+            self._self_burial = closed
+            if closed:
                 flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
                 self._node_burial_flags = wp.array(flags, dtype=wp.int32)
             self._vertex_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
@@ -489,7 +493,7 @@ class DiskOcclusion:
             commands = self._recorded_microbuffer.get((first, n))
             if commands is None:
                 commands = [record(first, n)]
-                if self._burial:
+                if self._self_burial:
                     commands.append(record_self_burial(first, n))
                 self._recorded_microbuffer[(first, n)] = commands
             for command in commands:

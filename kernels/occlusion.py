@@ -454,6 +454,12 @@ def microbuffer_pass_kernel(
     # Near-field rays of each cell that some exact triangle blocks, one bit per ray: a union, so triangles that
     # share an edge or overlap (a closed part's front and back) block each ray once.
     blocked = _cell_mask_t()
+    # The rays of ``blocked`` that only front faces of closed parts block. Such a ray goes on into the part and
+    # leaves it through a back face, which far footprints may stand for as well: in a cell, those footprints and
+    # these rays cover the same directions (nested), so the final sum takes the larger share, not their union
+    # (footprints of other parts that fall beside them in the same cell are then under-counted: measured, the
+    # double count was the larger error).
+    front_blocked = _cell_mask_t()
     my_part = node_part[me]
     # Cells covered in full: once every cell of the disk is, nothing further changes the result (0).
     full = int(0)
@@ -569,6 +575,8 @@ def microbuffer_pass_kernel(
                 # inner side of each edge's plane through the origin. The planes' normals, turned into the disk's
                 # frame once, make each cell's test three dot products.
                 det = wp.dot(qa, wp.cross(qb, qc))
+                # Front face of a closed outward part: the receiver's ray origin lies on its outer side.
+                front = vertex_orientation[emitter] > 0.0 and det < 0.0
                 if det != 0.0:
                     side_sign = wp.sign(det)
                     nab = side_sign * wp.cross(qa, qb)
@@ -584,15 +592,25 @@ def microbuffer_pass_kernel(
                                 first_sample = cell_sample_start[cell]
                                 count = cell_sample_start[cell + 1] - first_sample
                                 mask = blocked[cell]
+                                skip_mask = mask & ~front_blocked[cell]
+                                if front:
+                                    skip_mask = mask
+                                hits = int(0)
                                 for k in range(count):
                                     bit = 1 << k
-                                    if (mask & bit) == 0:
+                                    if (skip_mask & bit) == 0:
                                         cp = cell_sample[first_sample + k]
                                         if wp.dot(cp, lab) >= 0.0 and wp.dot(cp, lbc) >= 0.0 and wp.dot(cp, lca) >= 0.0:
-                                            mask = mask | bit
-                                if mask != blocked[cell]:
+                                            hits = hits | bit
+                                if hits != 0:
+                                    if front:
+                                        front_blocked[cell] = front_blocked[cell] | hits
+                                    else:
+                                        front_blocked[cell] = front_blocked[cell] & ~hits
+                                    mask = mask | hits
                                     blocked[cell] = mask
                                     if mask == (1 << count) - 1:
+                                        # Every ray blocked, front faces or not: the cell is shut either way.
                                         cover[cell] = 1.0
                                         full += 1
         elif node != me and r2 > 0.0:
@@ -701,13 +719,24 @@ def microbuffer_pass_kernel(
         open_share = cell_weight[cell] * (1.0 - wp.min(cover[cell], 1.0))
         mask = blocked[cell]
         if mask != 0 and cover[cell] < 1.0:
-            # Far footprints cover the rays that no exact triangle blocks as they cover the cell.
+            # Far footprints cover the rays that no exact triangle blocks as they cover the cell; the rays that only
+            # front faces block count as nested in the footprints (the larger share of the two).
             count = cell_sample_start[cell + 1] - cell_sample_start[cell]
             hit = int(0)
+            front_hit = int(0)
+            fmask = front_blocked[cell]
             for k in range(count):
                 if (mask & (1 << k)) != 0:
                     hit += 1
-            open_share *= 1.0 - float(hit) / float(count)
+                    if (fmask & (1 << k)) != 0:
+                        front_hit += 1
+            exact_hit = hit - front_hit
+            rest = float(count - exact_hit)
+            if rest > 0.0:
+                share = wp.max(wp.min(cover[cell], 1.0), float(front_hit) / rest)
+                open_share = cell_weight[cell] * (rest / float(count)) * (1.0 - share)
+            else:
+                open_share = 0.0
         visible += open_share
         weight_sum += cell_weight[cell]
         cp = cell_point[cell]
@@ -1100,8 +1129,10 @@ def microbuffer_pass(
     then shadow once, which is what removes Bunnell's double shadowing without extra passes. Near elements are
     rasterised as their exact triangles, through each cell's rays (one, or more in the cells by the rim that span a
     wide range of elevations: :func:`cell_samples`); a cell's rays that a triangle blocks stay blocked (a union),
-    and far footprints cover the rest of the cell as they cover it. Distant elements and groups add the footprint
-    of their visible projected area.
+    and far footprints cover the rest of the cell as they cover it, except the rays that only front faces of closed
+    parts block: such a ray goes on to a back face, which far footprints may already stand for, so those rays and
+    the footprints count as nested shares of the cell (the larger one), not as a union. Distant elements and groups
+    add the footprint of their visible projected area.
     A receiver on a closed part that winds inward (``vertex_orientation`` -1) faces the volume it encloses, where
     every ray meets the part again: it is 0 without a walk.
 

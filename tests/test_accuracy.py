@@ -7,7 +7,7 @@ import warp_ao
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
 from warp_ao.raytrace import RayTracer
 from warp_ao.scene import triangulate
-from warp_ao.scenes import primitives
+from warp_ao.scenes import failures, primitives
 
 from .conftest import shared_path
 
@@ -137,6 +137,26 @@ def test_part_folded_into_itself_is_dark():
     assert plain[inside].max() > 0.1, "the walk alone leaves them partly open"
     np.testing.assert_allclose(disk[~inside], plain[~inside], atol=1e-6, err_msg="outside the fold nothing changes")
     assert np.abs(disk - ray).mean() < 0.005 < np.abs(plain - ray).mean()
+
+
+def test_arm_beside_a_torso_is_not_shadowed_twice():
+    """An arm 2 cm from a torso, both closed: a ray from the arm's inner side that meets the torso's near front face
+    goes on to its far side, whose far footprints block the same directions. Counted once, as nested shares of a
+    cell and not as a union, the facing strip reads as rays find it (it read 0.013 darker, at most 0.033)."""
+    torso, _ = failures.capsule((0.0, 0.8, 0.0), (0.0, 1.55, 0.0), 0.17, segments=28, spacing=0.03)
+    arm, _ = failures.capsule((0.24, 0.9, 0.0), (0.24, 1.44, 0.0), 0.05, segments=20, spacing=0.03)
+    points, triangles, start = combine(torso, arm)
+    disk, ray = compare(points, triangles, start)
+    elements = DiskOcclusion(triangles, points, start)
+    elements.update(points)
+    _, normal, _ = elements.elements()
+    ids = np.arange(start[1], start[2])
+    facing = ids[(normal[ids, 0] < -0.7) & (points[ids, 1] > 1.0) & (points[ids, 1] < 1.35)]
+    assert len(facing) > 40 and ray[facing].mean() < 0.3, "the strip faces the torso across the gap"
+    error = disk[facing] - ray[facing]
+    # Measured: mean -0.007, mean abs 0.0074, at most 0.018 (the rays' own noise here is about 0.004).
+    assert np.abs(error).mean() < 0.010, f"mean abs error {np.abs(error).mean():.4f} on the facing strip"
+    assert np.abs(error).max() < 0.025, f"max abs error {np.abs(error).max():.4f} on the facing strip"
 
 
 def test_inward_box_is_a_dark_room():

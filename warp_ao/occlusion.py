@@ -279,8 +279,9 @@ class DiskOcclusion:
         for module in (elements_kernels, hierarchy_kernels, occlusion_kernels):
             wp.load_module(module, device=device)
         self._pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
-        # The microbuffer's packed launches, by shard (first receiver, count).
-        self._recorded_microbuffer: dict[tuple[int, int], wp.Launch] = {}
+        # The microbuffer's packed launches (the walk, then the self-burial pass where there is one), by shard (first
+        # receiver, count).
+        self._recorded_microbuffer: dict[tuple[int, int], list[wp.Launch]] = {}
 
     def _node_sides(self) -> np.ndarray:
         """Shadow-casting side of every node (``SIDE_*``), decided per welded connected part."""

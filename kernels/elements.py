@@ -14,6 +14,20 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
+normal_moment_t = wp.types.vector(length=6, dtype=wp.float32)
+"""A symmetric 3 x 3 second moment of normals, ``sum(a n n^T)``, as (xx, yy, zz, xy, xz, yz)."""
+
+
+@wp.func
+def projected_moment(moment: normal_moment_t, v: wp.vec3):
+    """``v . M . v`` of a packed second moment: ``sum(a (n . v)^2)`` over the area it sums."""
+    return (
+        moment[0] * v[0] * v[0]
+        + moment[1] * v[1] * v[1]
+        + moment[2] * v[2] * v[2]
+        + 2.0 * (moment[3] * v[0] * v[1] + moment[4] * v[0] * v[2] + moment[5] * v[1] * v[2])
+    )
+
 
 @wp.kernel
 def compute_elements_kernel(
@@ -29,12 +43,14 @@ def compute_elements_kernel(
     node_radius: wp.array(dtype=wp.float32),
     node_dipole: wp.array(dtype=wp.vec3),
     node_flux: wp.array(dtype=wp.vec3),
+    node_moment: wp.array(dtype=normal_moment_t),
     node_reach: wp.array(dtype=wp.float32),
     node_centroid_offset: wp.array(dtype=wp.vec3),
 ):
     vertex = wp.tid()
     normal_sum = wp.vec3(0.0)
     area_sum = float(0.0)
+    normal_moment = normal_moment_t()
     here = points[vertex]
     reach = float(0.0)
     moment = wp.vec3(0.0)
@@ -47,6 +63,12 @@ def compute_elements_kernel(
         c = wp.cross(p1 - p0, p2 - p0)
         normal_sum += c
         area_sum += wp.length(c)
+        if wp.length(c) > 0.0:
+            # A third of the triangle's area (|c| / 6) times n n^T, with n = c / |c|.
+            s = 1.0 / (6.0 * wp.length(c))
+            normal_moment += normal_moment_t(
+                s * c[0] * c[0], s * c[1] * c[1], s * c[2] * c[2], s * c[0] * c[1], s * c[0] * c[2], s * c[1] * c[2]
+            )
         # The vertex's third of a triangle has its centroid 7/36 of the way along both edges from the vertex.
         moment += wp.length(c) * (7.0 / 36.0) * (p0 + p1 + p2 - 3.0 * here)
         reach = wp.max(reach, wp.max(wp.length(p0 - here), wp.max(wp.length(p1 - here), wp.length(p2 - here))))
@@ -74,6 +96,7 @@ def compute_elements_kernel(
     # fold over a crease, so that its projected area comes out as a group's does (directed plus isotropic share) and
     # a box edge's element does not show both faces' area at once. The groups above sum it.
     node_flux[node] = normal_sum / 6.0
+    node_moment[node] = normal_moment
 
 
 def vertex_triangle_table(triangles: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -110,6 +133,7 @@ def compute_elements(
     node_radius: wp.array,
     node_dipole: wp.array,
     node_flux: wp.array,
+    node_moment: wp.array,
     node_reach: wp.array,
     node_centroid_offset: wp.array,
     *,
@@ -133,6 +157,8 @@ def compute_elements(
             shape [node_count].
         node_flux: Output vector area (a third of each adjacent triangle's area times its normal; shorter than the
             area where the triangles fold over a crease), vec3, shape [node_count].
+        node_moment: Output second moment of the normals, ``sum(a n n^T)`` over the vertex's thirds of its
+            triangles (world units squared), :data:`normal_moment_t`, shape [node_count].
         node_reach: Output distance from each element to the farthest corner of its triangles (world units),
             float32, shape [node_count].
         node_centroid_offset: Output offset from each vertex to the centroid of its element's area (its third of
@@ -150,6 +176,7 @@ def compute_elements(
             node_radius,
             node_dipole,
             node_flux,
+            node_moment,
             node_reach,
             node_centroid_offset,
         ],

@@ -9,6 +9,8 @@ parent's own skip index. Refit runs level by level, deepest first, so children a
 
 import warp as wp
 
+from warp_ao.kernels.elements import normal_moment_t
+
 wp.set_module_options({"enable_backward": False})
 
 
@@ -23,6 +25,7 @@ def refit_nodes_kernel(
     node_radius: wp.array(dtype=wp.float32),
     node_dipole: wp.array(dtype=wp.vec3),
     node_flux: wp.array(dtype=wp.vec3),
+    node_moment: wp.array(dtype=normal_moment_t),
     node_reach: wp.array(dtype=wp.float32),
 ):
     node = level_nodes[wp.tid()]
@@ -30,6 +33,7 @@ def refit_nodes_kernel(
     area = float(0.0)
     dipole = wp.vec3(0.0)
     flux = wp.vec3(0.0)
+    moment = normal_moment_t()
     weighted_position = wp.vec3(0.0)
     mean_position = wp.vec3(0.0)
     normal_sum = wp.vec3(0.0)
@@ -44,6 +48,7 @@ def refit_nodes_kernel(
         normal_sum += a * node_normal[child]
         dipole += node_dipole[child]
         flux += node_flux[child]
+        moment += node_moment[child]
         count += 1.0
         child = node_skip[child]
     position = mean_position / count
@@ -68,6 +73,7 @@ def refit_nodes_kernel(
     node_radius[node] = radius
     node_dipole[node] = dipole
     node_flux[node] = flux
+    node_moment[node] = moment
     node_reach[node] = reach
 
 
@@ -107,6 +113,7 @@ def refit_nodes(
     node_radius,
     node_dipole,
     node_flux,
+    node_moment,
     node_reach,
     node_centroid_offset,
     *,
@@ -125,6 +132,8 @@ def refit_nodes(
         node_dipole: Summed oriented area vectors, vec3, shape [node_count]; inner entries written.
         node_flux: Summed vector area of every element below (shorter than the area where normals disagree),
             vec3, shape [node_count]; leaf entries (from the elements) are read, inner entries written.
+        node_moment: Summed second moment of the normals (``sum(a n n^T)``), ``normal_moment_t``, shape
+            [node_count]; leaf entries are read, inner entries written.
         node_reach: Radius about the node's position that covers every triangle of its elements (world units),
             float32, shape [node_count]; leaf entries are read, inner entries written.
         node_centroid_offset: Offset from each leaf's vertex to its element's centroid (see
@@ -137,7 +146,16 @@ def refit_nodes(
             refit_nodes_kernel,
             dim=level.shape[0],
             inputs=[level, node_skip, node_centroid_offset],
-            outputs=[node_position, node_normal, node_area, node_radius, node_dipole, node_flux, node_reach],
+            outputs=[
+                node_position,
+                node_normal,
+                node_area,
+                node_radius,
+                node_dipole,
+                node_flux,
+                node_moment,
+                node_reach,
+            ],
             device=device,
         )
 
@@ -171,6 +189,7 @@ def bury_emitters_kernel(
     buried_high: float,
     node_area: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
+    node_moment: wp.array(dtype=normal_moment_t),
 ):
     v = wp.tid()
     leaf = vertex_node[v]
@@ -179,9 +198,12 @@ def bury_emitters_kernel(
     open_share = 1.0 - wp.smoothstep(buried_low, buried_high, winding[v])
     node_area[leaf] = node_area[leaf] * open_share
     node_flux[leaf] = node_flux[leaf] * open_share
+    node_moment[leaf] = node_moment[leaf] * open_share
 
 
-def bury_emitters(vertex_node, winding, node_area, node_flux, *, buried: tuple[float, float], device="cpu") -> None:
+def bury_emitters(
+    vertex_node, winding, node_area, node_flux, node_moment, *, buried: tuple[float, float], device="cpu"
+) -> None:
     """Fade the emitted area of elements buried inside other closed parts to 0 (before :func:`refit_nodes`).
 
     Every ray from outside that meets a buried element crosses the enclosing part's surface first, so that surface
@@ -194,6 +216,8 @@ def bury_emitters(vertex_node, winding, node_area, node_flux, *, buried: tuple[f
             (:func:`warp_ao.kernels.occlusion.burial_pass`), float32, shape [vertex_count].
         node_area: Element areas, float32, shape [node_count]; leaf entries scaled in place.
         node_flux: Element vector areas, vec3, shape [node_count]; leaf entries scaled in place.
+        node_moment: Element second moments of the normals, ``normal_moment_t``, shape [node_count]; leaf entries
+            scaled in place.
         buried: Winding numbers ``(low, high)`` over which an element fades from emitting in full to not at all.
         device: Warp device.
     """
@@ -201,6 +225,6 @@ def bury_emitters(vertex_node, winding, node_area, node_flux, *, buried: tuple[f
         bury_emitters_kernel,
         dim=vertex_node.shape[0],
         inputs=[vertex_node, winding, float(buried[0]), float(buried[1])],
-        outputs=[node_area, node_flux],
+        outputs=[node_area, node_flux, node_moment],
         device=device,
     )

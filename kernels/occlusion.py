@@ -10,6 +10,7 @@ import functools
 import numpy as np
 import warp as wp
 
+from warp_ao.kernels.elements import normal_moment_t, projected_moment
 from warp_ao.kernels.raytrace import frame_tangent
 
 wp.set_module_options({"enable_backward": False})
@@ -369,6 +370,42 @@ def surface_step_kernel(
     )
 
 
+@wp.func
+def node_projected_area(
+    node_area: wp.array(dtype=wp.float32),
+    node_flux: wp.array(dtype=wp.vec3),
+    node_moment: wp.array(dtype=normal_moment_t),
+    node: int,
+    leaf: bool,
+    side: wp.int32,
+    v: wp.vec3,
+    isotropic: float,
+    moment_share: float,
+):
+    """Area of a node's ``side`` (a ``SIDE_*``) projected along the unit direction ``v`` from receiver to node."""
+    area = node_area[node]
+    flux = node_flux[node]
+    flux_v = wp.dot(flux, v)
+    # Both sides together project sum(a |n.v|), at least |flux.v| (all that is left where normals agree).
+    both_v = wp.abs(flux_v)
+    if leaf:
+        # An element's triangles that fold over a crease (its area beyond |flux|) show as a convex blob's would, a
+        # quarter from every direction.
+        both_v += 2.0 * isotropic * wp.max(area - wp.length(flux), 0.0)
+    else:
+        # A group's surface curves, so what it shows depends on the direction: sum(a |n.v|) lies between |flux.v|
+        # and its Cauchy-Schwarz bound sqrt(area * v.M.v), M the second moment of the normals (the bound is exact
+        # for a flat patch and along a cylinder's axis, 2/sqrt(3) too big for a sphere): take a share of the gap.
+        bound = wp.sqrt(wp.max(area * projected_moment(node_moment[node], v), 0.0))
+        both_v += moment_share * wp.max(bound - both_v, 0.0)
+    # One side is half of both sides plus or minus the directed part: max(n.v, 0) = (|n.v| + n.v) / 2.
+    if side == SIDE_BACK:
+        return 0.5 * (both_v + flux_v)
+    if side == SIDE_FRONT or side == SIDE_INVERTED:
+        return 0.5 * (both_v - flux_v)
+    return both_v
+
+
 @wp.kernel
 def microbuffer_pass_kernel(
     receiver_node: wp.array(dtype=wp.int32),
@@ -378,6 +415,7 @@ def microbuffer_pass_kernel(
     node_area: wp.array(dtype=wp.float32),
     node_radius: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
+    node_moment: wp.array(dtype=normal_moment_t),
     node_reach: wp.array(dtype=wp.float32),
     node_centroid_offset: wp.array(dtype=wp.vec3),
     node_side: wp.array(dtype=wp.int32),
@@ -399,6 +437,7 @@ def microbuffer_pass_kernel(
     max_solid_angle: float,
     near_squared: float,
     isotropic: float,
+    moment_share: float,
     ray_offset: float,
     buried_low: float,
     buried_high: float,
@@ -621,20 +660,12 @@ def microbuffer_pass_kernel(
             r = wp.sqrt(r2)
             v = d / r
             cos_r = wp.dot(n, v)
-            area = node_area[node]
-            flux = node_flux[node]
-            flux_length = wp.length(flux)
             # Projected area of the side that can be seen from here. A closed part is seen once, through the
             # surface that shows the receiver its back (its front surface hides the same directions); an open sheet
-            # shows either side. Normals that cancel in a group count as a convex blob's (a quarter of its area).
-            flux_v = wp.dot(flux, v)
-            side = node_side[node]
-            spread = wp.max(area - flux_length, 0.0)
-            projected = wp.abs(flux_v) + 2.0 * isotropic * spread
-            if side == SIDE_BACK:
-                projected = wp.max(flux_v, 0.0) + isotropic * spread
-            elif side == SIDE_FRONT or side == SIDE_INVERTED:
-                projected = wp.max(-flux_v, 0.0) + isotropic * spread
+            # shows either side.
+            projected = node_projected_area(
+                node_area, node_flux, node_moment, node, leaf, node_side[node], v, isotropic, moment_share
+            )
             # Footprint in the unit disk of the tangent plane (Nusselt's analogue): solid angle times cos_r, so
             # equal areas of the disk are equal shares of the cosine-weighted hemisphere.
             sin_max = wp.min(rad / r, 1.0)
@@ -1089,6 +1120,7 @@ def microbuffer_pass(
     node_area,
     node_radius,
     node_flux,
+    node_moment,
     node_reach,
     node_centroid_offset,
     node_side,
@@ -1114,6 +1146,7 @@ def microbuffer_pass(
     ray_offset: float,
     max_solid_angle: float = 1.0e30,
     isotropic: float = 0.25,
+    moment_share: float = 0.66,
     buried: tuple[float, float] | None = (0.3, 0.6),
     disk_cells: int,
     receiver_start: int = 0,
@@ -1148,6 +1181,9 @@ def microbuffer_pass(
             ``p + ray_offset * (n + step)``, vec3, shape [vertex_count].
         node_flux: Vector area of each element and group (see :func:`warp_ao.kernels.hierarchy.refit_nodes`), vec3,
             shape [node_count].
+        node_moment: Second moment of each node's normals, ``sum(a n n^T)`` over its elements' triangle thirds
+            (world units squared), ``normal_moment_t``, shape [node_count]: with ``node_area`` it gives the area
+            that a group of curved surface projects in each direction, not only its net vector area (groups only).
         node_reach: Radius about each node's position that covers its elements' triangles (see
             :func:`warp_ao.kernels.hierarchy.refit_nodes`): a receiver within it opens the group, and rasterises a
             leaf's triangles exactly, however far its disk, float32, shape [node_count].
@@ -1167,8 +1203,11 @@ def microbuffer_pass(
         max_solid_angle: Also descend into a group whose area over squared distance exceeds this (steradians).
         near_field: Rasterise the exact triangles of elements closer than this many disk radii.
         ray_offset: Near-field rays start this far above the receiver (world units), like the ray tracer's.
-        isotropic: Projected share of the part of a group's area whose normals cancel (a convex blob shows a
+        isotropic: Projected share of the part of an element's area whose normals cancel (a convex blob shows a
             quarter of its area from every direction).
+        moment_share: Share of the gap between ``|flux . v|`` and ``sqrt(area * v . moment . v)`` that a group's
+            two sides project beyond the first (``sqrt(3) / 2`` makes a sphere exact; the default is fitted to the
+            ray-traced references of the failure scenes).
         buried: Winding numbers of other closed parts over which a receiver fades to buried (accessibility 0);
             None turns it off.
         disk_cells: Cells with weight > 0 in ``cell_weight``. A receiver whose every cell is covered in full stops
@@ -1200,6 +1239,7 @@ def microbuffer_pass(
             node_area,
             node_radius,
             node_flux,
+            node_moment,
             node_reach,
             node_centroid_offset,
             node_side,
@@ -1221,6 +1261,7 @@ def microbuffer_pass(
             float(max_solid_angle),
             float(min(near_field * near_field, 3.0e38)),
             float(isotropic),
+            float(moment_share),
             float(ray_offset),
             float(low),
             float(high),

@@ -196,6 +196,141 @@ def test_element_vector_area_folds_at_creases():
     assert ratio.min() < 0.75, "a cube corner's three faces fold: |vector area| / area = 1 / sqrt(3) or so"
 
 
+def tube(radius=0.5, length=2.0, segments=64, rows=8):
+    """An open cylinder about the z axis with outward, right-handed triangles: points, triangles."""
+    angle = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
+    z = np.linspace(-length / 2, length / 2, rows + 1)
+    points = np.stack(
+        [np.tile(radius * np.cos(angle), rows + 1), np.tile(radius * np.sin(angle), rows + 1), np.repeat(z, segments)],
+        axis=1,
+    )
+    i = np.arange(segments)
+    j = (i + 1) % segments
+    tris = []
+    for row in range(rows):
+        a, b, c, d = row * segments + i, row * segments + j, (row + 1) * segments + j, (row + 1) * segments + i
+        tris += [np.stack([a, b, c], axis=1), np.stack([a, c, d], axis=1)]
+    return points.astype(np.float32), np.concatenate(tris).astype(np.int32)
+
+
+def _triangle_normals(points, tris):
+    """Per triangle: area and unit normal (float64)."""
+    p = points.astype(np.float64)
+    cross = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
+    length = np.linalg.norm(cross, axis=1)
+    return length / 2.0, cross / length[:, None]
+
+
+def test_group_normal_moments_sum_their_triangles():
+    """Every node's second moment of normals is sum(a n n^T) over its elements' thirds of their triangles (brute
+    force); a sphere's root holds a third of the area on each axis and nothing off it."""
+    points, tris = sphere(0.5, segments=48, rings=24)
+    disk = DiskOcclusion(tris, points, workers=1)
+    disk.update(points)
+    area, normal = _triangle_normals(points, tris)
+    per_vertex = np.zeros((len(points), 3, 3))
+    for k in range(3):
+        np.add.at(per_vertex, tris[:, k], (area / 3.0)[:, None, None] * normal[:, :, None] * normal[:, None, :])
+    h = disk.hierarchy
+    leaf_vertex = h.node_vertex
+    moment = disk.node_moment.numpy()
+    for node in range(h.node_count):
+        inside = leaf_vertex[node : h.node_skip[node]]
+        m = per_vertex[inside[inside >= 0]].sum(axis=0)
+        expected = [m[0, 0], m[1, 1], m[2, 2], m[0, 1], m[0, 2], m[1, 2]]  # the packed (xx, yy, zz, xy, xz, yz)
+        np.testing.assert_allclose(moment[node], expected, atol=2e-6, err_msg=f"node {node}")
+    total = area.sum()
+    np.testing.assert_allclose(moment[0][:3], total / 3.0, rtol=0.01, err_msg="a sphere's normals spread evenly")
+    np.testing.assert_allclose(moment[0][3:], 0.0, atol=1e-4 * total)
+
+
+@wp.kernel
+def projected_area_probe_kernel(
+    node_area: wp.array(dtype=wp.float32),
+    node_flux: wp.array(dtype=wp.vec3),
+    node_moment: wp.array(dtype=occlusion_kernels.normal_moment_t),
+    side: wp.int32,
+    directions: wp.array(dtype=wp.vec3),
+    moment_share: float,
+    out: wp.array(dtype=float),
+):
+    i = wp.tid()
+    # The root: a group of every element.
+    out[i] = occlusion_kernels.node_projected_area(
+        node_area, node_flux, node_moment, 0, False, side, directions[i], 0.25, moment_share
+    )
+
+
+def _root_projected_area(points, tris, directions, side, share):
+    disk = DiskOcclusion(tris, points, workers=1)
+    disk.update(points)
+    directions = wp.array(np.asarray(directions, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3)
+    out = wp.zeros(directions.shape[0], dtype=float)
+    wp.launch(
+        projected_area_probe_kernel,
+        dim=out.shape[0],
+        inputs=[disk.node_area, disk.node_flux, disk.node_moment, side, directions, float(share)],
+        outputs=[out],
+    )
+    return out.numpy()
+
+
+def _exact_projected_area(points, tris, directions, side):
+    """sum(a max(n.v, 0)) (back), sum(a max(-n.v, 0)) (front) or sum(a |n.v|) (both) over the triangles."""
+    area, normal = _triangle_normals(points, tris)
+    cos = normal @ np.asarray(directions, dtype=np.float64).T
+    shown = {0: np.maximum(cos, 0.0), 1: np.maximum(-cos, 0.0), 2: np.abs(cos)}[side]
+    return (area[:, None] * shown).sum(axis=0)
+
+
+SQRT3_2 = math.sqrt(3.0) / 2.0
+BACK, FRONT, BOTH = 0, 1, 2
+PROJECTED_AREA_CASES = [
+    # shape, direction, side, share, closed form of the ideal shape, rtol against the mesh's exact sum
+    ("flat", (0.0, 1.0, 0.0), BOTH, 0.66, 4.0, 1e-5),  # a 2 x 2 sheet seen face on
+    ("flat", (0.6, 0.8, 0.0), BOTH, 0.66, 3.2, 1e-5),  # flat: every share gives |flux . v|
+    ("flat", (0.6, 0.8, 0.0), BACK, 0.66, 3.2, 1e-5),
+    ("flat", (0.6, -0.8, 0.0), BACK, 0.66, 0.0, 1e-5),
+    ("sphere", (0.0, 0.0, 1.0), BOTH, SQRT3_2, 2.0 * math.pi * 0.25, 0.02),  # both sides: twice the silhouette
+    ("sphere", (0.8, 0.0, 0.6), BACK, SQRT3_2, math.pi * 0.25, 0.02),
+    ("sphere", (0.0, 1.0, 0.0), FRONT, SQRT3_2, math.pi * 0.25, 0.02),
+    ("tube", (1.0, 0.0, 0.0), BOTH, SQRT3_2, 4.0 * 0.5 * 2.0, 0.05),  # an open tube from the side: 2 x 2 r L
+    ("tube", (0.0, 0.0, 1.0), BOTH, 0.66, 0.0, 1e-5),  # along its axis it shows nothing
+]
+
+
+@pytest.mark.parametrize(("shape", "direction", "side", "share", "closed_form", "rtol"), PROJECTED_AREA_CASES)
+def test_group_projected_area_against_closed_forms(shape, direction, side, share, closed_form, rtol):
+    """A group's projected area from its area, vector area and second moment of normals: exact for flat patches
+    and along a tube's axis, within 2% for a sphere and 5% for a tube from the side (with a sqrt(3)/2 share)."""
+    if shape == "flat":
+        points, counts, indices = grid(9, size=2.0)
+        tris = triangulate(counts, indices)
+    elif shape == "sphere":
+        points, tris = sphere(0.5, segments=48, rings=24)
+    else:
+        points, tris = tube()
+    got = _root_projected_area(points, tris, [direction], side, share)[0]
+    exact = _exact_projected_area(points, tris, [direction], side)[0]
+    np.testing.assert_allclose(exact, closed_form, rtol=0.01, atol=1e-6, err_msg="the mesh is close to its shape")
+    np.testing.assert_allclose(got, exact, rtol=rtol, atol=1e-5, err_msg=f"{shape} along {direction}")
+
+
+def test_group_projected_area_brackets_the_exact_sum():
+    """With share 0 the model is |flux . v| and with share 1 the Cauchy-Schwarz bound: the exact sum(a |n . v|) of
+    a lumpy closed surface lies between them in every direction."""
+    rng = np.random.default_rng(5)
+    points, tris = sphere(0.5, segments=32, rings=16)
+    points = (points * (1.0 + 0.3 * rng.random((len(points), 1)))).astype(np.float32)
+    directions = rng.normal(size=(64, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    exact = _exact_projected_area(points, tris, directions, BOTH)
+    low = _root_projected_area(points, tris, directions, BOTH, 0.0)
+    high = _root_projected_area(points, tris, directions, BOTH, 1.0)
+    assert np.all(low <= exact * (1 + 1e-4)) and np.all(exact <= high * (1 + 1e-4))
+    assert np.all(high - low > 0.1 * exact), "a closed surface's normals cancel: the bracket is wide"
+
+
 def test_left_handed_flips_normals():
     points, counts, indices = grid(5)
     right = DiskOcclusion(triangulate(counts, indices), points, workers=1)

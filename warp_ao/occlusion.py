@@ -63,7 +63,13 @@ VISIBILITIES = ("microbuffer", "sum")
 """How occluders combine: rasterised into a hemisphere buffer, or Bunnell's summed shadow terms with passes."""
 
 ISOTROPIC = 0.25
-"""Projected share of a group's area whose normals cancel: a convex closed blob shows a quarter of its area."""
+"""Projected share of an element's area whose normals cancel: a convex closed blob shows a quarter of its area."""
+
+MOMENT_SHARE = 0.66
+"""Far footprints of groups: the share of the gap between a group's net projected area ``|flux . v|`` and its bound
+``sqrt(area * v . moment . v)`` that its two sides add (see :func:`warp_ao.kernels.occlusion.microbuffer_pass`).
+``sqrt(3) / 2`` would make a lone sphere exact; 0.66 is fitted to the failure scenes' ray-traced references (larger
+shares over-occlude: 0.8 raises the mean error on 6 of 9 scenes)."""
 
 MAX_RESOLUTION = 16
 """Largest microbuffer: 16 x 16 cells over the unit disk (about 200 inside it)."""
@@ -227,6 +233,7 @@ class DiskOcclusion:
             self._vertex_orientation = wp.array(self.vertex_orientation.astype(np.float32), dtype=wp.float32)
             self.node_dipole = wp.zeros(node_count, dtype=wp.vec3)
             self.node_flux = wp.zeros(node_count, dtype=wp.vec3)
+            self.node_moment = wp.zeros(node_count, dtype=elements_kernels.normal_moment_t)
             cell_weight, cell_point = occlusion_kernels.cell_table(self.settings.resolution)
             self._cell_weight = wp.array(cell_weight, dtype=wp.float32)
             self._cell_point = wp.array(cell_point, dtype=wp.vec3)
@@ -338,6 +345,7 @@ class DiskOcclusion:
             self.node_radius,
             self.node_dipole,
             self.node_flux,
+            self.node_moment,
             self.node_reach,
             self.node_centroid_offset,
             device=self.device,
@@ -367,6 +375,7 @@ class DiskOcclusion:
             self.node_radius,
             self.node_dipole,
             self.node_flux,
+            self.node_moment,
             self.node_reach,
             self.node_centroid_offset,
             device=self.device,
@@ -408,6 +417,7 @@ class DiskOcclusion:
             self._vertex_winding,
             self.node_area,
             self.node_flux,
+            self.node_moment,
             buried=BURIED_WINDING,
             device=self.device,
         )
@@ -424,6 +434,7 @@ class DiskOcclusion:
                 self.node_area,
                 self.node_radius,
                 self.node_flux,
+                self.node_moment,
                 self.node_reach,
                 self.node_centroid_offset,
                 self._node_side,
@@ -448,6 +459,7 @@ class DiskOcclusion:
                 near_field=self.settings.near_field,
                 ray_offset=self.ray_offset,
                 isotropic=ISOTROPIC,
+                moment_share=MOMENT_SHARE,
                 buried=BURIED_WINDING if self.settings.buried else None,
                 disk_cells=self._disk_cells,
                 receiver_start=first,

@@ -1,0 +1,203 @@
+"""Where the occlusion kernels spend their time, line by line: perf samples of JIT code on ``kernels/occlusion.py``.
+
+Warp compiles CPU kernels in process, so ``perf`` sees only anonymous JIT addresses. This tool runs one stage of a
+frame in a loop under ``perf record``, with ``warp_ao.kernels.occlusion`` compiled with line tables (module options
+``cpu_compiler_flags`` ``-debug-info-kind=line-tables-only`` and ``lineinfo``; the code is otherwise the same
+optimised build). It then finds where the module's object file (from Warp's kernel cache) was loaded, by the offset
+that puts the most samples on its instruction boundaries, and maps each sample through ``addr2line`` to the innermost
+line of ``kernels/occlusion.py`` in its chain of inlined calls (a ``@wp.func``'s signature lines stand for the
+argument handling of its inlined calls). Samples outside the module (Python, other kernel modules) are counted but
+not mapped.
+
+Stages: ``occlusion`` (:meth:`warp_ao.occlusion.DiskOcclusion.compute`: the walk, the microbuffer and the fold test)
+or ``update`` (elements, surface steps, refit and the burial walk). One thread, the middle frame.
+
+Needs Linux ``perf``, ``objdump`` and ``addr2line`` (binutils).
+
+    python tools/profile_lines.py                                   # the demo, occlusion, 10 s
+    python tools/profile_lines.py --input ../shared/assets/characters/CesiumMan.usdz --top 30
+    python tools/profile_lines.py --stage update --seconds 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import collections
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SOURCE = REPO / "kernels" / "occlusion.py"
+LINE_TABLES = {"cpu_compiler_flags": "-debug-info-kind=line-tables-only -dwarf-version=4", "lineinfo": True}
+TOOLS = ("perf", "objdump", "addr2line")
+
+
+def run_child(args) -> None:
+    """The profiled process: compile with line tables, run the stage in a loop, print the object file as JSON."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    import warp_ao.kernels.occlusion as occlusion_kernels
+
+    # Before the first launch, so that the module compiles (or loads from the cache) with line tables.
+    wp.set_module_options(LINE_TABLES, module=occlusion_kernels)
+    from warp_ao.bake import FrameBaker
+    from warp_ao.usd.reader import StageReader
+
+    reader = StageReader(args.input)
+    times = reader.frames()
+    pose = reader.pose(times[len(times) // 2])
+    baker = FrameBaker(reader.scene, workers=1)
+    list(baker.frame(pose))
+    disk = baker.disk
+    points = baker.geometry.update(pose)
+    stage = (lambda: disk.compute()) if args.stage == "occlusion" else (lambda: disk.update(points))
+    count = 0
+    started = time.perf_counter()
+    while time.perf_counter() - started < args.seconds:
+        stage()
+        count += 1
+    module = wp.get_module(occlusion_kernels.__name__)
+    # The cache folder's hash depends on the block size the module was loaded with (the keys of its options).
+    objects = [
+        path
+        for block_dim in module.resolved_options
+        for path in sorted((Path(wp.config.kernel_cache_dir) / module.get_module_identifier(block_dim)).glob("*.o"))
+    ]
+    print(json.dumps({"object": str(objects[0]) if objects else None, "runs": count, "receivers": disk.vertex_count}))
+
+
+def _instructions(obj: str) -> tuple[dict[int, str], list[tuple[int, str]]]:
+    """Instruction offsets in the object's code section, each with its function; and the functions' starts."""
+    listing = subprocess.run(
+        ["objdump", "-d", "--no-show-raw-insn", "-j", ".ltext", obj], capture_output=True, text=True, check=True
+    ).stdout
+    instructions, functions, current = {}, [], None
+    for line in listing.splitlines():
+        head = re.match(r"^([0-9a-f]+) <(.*)>:", line)
+        if head:
+            current = head.group(2)
+            functions.append((int(head.group(1), 16), current))
+            continue
+        body = re.match(r"\s+([0-9a-f]+):\s", line)
+        if body and current is not None:
+            instructions[int(body.group(1), 16)] = current
+    return instructions, functions
+
+
+def _load_offset(samples: collections.Counter, instructions: dict[int, str]) -> int:
+    """The load address of the code section: the offset that puts the most hot samples on instruction boundaries."""
+    hot = [(count, address) for address, count in samples.most_common(400)]
+    first = hot[0][1]
+    best, best_score = 0, -1
+    for offset in instructions:
+        base = first - offset
+        score = sum(count for count, address in hot if (address - base) in instructions)
+        if score > best_score:
+            best, best_score = base, score
+    return best
+
+
+def _source_lines(obj: str, offsets: list[int]) -> dict[int, int | None]:
+    """Innermost ``kernels/occlusion.py`` line of each offset's inline chain (None where there is none)."""
+    out: dict[int, int | None] = {}
+    for chunk in range(0, len(offsets), 2000):
+        part = offsets[chunk : chunk + 2000]
+        text = subprocess.run(
+            ["addr2line", "-a", "-i", "-j", ".ltext", "-e", obj, *[hex(o) for o in part]],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        current = None
+        for line in text.splitlines():
+            if line.startswith("0x"):
+                current = int(line, 16)
+                out[current] = None
+                continue
+            match = re.search(r"occlusion\.py:(\d+)", line)
+            if match and current is not None and out[current] is None:
+                out[current] = int(match.group(1))
+    return out
+
+
+def report(samples: collections.Counter, obj: str, top: int) -> None:
+    instructions, functions = _instructions(obj)
+    base = _load_offset(samples, instructions)
+    total = sum(samples.values())
+    inside = {address - base: count for address, count in samples.items() if (address - base) in instructions}
+    lines = _source_lines(obj, sorted(inside))
+    starts = [start for start, _ in functions]
+    by_function = collections.Counter()
+    by_line = collections.Counter()
+    for offset, count in inside.items():
+        by_function[functions[bisect.bisect_right(starts, offset) - 1][1]] += count
+        by_line[lines.get(offset)] += count
+    source = SOURCE.read_text().splitlines()
+    mapped = sum(inside.values())
+    print(f"{total} samples, {mapped} ({mapped / total:.0%}) in warp_ao.kernels.occlusion\n")
+    print("share  function")
+    for name, count in by_function.most_common(8):
+        print(f"{count / total:5.1%}  {name}")
+    print(f"\nshare  line  ({SOURCE.relative_to(REPO)})")
+    for line, count in by_line.most_common(top):
+        text = source[line - 1].strip() if line and 0 < line <= len(source) else "(no source line)"
+        print(f"{count / total:5.1%}  {line or '-':>4}  {text[:100]}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--input", type=Path, help="USD file to profile (default: the generated demo)")
+    parser.add_argument("--stage", choices=("occlusion", "update"), default="occlusion", help="what to loop over")
+    parser.add_argument("--seconds", type=float, default=10.0, help="how long to loop under perf")
+    parser.add_argument("--top", type=int, default=25, help="source lines to list")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        run_child(args)
+        return 0
+    if args.input is not None and not args.input.is_file():
+        print(f"error: input file not found: {args.input}", file=sys.stderr)
+        return 1
+    missing = [tool for tool in TOOLS if shutil.which(tool) is None]
+    if missing:
+        print(f"error: {', '.join(missing)} not found (Linux perf and binutils are needed)", file=sys.stderr)
+        return 1
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        source = args.input
+        if source is None:
+            from warp_ao.scenes.demo import write_demo
+
+            source = write_demo(folder / "demo.usdc")
+        data = folder / "perf.data"
+        command = [sys.executable, __file__, "--child", "--input", str(source), "--stage", args.stage]
+        command += ["--seconds", str(args.seconds)]
+        child = subprocess.run(["perf", "record", "-q", "-o", str(data), *command], capture_output=True, text=True)
+        if child.returncode != 0:
+            last = (child.stderr.strip().splitlines() or ["no output"])[-1]
+            print(f"error: the profiled run failed: {last}", file=sys.stderr)
+            return 1
+        result = json.loads(child.stdout.strip().splitlines()[-1])
+        if not result["object"]:
+            print("error: no object file of warp_ao.kernels.occlusion in Warp's kernel cache", file=sys.stderr)
+            return 1
+        script = subprocess.run(
+            ["perf", "script", "-i", str(data), "-F", "ip"], capture_output=True, text=True, env=dict(os.environ)
+        )
+        samples = collections.Counter(int(line, 16) for line in script.stdout.split() if line)
+        print(f"{args.stage} of {source}: {result['runs']} runs, {result['receivers']} receivers, one thread")
+        report(samples, result["object"], args.top)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -781,48 +781,58 @@ def microbuffer_pass_kernel(
         bent_normal[i] = n
 
 
+@wp.struct
+class BurialTree:
+    """What a winding-number walk reads (:func:`closed_winding`): the threaded hierarchy, each node's part and
+    :func:`burial_flags`, the leaves' vertices, every vertex's orientation and surface step, and the triangles."""
+
+    node_skip: wp.array(dtype=wp.int32)
+    node_position: wp.array(dtype=wp.vec3)
+    node_normal: wp.array(dtype=wp.vec3)
+    node_area: wp.array(dtype=wp.float32)
+    node_radius: wp.array(dtype=wp.float32)
+    node_reach: wp.array(dtype=wp.float32)
+    node_dipole: wp.array(dtype=wp.vec3)
+    node_part: wp.array(dtype=wp.int32)
+    node_burial_flags: wp.array(dtype=wp.int32)
+    node_vertex: wp.array(dtype=wp.int32)
+    vertex_node: wp.array(dtype=wp.int32)
+    vertex_orientation: wp.array(dtype=wp.float32)
+    vertex_step: wp.array(dtype=wp.vec3)
+    triangles: wp.array(dtype=wp.int32)
+    vertex_triangle_start: wp.array(dtype=wp.int32)
+    vertex_triangles: wp.array(dtype=wp.int32)
+
+
 @wp.func
 def closed_winding(
     p: wp.vec3,
     origin: wp.vec3,
     my_part: wp.int32,
     own_only: bool,
-    node_skip: wp.array(dtype=wp.int32),
-    node_position: wp.array(dtype=wp.vec3),
-    node_area: wp.array(dtype=wp.float32),
-    node_radius: wp.array(dtype=wp.float32),
-    node_reach: wp.array(dtype=wp.float32),
-    node_dipole: wp.array(dtype=wp.vec3),
-    node_part: wp.array(dtype=wp.int32),
-    node_burial_flags: wp.array(dtype=wp.int32),
-    node_vertex: wp.array(dtype=wp.int32),
-    vertex_node: wp.array(dtype=wp.int32),
-    vertex_orientation: wp.array(dtype=wp.float32),
-    triangles: wp.array(dtype=wp.int32),
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
+    tree: BurialTree,
     refine_squared: float,
     near_squared: float,
 ):
     """Winding number at ``origin`` of the closed parts other than ``my_part`` or, with ``own_only``, of
     ``my_part`` alone (groups of several parts are then opened, not taken as dipoles)."""
     inside = float(0.0)
-    node_count = node_skip.shape[0]
+    node_count = tree.node_skip.shape[0]
     node = int(0)
     while node < node_count:
-        skip = node_skip[node]
-        flags = node_burial_flags[node]
-        part = node_part[node]
+        skip = tree.node_skip[node]
+        flags = tree.node_burial_flags[node]
+        part = tree.node_part[node]
         same_part = part == my_part
         if (flags & BURIAL_CLOSED) == 0 or (own_only and not same_part and part >= 0) or (not own_only and same_part):
             # Open parts bound nothing; the walk of the other parts leaves the receiver's own out, and that of the
             # own part every other part.
             node = skip
             continue
-        d = node_position[node] - p
+        d = tree.node_position[node] - p
         r2 = wp.dot(d, d)
-        rad = node_radius[node]
-        reach = wp.max(node_reach[node], rad)
+        rad = tree.node_radius[node]
+        reach = wp.max(tree.node_reach[node], rad)
         if (flags & BURIAL_WHOLE) != 0 and r2 > reach * reach:
             # Whole closed parts seen from outside every triangle's reach: their winding number is exactly 0.
             node = skip
@@ -834,38 +844,23 @@ def closed_winding(
         if leaf and (r2 < near_squared * rad * rad or r2 < reach * reach):
             # Near elements add their triangles' exact share (a dipole's, even softened, climbs to a half just
             # outside a surface): a third per corner, as the element dipoles hold a third of each triangle.
-            emitter = node_vertex[node]
-            orientation = vertex_orientation[emitter]
-            for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
-                tri = vertex_triangles[k]
-                qa = node_position[vertex_node[triangles[3 * tri]]] - origin
-                qb = node_position[vertex_node[triangles[3 * tri + 1]]] - origin
-                qc = node_position[vertex_node[triangles[3 * tri + 2]]] - origin
+            emitter = tree.node_vertex[node]
+            orientation = tree.vertex_orientation[emitter]
+            for k in range(tree.vertex_triangle_start[emitter], tree.vertex_triangle_start[emitter + 1]):
+                tri = tree.vertex_triangles[k]
+                qa = tree.node_position[tree.vertex_node[tree.triangles[3 * tri]]] - origin
+                qb = tree.node_position[tree.vertex_node[tree.triangles[3 * tri + 1]]] - origin
+                qc = tree.node_position[tree.vertex_node[tree.triangles[3 * tri + 2]]] - origin
                 inside += orientation * triangle_winding(qa, qb, qc) / 3.0
         elif r2 > 0.0:
-            inside += winding_term(node_dipole[node], d, r2, node_area[node], leaf)
+            inside += winding_term(tree.node_dipole[node], d, r2, tree.node_area[node], leaf)
         node = skip
     return inside
 
 
 @wp.kernel
 def burial_kernel(
-    vertex_node: wp.array(dtype=wp.int32),
-    node_skip: wp.array(dtype=wp.int32),
-    node_position: wp.array(dtype=wp.vec3),
-    node_normal: wp.array(dtype=wp.vec3),
-    node_area: wp.array(dtype=wp.float32),
-    node_radius: wp.array(dtype=wp.float32),
-    node_reach: wp.array(dtype=wp.float32),
-    node_dipole: wp.array(dtype=wp.vec3),
-    node_part: wp.array(dtype=wp.int32),
-    node_burial_flags: wp.array(dtype=wp.int32),
-    node_vertex: wp.array(dtype=wp.int32),
-    vertex_orientation: wp.array(dtype=wp.float32),
-    vertex_step: wp.array(dtype=wp.vec3),
-    triangles: wp.array(dtype=wp.int32),
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
+    tree: BurialTree,
     refine_squared: float,
     near_squared: float,
     ray_offset: float,
@@ -873,56 +868,20 @@ def burial_kernel(
     winding: wp.array(dtype=wp.float32),
 ):
     v = wp.tid() + vertex_offset
-    me = vertex_node[v]
-    p = node_position[me]
+    me = tree.vertex_node[v]
+    p = tree.node_position[me]
     # Measured where the microbuffer's near-field rays start, so that a receiver and its rays agree on the side.
     # The receiver's own part is left out: its winding number there is about 0 unless the part folds into itself,
     # which self_burial_kernel finds for the receivers that need it.
-    origin = p + ray_offset * (node_normal[me] + vertex_step[v])
-    winding[v] = closed_winding(
-        p,
-        origin,
-        node_part[me],
-        False,
-        node_skip,
-        node_position,
-        node_area,
-        node_radius,
-        node_reach,
-        node_dipole,
-        node_part,
-        node_burial_flags,
-        node_vertex,
-        vertex_node,
-        vertex_orientation,
-        triangles,
-        vertex_triangle_start,
-        vertex_triangles,
-        refine_squared,
-        near_squared,
-    )
+    origin = p + ray_offset * (tree.node_normal[me] + tree.vertex_step[v])
+    winding[v] = closed_winding(p, origin, tree.node_part[me], False, tree, refine_squared, near_squared)
 
 
 @wp.kernel
 def self_burial_kernel(
     receiver_node: wp.array(dtype=wp.int32),
-    node_skip: wp.array(dtype=wp.int32),
-    node_position: wp.array(dtype=wp.vec3),
-    node_normal: wp.array(dtype=wp.vec3),
-    node_area: wp.array(dtype=wp.float32),
-    node_radius: wp.array(dtype=wp.float32),
-    node_reach: wp.array(dtype=wp.float32),
-    node_dipole: wp.array(dtype=wp.vec3),
-    node_part: wp.array(dtype=wp.int32),
-    node_burial_flags: wp.array(dtype=wp.int32),
-    node_vertex: wp.array(dtype=wp.int32),
-    vertex_node: wp.array(dtype=wp.int32),
-    vertex_orientation: wp.array(dtype=wp.float32),
+    tree: BurialTree,
     vertex_winding: wp.array(dtype=wp.float32),
-    vertex_step: wp.array(dtype=wp.vec3),
-    triangles: wp.array(dtype=wp.int32),
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
     refine_squared: float,
     near_squared: float,
     ray_offset: float,
@@ -934,35 +893,14 @@ def self_burial_kernel(
 ):
     i = wp.tid() + receiver_offset
     me = receiver_node[i]
-    my_vertex = node_vertex[me]
-    if accessibility[i] >= gate or accessibility[i] <= 0.0 or vertex_orientation[my_vertex] <= 0.0:
+    my_vertex = tree.node_vertex[me]
+    if accessibility[i] >= gate or accessibility[i] <= 0.0 or tree.vertex_orientation[my_vertex] <= 0.0:
         # Inside a fold a receiver's walk finds little open (under a fifth on every scene measured): only those
         # need the test. Open parts enclose nothing and inward ones are 0 already.
         return
-    p = node_position[me]
-    origin = p + ray_offset * (node_normal[me] + vertex_step[my_vertex])
-    own = closed_winding(
-        p,
-        origin,
-        node_part[me],
-        True,
-        node_skip,
-        node_position,
-        node_area,
-        node_radius,
-        node_reach,
-        node_dipole,
-        node_part,
-        node_burial_flags,
-        node_vertex,
-        vertex_node,
-        vertex_orientation,
-        triangles,
-        vertex_triangle_start,
-        vertex_triangles,
-        refine_squared,
-        near_squared,
-    )
+    p = tree.node_position[me]
+    origin = p + ray_offset * (tree.node_normal[me] + tree.vertex_step[my_vertex])
+    own = closed_winding(p, origin, tree.node_part[me], True, tree, refine_squared, near_squared)
     other = vertex_winding[my_vertex]
     faded = wp.smoothstep(buried_low, buried_high, other)
     total = wp.smoothstep(buried_low, buried_high, other + own)
@@ -1304,8 +1242,8 @@ def burial_flags(
     return flags.astype(np.int32)
 
 
-def burial_pass(
-    vertex_node,
+def burial_tree(
+    *,
     node_skip,
     node_position,
     node_normal,
@@ -1316,11 +1254,47 @@ def burial_pass(
     node_part,
     node_burial_flags,
     node_vertex,
+    vertex_node,
     vertex_orientation,
     vertex_step,
     triangles,
     vertex_triangle_start,
     vertex_triangles,
+) -> BurialTree:
+    """The arrays of :func:`burial_pass` and :func:`self_burial_pass` in one :class:`BurialTree`.
+
+    Args:
+        node_skip, node_position, node_normal, node_area, node_radius, node_dipole, node_part, node_vertex,
+            vertex_node, triangles, vertex_triangle_start, vertex_triangles: As in :func:`occlusion_pass`.
+        node_reach, vertex_orientation: As in :func:`microbuffer_pass`.
+        node_burial_flags: :func:`burial_flags`, int32, shape [node_count].
+        vertex_step: As in :func:`microbuffer_pass`: winding numbers are measured where the rays start.
+
+    Returns:
+        The struct; it holds the arrays themselves, so later contents (a new frame's refit) are what it reads.
+    """
+    tree = BurialTree()
+    tree.node_skip = node_skip
+    tree.node_position = node_position
+    tree.node_normal = node_normal
+    tree.node_area = node_area
+    tree.node_radius = node_radius
+    tree.node_reach = node_reach
+    tree.node_dipole = node_dipole
+    tree.node_part = node_part
+    tree.node_burial_flags = node_burial_flags
+    tree.node_vertex = node_vertex
+    tree.vertex_node = vertex_node
+    tree.vertex_orientation = vertex_orientation
+    tree.vertex_step = vertex_step
+    tree.triangles = triangles
+    tree.vertex_triangle_start = vertex_triangle_start
+    tree.vertex_triangles = vertex_triangles
+    return tree
+
+
+def burial_pass(
+    tree: BurialTree,
     winding,
     *,
     refine: float,
@@ -1339,12 +1313,7 @@ def burial_pass(
     almost nothing.
 
     Args:
-        vertex_node, node_skip, node_position, node_normal, node_area, node_radius, node_dipole, node_part,
-            node_vertex, triangles, vertex_triangle_start, vertex_triangles: As in :func:`occlusion_pass`.
-        node_reach: As in :func:`microbuffer_pass`.
-        node_burial_flags: :func:`burial_flags`, int32, shape [node_count].
-        vertex_orientation: As in :func:`microbuffer_pass`.
-        vertex_step: As in :func:`microbuffer_pass`: the winding number is measured where the rays start.
+        tree: The hierarchy, parts and triangles (:func:`burial_tree`).
         winding: Output winding number per vertex, float32, shape [vertex_count].
         refine: Accept a group's dipole beyond this many bounding radii.
         near_field: Sum the exact triangles of elements closer than this many disk radii.
@@ -1354,29 +1323,14 @@ def burial_pass(
         device: Warp device.
     """
     if vertex_count is None:
-        vertex_count = vertex_node.shape[0] - vertex_start
+        vertex_count = tree.vertex_node.shape[0] - vertex_start
     if vertex_count <= 0:
         return
     wp.launch(
         burial_kernel,
         dim=vertex_count,
         inputs=[
-            vertex_node,
-            node_skip,
-            node_position,
-            node_normal,
-            node_area,
-            node_radius,
-            node_reach,
-            node_dipole,
-            node_part,
-            node_burial_flags,
-            node_vertex,
-            vertex_orientation,
-            vertex_step,
-            triangles,
-            vertex_triangle_start,
-            vertex_triangles,
+            tree,
             float(min(refine * refine, 3.0e38)),
             float(min(near_field * near_field, 3.0e38)),
             float(ray_offset),
@@ -1389,23 +1343,8 @@ def burial_pass(
 
 def self_burial_pass(
     receiver_node,
-    node_skip,
-    node_position,
-    node_normal,
-    node_area,
-    node_radius,
-    node_reach,
-    node_dipole,
-    node_part,
-    node_burial_flags,
-    node_vertex,
-    vertex_node,
-    vertex_orientation,
+    tree: BurialTree,
     vertex_winding,
-    vertex_step,
-    triangles,
-    vertex_triangle_start,
-    vertex_triangles,
     accessibility,
     *,
     refine: float,
@@ -1426,12 +1365,10 @@ def self_burial_pass(
     ``buried`` is applied to the rest.
 
     Args:
-        receiver_node, node_skip, node_position, node_normal, node_area, node_radius, node_reach, node_dipole,
-            node_part, node_burial_flags, node_vertex, vertex_node, vertex_orientation, triangles,
-            vertex_triangle_start, vertex_triangles: As in :func:`burial_pass` and :func:`microbuffer_pass`.
+        receiver_node: As in :func:`microbuffer_pass`.
+        tree: The hierarchy, parts and triangles (:func:`burial_tree`).
         vertex_winding: Winding number of the other closed parts per vertex (:func:`burial_pass`), float32,
             shape [vertex_count].
-        vertex_step: As in :func:`microbuffer_pass`.
         accessibility: Per-receiver accessibility from :func:`microbuffer_pass`, updated in place, float32,
             shape [receiver_count].
         refine, near_field, ray_offset: As in :func:`burial_pass`.
@@ -1451,23 +1388,8 @@ def self_burial_pass(
         dim=receiver_count,
         inputs=[
             receiver_node,
-            node_skip,
-            node_position,
-            node_normal,
-            node_area,
-            node_radius,
-            node_reach,
-            node_dipole,
-            node_part,
-            node_burial_flags,
-            node_vertex,
-            vertex_node,
-            vertex_orientation,
+            tree,
             vertex_winding,
-            vertex_step,
-            triangles,
-            vertex_triangle_start,
-            vertex_triangles,
             float(min(refine * refine, 3.0e38)),
             float(min(near_field * near_field, 3.0e38)),
             float(ray_offset),

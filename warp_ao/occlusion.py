@@ -273,6 +273,26 @@ class DiskOcclusion:
                 self._node_burial_flags = wp.array(flags, dtype=wp.int32)
             self._vertex_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
             self._surface_step = wp.zeros(self.vertex_count, dtype=wp.vec3)
+            if closed:
+                # The burial walks' arrays, bundled once: the struct holds the arrays, so each frame's refit shows.
+                self._burial_tree = occlusion_kernels.burial_tree(
+                    node_skip=self._node_skip,
+                    node_position=self.node_position,
+                    node_normal=self.node_normal,
+                    node_area=self.node_area,
+                    node_radius=self.node_radius,
+                    node_reach=self.node_reach,
+                    node_dipole=self.node_dipole,
+                    node_part=self._node_part,
+                    node_burial_flags=self._node_burial_flags,
+                    node_vertex=self._node_vertex,
+                    vertex_node=self._vertex_node,
+                    vertex_orientation=self._vertex_orientation,
+                    vertex_step=self._surface_step,
+                    triangles=self._triangles,
+                    vertex_triangle_start=self._tri_start,
+                    vertex_triangles=self._tri_ids,
+                )
             if receivers is None:
                 self.receivers = np.arange(self.vertex_count)
                 self._receiver_node = self._vertex_node
@@ -386,22 +406,7 @@ class DiskOcclusion:
 
         def launch(first: int, n: int) -> None:
             occlusion_kernels.burial_pass(
-                self._vertex_node,
-                self._node_skip,
-                self.node_position,
-                self.node_normal,
-                self.node_area,
-                self.node_radius,
-                self.node_reach,
-                self.node_dipole,
-                self._node_part,
-                self._node_burial_flags,
-                self._node_vertex,
-                self._vertex_orientation,
-                self._surface_step,
-                self._triangles,
-                self._tri_start,
-                self._tri_ids,
+                self._burial_tree,
                 self._vertex_winding,
                 refine=BURIAL_REFINE,
                 near_field=BURIAL_NEAR_FIELD,
@@ -471,23 +476,8 @@ class DiskOcclusion:
         def record_self_burial(first: int, n: int):
             return occlusion_kernels.self_burial_pass(
                 self._receiver_node,
-                self._node_skip,
-                self.node_position,
-                self.node_normal,
-                self.node_area,
-                self.node_radius,
-                self.node_reach,
-                self.node_dipole,
-                self._node_part,
-                self._node_burial_flags,
-                self._node_vertex,
-                self._vertex_node,
-                self._vertex_orientation,
+                self._burial_tree,
                 self._vertex_winding,
-                self._surface_step,
-                self._triangles,
-                self._tri_start,
-                self._tri_ids,
                 self._accessibility,
                 refine=BURIAL_REFINE,
                 near_field=BURIAL_NEAR_FIELD,

@@ -93,8 +93,8 @@ def compute_elements_kernel(
     # positively; open parts bound nothing and carry none. Summed up the tree it gives winding numbers.
     node_dipole[node] = vertex_orientation[vertex] * normal_sum / 6.0
     # The element's vector area (a third of each adjacent triangle's): shorter than its area where the triangles
-    # fold over a crease, so that its projected area comes out as a group's does (directed plus isotropic share) and
-    # a box edge's element does not show both faces' area at once. The groups above sum it.
+    # fold over a crease, so that a box edge's element does not show both faces' area at once (its projected area is
+    # the directed part plus a share of the folded rest). The groups above sum it.
     node_flux[node] = normal_sum / 6.0
     node_moment[node] = normal_moment
 

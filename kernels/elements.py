@@ -61,16 +61,17 @@ def compute_elements_kernel(
         p2 = points[triangles[3 * t + 2]]
         # |cross| is twice the triangle area, so the cross product itself is the area-weighted normal (x2).
         c = wp.cross(p1 - p0, p2 - p0)
+        twice_area = wp.length(c)
         normal_sum += c
-        area_sum += wp.length(c)
-        if wp.length(c) > 0.0:
+        area_sum += twice_area
+        if twice_area > 0.0:
             # A third of the triangle's area (|c| / 6) times n n^T, with n = c / |c|.
-            s = 1.0 / (6.0 * wp.length(c))
+            s = 1.0 / (6.0 * twice_area)
             normal_moment += normal_moment_t(
                 s * c[0] * c[0], s * c[1] * c[1], s * c[2] * c[2], s * c[0] * c[1], s * c[0] * c[2], s * c[1] * c[2]
             )
         # The vertex's third of a triangle has its centroid 7/36 of the way along both edges from the vertex.
-        moment += wp.length(c) * (7.0 / 36.0) * (p0 + p1 + p2 - 3.0 * here)
+        moment += twice_area * (7.0 / 36.0) * (p0 + p1 + p2 - 3.0 * here)
         reach = wp.max(reach, wp.max(wp.length(p0 - here), wp.max(wp.length(p1 - here), wp.length(p2 - here))))
     node = vertex_node[vertex]
     node_position[node] = points[vertex]

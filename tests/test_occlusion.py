@@ -275,16 +275,23 @@ def _root_projected_area(points, tris, directions, side, share):
     return out.numpy()
 
 
+# The sides a node shows (SIDE_* of the kernels).
+BACK, FRONT, BOTH = (
+    int(occlusion_kernels.SIDE_BACK),
+    int(occlusion_kernels.SIDE_FRONT),
+    int(occlusion_kernels.SIDE_BOTH),
+)
+
+
 def _exact_projected_area(points, tris, directions, side):
     """sum(a max(n.v, 0)) (back), sum(a max(-n.v, 0)) (front) or sum(a |n.v|) (both) over the triangles."""
     area, normal = _triangle_normals(points, tris)
     cos = normal @ np.asarray(directions, dtype=np.float64).T
-    shown = {0: np.maximum(cos, 0.0), 1: np.maximum(-cos, 0.0), 2: np.abs(cos)}[side]
+    shown = {BACK: np.maximum(cos, 0.0), FRONT: np.maximum(-cos, 0.0), BOTH: np.abs(cos)}[side]
     return (area[:, None] * shown).sum(axis=0)
 
 
 SQRT3_2 = math.sqrt(3.0) / 2.0
-BACK, FRONT, BOTH = 0, 1, 2
 PROJECTED_AREA_CASES = [
     # shape, direction, side, share, closed form of the ideal shape, rtol against the mesh's exact sum
     ("flat", (0.0, 1.0, 0.0), BOTH, 0.66, 4.0, 1e-5),  # a 2 x 2 sheet seen face on

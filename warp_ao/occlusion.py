@@ -268,12 +268,11 @@ class DiskOcclusion:
             leaf_parts = h.node_part[h.node_vertex >= 0]
             self._burial = closed and len(np.unique(leaf_parts)) > 1
             self._self_burial = closed
-            if closed:
-                flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
-                self._node_burial_flags = wp.array(flags, dtype=wp.int32)
             self._vertex_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
             self._surface_step = wp.zeros(self.vertex_count, dtype=wp.vec3)
             if closed:
+                flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
+                self._node_burial_flags = wp.array(flags, dtype=wp.int32)
                 # The burial walks' arrays, bundled once: the struct holds the arrays, so each frame's refit shows.
                 self._burial_tree = occlusion_kernels.burial_tree(
                     node_skip=self._node_skip,

@@ -25,7 +25,6 @@ import argparse
 import bisect
 import collections
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -180,8 +179,12 @@ def main(argv: list[str] | None = None) -> int:
             source = write_demo(folder / "demo.usdc")
         data = folder / "perf.data"
         command = [sys.executable, __file__, "--child", "--input", str(source), "--stage", args.stage]
-        command += ["--seconds", str(args.seconds)]
-        child = subprocess.run(["perf", "record", "-q", "-o", str(data), *command], capture_output=True, text=True)
+        # A first run without perf compiles the line-table build into Warp's cache, so that compiling does not
+        # crowd the samples (and the hottest addresses, which locate the module, are the kernels').
+        child = subprocess.run([*command, "--seconds", "0"], capture_output=True, text=True)
+        if child.returncode == 0:
+            command += ["--seconds", str(args.seconds)]
+            child = subprocess.run(["perf", "record", "-q", "-o", str(data), *command], capture_output=True, text=True)
         if child.returncode != 0:
             last = (child.stderr.strip().splitlines() or ["no output"])[-1]
             print(f"error: the profiled run failed: {last}", file=sys.stderr)
@@ -190,9 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         if not result["object"]:
             print("error: no object file of warp_ao.kernels.occlusion in Warp's kernel cache", file=sys.stderr)
             return 1
-        script = subprocess.run(
-            ["perf", "script", "-i", str(data), "-F", "ip"], capture_output=True, text=True, env=dict(os.environ)
-        )
+        script = subprocess.run(["perf", "script", "-i", str(data), "-F", "ip"], capture_output=True, text=True)
         samples = collections.Counter(int(line, 16) for line in script.stdout.split() if line)
         print(f"{args.stage} of {source}: {result['runs']} runs, {result['receivers']} receivers, one thread")
         report(samples, result["object"], args.top)

@@ -606,10 +606,12 @@ def microbuffer_pass_kernel(
                     bounds = arc_bounds(previous, first, tx, ty, bounds)
                 lo = wp.vec2(bounds[0], bounds[2])
                 hi = wp.vec2(bounds[1], bounds[3])
-                x0 = wp.clamp(int((lo[0] + 1.0) / h - 0.5), 0, grid - 1)
-                x1 = wp.clamp(int((hi[0] + 1.0) / h + 0.5), 0, grid - 1)
-                y0 = wp.clamp(int((lo[1] + 1.0) / h - 0.5), 0, grid - 1)
-                y1 = wp.clamp(int((hi[1] + 1.0) / h + 0.5), 0, grid - 1)
+                # Every ray of a cell lies inside its square, so only the cells the bounds overlap can be hit (a
+                # hundredth of a cell of slack keeps rounding from dropping a ray on a cell's edge).
+                x0 = wp.clamp(int(wp.floor((lo[0] + 1.0) / h - 0.01)), 0, grid - 1)
+                x1 = wp.clamp(int(wp.floor((hi[0] + 1.0) / h + 0.01)), 0, grid - 1)
+                y0 = wp.clamp(int(wp.floor((lo[1] + 1.0) / h - 0.01)), 0, grid - 1)
+                y1 = wp.clamp(int(wp.floor((hi[1] + 1.0) / h + 0.01)), 0, grid - 1)
                 # A cell's ray hits the triangle when its direction lies in the cone of the three corners: on the
                 # inner side of each edge's plane through the origin. The planes' normals, turned into the disk's
                 # frame once, make each cell's test three dot products.

@@ -137,19 +137,25 @@ def report(samples: collections.Counter, obj: str, top: int) -> None:
     starts = [start for start, _ in functions]
     by_function = collections.Counter()
     by_line = collections.Counter()
+    # Which compiled function each line's samples fell in (a @wp.func may be inlined into several, or not at all).
+    line_function = collections.defaultdict(collections.Counter)
     for offset, count in inside.items():
-        by_function[functions[bisect.bisect_right(starts, offset) - 1][1]] += count
+        function = functions[bisect.bisect_right(starts, offset) - 1][1]
+        by_function[function] += count
         by_line[lines.get(offset)] += count
+        line_function[lines.get(offset)][function] += count
     source = SOURCE.read_text().splitlines()
     mapped = sum(inside.values())
     print(f"{total} samples, {mapped} ({mapped / total:.0%}) in warp_ao.kernels.occlusion\n")
     print("share  function")
-    for name, count in by_function.most_common(8):
-        print(f"{count / total:5.1%}  {name}")
-    print(f"\nshare  line  ({SOURCE.relative_to(REPO)})")
+    for k, (name, count) in enumerate(by_function.most_common(8)):
+        print(f"{count / total:5.1%}  f{k}  {name}")
+    names = {name: f"f{k}" for k, (name, _) in enumerate(by_function.most_common())}
+    print(f"\nshare  line  fn  ({SOURCE.relative_to(REPO)}; fn: the function most of the line's samples fell in)")
     for line, count in by_line.most_common(top):
         text = source[line - 1].strip() if line and 0 < line <= len(source) else "(no source line)"
-        print(f"{count / total:5.1%}  {line or '-':>4}  {text[:100]}")
+        function = names[line_function[line].most_common(1)[0][0]]
+        print(f"{count / total:5.1%}  {line or '-':>4}  {function:>3}  {text[:100]}")
 
 
 def main(argv: list[str] | None = None) -> int:

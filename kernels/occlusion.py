@@ -254,18 +254,6 @@ def triangle_winding(qa: wp.vec3, qb: wp.vec3, qc: wp.vec3):
 
 
 @wp.func
-def bilinear_share(corner: int, fx: float, fy: float):
-    """Bilinear weight of corner 0..3 ((0,0), (1,0), (0,1), (1,1)) for fractional offsets fx, fy."""
-    wx = 1.0 - fx
-    if corner % 2 == 1:
-        wx = fx
-    wy = 1.0 - fy
-    if corner / 2 == 1:
-        wy = fy
-    return wx * wy
-
-
-@wp.func
 def axis_extremes(e1: wp.vec3, e2: wp.vec3, cos_span: float, sin_span: float, axis: wp.vec3, low: float, high: float):
     """Extend [low, high] by the range of dot(w, axis) over the arc w = cos(f) e1 + sin(f) e2, f in [0, span].
 
@@ -436,6 +424,7 @@ def microbuffer_pass_kernel(
     refine_squared: float,
     max_solid_angle: float,
     near_squared: float,
+    near_reach_squared: float,
     isotropic: float,
     moment_share: float,
     ray_offset: float,
@@ -527,7 +516,8 @@ def microbuffer_pass_kernel(
             # Too close for the group's footprint: descend into its children (the next node in preorder).
             node = node + 1
             continue
-        near = leaf and node != me and (r2 < near_squared * rad * rad or r2 < reach * reach)
+        # Close in disk radii, or in reach: a long or bent element is a poor disk further out than a compact one.
+        near = leaf and node != me and (r2 < near_squared * rad * rad or r2 < near_reach_squared * reach * reach)
         if near:
             # Near field: the exact triangles of a close element, through each cell's rays (see cell_samples).
             emitter = node_vertex[node]
@@ -659,48 +649,51 @@ def microbuffer_pass_kernel(
                 # A disk sits at the centroid of the area it stands for (a boundary vertex's lies inside the sheet).
                 d = d + node_centroid_offset[node]
                 r2 = wp.dot(d, d)
-            r = wp.sqrt(r2)
-            v = d / r
+            inverse_r = 1.0 / wp.sqrt(r2)
+            v = d * inverse_r
             cos_r = wp.dot(n, v)
-            # Projected area of the side that can be seen from here. A closed part is seen once, through the
-            # surface that shows the receiver its back (its front surface hides the same directions); an open sheet
-            # shows either side.
-            projected = node_projected_area(
-                node_area, node_flux, node_moment, node, leaf, node_side[node], v, isotropic, moment_share
-            )
-            # Footprint in the unit disk of the tangent plane (Nusselt's analogue): solid angle times cos_r, so
-            # equal areas of the disk are equal shares of the cosine-weighted hemisphere.
-            sin_max = wp.min(rad / r, 1.0)
+            sin_max = wp.min(rad * inverse_r, 1.0)
             if cos_r > -sin_max:
+                # Projected area of the side that can be seen from here. A closed part is seen once, through the
+                # surface that shows the receiver its back (its front surface hides the same directions); an open
+                # sheet shows either side.
+                projected = node_projected_area(
+                    node_area, node_flux, node_moment, node, leaf, node_side[node], v, isotropic, moment_share
+                )
+                # Footprint in the unit disk of the tangent plane (Nusselt's analogue): solid angle times cos_r, so
+                # equal areas of the disk are equal shares of the cosine-weighted hemisphere.
                 footprint = wp.min(projected * wp.max(cos_r, 0.0) / r2, wp.pi)
                 cx_f = wp.dot(v, tx)
                 cy_f = wp.dot(v, ty)
-                rho = wp.sqrt(footprint / wp.pi)
-                if rho < 0.5 * h:
-                    # Smaller than a cell: share it bilinearly among the four nearest cells (binning it into one
-                    # would leave aliased holes between the cells that many small footprints happen to miss).
+                if footprint < 0.25 * wp.pi * h * h:
+                    # Smaller than a cell (radius under half a cell): share it bilinearly among the four nearest
+                    # cells (binning it into one would leave aliased holes between the cells that many small
+                    # footprints happen to miss).
                     gx = (cx_f + 1.0) / h - 0.5
                     gy = (cy_f + 1.0) / h - 0.5
                     ix = int(wp.floor(gx))
                     iy = int(wp.floor(gy))
                     fx = gx - float(ix)
                     fy = gy - float(iy)
+                    x0 = wp.clamp(ix, 0, grid - 1)
+                    x1 = wp.clamp(ix + 1, 0, grid - 1)
+                    y0 = wp.clamp(iy, 0, grid - 1) * grid
+                    y1 = wp.clamp(iy + 1, 0, grid - 1) * grid
+                    corners = wp.vec4i(y0 + x0, y0 + x1, y1 + x0, y1 + x1)
+                    shares = wp.vec4((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
                     share_sum = float(0.0)
                     for corner in range(4):
-                        jx = wp.clamp(ix + corner % 2, 0, grid - 1)
-                        jy = wp.clamp(iy + corner / 2, 0, grid - 1)
-                        if cell_weight[jy * grid + jx] > 0.0:
-                            share_sum += bilinear_share(corner, fx, fy)
+                        if cell_weight[corners[corner]] > 0.0:
+                            share_sum += shares[corner]
                     if share_sum > 0.0:
+                        scale = footprint / (wp.pi * share_sum)
                         for corner in range(4):
-                            jx = wp.clamp(ix + corner % 2, 0, grid - 1)
-                            jy = wp.clamp(iy + corner / 2, 0, grid - 1)
-                            cell = jy * grid + jx
-                            if cell_weight[cell] > 0.0:
+                            cell = corners[corner]
+                            weight = cell_weight[cell]
+                            if weight > 0.0:
                                 # Divided by the cell's own share of the disk: rim cells are only partly inside.
-                                share = bilinear_share(corner, fx, fy) / share_sum
                                 before = cover[cell]
-                                cover[cell] = before + share * footprint / (wp.pi * cell_weight[cell])
+                                cover[cell] = before + shares[corner] * scale / weight
                                 if before < 1.0 and cover[cell] >= 1.0:
                                     full += 1
                 else:
@@ -747,7 +740,7 @@ def microbuffer_pass_kernel(
         node = skip
     visible = float(0.0)
     weight_sum = float(0.0)
-    bent = wp.vec3(0.0)
+    local_bent = wp.vec3(0.0)
     for cell in range(grid * grid):
         open_share = cell_weight[cell] * (1.0 - wp.min(cover[cell], 1.0))
         mask = blocked[cell]
@@ -772,10 +765,11 @@ def microbuffer_pass_kernel(
                 open_share = 0.0
         visible += open_share
         weight_sum += cell_weight[cell]
-        cp = cell_point[cell]
-        bent += open_share * (cp[0] * tx + cp[1] * ty + cp[2] * n)
+        # Summed in the disk's frame, turned into world space once.
+        local_bent += open_share * cell_point[cell]
     # (Inside another closed part the buffer's far footprints would leave a few per cent of gaps: the fade closes them.)
     accessibility[i] = wp.clamp(visible / weight_sum, 0.0, 1.0) * (1.0 - buried)
+    bent = local_bent[0] * tx + local_bent[1] * ty + local_bent[2] * n
     length = wp.length(bent)
     if length > 0.0:
         bent_normal[i] = bent / length
@@ -1084,6 +1078,7 @@ def microbuffer_pass(
     refine: float,
     near_field: float,
     ray_offset: float,
+    near_reach: float = 1.0,
     max_solid_angle: float = 1.0e30,
     isotropic: float = 0.25,
     moment_share: float = 0.66,
@@ -1143,6 +1138,8 @@ def microbuffer_pass(
         max_solid_angle: Also descend into a group whose area over squared distance exceeds this (steradians).
         near_field: Rasterise the exact triangles of elements closer than this many disk radii.
         ray_offset: Near-field rays start this far above the receiver (world units), like the ray tracer's.
+        near_reach: Also rasterise them within this many times their ``node_reach``; at least 1 (a triangle is left
+            to a corner element whose reach holds the receiver, which must then be near).
         isotropic: Projected share of the part of an element's area whose normals cancel (a convex blob shows a
             quarter of its area from every direction).
         moment_share: Share of the gap between ``|flux . v|`` and ``sqrt(area * v . moment . v)`` that a group's
@@ -1163,6 +1160,8 @@ def microbuffer_pass(
     """
     if not 1 <= resolution * resolution <= MAX_CELLS:
         raise ValueError(f"microbuffer resolution must be 1 to 16, got {resolution}")
+    if not near_reach >= 1.0:
+        raise ValueError(f"near_reach must be at least 1, got {near_reach}")
     low, high = buried if buried is not None else (1.0e30, 2.0e30)
     if receiver_count is None:
         receiver_count = receiver_node.shape[0] - receiver_start
@@ -1200,6 +1199,7 @@ def microbuffer_pass(
             float(min(refine * refine, 3.0e38)),
             float(max_solid_angle),
             float(min(near_field * near_field, 3.0e38)),
+            float(near_reach * near_reach),
             float(isotropic),
             float(moment_share),
             float(ray_offset),

@@ -71,6 +71,13 @@ MOMENT_SHARE = 0.66
 ``sqrt(3) / 2`` would make a lone sphere exact; 0.66 is fitted to the failure scenes' ray-traced references (larger
 shares over-occlude: 0.8 raises the mean error on 6 of 9 scenes)."""
 
+NEAR_REACH = 1.5
+"""Microbuffer near field: an element also rasterises its exact triangles for receivers within this many times its
+reach (the radius that covers its triangles), besides ``DiskSettings.near_field`` disk radii. On a compact element
+the two agree (its reach is about 2.6 disk radii); an irregular one (a coarse mesh's long triangles, up to 5 disk
+radii and more) is a poor disk well beyond 4 of its radii. Measured: RiggedFigure's mean error 0.0052 -> 0.0044,
+coarse tessellation 0.0035 -> 0.0031, the other scenes within 0.0001."""
+
 MAX_RESOLUTION = 16
 """Largest microbuffer: 16 x 16 cells over the unit disk (about 200 inside it)."""
 
@@ -103,7 +110,8 @@ class DiskSettings:
             own part (a fold) fades as well (:data:`SELF_BURIAL_GATE`); its element keeps emitting.
         near_field: Elements closer than this many disk radii shadow with their exact triangles: rasterised through
             each cell's rays (microbuffer, see ``elevation_step``), or as horizon-clipped form factors (sum;
-            Hoberock & Jia's near field); 0 keeps disks everywhere.
+            Hoberock & Jia's near field). With the sum, 0 keeps disks everywhere; the microbuffer rasterises an
+            element's triangles within :data:`NEAR_REACH` times its reach whatever this is.
         elevation_step: Microbuffer near field: a cell whose directions span more than this in sine of elevation
             (towards the rim; the outermost reach from the horizon to 0.48) gets one ray per step of its span
             instead of one ray through its centroid, which misses occluders near the horizon; ``math.inf`` gives
@@ -462,6 +470,7 @@ class DiskOcclusion:
                 max_solid_angle=min(self.settings.max_solid_angle, 1.0e30),
                 near_field=self.settings.near_field,
                 ray_offset=self.ray_offset,
+                near_reach=NEAR_REACH,
                 isotropic=ISOTROPIC,
                 moment_share=MOMENT_SHARE,
                 buried=BURIED_WINDING if self.settings.buried else None,

@@ -6,6 +6,7 @@ area, ``n_e``/``n_r`` the emitter/receiver normals. An emitter whose normal poin
 """
 
 import functools
+import math
 
 import numpy as np
 import warp as wp
@@ -420,6 +421,7 @@ def microbuffer_pass_kernel(
     cell_point: wp.array(dtype=wp.vec3),
     cell_sample_start: wp.array(dtype=wp.int32),
     cell_sample: wp.array(dtype=wp.vec3),
+    cell_cone: wp.array(dtype=wp.vec4),
     grid: wp.int32,
     refine_squared: float,
     max_solid_angle: float,
@@ -616,6 +618,16 @@ def microbuffer_pass_kernel(
                     lab = wp.vec3(wp.dot(nab, tx), wp.dot(nab, ty), wp.dot(nab, n))
                     lbc = wp.vec3(wp.dot(nbc, tx), wp.dot(nbc, ty), wp.dot(nbc, n))
                     lca = wp.vec3(wp.dot(nca, tx), wp.dot(nca, ty), wp.dot(nca, n))
+                    # Unit plane normals for the cells' cones: a cell whose rays all lie on one side of a plane
+                    # needs no test per ray.
+                    plane_scale = wp.length(lab) * wp.length(lbc) * wp.length(lca)
+                    uab = lab
+                    ubc = lbc
+                    uca = lca
+                    if plane_scale > 0.0:
+                        uab = wp.normalize(lab)
+                        ubc = wp.normalize(lbc)
+                        uca = wp.normalize(lca)
                     for cy in range(y0, y1 + 1):
                         for cx in range(x0, x1 + 1):
                             cell = cy * grid + cx
@@ -627,12 +639,27 @@ def microbuffer_pass_kernel(
                                 if front:
                                     skip_mask = mask
                                 hits = int(0)
-                                for k in range(count):
-                                    bit = 1 << k
-                                    if (skip_mask & bit) == 0:
-                                        cp = cell_sample[first_sample + k]
-                                        if wp.dot(cp, lab) >= 0.0 and wp.dot(cp, lbc) >= 0.0 and wp.dot(cp, lca) >= 0.0:
-                                            hits = hits | bit
+                                test = bool(True)
+                                if count > 1 and plane_scale > 0.0:
+                                    cone = cell_cone[cell]
+                                    axis = wp.vec3(cone[0], cone[1], cone[2])
+                                    least = wp.min(wp.dot(axis, uab), wp.min(wp.dot(axis, ubc), wp.dot(axis, uca)))
+                                    if least < -cone[3]:
+                                        test = False
+                                    elif least > cone[3]:
+                                        hits = ((1 << count) - 1) & ~skip_mask
+                                        test = False
+                                if test:
+                                    for k in range(count):
+                                        bit = 1 << k
+                                        if (skip_mask & bit) == 0:
+                                            cp = cell_sample[first_sample + k]
+                                            if (
+                                                wp.dot(cp, lab) >= 0.0
+                                                and wp.dot(cp, lbc) >= 0.0
+                                                and wp.dot(cp, lca) >= 0.0
+                                            ):
+                                                hits = hits | bit
                                 if hits != 0:
                                     if front:
                                         front_blocked[cell] = front_blocked[cell] | hits
@@ -1071,6 +1098,7 @@ def microbuffer_pass(
     cell_point,
     cell_sample_start,
     cell_sample,
+    cell_cone,
     accessibility,
     bent_normal,
     *,
@@ -1130,6 +1158,9 @@ def microbuffer_pass(
             shape [resolution * resolution].
         cell_sample_start, cell_sample: Near-field rays of each cell, from :func:`cell_samples`: int32, shape
             [resolution * resolution + 1], and vec3, shape [ray_count] (at most MAX_CELL_SAMPLES per cell).
+        cell_cone: A cone about each cell's rays, from :func:`cell_cones`: unit axis and the sine of its half-angle,
+            vec4, shape [resolution * resolution]. A near triangle whose three edge planes hold a cell's whole cone
+            on one side blocks all or none of its rays without a test per ray.
         accessibility: Output per-receiver accessibility in [0, 1], float32, shape [receiver_count].
         bent_normal: Output per-receiver unit bent normal (mean open direction, world space), vec3,
             shape [receiver_count].
@@ -1195,6 +1226,7 @@ def microbuffer_pass(
             cell_point,
             cell_sample_start,
             cell_sample,
+            cell_cone,
             int(resolution),
             float(min(refine * refine, 3.0e38)),
             float(max_solid_angle),
@@ -1472,6 +1504,35 @@ def cell_samples(resolution: int, elevation_step: float, *, supersample: int = 1
     start.flags.writeable = False
     rays.flags.writeable = False
     return start, rays
+
+
+@functools.lru_cache(maxsize=16)
+def cell_cones(resolution: int, elevation_step: float) -> np.ndarray:
+    """A cone that holds every near-field ray of each cell (:func:`cell_samples`).
+
+    Args:
+        resolution: Cells per side.
+        elevation_step: As in :func:`cell_samples`.
+
+    Returns:
+        Per cell, the unit axis of the cone (the normalised mean of its rays; zero for cells outside the disk) and
+        the sine of its half-angle (the widest angle from the axis to a ray, plus 1e-4 so that float32 rounding in
+        the kernels cannot leave a ray outside), float32, shape [resolution^2, 4]; read-only.
+    """
+    start, rays = cell_samples(resolution, elevation_step)
+    cones = np.zeros((resolution * resolution, 4), dtype=np.float64)
+    for cell in range(resolution * resolution):
+        own = rays[start[cell] : start[cell + 1]].astype(np.float64)
+        if len(own) == 0:
+            continue
+        axis = own.sum(axis=0)
+        axis /= np.linalg.norm(axis)
+        cos_widest = float(np.clip((own @ axis).min(), -1.0, 1.0))
+        cones[cell, :3] = axis
+        cones[cell, 3] = math.sqrt(max(0.0, 1.0 - cos_widest * cos_widest)) + 1.0e-4
+    cones = cones.astype(np.float32)
+    cones.flags.writeable = False
+    return cones
 
 
 def _cell_supersamples(resolution: int, supersample: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -629,6 +629,31 @@ def test_cell_samples_cover_their_cells():
     assert counts.max() == 3 and counts.sum() > (weight > 0).sum()
 
 
+@pytest.mark.parametrize("elevation_step", [0.2, 0.05])
+def test_cell_cones_classify_planes_as_their_rays_do(elevation_step):
+    """A cell's cone holds all its rays, so a plane that leaves the cone on one side leaves every ray there: the
+    kernel's shortcut agrees with the per-ray test for 2,000 random planes through the origin."""
+    resolution = 16
+    start, rays = occlusion_kernels.cell_samples(resolution, elevation_step)
+    cones = occlusion_kernels.cell_cones(resolution, elevation_step)
+    rng = np.random.default_rng(11)
+    planes = rng.normal(size=(2000, 3))
+    planes /= np.linalg.norm(planes, axis=1, keepdims=True)
+    decided = 0
+    for cell in np.flatnonzero(np.diff(start) > 0):
+        own = rays[start[cell] : start[cell + 1]]
+        axis, sine = cones[cell, :3], cones[cell, 3]
+        np.testing.assert_allclose(np.linalg.norm(axis), 1.0, atol=1e-6)
+        # Every ray within the half-angle (its cosine at least that of the half-angle).
+        assert np.all(own @ axis >= np.sqrt(1.0 - min(sine, 1.0) ** 2) - 1e-6)
+        side = planes @ axis
+        ray_in = (own @ planes.T) >= 0.0  # [ray, plane]
+        assert np.all(ray_in[:, side > sine]), "a plane past the cone holds every ray"
+        assert not np.any(ray_in[:, side < -sine]), "a plane short of the cone holds none"
+        decided += np.count_nonzero(np.abs(side) > sine)
+    assert decided > 0.8 * 2000 * np.count_nonzero(np.diff(start) > 0), "most planes miss most cones"
+
+
 def ring_wall(elevation, *, segments=64):
     """A receiver at the centre of a small ground patch inside an open ring wall of radius 1 whose top is seen at
     ``elevation`` (radians) above the horizon. Returns points, triangles, mesh starts and the receiver index."""

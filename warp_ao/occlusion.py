@@ -250,6 +250,9 @@ class DiskOcclusion:
             )
             self._cell_sample_start = wp.array(sample_start, dtype=wp.int32)
             self._cell_sample = wp.array(sample_point, dtype=wp.vec3)
+            self._cell_cone = wp.array(
+                occlusion_kernels.cell_cones(self.settings.resolution, self.settings.elevation_step), dtype=wp.vec4
+            )
             self._disk_cells = int(np.count_nonzero(cell_weight > 0.0))
             self.node_position = wp.zeros(node_count, dtype=wp.vec3)
             self.node_normal = wp.zeros(node_count, dtype=wp.vec3)
@@ -463,6 +466,7 @@ class DiskOcclusion:
                 self._cell_point,
                 self._cell_sample_start,
                 self._cell_sample,
+                self._cell_cone,
                 self._accessibility,
                 self._bent,
                 resolution=self.settings.resolution,

@@ -157,8 +157,9 @@ def test_arm_beside_a_torso_is_not_shadowed_twice():
     facing = ids[(normal[ids, 0] < -0.7) & (points[ids, 1] > 1.0) & (points[ids, 1] < 1.35)]
     assert len(facing) > 40 and ray[facing].mean() < 0.3, "the strip faces the torso across the gap"
     error = disk[facing] - ray[facing]
-    # Measured: mean -0.008, mean abs 0.0079, at most 0.018 (the rays' own noise here is about 0.004); 0.0074 before
-    # groups took their projected area from the second moment of their normals.
+    # Measured: mean -0.006, mean abs 0.0058, at most 0.013 (the rays' own noise here is about 0.004); 0.0079 before
+    # the near field reached 1.5 element reaches and rim cells got 996 rays, 0.0074 before groups took their
+    # projected area from the second moment of their normals.
     assert np.abs(error).mean() < 0.010, f"mean abs error {np.abs(error).mean():.4f} on the facing strip"
     assert np.abs(error).max() < 0.025, f"max abs error {np.abs(error).max():.4f} on the facing strip"
 

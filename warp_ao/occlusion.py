@@ -132,7 +132,7 @@ class DiskSettings:
     near_field: float = 4.0
     combine: str = "last"
     max_solid_angle: float = 0.1
-    elevation_step: float = 0.2
+    elevation_step: float = 0.05
 
     def updated(self, **options) -> DiskSettings:
         """A copy with the options that are not None replaced, validated."""

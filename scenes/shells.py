@@ -111,7 +111,12 @@ def write_shells(path: str | Path, *, frames: int | None = None, detail: float =
     visor = open_tube((0.0, 1.6, 0.0), (0.0, 1.68, 0.0), 0.125, segments=_n(24, detail, 8), rings=_n(3, detail, 1))
     # Keep the front third of the tube: an open partial cylinder in front of the face.
     rigid_mesh("Visor", _keep_faces(visor, lambda c: c[:, 2] > 0.06), "head")
-    hose = open_tube((0.08, 1.35, -0.14), (0.1, 0.95, -0.14), 0.02, segments=_n(8, detail, 5), rings=_n(12, detail, 3))
+    # The hose runs through the back plate, its axis 5 mm behind the plate's back face (z = -0.14): on the face
+    # itself its side seams would lie exactly in that plane, where accessibility is ill-posed (float32 rounding of
+    # the skinned points decides which side a vertex is on; the references flipped 0.46 <-> 0.09 between frames).
+    hose = open_tube(
+        (0.08, 1.35, -0.145), (0.1, 0.95, -0.145), 0.02, segments=_n(8, detail, 5), rings=_n(12, detail, 3)
+    )
     ji, jw = blend_weights(1.35 - hose[0][:, 1], [j("chest"), j("spine"), j("pelvis")], (0.12, 0.3), 0.05)
     skinned["Hose"] = dict(mesh=hose, joint_indices=ji, joint_weights=jw)
     for side, x in (("L", 1.0), ("R", -1.0)):

@@ -255,23 +255,24 @@ def triangle_winding(qa: wp.vec3, qb: wp.vec3, qc: wp.vec3):
 
 
 @wp.func
-def axis_extremes(e1: wp.vec3, e2: wp.vec3, cos_span: float, sin_span: float, axis: wp.vec3, low: float, high: float):
-    """Extend [low, high] by the range of dot(w, axis) over the arc w = cos(f) e1 + sin(f) e2, f in [0, span].
+def axis_extremes(
+    a: float, end: float, along: float, c: float, length_squared: float, axis_low: float, axis_high: float
+):
+    """Extend [low, high] by the range of dot(w, axis) over the great-circle arc w from u0 to u1.
 
-    ``dot(w, axis) = a cos f + b sin f`` peaks at the angle of (a, b) and dips opposite; each counts when that angle
-    lies within the arc, which sign tests against (cos span, sin span) decide without trigonometry.
+    ``a`` and ``end`` are dot(u0, axis) and dot(u1, axis); ``along`` is dot(p, axis) for ``p = u1 - c u0`` (``c =
+    dot(u0, u1)``, ``length_squared = |p|^2``). Along the arc ``dot(w, axis) = a cos f + b sin f`` with ``b =
+    along / |p|``; it peaks at the angle of (a, b) and dips opposite, and each counts when that angle lies within
+    the arc (cos span = c, sin span = |p|), which sign tests decide without a square root (the peak's value needs
+    one, only when it counts).
     """
-    a = wp.dot(e1, axis)
-    b = wp.dot(e2, axis)
-    end = cos_span * a + sin_span * b
-    low = wp.min(low, wp.min(a, end))
-    high = wp.max(high, wp.max(a, end))
-    if sin_span > 0.0:
-        amplitude = wp.sqrt(a * a + b * b)
-        if b >= 0.0 and a * sin_span - b * cos_span >= 0.0:
-            high = wp.max(high, amplitude)
-        if b <= 0.0 and b * cos_span - a * sin_span >= 0.0:
-            low = wp.min(low, -amplitude)
+    low = wp.min(axis_low, wp.min(a, end))
+    high = wp.max(axis_high, wp.max(a, end))
+    if length_squared > 1.0e-18:
+        if along >= 0.0 and a * length_squared - along * c >= 0.0:
+            high = wp.max(high, wp.sqrt(a * a + along * along / length_squared))
+        if along <= 0.0 and along * c - a * length_squared >= 0.0:
+            low = wp.min(low, -wp.sqrt(a * a + along * along / length_squared))
     return wp.vec2(low, high)
 
 
@@ -280,18 +281,13 @@ def arc_bounds(u0: wp.vec3, u1: wp.vec3, tx: wp.vec3, ty: wp.vec3, bounds: wp.ve
     """Extend (xmin, xmax, ymin, ymax) by the great-circle arc from u0 to u1 (unit vectors)."""
     c = wp.dot(u0, u1)
     perpendicular = u1 - c * u0
-    length = wp.length(perpendicular)
-    e2 = wp.vec3(0.0)
-    cos_span = float(1.0)
-    sin_span = float(0.0)
-    if length > 1.0e-9:
-        e2 = perpendicular / length
-        # The arc's angle, as (cos, sin): c and the perpendicular's length, renormalised.
-        norm = wp.sqrt(c * c + length * length)
-        cos_span = c / norm
-        sin_span = length / norm
-    x = axis_extremes(u0, e2, cos_span, sin_span, tx, bounds[0], bounds[1])
-    y = axis_extremes(u0, e2, cos_span, sin_span, ty, bounds[2], bounds[3])
+    length_squared = wp.dot(perpendicular, perpendicular)
+    x = axis_extremes(
+        wp.dot(u0, tx), wp.dot(u1, tx), wp.dot(perpendicular, tx), c, length_squared, bounds[0], bounds[1]
+    )
+    y = axis_extremes(
+        wp.dot(u0, ty), wp.dot(u1, ty), wp.dot(perpendicular, ty), c, length_squared, bounds[2], bounds[3]
+    )
     return wp.vec4(x[0], x[1], y[0], y[1])
 
 

@@ -34,6 +34,49 @@ def triangle_form_factor_probe_kernel(corners: wp.array(dtype=wp.vec3), normal: 
     )
 
 
+@wp.kernel
+def arc_bounds_probe_kernel(start: wp.array(dtype=wp.vec3), end: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec4)):
+    t = wp.tid()
+    out[t] = occlusion_kernels.arc_bounds(
+        start[t], end[t], wp.vec3(1.0, 0.0, 0.0), wp.vec3(0.0, 1.0, 0.0), wp.vec4(1.0e9, -1.0e9, 1.0e9, -1.0e9)
+    )
+
+
+def test_arc_bounds_hold_the_arc_tightly():
+    """The near field's cell range: the x and y range of a great-circle arc (the shorter way from u0 to u1) against
+    4,001 points along it, for 500 random arcs of the upper hemisphere and a few degenerate ones."""
+    rng = np.random.default_rng(5)
+    u = rng.normal(size=(1000, 3))
+    u[:, 2] = np.abs(u[:, 2])
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u0, u1 = u[:500], u[500:]
+    # A point arc, a horizon arc through a peak of x, and an arc a hair long.
+    u0 = np.vstack([u0, [0.6, 0.0, 0.8], [0.6, -0.8, 0.0], [0.0, 0.0, 1.0]])
+    u1 = np.vstack([u1, [0.6, 0.0, 0.8], [0.6, 0.8, 0.0], [1.0e-4, 0.0, 1.0]])
+    u1 /= np.linalg.norm(u1, axis=1, keepdims=True)
+    out = wp.zeros(len(u0), dtype=wp.vec4)
+    wp.launch(
+        arc_bounds_probe_kernel,
+        dim=len(u0),
+        inputs=[wp.array(u0.astype(np.float32), dtype=wp.vec3), wp.array(u1.astype(np.float32), dtype=wp.vec3)],
+        outputs=[out],
+    )
+    got = out.numpy()
+    angle = np.arccos(np.clip(np.einsum("ij,ij->i", u0, u1), -1.0, 1.0))
+    f = np.linspace(0.0, 1.0, 4001)[None, :, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sine = np.sin(angle)[:, None, None]
+        w = np.where(
+            sine > 1e-12,
+            (np.sin((1.0 - f) * angle[:, None, None]) * u0[:, None] + np.sin(f * angle[:, None, None]) * u1[:, None])
+            / np.where(sine > 1e-12, sine, 1.0),
+            u0[:, None] + 0.0 * f,
+        )
+    expected = np.stack([w[..., 0].min(1), w[..., 0].max(1), w[..., 1].min(1), w[..., 1].max(1)], axis=1)
+    np.testing.assert_allclose(got, expected, atol=2e-6, err_msg="the arc's x and y range")
+    assert got[-2, 1] == pytest.approx(1.0, abs=1e-6), "a horizon arc through +x peaks at x = 1 between its ends"
+
+
 def triangle_form_factors(corners, normal=(0.0, 0.0, 1.0)):
     corners = wp.array(np.asarray(corners, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3)
     out = wp.zeros(corners.shape[0] // 3, dtype=float)

@@ -9,6 +9,7 @@ import warp as wp
 from warp_ao.kernels import occlusion as occlusion_kernels
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
 from warp_ao.scene import triangulate
+from warp_ao.scenes.failures import open_tube
 from warp_ao.topology import open_vertex_mask, weld_vertices
 
 
@@ -240,20 +241,11 @@ def test_element_vector_area_folds_at_creases():
 
 
 def tube(radius=0.5, length=2.0, segments=64, rows=8):
-    """An open cylinder about the z axis with outward, right-handed triangles: points, triangles."""
-    angle = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
-    z = np.linspace(-length / 2, length / 2, rows + 1)
-    points = np.stack(
-        [np.tile(radius * np.cos(angle), rows + 1), np.tile(radius * np.sin(angle), rows + 1), np.repeat(z, segments)],
-        axis=1,
+    """An open cylinder about the z axis with outward triangles (the failure scenes' open tube): points, triangles."""
+    points, counts, indices = open_tube(
+        (0.0, 0.0, -length / 2), (0.0, 0.0, length / 2), radius, segments=segments, rings=rows
     )
-    i = np.arange(segments)
-    j = (i + 1) % segments
-    tris = []
-    for row in range(rows):
-        a, b, c, d = row * segments + i, row * segments + j, (row + 1) * segments + j, (row + 1) * segments + i
-        tris += [np.stack([a, b, c], axis=1), np.stack([a, c, d], axis=1)]
-    return points.astype(np.float32), np.concatenate(tris).astype(np.int32)
+    return points, triangulate(counts, indices)
 
 
 def _triangle_normals(points, tris):

@@ -12,6 +12,10 @@ and the speed-up of each over ``--workers 1``. Every output is compared bit for 
 the machine). ``--cold`` runs each configuration with an empty Warp kernel cache (``WARP_CACHE_PATH``): the main
 process then compiles every kernel once, and each worker's report shows it compiled nothing (``compiled`` column).
 
+Before and after the bakes it also times two reference kernels (:mod:`warp_ao.kernels.calibration`) on one thread
+and on N at once: a latency-bound one (dependent chains) and a throughput-bound one (independent chains). What they
+gain from N threads bounds what a bake can gain here, and shows when the machine's cores share execution units.
+
 ``--memory`` instead bakes the demo for 10 and for 1,000 frames (1 worker, and N worker processes) and reports the
 peak resident memory of the baking process and of its largest worker process.
 
@@ -26,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import resource
 import statistics
@@ -100,6 +105,60 @@ def memory(args) -> int:
     return 0
 
 
+def host_scaling(workers: int, *, target_seconds: float = 0.3, rounds: int = 3) -> dict:
+    """Speed-up that ``workers`` threads give two reference kernels (:mod:`warp_ao.kernels.calibration`) here.
+
+    Each of ``workers`` launches (its own arrays, about ``target_seconds`` each) runs once after another and once
+    all at the same time, from a thread pool, best of ``rounds``: the ratio is what the machine adds per thread to
+    a latency-bound kernel (one dependent chain per item) and to a throughput-bound one (eight independent chains
+    per item). Where two "cores" are the hardware threads of one physical core, the first is near ``workers`` and
+    the second far below it.
+
+    Returns:
+        Per kernel kind: ``{"serial_s", "concurrent_s", "speedup", "steps"}``.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+    import warp as wp
+
+    from warp_ao.kernels.calibration import chain_launch
+
+    wp.config.log_level = wp.LOG_WARNING
+    items = 256
+    out = {}
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for kind in ("dependent", "independent"):
+            starts = [
+                wp.array(np.linspace(0.0, 1.0, items, dtype=np.float32) + k, dtype=wp.float32) for k in range(workers)
+            ]
+            results = [wp.zeros(items, dtype=wp.float32) for _ in range(workers)]
+            steps = 1000
+            chain_launch(kind, starts[0], results[0], steps=steps)  # compiles
+            while True:
+                start = time.perf_counter()
+                chain_launch(kind, starts[0], results[0], steps=steps)
+                elapsed = time.perf_counter() - start
+                if elapsed >= target_seconds / 4 or steps > 1 << 30:
+                    break
+                steps *= 4
+            steps = max(1, int(steps * target_seconds / max(elapsed, 1e-9)))
+            launches = [
+                chain_launch(kind, a, r, steps=steps, record_cmd=True) for a, r in zip(starts, results, strict=True)
+            ]
+            serial = concurrent = math.inf
+            for _ in range(rounds):
+                start = time.perf_counter()
+                for launch in launches:
+                    launch.launch()
+                serial = min(serial, time.perf_counter() - start)
+                start = time.perf_counter()
+                list(pool.map(lambda launch: launch.launch(), launches))
+                concurrent = min(concurrent, time.perf_counter() - start)
+            out[kind] = {"serial_s": serial, "concurrent_s": concurrent, "speedup": serial / concurrent, "steps": steps}
+    return out
+
+
 def identical(a: Path, b: Path) -> bool:
     import numpy as np
 
@@ -139,6 +198,13 @@ def main(argv: list[str] | None = None) -> int:
 
     from warp_ao.scenes.demo import write_demo
 
+    calibration = {w: host_scaling(w) for w in args.workers if w > 1}
+    for w, kinds in calibration.items():
+        print(
+            f"host: {w} threads run a latency-bound kernel {kinds['dependent']['speedup']:.2f}x and a "
+            f"throughput-bound kernel {kinds['independent']['speedup']:.2f}x as fast as one",
+            flush=True,
+        )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -197,8 +263,19 @@ def main(argv: list[str] | None = None) -> int:
             f"{base['process_seconds'] / row['process_seconds']:>7.2f}x {row['cpu_seconds']:>6.2f} {start:>14} "
             f"{len(row['compiled_in_workers']):>8}"
         )
+    # Again after the bakes: the machine's share of a second thread can change while they run (a virtual machine's
+    # two cores may land on one physical core for a while).
+    calibration_after = {w: host_scaling(w) for w in calibration}
+    for w, kinds in calibration.items():
+        after = calibration_after[w]
+        print(
+            f"\nHost calibration ({w} threads against 1, warp_ao.kernels.calibration), before / after the bakes: "
+            f"latency-bound kernel {kinds['dependent']['speedup']:.2f}x / {after['dependent']['speedup']:.2f}x, "
+            f"throughput-bound kernel {kinds['independent']['speedup']:.2f}x / {after['independent']['speedup']:.2f}x"
+        )
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+        out = {"host_calibration": {"before": calibration, "after": calibration_after}, "rows": rows}
+        args.json.write_text(json.dumps(out, indent=1))
     return 0
 
 

@@ -30,7 +30,7 @@ from warp_ao.hierarchy import build_hierarchy
 from warp_ao.kernels import elements as elements_kernels
 from warp_ao.kernels import hierarchy as hierarchy_kernels
 from warp_ao.kernels import occlusion as occlusion_kernels
-from warp_ao.parallel import default_workers, run_sharded
+from warp_ao.parallel import BalancedRanges, default_workers, run_sharded
 from warp_ao.scene import InputError
 from warp_ao.topology import surface_parts
 
@@ -316,9 +316,12 @@ class DiskOcclusion:
         for module in (elements_kernels, hierarchy_kernels, occlusion_kernels):
             wp.load_module(module, device=device)
         self._pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
-        # The microbuffer's packed launches (the walk, then the self-burial pass where there is one), by shard (first
-        # receiver, count).
-        self._recorded_microbuffer: dict[tuple[int, int], list[wp.Launch]] = {}
+        # The microbuffer's receivers, one contiguous range per thread, re-cut every frame to equal measured times;
+        # and each range's packed launches (the walk, then the self-burial pass where there is one), re-aimed at the
+        # range's receivers before each replay.
+        self._microbuffer_ranges = BalancedRanges(self._receiver_node.shape[0], self.workers)
+        self._microbuffer_pool = self._pool if wp.get_device(device).is_cpu else None
+        self._recorded_microbuffer: dict[int, list[wp.Launch]] = {}
 
     def _node_sides(self) -> np.ndarray:
         """Shadow-casting side of every node (``SIDE_*``), decided per welded connected part."""
@@ -503,18 +506,24 @@ class DiskOcclusion:
             )
 
         def launch(first: int, n: int) -> None:
-            # Every argument stays the same from frame to frame (the arrays are refilled in place), so each shard's
-            # launches are packed on the first frame and replayed: packing 40 arguments costs about 60 us of Python.
-            commands = self._recorded_microbuffer.get((first, n))
+            # Every other argument stays the same from frame to frame (the arrays are refilled in place), so each
+            # range's launches are packed on the first frame and replayed with the range's first receiver and count:
+            # packing 40 arguments costs about 60 us of Python.
+            commands = self._recorded_microbuffer.get(first_to_slot[first])
             if commands is None:
                 commands = [record(first, n)]
                 if self._self_burial:
                     commands.append(record_self_burial(first, n))
-                self._recorded_microbuffer[(first, n)] = commands
+                self._recorded_microbuffer[first_to_slot[first]] = commands
             for command in commands:
+                command.set_dim(n)
+                command.set_param_by_name("receiver_offset", first)
                 command.launch()
 
-        run_sharded(launch, self._receiver_node.shape[0], workers=self.workers, device=self.device, pool=self._pool)
+        if self._receiver_node.shape[0] == 0:
+            return
+        first_to_slot = {first: slot for slot, (first, _) in enumerate(self._microbuffer_ranges.ranges())}
+        self._microbuffer_ranges.run(launch, self._microbuffer_pool)
 
     def _pass(self, receiver_node, weight, weight_back, accessibility, bent, winding, normal_sign=1.0) -> None:
         count = receiver_node.shape[0]

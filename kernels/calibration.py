@@ -11,10 +11,15 @@ microbuffer is of the second kind, ray tracing closer to the first.
 * :func:`independent_chains_kernel`: eight such chains per item, interleaved (the core overlaps them).
 
 Both compute the closed form ``x_n = a^n x_0 + b (1 - a^n) / (1 - a)`` (float32 rounding aside), which the tests
-check. :func:`chain_launch` runs either over a range of items.
+check. :func:`chain_launch` runs either over a range of items; :func:`thread_scaling` times both on one thread and
+on several at once.
 """
 
 from __future__ import annotations
+
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warp as wp
@@ -95,3 +100,57 @@ def chain_closed_form(start, steps: int):
     a, b = float(np.float32(CHAIN_SCALE)), float(np.float32(CHAIN_STEP))
     power = a ** int(steps)
     return np.asarray(start, dtype=np.float64) * power + b * (1.0 - power) / (1.0 - a)
+
+
+def thread_scaling(workers: int, *, target_seconds: float = 0.3, rounds: int = 3, device: str = "cpu") -> dict:
+    """Speed-up that ``workers`` threads give each calibration kernel on this machine.
+
+    ``workers`` launches (each over its own arrays, about ``target_seconds`` long) run once after another and once
+    all at the same time from a thread pool, best of ``rounds``: the ratio is what the machine adds per thread to a
+    latency-bound kernel (``"dependent"``) and to a throughput-bound one (``"independent"``). Where two "cores" are
+    the hardware threads of one physical core, the first is near ``workers`` and the second far below it.
+
+    Args:
+        workers: Threads, at least 1.
+        target_seconds: Length of one launch; steps are scaled to it after a short trial.
+        rounds: Timed rounds (the fastest counts).
+        device: Warp device (a CPU).
+
+    Returns:
+        Per kernel kind: ``{"serial_s", "concurrent_s", "speedup", "steps"}`` (seconds of all launches in turn and
+        at once, their ratio, steps per chain).
+    """
+    items = 256
+    out = {}
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        for kind in ("dependent", "independent"):
+            starts = [
+                wp.array(np.linspace(0.0, 1.0, items, dtype=np.float32) + k, dtype=wp.float32, device=device)
+                for k in range(workers)
+            ]
+            results = [wp.zeros(items, dtype=wp.float32, device=device) for _ in range(workers)]
+            steps = 1000
+            chain_launch(kind, starts[0], results[0], steps=steps, device=device)  # compiles or loads
+            while True:
+                start = time.perf_counter()
+                chain_launch(kind, starts[0], results[0], steps=steps, device=device)
+                elapsed = time.perf_counter() - start
+                if elapsed >= target_seconds / 4 or steps > 1 << 30:
+                    break
+                steps *= 4
+            steps = max(1, int(steps * target_seconds / max(elapsed, 1e-9)))
+            launches = [
+                chain_launch(kind, a, r, steps=steps, device=device, record_cmd=True)
+                for a, r in zip(starts, results, strict=True)
+            ]
+            serial = concurrent = math.inf
+            for _ in range(rounds):
+                start = time.perf_counter()
+                for launch in launches:
+                    launch.launch()
+                serial = min(serial, time.perf_counter() - start)
+                start = time.perf_counter()
+                list(pool.map(lambda launch: launch.launch(), launches))
+                concurrent = min(concurrent, time.perf_counter() - start)
+            out[kind] = {"serial_s": serial, "concurrent_s": concurrent, "speedup": serial / concurrent, "steps": steps}
+    return out

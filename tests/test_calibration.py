@@ -1,18 +1,12 @@
-"""Host calibration kernels (warp_ao.kernels.calibration) and the workers tool's use of them."""
+"""Host calibration kernels (warp_ao.kernels.calibration): closed forms, and their timing on threads."""
 
 from __future__ import annotations
-
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import warp as wp
 
-from warp_ao.kernels.calibration import chain_closed_form, chain_launch
-
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "workers.py"
+from warp_ao.kernels.calibration import chain_closed_form, chain_launch, thread_scaling
 
 
 @pytest.mark.parametrize(
@@ -49,12 +43,8 @@ def test_unknown_kind_is_refused():
         chain_launch("sideways", start, wp.zeros(4, dtype=wp.float32), steps=1)
 
 
-def test_workers_tool_host_scaling():
-    spec = importlib.util.spec_from_file_location("workers_tool", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    scaling = module.host_scaling(2, target_seconds=0.02, rounds=1)
+def test_thread_scaling_reports_both_kernels():
+    scaling = thread_scaling(2, target_seconds=0.02, rounds=1)
     assert set(scaling) == {"dependent", "independent"}
     for row in scaling.values():
         assert row["steps"] >= 1

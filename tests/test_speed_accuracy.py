@@ -231,6 +231,15 @@ def test_reduced_sweep_errors(tool, reduced_sweep):
     for e in result.equal_error:
         assert e.disk_seconds > 0 and e.seconds > 0 and all(r.family == e.family for r in e.rows)
         np.testing.assert_allclose(e.error, getattr(defaults[0], e.metric), rtol=0, atol=0, err_msg="disk's error")
+    # The host calibration around the sweep: with several threads, both reference kernels timed before and after.
+    if result.workers > 1:
+        assert set(result.thread_scaling) == {"before", "after"}
+        for side in result.thread_scaling.values():
+            assert set(side) == {"dependent", "independent"}
+            assert all(math.isfinite(k["speedup"]) and k["speedup"] > 0 for k in side.values())
+        assert "Host calibration" in tool.markdown(result)
+    else:
+        assert result.thread_scaling == {}
 
 
 def test_embree_rows_repeat_the_warp_rows(reduced_sweep):

@@ -174,6 +174,9 @@ class Sweep:
     retime_rounds: int = 0
     machine: dict = field(default_factory=dict)
     """How busy the machine was during the sweep (see :func:`machine_usage`); empty where unknown."""
+    thread_scaling: dict = field(default_factory=dict)
+    """``{"before": ..., "after": ...}``: :func:`warp_ao.kernels.calibration.thread_scaling` with ``workers``
+    threads around the sweep; empty with one thread or when not measured."""
 
 
 METRICS = {"mean_abs": "mean error", "p95": "P95 error"}
@@ -651,6 +654,7 @@ def sweep(
     workers: int | None = None,
     throughput_samples: int | None = 64,
     retime: bool = True,
+    calibrate: bool = True,
     progress: Callable[[str], None] | None = None,
 ) -> Sweep:
     """Measure every configuration on a scene (see the module docstring).
@@ -676,6 +680,10 @@ def sweep(
             and with ``workers`` threads at this many rays per vertex on the first frame; None to skip.
         retime: Re-time the default disk configuration and the ray configurations its speed-ups at equal error
             are read from, interleaved, ``repeats`` rounds (the speed-ups then use those times).
+        calibrate: With more than one thread, time the host's reference kernels on one thread and on ``workers``
+            before and after the sweep (:func:`warp_ao.kernels.calibration.thread_scaling`, about 2 s each): how
+            much a second thread gives arithmetic-bound work such as the disk method's, against latency-bound work
+            such as ray tracing, when the sweep ran.
         progress: Called with a line after each configuration.
 
     Returns:
@@ -693,6 +701,11 @@ def sweep(
     workers = _workers(workers)
     if embree is None:
         embree = embree_available()
+    calibrated = calibrate and workers > 1
+    if calibrated:
+        from warp_ao.kernels.calibration import thread_scaling
+
+        scaling_before = thread_scaling(workers, target_seconds=0.15, rounds=2)
     load_before = os.getloadavg()
     snapshot = _cpu_snapshot()
     reader = StageReader(scene_path)
@@ -758,6 +771,11 @@ def sweep(
     if throughput_samples:
         throughput = measure_throughput(baker, poses[0], throughput_samples, workers, embree=embree)
     baker.close()
+    machine = machine_usage(snapshot, _cpu_snapshot())
+    load_after = os.getloadavg()
+    scaling = {}
+    if calibrated:
+        scaling = {"before": scaling_before, "after": thread_scaling(workers, target_seconds=0.15, rounds=2)}
     return Sweep(
         rows=rows,
         scene_name=Path(scene_path).name,
@@ -771,11 +789,12 @@ def sweep(
         repeats=repeats,
         reference_noise=reference_noise,
         load_before=load_before,
-        load_after=os.getloadavg(),
+        load_after=load_after,
         throughput=throughput,
         equal_error=speedups,
         retime_rounds=rounds,
-        machine=machine_usage(snapshot, _cpu_snapshot()),
+        machine=machine,
+        thread_scaling=scaling,
     )
 
 
@@ -878,6 +897,20 @@ def _machine_sentence(machine: dict) -> str:
     )
 
 
+def _scaling_sentence(scaling: dict, workers: int) -> str:
+    """The host calibration around the sweep, as a sentence (empty when not measured)."""
+    if not scaling:
+        return ""
+    b, a = scaling["before"], scaling["after"]
+    return (
+        f" Host calibration (warp_ao.kernels.calibration) before / after the sweep: {workers} threads ran a "
+        f"throughput-bound reference kernel {b['independent']['speedup']:.2f}x / {a['independent']['speedup']:.2f}x "
+        f"and a latency-bound one {b['dependent']['speedup']:.2f}x / {a['dependent']['speedup']:.2f}x as fast as one "
+        "thread (the disk method is arithmetic-bound, ray tracing nearer latency-bound: where the first figure is "
+        "low, the second thread adds less to the disk method's times than to the ray tracers')."
+    )
+
+
 def markdown(result: Sweep) -> str:
     """The report: setup, the table sorted by time with the Pareto front marked, equal-error speed-ups."""
     frames = ", ".join(f"{t:g}" for t in result.frames)
@@ -893,7 +926,9 @@ def markdown(result: Sweep) -> str:
         f"mean over frames. Error: against the reference, pooled over frames. The reference's own noise adds "
         f"about {result.reference_noise:.4f} to a mean absolute error (bound mean sqrt(2/pi a(1-a)/N)). "
         f"Load average (1/5/15 min) before {lb[0]:.2f}/{lb[1]:.2f}/{lb[2]:.2f}, after "
-        f"{la[0]:.2f}/{la[1]:.2f}/{la[2]:.2f} on {os.cpu_count()} cores." + _machine_sentence(result.machine),
+        f"{la[0]:.2f}/{la[1]:.2f}/{la[2]:.2f} on {os.cpu_count()} cores."
+        + _machine_sentence(result.machine)
+        + _scaling_sentence(result.thread_scaling, result.workers),
         "",
         "Disk settings: *microbuffer N* rasterises occluders into N x N cells per receiver, *sum* adds Bunnell's "
         "shadow terms over passes; *refine* descends into groups closer than that many bounding radii (*brute "

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import resource
 import statistics
@@ -105,60 +104,6 @@ def memory(args) -> int:
     return 0
 
 
-def host_scaling(workers: int, *, target_seconds: float = 0.3, rounds: int = 3) -> dict:
-    """Speed-up that ``workers`` threads give two reference kernels (:mod:`warp_ao.kernels.calibration`) here.
-
-    Each of ``workers`` launches (its own arrays, about ``target_seconds`` each) runs once after another and once
-    all at the same time, from a thread pool, best of ``rounds``: the ratio is what the machine adds per thread to
-    a latency-bound kernel (one dependent chain per item) and to a throughput-bound one (eight independent chains
-    per item). Where two "cores" are the hardware threads of one physical core, the first is near ``workers`` and
-    the second far below it.
-
-    Returns:
-        Per kernel kind: ``{"serial_s", "concurrent_s", "speedup", "steps"}``.
-    """
-    from concurrent.futures import ThreadPoolExecutor
-
-    import numpy as np
-    import warp as wp
-
-    from warp_ao.kernels.calibration import chain_launch
-
-    wp.config.log_level = wp.LOG_WARNING
-    items = 256
-    out = {}
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        for kind in ("dependent", "independent"):
-            starts = [
-                wp.array(np.linspace(0.0, 1.0, items, dtype=np.float32) + k, dtype=wp.float32) for k in range(workers)
-            ]
-            results = [wp.zeros(items, dtype=wp.float32) for _ in range(workers)]
-            steps = 1000
-            chain_launch(kind, starts[0], results[0], steps=steps)  # compiles
-            while True:
-                start = time.perf_counter()
-                chain_launch(kind, starts[0], results[0], steps=steps)
-                elapsed = time.perf_counter() - start
-                if elapsed >= target_seconds / 4 or steps > 1 << 30:
-                    break
-                steps *= 4
-            steps = max(1, int(steps * target_seconds / max(elapsed, 1e-9)))
-            launches = [
-                chain_launch(kind, a, r, steps=steps, record_cmd=True) for a, r in zip(starts, results, strict=True)
-            ]
-            serial = concurrent = math.inf
-            for _ in range(rounds):
-                start = time.perf_counter()
-                for launch in launches:
-                    launch.launch()
-                serial = min(serial, time.perf_counter() - start)
-                start = time.perf_counter()
-                list(pool.map(lambda launch: launch.launch(), launches))
-                concurrent = min(concurrent, time.perf_counter() - start)
-            out[kind] = {"serial_s": serial, "concurrent_s": concurrent, "speedup": serial / concurrent, "steps": steps}
-    return out
-
-
 def identical(a: Path, b: Path) -> bool:
     import numpy as np
 
@@ -196,9 +141,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.memory:
         return memory(args)
 
+    from warp_ao.kernels.calibration import thread_scaling
     from warp_ao.scenes.demo import write_demo
 
-    calibration = {w: host_scaling(w) for w in args.workers if w > 1}
+    calibration = {w: thread_scaling(w) for w in args.workers if w > 1}
     for w, kinds in calibration.items():
         print(
             f"host: {w} threads run a latency-bound kernel {kinds['dependent']['speedup']:.2f}x and a "
@@ -265,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     # Again after the bakes: the machine's share of a second thread can change while they run (a virtual machine's
     # two cores may land on one physical core for a while).
-    calibration_after = {w: host_scaling(w) for w in calibration}
+    calibration_after = {w: thread_scaling(w) for w in calibration}
     for w, kinds in calibration.items():
         after = calibration_after[w]
         print(

@@ -473,6 +473,26 @@ def test_threads_match_single_thread():
     np.testing.assert_array_equal(bent_one, bent_two)
 
 
+def test_recut_ranges_match_single_thread_frame_after_frame():
+    """Two threads re-cut their receiver ranges after every frame (by the last frame's times) and re-aim the recorded
+    launches: every frame still equals one thread's result bit for bit, whatever the cut."""
+    points, triangles, start = sphere_over_plane()
+    one = DiskOcclusion(triangles, points, start, workers=1)
+    two = DiskOcclusion(triangles, points, start, workers=2)
+    cuts = set()
+    for frame in range(5):
+        moved = points.copy()
+        moved[: start[1]] += np.array([0.04 * frame, -0.02 * frame, 0.01 * frame], dtype=np.float32)
+        expected, expected_bent = one.compute(moved)
+        got, bent = two.compute(moved)
+        np.testing.assert_array_equal(got, expected)
+        np.testing.assert_array_equal(bent, expected_bent)
+        cuts.add(tuple(two._microbuffer_ranges.ranges()))
+    ranges = two._microbuffer_ranges.ranges()
+    assert len(ranges) == 4 and ranges[0][0] == 0 and sum(n for _, n in ranges) == len(two.receivers)
+    assert len(cuts) > 1, "the sphere's receivers cost more than the ground's: the first even cut must move"
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_replayed_launches_see_each_new_pose(workers):
     """The microbuffer's launches are recorded on the first frame and replayed: a later frame's result equals that of

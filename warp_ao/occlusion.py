@@ -321,7 +321,7 @@ class DiskOcclusion:
         # range's receivers before each replay.
         self._microbuffer_ranges = BalancedRanges(self._receiver_node.shape[0], self.workers)
         self._microbuffer_pool = self._pool if wp.get_device(device).is_cpu else None
-        self._recorded_microbuffer: dict[int, list[wp.Launch]] = {}
+        self._recorded_microbuffer: dict[int, list] = {}  # slot: [launches, (first receiver, count) aimed at]
 
     def _node_sides(self) -> np.ndarray:
         """Shadow-casting side of every node (``SIDE_*``), decided per welded connected part."""
@@ -509,15 +509,20 @@ class DiskOcclusion:
             # Every other argument stays the same from frame to frame (the arrays are refilled in place), so each
             # range's launches are packed on the first frame and replayed with the range's first receiver and count:
             # packing 40 arguments costs about 60 us of Python.
-            commands = self._recorded_microbuffer.get(first_to_slot[first])
-            if commands is None:
+            slot = first_to_slot[first]
+            aimed = self._recorded_microbuffer.get(slot)
+            if aimed is None:
                 commands = [record(first, n)]
                 if self._self_burial:
                     commands.append(record_self_burial(first, n))
-                self._recorded_microbuffer[first_to_slot[first]] = commands
+                aimed = self._recorded_microbuffer[slot] = [commands, (first, n)]
+            commands, at = aimed
+            if at != (first, n):
+                for command in commands:
+                    command.set_dim(n)
+                    command.set_param_by_name("receiver_offset", first)
+                aimed[1] = (first, n)
             for command in commands:
-                command.set_dim(n)
-                command.set_param_by_name("receiver_offset", first)
                 command.launch()
 
         if self._receiver_node.shape[0] == 0:

@@ -139,7 +139,8 @@ def compute_elements(
     node_centroid_offset: wp.array,
     *,
     device: str = "cpu",
-) -> None:
+    record_cmd: bool = False,
+):
     """Write every vertex's disk element into its leaf node of the hierarchy arrays.
 
     Args:
@@ -165,8 +166,13 @@ def compute_elements(
         node_centroid_offset: Output offset from each vertex to the centroid of its element's area (its third of
             every adjacent triangle; world units), vec3, shape [node_count]; inner entries are left as they are.
         device: Warp device.
+        record_cmd: Pack the launch without running it and return it (a ``wp.Launch``, run with its ``launch()``):
+            every later call of it reads the same arrays, whatever they then hold.
+
+    Returns:
+        The recorded launch with ``record_cmd``, else None.
     """
-    wp.launch(
+    return wp.launch(
         compute_elements_kernel,
         dim=points.shape[0],
         inputs=[points, triangles, vertex_triangle_start, vertex_triangles, vertex_node, vertex_orientation],
@@ -182,4 +188,5 @@ def compute_elements(
             node_centroid_offset,
         ],
         device=device,
+        record_cmd=record_cmd,
     )

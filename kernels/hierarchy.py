@@ -118,7 +118,8 @@ def refit_nodes(
     node_centroid_offset,
     *,
     device="cpu",
-) -> None:
+    record_cmd: bool = False,
+):
     """Recompute every inner node from its children, deepest level first.
 
     Args:
@@ -140,9 +141,14 @@ def refit_nodes(
             :func:`warp_ao.kernels.elements.compute_elements`), vec3, shape [node_count]; leaf entries are read.
             Groups are placed at the area-weighted mean of their elements' centroids.
         device: Warp device.
+        record_cmd: Pack the launches (one per level) without running them and return them, to be run in order.
+
+    Returns:
+        The recorded launches with ``record_cmd``, else None.
     """
+    recorded = []
     for level in levels:
-        wp.launch(
+        launch = wp.launch(
             refit_nodes_kernel,
             dim=level.shape[0],
             inputs=[level, node_skip, node_centroid_offset],
@@ -157,7 +163,10 @@ def refit_nodes(
                 node_reach,
             ],
             device=device,
+            record_cmd=record_cmd,
         )
+        recorded.append(launch)
+    return recorded if record_cmd else None
 
 
 def refit_weights(levels, node_skip, node_area, node_weight, *, device="cpu") -> None:

@@ -1435,8 +1435,17 @@ def self_burial_pass(
 
 
 def surface_steps(
-    vertex_node, node_position, node_normal, triangles, vertex_triangle_start, vertex_triangles, step, *, device="cpu"
-) -> None:
+    vertex_node,
+    node_position,
+    node_normal,
+    triangles,
+    vertex_triangle_start,
+    vertex_triangles,
+    step,
+    *,
+    device="cpu",
+    record_cmd: bool = False,
+):
     """Every vertex's step along the surface that ray origins take (see ``surface_step``).
 
     Args:
@@ -1445,13 +1454,18 @@ def surface_steps(
         step: Output unit directions perpendicular to the vertex normals (0 where a vertex has no triangle), vec3,
             shape [vertex_count].
         device: Warp device.
+        record_cmd: As in :func:`microbuffer_pass`.
+
+    Returns:
+        The recorded launch with ``record_cmd``, else None.
     """
-    wp.launch(
+    return wp.launch(
         surface_step_kernel,
         dim=vertex_node.shape[0],
         inputs=[vertex_node, node_position, node_normal, triangles, vertex_triangle_start, vertex_triangles],
         outputs=[step],
         device=device,
+        record_cmd=record_cmd,
     )
 
 

@@ -322,6 +322,8 @@ class DiskOcclusion:
         self._microbuffer_ranges = BalancedRanges(self._receiver_node.shape[0], self.workers)
         self._microbuffer_pool = self._pool if wp.get_device(device).is_cpu else None
         self._recorded_microbuffer: dict[int, list] = {}  # slot: [launches, (first receiver, count) aimed at]
+        self._recorded_update: tuple[wp.array, list[wp.Launch]] | None = None  # (points, launches)
+        self._recorded_refit: list[wp.Launch] | None = None
 
     def _node_sides(self) -> np.ndarray:
         """Shadow-casting side of every node (``SIDE_*``), decided per welded connected part."""
@@ -365,7 +367,21 @@ class DiskOcclusion:
         """
         if not isinstance(points, wp.array):
             points = wp.array(np.asarray(points, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=self.device)
-        elements_kernels.compute_elements(
+        if self.vertex_count == 0:
+            return
+        # The same points array every frame (a baker's, refilled in place): replay the launches packed for it
+        # (packing a launch's arguments costs 30-60 us of Python, a sizeable share of a small mesh's frame).
+        if self._recorded_update is None or self._recorded_update[0] is not points:
+            self._recorded_update = (points, self._record_update(points))
+        for command in self._recorded_update[1]:
+            command.launch()
+        self._refit()
+        if self._burial:
+            self._bury()
+
+    def _record_update(self, points) -> list[wp.Launch]:
+        """The packed launches of :meth:`update` before the refit: elements, then surface steps."""
+        elements = elements_kernels.compute_elements(
             points,
             self._triangles,
             self._tri_start,
@@ -382,8 +398,9 @@ class DiskOcclusion:
             self.node_reach,
             self.node_centroid_offset,
             device=self.device,
+            record_cmd=True,
         )
-        occlusion_kernels.surface_steps(
+        steps = occlusion_kernels.surface_steps(
             self._vertex_node,
             self.node_position,
             self.node_normal,
@@ -392,14 +409,19 @@ class DiskOcclusion:
             self._tri_ids,
             self._surface_step,
             device=self.device,
+            record_cmd=True,
         )
-        self._refit()
-        if self._burial:
-            self._bury()
+        return [elements, steps]
 
     def _refit(self) -> None:
-        """Every group from its children, deepest level first."""
-        hierarchy_kernels.refit_nodes(
+        """Every group from its children, deepest level first (launches packed once and replayed)."""
+        if self._recorded_refit is None:
+            self._recorded_refit = self._record_refit()
+        for command in self._recorded_refit:
+            command.launch()
+
+    def _record_refit(self) -> list[wp.Launch]:
+        return hierarchy_kernels.refit_nodes(
             self._levels,
             self._node_skip,
             self.node_position,
@@ -412,6 +434,7 @@ class DiskOcclusion:
             self.node_reach,
             self.node_centroid_offset,
             device=self.device,
+            record_cmd=True,
         )
 
     def _bury(self) -> None:

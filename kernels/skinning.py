@@ -474,6 +474,29 @@ class SkinningData:
         self._bs_offset = wp.array(off, dtype=wp.vec3, device=device)
         self._weights = wp.zeros(max(self.subshape_count, 1), dtype=wp.float32, device=device)
         self._joint_buffers: dict[str, wp.array] = {}
+        # The last launch, packed: (key of its arrays, wp.Launch), and those arrays, kept referenced so that their
+        # memory (and so the key) is not reused by others while the launch may replay.
+        self._recorded: tuple[tuple, wp.Launch] | None = None
+        self._recorded_arrays: list[wp.array] = []
+
+    def _launch(self, kernel, inputs: list, dst: wp.array) -> None:
+        """Launch ``kernel`` over the points, replaying the packed launch of the last call when it read the same
+        arrays (a baker's frames): only the by-value arguments are set again (packing every argument costs about
+        30 us of Python, a few per cent of a small mesh's frame)."""
+        arrays = [x for x in (*inputs, dst) if isinstance(x, wp.array)]
+        key = (kernel.key, tuple((x.ptr, x.shape, x.strides) for x in arrays))
+        if self._recorded is not None and self._recorded[0] == key:
+            command = self._recorded[1]
+            for index, value in enumerate(inputs):
+                if not isinstance(value, wp.array):
+                    command.set_param_at_index(index, value)
+        else:
+            command = wp.launch(
+                kernel, dim=self.point_count, inputs=inputs, outputs=[dst], device=self.device, record_cmd=True
+            )
+            self._recorded = (key, command)
+            self._recorded_arrays = arrays
+        command.launch()
 
     @classmethod
     def from_binding(cls, rest_points, binding, *, device="cpu") -> SkinningData:
@@ -541,13 +564,7 @@ class SkinningData:
                 raise ValueError("mesh_to_world is required for a mesh without joint influences")
             m = _as_matrices(mesh_to_world, "mesh_to_world", 1)[0]
             if self.point_count:
-                wp.launch(
-                    blend_shape_transform_kernel,
-                    dim=self.point_count,
-                    inputs=[*bs, _to_warp_mat44(m)],
-                    outputs=[dst],
-                    device=self.device,
-                )
+                self._launch(blend_shape_transform_kernel, [*bs, _to_warp_mat44(m)], dst)
             return dst
 
         xforms = _as_matrices(skinning_transforms, "skinning_transforms")
@@ -587,7 +604,7 @@ class SkinningData:
             ]
             kernel = skin_dqs_kernel
         if self.point_count:
-            wp.launch(kernel, dim=self.point_count, inputs=inputs, outputs=[dst], device=self.device)
+            self._launch(kernel, inputs, dst)
         return dst
 
 

@@ -250,6 +250,28 @@ def test_transform_points_and_reused_output():
     _assert_world_close(out.numpy(), _apply(points, m), _size(points), "transform_points")
 
 
+@pytest.mark.parametrize("method", skinning.SKINNING_METHODS)
+def test_replayed_skinning_launch_sees_each_frame(method):
+    """A SkinningData packs its launch on the first frame and replays it while the arrays are the same (a baker's
+    output slice): each later frame, with new transforms, equals a fresh instance's result bit for bit, also when the
+    output slice object is new each frame."""
+    rng = np.random.default_rng(23)
+    count, joints = 200, 5
+    rest = rng.normal(size=(count, 3)).astype(np.float32)
+    indices = rng.integers(0, joints, size=(count, 2)).astype(np.int32)
+    weights = rng.uniform(0.1, 1.0, size=(count, 2)).astype(np.float32)
+    weights /= weights.sum(axis=1, keepdims=True)
+    data = skinning.SkinningData(rest, indices, weights, np.eye(4), method=method)
+    points = wp.zeros(count + 10, dtype=wp.vec3)
+    for frame in range(3):
+        xforms = _random_joints(rng, joints, "rigid")
+        world = np.eye(4)
+        world[3, :3] = rng.normal(size=3)
+        got = data.skin(xforms, world, out=points[5 : 5 + count]).numpy()
+        fresh = skinning.SkinningData(rest, indices, weights, np.eye(4), method=method).skin(xforms, world).numpy()
+        np.testing.assert_array_equal(got, fresh, err_msg=f"frame {frame}")
+
+
 def test_skin_rejects_too_few_transforms():
     data = skinning.SkinningData(
         np.zeros((2, 3), np.float32), np.array([[0], [3]], np.int32), np.ones((2, 1), np.float32), np.eye(4)

@@ -165,7 +165,8 @@ def refit_nodes(
             device=device,
             record_cmd=record_cmd,
         )
-        recorded.append(launch)
+        if record_cmd:
+            recorded.append(launch)
     return recorded if record_cmd else None
 
 

@@ -474,10 +474,9 @@ class SkinningData:
         self._bs_offset = wp.array(off, dtype=wp.vec3, device=device)
         self._weights = wp.zeros(max(self.subshape_count, 1), dtype=wp.float32, device=device)
         self._joint_buffers: dict[str, wp.array] = {}
-        # The last launch, packed: (key of its arrays, wp.Launch), and those arrays, kept referenced so that their
-        # memory (and so the key) is not reused by others while the launch may replay.
-        self._recorded: tuple[tuple, wp.Launch] | None = None
-        self._recorded_arrays: list[wp.array] = []
+        # The last launch, packed: (key of its arrays, wp.Launch, the arrays themselves, kept referenced so that
+        # their memory, and so the key, is not reused by others while the launch may replay).
+        self._recorded: tuple[tuple, wp.Launch, list[wp.array]] | None = None
 
     def _launch(self, kernel, inputs: list, dst: wp.array) -> None:
         """Launch ``kernel`` over the points, replaying the packed launch of the last call when it read the same
@@ -494,8 +493,7 @@ class SkinningData:
             command = wp.launch(
                 kernel, dim=self.point_count, inputs=inputs, outputs=[dst], device=self.device, record_cmd=True
             )
-            self._recorded = (key, command)
-            self._recorded_arrays = arrays
+            self._recorded = (key, command, arrays)
         command.launch()
 
     @classmethod

@@ -320,7 +320,6 @@ class DiskOcclusion:
         # and each range's packed launches (the walk, then the self-burial pass where there is one), re-aimed at the
         # range's receivers before each replay.
         self._microbuffer_ranges = BalancedRanges(self._receiver_node.shape[0], self.workers)
-        self._microbuffer_pool = self._pool if wp.get_device(device).is_cpu else None
         self._recorded_microbuffer: dict[int, list] = {}  # slot: [launches, (first receiver, count) aimed at]
         self._recorded_update: tuple[wp.array, list[wp.Launch]] | None = None  # (points, launches)
         self._recorded_refit: list[wp.Launch] | None = None
@@ -551,7 +550,7 @@ class DiskOcclusion:
         if self._receiver_node.shape[0] == 0:
             return
         first_to_slot = {first: slot for slot, (first, _) in enumerate(self._microbuffer_ranges.ranges())}
-        self._microbuffer_ranges.run(launch, self._microbuffer_pool)
+        self._microbuffer_ranges.run(launch, self._pool, device=self.device)
 
     def _pass(self, receiver_node, weight, weight_back, accessibility, bent, winding, normal_sign=1.0) -> None:
         count = receiver_node.shape[0]

@@ -117,10 +117,11 @@ class BalancedRanges:
         targets = total * np.arange(1, self.parts) / self.parts
         self.bounds = self._cut(np.interp(targets, cumulative, self.bounds.astype(np.float64)))
 
-    def run(self, launch: Callable[[int, int], None], pool: Executor | None) -> None:
-        """Call ``launch(first, n)`` once per range, each worker's ranges in turn on ``pool`` (one launch over
-        everything without a pool or with one worker), then re-cut by the ranges' thread times."""
-        if pool is None or self.workers <= 1:
+    def run(self, launch: Callable[[int, int], None], pool: Executor | None, *, device="cpu") -> None:
+        """Call ``launch(first, n)`` once per range, each worker's ranges in turn on ``pool``, then re-cut by the
+        ranges' thread times. One launch over everything without a pool, with one worker, or on a GPU (whose
+        launches are not split, as in :func:`run_sharded`)."""
+        if pool is None or self.workers <= 1 or not wp.get_device(device).is_cpu:
             launch(0, self.count)
             return
         ranges = self.ranges()

@@ -13,6 +13,7 @@ from __future__ import annotations
 import inspect
 import math
 from dataclasses import dataclass
+from dataclasses import replace as dataclasses_replace
 
 import numpy as np
 import pytest
@@ -247,6 +248,45 @@ def test_reference_noise_of_a_binomial_estimator(tool):
     np.testing.assert_allclose(noise["seed_temporal"], noise["binomial_temporal"], rtol=0.05, err_msg="temporal noise")
     exact = np.mean([np.mean(np.sqrt(2 / np.pi * p * (1 - p) / samples)) for p in truth.values()])
     np.testing.assert_allclose(noise["binomial_mae"], exact, rtol=0.05)
+
+
+@pytest.mark.parametrize(
+    ("temporal", "noise", "own_rms", "noise_rms", "expected"),
+    [
+        # An exact method scores one reference's noise in the raw error, and about 0 against the true change.
+        (0.0016, 0.0016, 0.0002, 0.0020, True),
+        (0.0016, 0.0012, 0.0019, 0.0020, True),
+        (0.0020, 0.0012, 0.0030, 0.0020, False),
+        (0.0010, 0.0012, 0.0021, 0.0020, False),
+        # Without a second seed only the raw error against the noise estimate is there.
+        (0.0010, 0.0012, math.nan, math.nan, True),
+        (0.0016, 0.0012, math.nan, math.nan, False),
+    ],
+)
+def test_target_reads_the_temporal_error_against_the_truth(tool, temporal, noise, own_rms, noise_rms, expected):
+    row = tool.Row(
+        scene="s",
+        method="default",
+        vertices=10,
+        frames=4,
+        mae_worst=0.01,
+        mae_mean=0.01,
+        p95_worst=0.05,
+        temporal=temporal,
+        temporal_worst=temporal,
+        reference_change=0.01,
+        noise_temporal=noise,
+        nan_count=0,
+        seconds_per_frame=0.1,
+        loop_seconds_per_frame=0.1,
+        pass1_mae_worst=0.01,
+        pass1_p95_worst=0.05,
+        worst_frame=1.0,
+        temporal_truth_rms=own_rms,
+        noise_temporal_rms=noise_rms,
+    )
+    assert row.temporal_below_noise is expected and row.meets_target is expected
+    assert not dataclasses_replace(row, mae_worst=0.03).meets_target
 
 
 def test_parse_methods(tool):

@@ -19,7 +19,8 @@ seeds, the mean |change of A - change of B| / sqrt(2); and the binomial bound ``
 ``s^2 = a (1 - a) / N``), the same in RMS with reference A's noise removed in quadrature, wall seconds per frame of
 the bake's loop (USD reading and authoring included; the thread-seconds of points + elements + occlusion next to
 it), and the pass-1 worst-frame MAE and P95 beside the final ones. Rows that miss the issue 4 target (MAE <= 0.02
-and P95 <= 0.08 on every frame, temporal error below the reference's noise) are flagged.
+and P95 <= 0.08 on every frame, temporal error below the reference's noise: the RMS estimate against the true
+change below one reference's RMS noise where a second seed is baked) are flagged.
 
 ``--chart`` also runs :func:`speed_accuracy.sweep` (from tools/speed_accuracy.py, imported) on a few frames of each
 scene and writes its speed-accuracy chart, table and equal-error speed-ups to ``--charts``/<scene>/ (default
@@ -278,12 +279,24 @@ class Row:
     noise_temporal_rms: float = math.nan
 
     @property
+    def temporal_below_noise(self) -> bool:
+        """The bake's own frame-to-frame error is below one reference's sampling noise.
+
+        The raw temporal error holds reference A's noise, so an exact method scores the noise itself there and
+        cannot come out below it: with a second seed the test is the RMS estimate against the true change (A's noise
+        taken out) against one reference's noise in RMS; without one, the raw error against the noise estimate.
+        """
+        if math.isfinite(self.temporal_truth_rms) and math.isfinite(self.noise_temporal_rms):
+            return self.temporal_truth_rms < self.noise_temporal_rms
+        return not self.temporal > self.noise_temporal
+
+    @property
     def meets_target(self) -> bool:
         return (
             self.mae_worst <= TARGET_MAE
             and self.p95_worst <= TARGET_P95
             and self.nan_count == 0
-            and not self.temporal > self.noise_temporal
+            and self.temporal_below_noise
         )
 
 
@@ -381,7 +394,8 @@ def markdown(rows: list[Row], methods: list[Method], *, samples: int, load: tupl
         "no NaN, temporal error below the reference's own noise. The raw temporal error holds reference A's noise "
         "(an exact method scores the 'ref noise' column), so the RMS column also estimates the bake's own temporal "
         "error against the true change (A's noise removed in quadrature, from the second seed) next to one "
-        "reference's noise in RMS. s/frame: wall seconds per frame of the bake loop (every core, USD reading and "
+        "reference's noise in RMS; the target column compares those two where the second seed is baked. "
+        "s/frame: wall seconds per frame of the bake loop (every core, USD reading and "
         "authoring included); in brackets the thread-seconds per frame of points + elements + occlusion. Load average "
         "before "
         f"{load[0][0]:.2f}/{load[0][1]:.2f}/{load[0][2]:.2f}, after {load[1][0]:.2f}/{load[1][1]:.2f}/"
@@ -497,7 +511,13 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "failures.md").write_text(text)
     (args.out / "failures.json").write_text(
-        json.dumps([dataclasses.asdict(r) | {"meets_target": r.meets_target} for r in rows], indent=2)
+        json.dumps(
+            [
+                dataclasses.asdict(r) | {"meets_target": r.meets_target, "temporal_below_noise": r.temporal_below_noise}
+                for r in rows
+            ],
+            indent=2,
+        )
     )
     print(text)
     print(f"wrote {args.out / 'failures.md'}, {args.out / 'failures.json'}")

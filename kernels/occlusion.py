@@ -1501,6 +1501,9 @@ def cell_samples(resolution: int, elevation_step: float, *, supersample: int = 1
         r = np.hypot(x, y)
         z = np.sqrt(np.maximum(0.0, 1.0 - r * r))
         split = int(np.clip(np.ceil((z.max() - z.min()) / elevation_step), 1, MAX_CELL_SAMPLES)) if len(x) else 1
+        # A rim cell holds only a few of its supersamples inside the disk: no more rays than those (an empty share
+        # would give a NaN direction, which no triangle ever blocks).
+        split = max(1, min(split, len(x)))
         if split == 1:
             rays.append(point[cell])
         else:

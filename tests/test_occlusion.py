@@ -684,6 +684,24 @@ def test_cell_samples_cover_their_cells():
     assert counts.max() == 3 and counts.sum() > (weight > 0).sum()
 
 
+@pytest.mark.parametrize("resolution", [4, 8, 12, 16])
+@pytest.mark.parametrize("elevation_step", [0.05, 0.01, 0.001])
+def test_fine_elevation_steps_give_finite_rays(resolution, elevation_step):
+    """Rim cells with only a few supersamples inside the disk get at most that many rays: every ray a finite unit
+    direction above the horizon inside its cell, every cone finite (empty shares once gave 48 NaN rays at 16 x 16
+    and steps of 0.01 or less, rays no triangle could block)."""
+    start, rays = occlusion_kernels.cell_samples(resolution, elevation_step)
+    cones = occlusion_kernels.cell_cones(resolution, elevation_step)
+    assert np.isfinite(rays).all() and np.isfinite(cones[np.diff(start) > 0]).all()
+    np.testing.assert_allclose(np.linalg.norm(rays, axis=1), 1.0, atol=1e-6)
+    assert (rays[:, 2] >= 0.0).all() and np.diff(start).max() <= occlusion_kernels.MAX_CELL_SAMPLES
+    h = 2.0 / resolution
+    cell = np.repeat(np.arange(resolution * resolution), np.diff(start))
+    cy, cx = np.divmod(cell, resolution)
+    assert np.all((rays[:, 0] >= -1 + cx * h - 1e-6) & (rays[:, 0] <= -1 + (cx + 1) * h + 1e-6))
+    assert np.all((rays[:, 1] >= -1 + cy * h - 1e-6) & (rays[:, 1] <= -1 + (cy + 1) * h + 1e-6))
+
+
 @pytest.mark.parametrize("elevation_step", [0.2, 0.05])
 def test_cell_cones_classify_planes_as_their_rays_do(elevation_step):
     """A cell's cone holds all its rays, so a plane that leaves the cone on one side leaves every ray there: the

@@ -1585,9 +1585,11 @@ def cell_table(resolution: int, *, supersample: int = 16) -> tuple[np.ndarray, n
     centre = -1.0 + (np.arange(resolution) + 0.5) * h
     centre_x = np.tile(centre, resolution)
     centre_y = np.repeat(centre, resolution)
-    scale = 0.999 / np.hypot(centre_x, centre_y)
-    px = np.where(count > 0, mean_x, centre_x * scale)
-    py = np.where(count > 0, mean_y, centre_y * scale)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # (An odd grid's centre cell lies at the origin; it is inside the disk, so its scale is never used.)
+        scale = 0.999 / np.hypot(centre_x, centre_y)
+        px = np.where(count > 0, mean_x, centre_x * scale)
+        py = np.where(count > 0, mean_y, centre_y * scale)
     point = np.stack([px, py, np.sqrt(np.maximum(0.0, 1.0 - px * px - py * py))], axis=1)
     weight /= weight.sum()
     return weight.astype(np.float32), point.astype(np.float32)

@@ -684,7 +684,7 @@ def test_cell_samples_cover_their_cells():
     assert counts.max() == 3 and counts.sum() > (weight > 0).sum()
 
 
-@pytest.mark.parametrize("resolution", [4, 8, 12, 16])
+@pytest.mark.parametrize("resolution", [1, 3, 4, 8, 12, 16])
 @pytest.mark.parametrize("elevation_step", [0.05, 0.01, 0.001])
 def test_fine_elevation_steps_give_finite_rays(resolution, elevation_step):
     """Rim cells with only a few supersamples inside the disk get at most that many rays: every ray a finite unit

@@ -93,6 +93,16 @@ def test_ambient_occlusion_rejects_bad_arrays(points, counts, indices, message):
         warp_ao.ambient_occlusion(points, counts, indices)
 
 
+def test_a_missing_device_is_an_input_error():
+    """A device this process lacks (CI has no GPU) is named in a clear error, not Warp's internal one."""
+    points, counts, indices = primitives.grid_plane(1.0, 3)
+    with pytest.raises(warp_ao.InputError, match="device 'cuda:7' is not available here.*devices: cpu"):
+        warp_ao.ambient_occlusion(points, counts, indices, device="cuda:7")
+    n = len(points)
+    with pytest.raises(warp_ao.InputError, match="device 'gpu7'"):
+        warp_ao.SkinnedMesh(points, counts, indices, np.zeros((n, 1)), np.ones((n, 1)), device="gpu7")
+
+
 def test_skinned_mesh_rejects_bad_influences():
     points, counts, indices = primitives.grid_plane(1.0, 3)
     n = len(points)

@@ -212,6 +212,7 @@ def _write_broken(tmp_path: Path, kind: str) -> Path:
         ("good", ["--mesh", "/World/Nothing"], "/World/Nothing"),
         ("good", ["--mesh", "not a path"], "mesh path"),
         ("good", ["--resolution", "20"], "resolution"),
+        ("good", ["--device", "gpu7"], "device 'gpu7' is not available"),
     ],
 )
 def test_bad_input_is_one_line_and_leaves_no_file(tmp_path, capsys, case, extra, message):

@@ -22,7 +22,7 @@ import numpy as np
 from warp_ao._version import __version__
 from warp_ao.geometry import SceneGeometry
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
-from warp_ao.parallel import default_workers
+from warp_ao.parallel import checked_device, default_workers
 from warp_ao.scene import InputError, Scene
 
 METHODS = ("disk", "raytrace", "embree")
@@ -483,6 +483,7 @@ def bake(
         raise InputError(f"chunk output {chunk_output} exists and is not a folder")
     if chunk_size is not None and chunk_size < 1:
         raise InputError(f"chunk size must be at least 1, got {chunk_size}")
+    checked_device(device)
     settings = (settings or DiskSettings()).updated(
         visibility=visibility,
         resolution=resolution,

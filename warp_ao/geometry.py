@@ -10,6 +10,7 @@ import numpy as np
 import warp as wp
 
 from warp_ao.kernels import skinning as skinning_kernels
+from warp_ao.parallel import checked_device
 from warp_ao.scene import FramePose, InputError, Scene, triangulate
 
 
@@ -31,7 +32,7 @@ class SceneGeometry:
 
     def __init__(self, scene: Scene, *, device: str = "cpu"):
         self.scene = scene
-        self.device = device
+        self.device = checked_device(device)
         counts = [m.point_count for m in scene.meshes]
         self.mesh_vertex_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         triangles, rest = [], []

@@ -30,7 +30,7 @@ from warp_ao.hierarchy import build_hierarchy
 from warp_ao.kernels import elements as elements_kernels
 from warp_ao.kernels import hierarchy as hierarchy_kernels
 from warp_ao.kernels import occlusion as occlusion_kernels
-from warp_ao.parallel import BalancedRanges, default_workers, run_sharded
+from warp_ao.parallel import BalancedRanges, checked_device, default_workers, run_sharded
 from warp_ao.scene import InputError
 from warp_ao.topology import surface_parts
 
@@ -195,7 +195,7 @@ class DiskOcclusion:
     ):
         self.settings = settings or DiskSettings()
         self.settings.validate()
-        self.device = device
+        self.device = checked_device(device)
         self.workers = workers or default_workers()
         rest = np.asarray(rest_points, dtype=np.float32).reshape(-1, 3)
         tris = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)

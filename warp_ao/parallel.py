@@ -16,6 +16,22 @@ import numpy as np
 import warp as wp
 
 
+def checked_device(device: str) -> str:
+    """The Warp device name ``device`` after checking this process has it.
+
+    Raises:
+        InputError: No such device here (a CUDA device on a machine without a driver, a typo), naming those there are.
+    """
+    from warp_ao.scene import InputError
+
+    try:
+        wp.get_device(device)
+    except (ValueError, RuntimeError) as error:
+        available = ", ".join(d.alias for d in wp.get_devices())
+        raise InputError(f"device {device!r} is not available here ({error}); devices: {available}") from None
+    return device
+
+
 def default_workers() -> int:
     """Worker threads used when none is given: every core this process may run on."""
     try:

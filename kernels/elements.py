@@ -3,7 +3,10 @@
 Each vertex becomes an element with
 - position: the vertex itself,
 - normal: the normalised, area-weighted sum of the adjacent triangle normals,
-- area: one third of the adjacent triangles' areas.
+- area: one third of the adjacent triangles' areas,
+- shape: the axes of the ellipse with the same second moments as the vertex's share of its triangles (the region
+  between its edges' midpoints and the triangles' centroids), so that far footprints of long elements tile as the
+  triangles do instead of overlapping as round disks.
 
 The vertex-to-triangle adjacency is a CSR table built once from the topology, so every element is a
 gather over its own triangles: no atomics, and the same sum order on every device.
@@ -11,6 +14,8 @@ gather over its own triangles: no atomics, and the same sum order on every devic
 
 import numpy as np
 import warp as wp
+
+from warp_ao.kernels.raytrace import frame_tangent
 
 wp.set_module_options({"enable_backward": False})
 
@@ -27,6 +32,14 @@ def projected_moment(moment: normal_moment_t, v: wp.vec3):
         + moment[2] * v[2] * v[2]
         + 2.0 * (moment[3] * v[0] * v[1] + moment[4] * v[0] * v[2] + moment[5] * v[1] * v[2])
     )
+
+
+@wp.func
+def sub_triangle_moment(a: wp.vec3, b: wp.vec3, c: wp.vec3, area: float):
+    """``integral of x x^T`` over the triangle (a, b, c) of the given area: ``area / 12 (sum p p^T + s s^T)``, s the
+    sum of its corners."""
+    s = a + b + c
+    return (area / 12.0) * (wp.outer(a, a) + wp.outer(b, b) + wp.outer(c, c) + wp.outer(s, s))
 
 
 @wp.kernel
@@ -46,6 +59,8 @@ def compute_elements_kernel(
     node_moment: wp.array(dtype=normal_moment_t),
     node_reach: wp.array(dtype=wp.float32),
     node_centroid_offset: wp.array(dtype=wp.vec3),
+    node_axis_major: wp.array(dtype=wp.vec3),
+    node_axis_minor: wp.array(dtype=wp.vec3),
 ):
     vertex = wp.tid()
     normal_sum = wp.vec3(0.0)
@@ -54,11 +69,23 @@ def compute_elements_kernel(
     here = points[vertex]
     reach = float(0.0)
     moment = wp.vec3(0.0)
+    # Second moment of the vertex's share of its triangles about the vertex: each share is two triangles (the
+    # vertex, an edge's midpoint, the triangle's centroid), a sixth of the triangle's area each.
+    second = wp.mat33(0.0)
     for k in range(vertex_triangle_start[vertex], vertex_triangle_start[vertex + 1]):
         t = vertex_triangles[k]
         p0 = points[triangles[3 * t + 0]]
         p1 = points[triangles[3 * t + 1]]
         p2 = points[triangles[3 * t + 2]]
+        # The two other corners, relative to this vertex (the sum of all three minus this one's, twice).
+        qb = p1 - here
+        qc = p2 - here
+        if triangles[3 * t + 1] == vertex:
+            qb = p2 - here
+            qc = p0 - here
+        elif triangles[3 * t + 2] == vertex:
+            qb = p0 - here
+            qc = p1 - here
         # |cross| is twice the triangle area, so the cross product itself is the area-weighted normal (x2).
         c = wp.cross(p1 - p0, p2 - p0)
         twice_area = wp.length(c)
@@ -72,6 +99,10 @@ def compute_elements_kernel(
             )
         # The vertex's third of a triangle has its centroid 7/36 of the way along both edges from the vertex.
         moment += twice_area * (7.0 / 36.0) * (p0 + p1 + p2 - 3.0 * here)
+        centroid = (qb + qc) / 3.0
+        sixth = twice_area / 12.0
+        second += sub_triangle_moment(wp.vec3(0.0), 0.5 * qb, centroid, sixth)
+        second += sub_triangle_moment(wp.vec3(0.0), centroid, 0.5 * qc, sixth)
         reach = wp.max(reach, wp.max(wp.length(p0 - here), wp.max(wp.length(p1 - here), wp.length(p2 - here))))
     node = vertex_node[vertex]
     node_position[node] = points[vertex]
@@ -86,10 +117,32 @@ def compute_elements_kernel(
     node_radius[node] = wp.sqrt(area / wp.pi)
     # How far the element's own triangles reach: a sliver's far corners lie well outside its disk.
     node_reach[node] = reach
+    major = wp.vec3(0.0)
+    minor = wp.vec3(0.0)
     if area_sum > 0.0:
-        node_centroid_offset[node] = moment / area_sum
+        offset = moment / area_sum
+        node_centroid_offset[node] = offset
+        if length > 0.0:
+            # Covariance about the centroid, in the element's plane: the ellipse with the same second moments has
+            # semi-axes twice the square roots of its eigenvalues (a uniform ellipse's are a^2 / 4 and b^2 / 4).
+            covariance = second / area - wp.outer(offset, offset)
+            n = normal_sum / length
+            t1 = frame_tangent(n)
+            t2 = wp.cross(n, t1)
+            cov_11 = wp.dot(t1, covariance * t1)
+            cov_12 = wp.dot(t1, covariance * t2)
+            cov_22 = wp.dot(t2, covariance * t2)
+            middle = 0.5 * (cov_11 + cov_22)
+            spread = wp.sqrt(0.25 * (cov_11 - cov_22) * (cov_11 - cov_22) + cov_12 * cov_12)
+            angle = 0.5 * wp.atan2(2.0 * cov_12, cov_11 - cov_22)
+            e1 = wp.cos(angle) * t1 + wp.sin(angle) * t2
+            e2 = wp.cross(n, e1)
+            major = 2.0 * wp.sqrt(wp.max(middle + spread, 0.0)) * e1
+            minor = 2.0 * wp.sqrt(wp.max(middle - spread, 0.0)) * e2
     else:
         node_centroid_offset[node] = wp.vec3(0.0)
+    node_axis_major[node] = major
+    node_axis_minor[node] = minor
     # Area-weighted outward normal (a third of each adjacent triangle's), oriented so that closed parts enclose
     # positively; open parts bound nothing and carry none. Summed up the tree it gives winding numbers.
     node_dipole[node] = vertex_orientation[vertex] * normal_sum / 6.0
@@ -137,6 +190,8 @@ def compute_elements(
     node_moment: wp.array,
     node_reach: wp.array,
     node_centroid_offset: wp.array,
+    node_axis_major: wp.array,
+    node_axis_minor: wp.array,
     *,
     device: str = "cpu",
     record_cmd: bool = False,
@@ -165,6 +220,11 @@ def compute_elements(
             float32, shape [node_count].
         node_centroid_offset: Output offset from each vertex to the centroid of its element's area (its third of
             every adjacent triangle; world units), vec3, shape [node_count]; inner entries are left as they are.
+        node_axis_major: Output major semi-axis of the ellipse with the same second moments as the element's area,
+            in its plane (world units; zero for a degenerate element), vec3, shape [node_count]; inner entries are
+            left as they are.
+        node_axis_minor: Output minor semi-axis of that ellipse, perpendicular to the major one in the element's
+            plane, vec3, shape [node_count].
         device: Warp device.
         record_cmd: Pack the launch without running it and return it (a ``wp.Launch``, run with its ``launch()``):
             every later call of it reads the same arrays, whatever they then hold.
@@ -186,6 +246,8 @@ def compute_elements(
             node_moment,
             node_reach,
             node_centroid_offset,
+            node_axis_major,
+            node_axis_minor,
         ],
         device=device,
         record_cmd=record_cmd,

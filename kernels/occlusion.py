@@ -403,6 +403,8 @@ def microbuffer_pass_kernel(
     node_moment: wp.array(dtype=normal_moment_t),
     node_reach: wp.array(dtype=wp.float32),
     node_centroid_offset: wp.array(dtype=wp.vec3),
+    node_axis_major: wp.array(dtype=wp.vec3),
+    node_axis_minor: wp.array(dtype=wp.vec3),
     node_side: wp.array(dtype=wp.int32),
     node_part: wp.array(dtype=wp.int32),
     node_vertex: wp.array(dtype=wp.int32),
@@ -738,19 +740,60 @@ def microbuffer_pass_kernel(
                         inward = wp.max(1.0 - a_r, 0.0)
                         cx_f = ux * inward
                         cy_f = uy * inward
-                    x0 = wp.clamp(int((cx_f - a_t + 1.0) / h), 0, grid - 1)
-                    x1 = wp.clamp(int((cx_f + a_t + 1.0) / h), 0, grid - 1)
-                    y0 = wp.clamp(int((cy_f - a_t + 1.0) / h), 0, grid - 1)
-                    y1 = wp.clamp(int((cy_f + a_t + 1.0) / h), 0, grid - 1)
+                    # An element's footprint takes its own shape: the ellipse of its area's second moments seen from
+                    # here (its axes' components across the view, in the disk's frame), scaled to the footprint's
+                    # area. Round disks of long elements overlap along their short side and leave holes along the
+                    # long one, which the cap at 1 per cell turns into light gaps (a wall of 2:1 cells at 5 disk
+                    # radii: 0.333 occluded against 0.361 exact; 0.353 with their shapes). Groups stay round.
+                    # In the unit disk a point (dx, dy) from the centre lies at (u1, u2) = inverse(M) (dx, dy) in
+                    # the ellipse's own units, M's columns the seen axes.
+                    m1x = float(0.0)
+                    m1y = float(0.0)
+                    m2x = float(0.0)
+                    m2y = float(0.0)
+                    shaped = bool(False)
+                    if leaf:
+                        major = node_axis_major[node]
+                        minor = node_axis_minor[node]
+                        seen_major = (major - wp.dot(major, v) * v) * inverse_r
+                        seen_minor = (minor - wp.dot(minor, v) * v) * inverse_r
+                        s1x = wp.dot(seen_major, tx)
+                        s1y = wp.dot(seen_major, ty)
+                        s2x = wp.dot(seen_minor, tx)
+                        s2y = wp.dot(seen_minor, ty)
+                        seen_area = wp.pi * wp.abs(s1x * s2y - s2x * s1y)
+                        # (An element seen edge-on has no shape left to draw: the round rule's soft edge stands.)
+                        if seen_area > 0.05 * footprint:
+                            fit = wp.sqrt(footprint / seen_area)
+                            m1x = s1x * fit
+                            m1y = s1y * fit
+                            m2x = s2x * fit
+                            m2y = s2y * fit
+                            shaped = True
+                    # (Round: radial semi-axis a_r along (ux, uy), tangential a_t across it, within a_t each way.)
+                    inverse_det = float(0.0)
+                    extent_x = a_t
+                    extent_y = a_t
+                    if shaped:
+                        inverse_det = 1.0 / (m1x * m2y - m2x * m1y)
+                        extent_x = wp.sqrt(m1x * m1x + m2x * m2x)
+                        extent_y = wp.sqrt(m1y * m1y + m2y * m2y)
+                    x0 = wp.clamp(int((cx_f - extent_x + 1.0) / h), 0, grid - 1)
+                    x1 = wp.clamp(int((cx_f + extent_x + 1.0) / h), 0, grid - 1)
+                    y0 = wp.clamp(int((cy_f - extent_y + 1.0) / h), 0, grid - 1)
+                    y1 = wp.clamp(int((cy_f + extent_y + 1.0) / h), 0, grid - 1)
                     for cy in range(y0, y1 + 1):
                         for cx in range(x0, x1 + 1):
                             cell = cy * grid + cx
                             cp = cell_point[cell]
                             dx = cp[0] - cx_f
                             dy = cp[1] - cy_f
-                            dr = (dx * ux + dy * uy) / a_r
-                            dt = (dy * ux - dx * uy) / a_t
-                            sq = wp.sqrt(dr * dr + dt * dt)
+                            u1 = (dx * ux + dy * uy) / a_r
+                            u2 = (dy * ux - dx * uy) / a_t
+                            if shaped:
+                                u1 = (m2y * dx - m2x * dy) * inverse_det
+                                u2 = (m1x * dy - m1y * dx) * inverse_det
+                            sq = wp.sqrt(u1 * u1 + u2 * u2)
                             offset = wp.sqrt(dx * dx + dy * dy)
                             edge = 1.0e9
                             if sq > 1.0e-6:
@@ -1080,6 +1123,8 @@ def microbuffer_pass(
     node_moment,
     node_reach,
     node_centroid_offset,
+    node_axis_major,
+    node_axis_minor,
     node_side,
     node_part,
     node_vertex,
@@ -1148,6 +1193,10 @@ def microbuffer_pass(
             leaf's triangles exactly, however far its disk, float32, shape [node_count].
         node_centroid_offset: As in :func:`occlusion_pass`: a far element's footprint is that of a disk at its
             centroid.
+        node_axis_major, node_axis_minor: Semi-axes of each element's second-moment ellipse (see
+            :func:`warp_ao.kernels.elements.compute_elements`), vec3, shape [node_count]; leaf entries are read: a
+            far element's footprint takes that ellipse's shape as seen from the receiver, with the area of its
+            disk's footprint (groups, and elements seen edge-on, stay round).
         cell_weight: Share of the cosine-weighted hemisphere per cell (sums to 1), float32, shape
             [resolution * resolution]; see :func:`cell_table`.
         cell_point: Representative unit direction per cell in the tangent frame (x, y in the disk, z up), vec3,
@@ -1208,6 +1257,8 @@ def microbuffer_pass(
             node_moment,
             node_reach,
             node_centroid_offset,
+            node_axis_major,
+            node_axis_minor,
             node_side,
             node_part,
             node_vertex,

@@ -134,9 +134,9 @@ def test_part_folded_into_itself_is_dark():
     inside = ray == 0.0
     assert inside.sum() > 100, "a third of the vertices lie inside the fold"
     np.testing.assert_allclose(disk[inside], 0.0, atol=0.02, err_msg="vertices inside their own part are dark")
-    # Without the fold test the walk leaves some of them open, beyond the tolerance above (0.06 at most since the
-    # near field reaches 1.5 element reaches, over 0.1 before).
-    assert plain[inside].max() > 0.04, "the walk alone leaves them partly open"
+    # Without the fold test the walk leaves some of them open, beyond the tolerance above (0.037 at most since far
+    # footprints take their elements' shapes, 0.06 since the near field reaches 1.5 element reaches, over 0.1 before).
+    assert plain[inside].max() > 0.03, "the walk alone leaves them partly open"
     np.testing.assert_allclose(disk[~inside], plain[~inside], atol=1e-6, err_msg="outside the fold nothing changes")
     # Measured: mean error 0.0014 with the fold test, 0.0047 without.
     assert np.abs(disk - ray).mean() < 0.003 < np.abs(plain - ray).mean()

@@ -217,6 +217,88 @@ def test_element_disks_sit_at_area_centroids():
     assert np.abs(offset).max() > 0.05, "boundary elements' centroids lie well inside the sheet"
 
 
+def _polygon_moments(polygon):
+    """Area, first and second moments of a simple 2-D polygon (Green's theorem), shape [k, 2] in order."""
+    x, y = polygon[:, 0], polygon[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = cross.sum() / 2
+    first = np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / 6
+    xx = ((x * x + x * xn + xn * xn) * cross).sum() / 12
+    yy = ((y * y + y * yn + yn * yn) * cross).sum() / 12
+    xy = ((x * yn + 2 * x * y + 2 * xn * yn + xn * y) * cross).sum() / 24
+    return area, first, np.array([[xx, xy], [xy, yy]])
+
+
+def test_element_shapes_are_their_areas_second_moment_ellipses():
+    """Each element's axes are those of the ellipse with the second moments of its vertex's share of the adjacent
+    triangles (a uniform ellipse with semi-axes a, b has moments a^2 / 4, b^2 / 4): checked against Green's-theorem
+    moments of the quadrilaterals (vertex, edge midpoint, centroid, edge midpoint) of a jittered, stretched grid."""
+    rng = np.random.default_rng(5)
+    points, counts, indices = grid(7, size=2.0)
+    points = points * np.array([2.0, 1.0, 1.0], np.float32)
+    points[:, [0, 2]] += rng.normal(scale=0.06, size=(len(points), 2)).astype(np.float32)
+    tris = triangulate(counts, indices)
+    disk = DiskOcclusion(tris, points, workers=1)
+    disk.update(points)
+    node = disk.hierarchy.vertex_node
+    major = disk.node_axis_major.numpy()[node].astype(np.float64)
+    minor = disk.node_axis_minor.numpy()[node].astype(np.float64)
+    p = points[:, [0, 2]].astype(np.float64)  # the grid's plane (normal +Y)
+    area = np.zeros(len(p))
+    first = np.zeros((len(p), 2))
+    second = np.zeros((len(p), 2, 2))
+    for tri in tris:
+        for k in range(3):
+            a, b, c = p[tri[k]], p[tri[(k + 1) % 3]], p[tri[(k + 2) % 3]]
+            quad = np.array([a, (a + b) / 2, (a + b + c) / 3, (a + c) / 2])
+            if _polygon_moments(quad)[0] < 0:
+                quad = quad[::-1]
+            qa, qf, qs = _polygon_moments(quad)
+            area[tri[k]] += qa
+            first[tri[k]] += qf
+            second[tri[k]] += qs
+    mean = first / area[:, None]
+    covariance = second / area[:, None, None] - np.einsum("vi,vj->vij", mean, mean)
+    values, vectors = np.linalg.eigh(covariance)
+    np.testing.assert_allclose(np.linalg.norm(major, axis=1), 2 * np.sqrt(values[:, 1]), rtol=2e-3, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(minor, axis=1), 2 * np.sqrt(values[:, 0]), rtol=2e-3, atol=1e-6)
+    np.testing.assert_allclose(np.abs(major[:, 1]) + np.abs(minor[:, 1]), 0.0, atol=1e-6, err_msg="in the plane")
+    # Directions where the two axes differ clearly (on a stretched grid: every vertex).
+    distinct = values[:, 1] > 1.2 * values[:, 0]
+    assert distinct.mean() > 0.9
+    along = np.abs(np.einsum("vi,vi->v", major[:, [0, 2]] / np.linalg.norm(major, axis=1)[:, None], vectors[:, :, 1]))
+    np.testing.assert_allclose(along[distinct], 1.0, atol=1e-3, err_msg="major axis along the larger moment")
+    interior = np.ones((7, 7), bool)
+    interior[[0, -1], :] = interior[:, [0, -1]] = False
+    interior = interior.ravel()
+    assert np.all(np.abs(major[interior, 0]) > np.abs(major[interior, 2])), "stretched along x: so are its elements"
+
+
+def test_far_footprints_of_long_elements_tile():
+    """A receiver on a floor facing an open wall of 2:1 cells 5 disk radii away, every element a far footprint:
+    drawn in their own shape the footprints tile the wall as the triangles do (round ones overlap along the short
+    side and leave holes along the long one: 0.333 occluded against 0.364 exact, measured before the change)."""
+    xs, ys = np.linspace(-2.0, 2.0, 17), np.linspace(0.0, 2.0, 17)
+    wall = np.array([[0.5, y, x] for y in ys for x in xs], np.float32)
+    faces = []
+    for j in range(16):
+        for i in range(16):
+            a = j * 17 + i
+            faces += [[a, a + 17, a + 1], [a + 1, a + 17, a + 18]]
+    patch = np.array([[-0.01, 0, -0.01], [0.01, 0, -0.01], [0.01, 0, 0.01], [-0.01, 0, 0.01], [0, 0, 0]], np.float32)
+    patch_faces = np.array([[0, 4, 1], [1, 4, 2], [2, 4, 3], [3, 4, 0]])
+    points = np.vstack([patch, wall])
+    tris = np.vstack([patch_faces, np.array(faces) + len(patch)])
+    occluded = {}
+    for label, near_field in (("far", 1.0), ("exact", 1000.0)):
+        settings = DiskSettings(refine=math.inf, near_field=near_field)
+        accessibility, _ = DiskOcclusion(tris, points, receivers=[4], settings=settings, workers=1).compute(points)
+        occluded[label] = 1.0 - accessibility[0]
+    np.testing.assert_allclose(occluded["exact"], 0.364, atol=0.003, err_msg="the exact buffer's view of the wall")
+    np.testing.assert_allclose(occluded["far"], occluded["exact"], atol=0.015, err_msg="far footprints leave holes")
+
+
 def test_element_vector_area_folds_at_creases():
     """An element's vector area is a third of each adjacent triangle's area times its normal: the area itself on a
     flat sheet, and shorter over a box's edges and corners (where the old disk showed both faces at once)."""

@@ -260,6 +260,8 @@ class DiskOcclusion:
             self.node_radius = wp.zeros(node_count, dtype=wp.float32)
             self.node_reach = wp.zeros(node_count, dtype=wp.float32)
             self.node_centroid_offset = wp.zeros(node_count, dtype=wp.vec3)
+            self.node_axis_major = wp.zeros(node_count, dtype=wp.vec3)
+            self.node_axis_minor = wp.zeros(node_count, dtype=wp.vec3)
             self._ones = wp.ones(node_count, dtype=wp.float32)
             self._node_weight = wp.ones(node_count, dtype=wp.float32)
             self._node_weight_back = wp.ones(node_count, dtype=wp.float32)
@@ -396,6 +398,8 @@ class DiskOcclusion:
             self.node_moment,
             self.node_reach,
             self.node_centroid_offset,
+            self.node_axis_major,
+            self.node_axis_minor,
             device=self.device,
             record_cmd=True,
         )
@@ -477,6 +481,8 @@ class DiskOcclusion:
                 self.node_moment,
                 self.node_reach,
                 self.node_centroid_offset,
+                self.node_axis_major,
+                self.node_axis_minor,
                 self._node_side,
                 self._node_part,
                 self._node_vertex,

@@ -77,7 +77,7 @@ def compute_elements_kernel(
         p0 = points[triangles[3 * t + 0]]
         p1 = points[triangles[3 * t + 1]]
         p2 = points[triangles[3 * t + 2]]
-        # The two other corners, relative to this vertex (the sum of all three minus this one's, twice).
+        # The triangle's two other corners, relative to this vertex.
         qb = p1 - here
         qc = p2 - here
         if triangles[3 * t + 1] == vertex:

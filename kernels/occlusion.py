@@ -744,7 +744,7 @@ def microbuffer_pass_kernel(
                     # here (its axes' components across the view, in the disk's frame), scaled to the footprint's
                     # area. Round disks of long elements overlap along their short side and leave holes along the
                     # long one, which the cap at 1 per cell turns into light gaps (a wall of 2:1 cells at 5 disk
-                    # radii: 0.333 occluded against 0.361 exact; 0.353 with their shapes). Groups stay round.
+                    # radii: 0.333 occluded against 0.364 exact; 0.353 with their shapes). Groups stay round.
                     # In the unit disk a point (dx, dy) from the centre lies at (u1, u2) = inverse(M) (dx, dy) in
                     # the ellipse's own units, M's columns the seen axes.
                     m1x = float(0.0)
@@ -788,11 +788,14 @@ def microbuffer_pass_kernel(
                             cp = cell_point[cell]
                             dx = cp[0] - cx_f
                             dy = cp[1] - cy_f
-                            u1 = (dx * ux + dy * uy) / a_r
-                            u2 = (dy * ux - dx * uy) / a_t
+                            u1 = float(0.0)
+                            u2 = float(0.0)
                             if shaped:
                                 u1 = (m2y * dx - m2x * dy) * inverse_det
                                 u2 = (m1x * dy - m1y * dx) * inverse_det
+                            else:
+                                u1 = (dx * ux + dy * uy) / a_r
+                                u2 = (dy * ux - dx * uy) / a_t
                             sq = wp.sqrt(u1 * u1 + u2 * u2)
                             offset = wp.sqrt(dx * dx + dy * dy)
                             edge = 1.0e9

@@ -10,6 +10,7 @@ import importlib.util
 import math
 import os
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -231,6 +232,16 @@ def test_reduced_sweep_errors(tool, reduced_sweep):
     for e in result.equal_error:
         assert e.disk_seconds > 0 and e.seconds > 0 and all(r.family == e.family for r in e.rows)
         np.testing.assert_allclose(e.error, getattr(defaults[0], e.metric), rtol=0, atol=0, err_msg="disk's error")
+    # With several threads the speed-ups are re-timed both ways; the sweep's own timing (bake) gives the headline.
+    if result.workers > 1:
+        assert result.timing == "bake" and list(result.equal_error_by_timing) == ["bake", "frame"]
+    else:
+        assert result.timing == "frame" and list(result.equal_error_by_timing) == ["frame"]
+    assert result.equal_error == result.equal_error_by_timing[result.timing]
+    for lines in result.equal_error_by_timing.values():
+        assert [(e.family, e.metric, e.error) for e in lines] == [
+            (e.family, e.metric, e.error) for e in result.equal_error
+        ]
     # The host calibration around the sweep: with several threads, both reference kernels timed before and after.
     if result.workers > 1:
         assert set(result.thread_scaling) == {"before", "after"}
@@ -240,6 +251,43 @@ def test_reduced_sweep_errors(tool, reduced_sweep):
         assert "Host calibration" in tool.markdown(result)
     else:
         assert result.thread_scaling == {}
+
+
+@pytest.mark.parametrize("threads, pose_count", [(2, 3), (3, 1), (2, 4)])
+def test_bake_timing_runs_every_pose_once_per_thread(tool, threads, pose_count):
+    """A bake-timing batch hands out every pose once per thread, each thread on its own computation."""
+    import threading
+    from collections import Counter
+    from concurrent.futures import ThreadPoolExecutor
+
+    seen = Counter()
+    busy = [False] * threads
+    clashes = []
+    lock = threading.Lock()
+
+    def make(k):
+        def compute(pose):
+            with lock:
+                seen[pose] += 1
+                clashes.append(busy[k])
+                busy[k] = True
+            time.sleep(0.002)  # long enough for another thread to reach a shared computation
+            busy[k] = False
+            return np.zeros(1)
+
+        return compute
+
+    runner = object.__new__(tool._Runner)
+    runner.timing, runner.bakers = "bake", []
+    runner.computes = [make(k) for k in range(threads)]
+    runner._pool = ThreadPoolExecutor(threads)
+    try:
+        seconds = runner.seconds_per_frame(list(range(pose_count)), 2)
+    finally:
+        runner.close()
+    assert seconds > 0 and math.isfinite(seconds)
+    assert seen == Counter({pose: 2 * threads for pose in range(pose_count)}), "two batches, each pose once a thread"
+    assert not any(clashes), "a computation (a baker) is never used by two threads at once"
 
 
 def test_embree_rows_repeat_the_warp_rows(reduced_sweep):

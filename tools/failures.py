@@ -450,7 +450,8 @@ def chart(scene: SceneInput, out: Path, *, samples: int, say) -> list[str]:
     result.scene_name = scene.name
     folder = out / scene.name
     speed_accuracy.write_outputs(result, folder, chart=True)
-    return [f"{scene.name}: {s.line()}" for s in speed_accuracy.equal_error_lines(result)]
+    by_timing = result.equal_error_by_timing or {result.timing: speed_accuracy.equal_error_lines(result)}
+    return [f"{scene.name}, {how} timing: {s.line()}" for how, lines in by_timing.items() for s in lines]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -506,7 +507,11 @@ def main(argv: list[str] | None = None) -> int:
     usage = speed_accuracy.machine_usage(snapshot, speed_accuracy._cpu_snapshot())
     text = markdown(rows, methods, samples=args.reference_samples, load=(load_before, os.getloadavg()), usage=usage)
     if speedups:
-        text += "\nSpeed-up of the default settings at equal error (tools/speed_accuracy.py sweeps):\n\n"
+        text += (
+            "\nSpeed-up of the default settings at equal error (tools/speed_accuracy.py sweeps; *bake* timing: "
+            "frames in flight, one baker per thread, as warp-ao bake runs an animation; *frame*: one frame at a time, "
+            "each launch shared across the threads):\n\n"
+        )
         text += "\n".join(f"- {line}" for line in speedups) + "\n"
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "failures.md").write_text(text)

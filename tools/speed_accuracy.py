@@ -20,9 +20,11 @@ and measures for each configuration the warm seconds per frame of the per-frame 
 hierarchy refit, then the method: :meth:`warp_ao.bake.FrameBaker.frame` for the disk method and Warp rays; the same
 steps with an :class:`warp_ao.embree.EmbreeTracer` on the same receivers for Embree), with every core, plus the mean
 absolute error, P95, RMSE and maximum against the reference, pooled over the frames. Each configuration first runs
-every frame once untimed (compiles kernels, builds trees; its results are the ones scored), then each frame
-``--repeats`` times (3 for slow ones); a frame's time is the median of its repeats, the reported time the mean over
-frames.
+every frame once untimed (compiles kernels, builds trees; its results are the ones scored), then is timed
+``--repeats`` times (3 for slow ones), by default the way ``warp-ao bake`` runs an animation: frames in flight, one
+baker per thread, each batch every frame once per thread, the time the median batch's seconds per frame
+(``--timing frame``: one frame at a time with each launch shared across the threads, each frame's time the median of
+its repeats, the reported time the mean over frames). The speed-ups at equal error are re-timed both ways.
 
 Writes ``speed_accuracy.csv`` (one column per disk setting, blank where the row's visibility ignores it),
 ``speed_accuracy.md`` (table sorted by time, Pareto-front rows marked) and ``speed_accuracy.png`` (error against
@@ -170,7 +172,11 @@ class Sweep:
     load_after: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     throughput: list[dict] = field(default_factory=list)
     equal_error: list[EqualError] = field(default_factory=list)
-    """Speed-ups of the default disk settings at equal error, from the interleaved re-timing."""
+    """Speed-ups of the default disk settings at equal error, from the interleaved re-timing with ``timing``."""
+    equal_error_by_timing: dict[str, list[EqualError]] = field(default_factory=dict)
+    """The same for each of :data:`TIMINGS` re-timed (one with a single thread, where both are the same)."""
+    timing: str = "frame"
+    """How the rows were timed (a key of :data:`TIMINGS`)."""
     retime_rounds: int = 0
     machine: dict = field(default_factory=dict)
     """How busy the machine was during the sweep (see :func:`machine_usage`); empty where unknown."""
@@ -509,25 +515,18 @@ def machine_usage(before, after) -> dict:
     }
 
 
-def _timed(compute: Callable, poses: Sequence, repeats: int) -> tuple[float, list[np.ndarray], int]:
-    """Warm seconds per frame of ``compute(pose)``, its results (from the untimed warm-up run), and the repeats.
+def _timed(runner: _Runner, poses: Sequence, repeats: int) -> tuple[float, list[np.ndarray], int]:
+    """Warm seconds per frame of ``runner`` (see :class:`_Runner`), its results (from the untimed warm-up run), and
+    the repeats.
 
-    Each frame runs ``repeats`` times, or 3 times for configurations slower than :data:`SLOW_SECONDS` per frame
+    The runner is timed ``repeats`` times, or 3 times for configurations slower than :data:`SLOW_SECONDS` per frame
     (their median is steady and they dominate the tool's run time).
     """
     started = time.perf_counter()
-    results = [compute(pose) for pose in poses]  # warm-up: kernels compiled, trees built
+    results = runner.warm_up(poses)  # kernels compiled, trees built
     if (time.perf_counter() - started) / len(poses) > SLOW_SECONDS:
         repeats = min(repeats, 3)
-    per_frame = []
-    for pose in poses:
-        runs = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            compute(pose)
-            runs.append(time.perf_counter() - start)
-        per_frame.append(statistics.median(runs))
-    return float(np.mean(per_frame)), results, repeats
+    return runner.seconds_per_frame(poses, repeats), results, repeats
 
 
 def _baker_compute(baker) -> Callable:
@@ -579,6 +578,106 @@ def _score(family: str, label: str, seconds: float, results: list[np.ndarray], r
     )
 
 
+TIMINGS = {
+    "bake": "frames in flight, one baker per thread, as warp-ao bake runs an animation",
+    "frame": "one frame at a time, each launch shared out across the threads",
+}
+"""How :func:`sweep` times a configuration with several threads. ``warp-ao bake`` runs an animation of at least two
+frames per thread as ``"bake"`` does (:func:`warp_ao.bake._bake_serial`): each thread bakes whole frames with a baker
+of its own, so its serial steps (skinning, elements, refit, Python) overlap the other threads' work. ``"frame"`` is
+the latency of one frame, as the API's :meth:`~warp_ao.bake.FrameBaker.frame` and the preview see it."""
+
+
+class _Runner:
+    """One configuration's per-frame compute (points, elements and refit, then the method), timed per :data:`TIMINGS`.
+
+    ``"bake"`` with several threads holds one single-threaded computation per thread and times batches in which
+    every thread takes frames as it frees up, each pose once per thread; ``"frame"`` holds one computation whose
+    launches use every thread and times each pose in turn. Results are bitwise the same either way (the baker's
+    values do not depend on its thread count).
+    """
+
+    def __init__(self, scene, row: Row, seed: int, workers: int, timing: str = "bake"):
+        if timing not in TIMINGS:
+            raise ValueError(f"timing must be one of {', '.join(TIMINGS)}, not {timing!r}")
+        self.timing = timing if workers > 1 else "frame"
+        threads = workers if self.timing == "bake" else 1
+        each = 1 if self.timing == "bake" else workers
+        self.bakers: list = []
+        self.computes: list[Callable] = []
+        try:
+            for _ in range(threads):
+                compute, baker = _make_compute(scene, row, seed, each)
+                self.bakers.append(baker)
+                self.computes.append(compute)
+        except BaseException:
+            self.close()
+            raise
+        self._pool = None
+        if threads > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(threads)
+
+    def warm_up(self, poses: Sequence) -> list[np.ndarray]:
+        """Every pose once on every computation (untimed); the first computation's results."""
+        results = [self.computes[0](pose) for pose in poses]
+        for compute in self.computes[1:]:
+            for pose in poses:
+                compute(pose)
+        return results
+
+    def _batch(self, poses: Sequence) -> float:
+        """Wall seconds per frame of every pose once per thread, frames in flight."""
+        import queue
+        import threading
+
+        frames: queue.SimpleQueue = queue.SimpleQueue()
+        for pose in list(poses) * len(self.computes):
+            frames.put(pose)
+        slots: queue.SimpleQueue = queue.SimpleQueue()
+        for compute in self.computes:
+            slots.put(compute)
+        own = threading.local()
+
+        def work() -> None:
+            own.compute = slots.get_nowait()
+            while True:
+                try:
+                    pose = frames.get_nowait()
+                except queue.Empty:
+                    return
+                own.compute(pose)
+
+        start = time.perf_counter()
+        jobs = [self._pool.submit(work) for _ in self.computes]
+        for job in jobs:
+            job.result()
+        return (time.perf_counter() - start) / (len(poses) * len(self.computes))
+
+    def seconds_per_frame(self, poses: Sequence, repeats: int) -> float:
+        """``"bake"``: median over ``repeats`` batches of their seconds per frame. ``"frame"``: the mean over poses of
+        each pose's median over ``repeats`` runs."""
+        if self._pool is not None:
+            return float(statistics.median(self._batch(poses) for _ in range(repeats)))
+        return float(np.mean([self.frame_seconds(pose, repeats) for pose in poses]))
+
+    def frame_seconds(self, pose, repeats: int) -> float:
+        """Median over ``repeats`` runs of one pose (``"frame"`` timing)."""
+        runs = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            self.computes[0](pose)
+            runs.append(time.perf_counter() - start)
+        return float(statistics.median(runs))
+
+    def close(self) -> None:
+        if getattr(self, "_pool", None) is not None:
+            self._pool.shutdown()
+        for baker in self.bakers:
+            baker.close()
+
+
 def _make_compute(scene, row: Row, seed: int, workers: int) -> tuple[Callable, object]:
     """``(compute, baker)`` for the configuration of ``row``; close the baker when done."""
     from warp_ao.bake import FrameBaker
@@ -593,23 +692,19 @@ def _make_compute(scene, row: Row, seed: int, workers: int) -> tuple[Callable, o
     return _embree_compute(baker, row.samples, seed, workers), baker
 
 
-def _interleaved_seconds(computes: dict, poses: Sequence, rounds: int) -> dict:
-    """Warm seconds per frame of several computations timed in turn, round after round (drift hits all alike).
+def _interleaved_seconds(runners: dict, poses: Sequence, rounds: int) -> dict:
+    """Warm seconds per frame of several runners timed in turn, round after round (drift hits all alike).
 
     Returns:
-        Per key: the mean over frames of the median over rounds.
+        Per key: the median over rounds of the runner's seconds per frame (one batch, or each pose once, a round).
     """
-    for compute in computes.values():
-        for pose in poses:
-            compute(pose)
-    runs = {key: [[] for _ in poses] for key in computes}
+    for runner in runners.values():
+        runner.warm_up(poses)
+    runs = {key: [] for key in runners}
     for _ in range(rounds):
-        for key, compute in computes.items():
-            for i, pose in enumerate(poses):
-                start = time.perf_counter()
-                compute(pose)
-                runs[key][i].append(time.perf_counter() - start)
-    return {key: float(np.mean([statistics.median(r) for r in per_frame])) for key, per_frame in runs.items()}
+        for key, runner in runners.items():
+            runs[key].append(runner.seconds_per_frame(poses, 1))
+    return {key: float(statistics.median(r)) for key, r in runs.items()}
 
 
 def equal_error(rows: Sequence[Row]) -> list[EqualError]:
@@ -655,6 +750,7 @@ def sweep(
     throughput_samples: int | None = 64,
     retime: bool = True,
     calibrate: bool = True,
+    timing: str = "bake",
     progress: Callable[[str], None] | None = None,
 ) -> Sweep:
     """Measure every configuration on a scene (see the module docstring).
@@ -679,11 +775,14 @@ def sweep(
         throughput_samples: Also measure tracing throughput (Mrays/s, rays only) of both tracers with 1 thread
             and with ``workers`` threads at this many rays per vertex on the first frame; None to skip.
         retime: Re-time the default disk configuration and the ray configurations its speed-ups at equal error
-            are read from, interleaved, ``repeats`` rounds (the speed-ups then use those times).
+            are read from, interleaved, ``repeats`` rounds (the speed-ups then use those times), with each of
+            :data:`TIMINGS` when there are several threads.
         calibrate: With more than one thread, time the host's reference kernels on one thread and on ``workers``
             before and after the sweep (:func:`warp_ao.kernels.calibration.thread_scaling`, about 2 s each): how
             much a second thread gives arithmetic-bound work such as the disk method's, against latency-bound work
             such as ray tracing, when the sweep ran.
+        timing: How the rows are timed with several threads, one of :data:`TIMINGS` (with one thread both are
+            the same).
         progress: Called with a line after each configuration.
 
     Returns:
@@ -701,6 +800,8 @@ def sweep(
     workers = _workers(workers)
     if embree is None:
         embree = embree_available()
+    if timing not in TIMINGS:
+        raise ValueError(f"timing must be one of {', '.join(TIMINGS)}, not {timing!r}")
     calibrated = calibrate and workers > 1
     if calibrated:
         from warp_ao.kernels.calibration import thread_scaling
@@ -730,11 +831,11 @@ def sweep(
     for family in ["warp"] + (["embree"] if embree else []):
         configs += [Row(family, f"{n} rays", math.nan, math.nan, math.nan, samples=n) for n in samples]
     for config in configs:
-        compute, baker = _make_compute(scene, config, seed, workers)
+        runner = _Runner(scene, config, seed, workers, timing)
         try:
-            seconds, results, _ = _timed(compute, poses, repeats)
+            seconds, results, _ = _timed(runner, poses, repeats)
         finally:
-            baker.close()
+            runner.close()
         kw = {k: getattr(config, k) for k in ("settings", "samples", "default")}
         row = _score(config.family, config.label, seconds, results, reference, **kw)
         rows.append(row)
@@ -743,26 +844,30 @@ def sweep(
     mark_pareto(rows)
 
     # The headline numbers compare a few configurations only: re-time those in turn, so that drifts of a shared
-    # machine over the sweep do not land on one of them.
+    # machine over the sweep do not land on one of them; with several threads both ways (TIMINGS), the sweep's own
+    # first.
     speedups = equal_error(rows)
+    by_timing: dict[str, list[EqualError]] = {}
     rounds = repeats if retime else 0
     if speedups and rounds:
         needed = {id(s.rows[i]): s.rows[i] for s in speedups for i in range(len(s.rows))}
         disk_row = next(r for r in rows if r.default)
         needed[id(disk_row)] = disk_row
-        computes, bakers = {}, []
-        try:
-            for key, row in needed.items():
-                computes[key], baker = _make_compute(scene, row, seed, workers)
-                bakers.append(baker)
-            seconds = _interleaved_seconds(computes, poses, rounds)
-        finally:
-            for baker in bakers:
-                baker.close()
-        retimed = [replace(r, seconds=seconds[id(r)]) if id(r) in needed else r for r in rows]
-        speedups = equal_error(retimed)
-        for s in speedups:
-            say(s.line())
+        timings = [timing, *(t for t in TIMINGS if t != timing)] if workers > 1 else ["frame"]
+        for how in timings:
+            runners = {}
+            try:
+                for key, row in needed.items():
+                    runners[key] = _Runner(scene, row, seed, workers, how)
+                seconds = _interleaved_seconds(runners, poses, rounds)
+            finally:
+                for runner in runners.values():
+                    runner.close()
+            retimed = [replace(r, seconds=seconds[id(r)]) if id(r) in needed else r for r in rows]
+            by_timing[how] = equal_error(retimed)
+            for s in by_timing[how]:
+                say(f"{how} timing: {s.line()}")
+        speedups = by_timing[timings[0]]
 
     baker = FrameBaker(scene, method="disk", workers=workers)
     receiver_count = len(baker.disk.receivers)
@@ -792,6 +897,8 @@ def sweep(
         load_after=load_after,
         throughput=throughput,
         equal_error=speedups,
+        equal_error_by_timing=by_timing,
+        timing=timing if workers > 1 else "frame",
         retime_rounds=rounds,
         machine=machine,
         thread_scaling=scaling,
@@ -911,6 +1018,15 @@ def _scaling_sentence(scaling: dict, workers: int) -> str:
     )
 
 
+def _timing_sentence(result: Sweep) -> str:
+    if result.timing == "bake":
+        return (
+            f"frames in flight as warp-ao bake runs them (one baker per thread, each pose once per thread per batch): "
+            f"median of {result.repeats} batches (3 above {SLOW_SECONDS:g} s a frame)."
+        )
+    return f"median of {result.repeats} repeats (3 above {SLOW_SECONDS:g} s), mean over frames."
+
+
 def markdown(result: Sweep) -> str:
     """The report: setup, the table sorted by time with the Pareto front marked, equal-error speed-ups."""
     frames = ", ".join(f"{t:g}" for t in result.frames)
@@ -921,9 +1037,9 @@ def markdown(result: Sweep) -> str:
         f"{result.receiver_count:,} receivers (vertices), {result.triangle_count:,} triangles; frames {frames}. "
         f"Reference: Warp ray tracing, {result.reference_samples} rays per vertex, seed {result.reference_seed}; "
         f"swept ray tracers use seed {result.seed} (Warp and Embree draw the same rays). Time: warm seconds per "
-        f"frame of points + elements + method with {result.workers} threads, median of {result.repeats} repeats "
-        f"(3 above {SLOW_SECONDS:g} s), "
-        f"mean over frames. Error: against the reference, pooled over frames. The reference's own noise adds "
+        f"frame of points + elements + method with {result.workers} threads, "
+        + _timing_sentence(result)
+        + " Error: against the reference, pooled over frames. The reference's own noise adds "
         f"about {result.reference_noise:.4f} to a mean absolute error (bound mean sqrt(2/pi a(1-a)/N)). "
         f"Load average (1/5/15 min) before {lb[0]:.2f}/{lb[1]:.2f}/{lb[2]:.2f}, after "
         f"{la[0]:.2f}/{la[1]:.2f}/{la[2]:.2f} on {os.cpu_count()} cores."
@@ -945,16 +1061,18 @@ def markdown(result: Sweep) -> str:
             f"| {row.method} | {label} | {row.seconds:.4f} | {row.mean_abs:.4f} | {row.p95:.4f} "
             f"| {row.rmse:.4f} | {row.max:.4f} | {'**yes**' if row.pareto else ''} |"
         )
-    speedups = equal_error_lines(result)
-    if speedups:
-        how = (
-            f"the disk and the ray configurations read re-timed in turn, {result.retime_rounds} rounds; the table "
-            "keeps the sweep's times"
-            if result.retime_rounds
-            else "times from the table"
-        )
-        lines += ["", f"Speed-up at equal error of the default disk settings ({how}):", ""]
-        lines += [f"- {s.line()}" for s in speedups]
+    if result.equal_error_by_timing and result.retime_rounds:
+        lines += [
+            "",
+            "Speed-up at equal error of the default disk settings (the disk and the ray configurations read re-timed "
+            f"in turn, {result.retime_rounds} rounds; the table keeps the sweep's times):",
+        ]
+        for how, speedups in result.equal_error_by_timing.items():
+            lines += ["", f"*{how}* timing ({TIMINGS[how]}):", ""]
+            lines += [f"- {s.line()}" for s in speedups]
+    elif equal_error_lines(result):
+        lines += ["", "Speed-up at equal error of the default disk settings (times from the table):", ""]
+        lines += [f"- {s.line()}" for s in equal_error_lines(result)]
     if result.throughput:
         lines += [
             "",
@@ -1245,6 +1363,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-embree", action="store_true", help="skip Embree even when embreex is installed")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per frame and configuration")
     parser.add_argument("--workers", type=int, help="threads; default every core")
+    parser.add_argument(
+        "--timing",
+        choices=sorted(TIMINGS),
+        default="bake",
+        help="with several threads: 'bake' times frames in flight, one baker per thread, as warp-ao bake runs an "
+        "animation; 'frame' one frame at a time, each launch shared across the threads; the speed-ups at equal error "
+        "are re-timed both ways (default %(default)s)",
+    )
     parser.add_argument("--no-chart", action="store_true")
     args = parser.parse_args(argv)
     if (args.scene is None) == (not args.demo):
@@ -1292,6 +1418,7 @@ def main(argv: list[str] | None = None) -> int:
             embree=False if args.no_embree else None,
             repeats=args.repeats,
             workers=args.workers,
+            timing=args.timing,
             progress=say,
         )
         if args.demo:
@@ -1305,8 +1432,9 @@ def main(argv: list[str] | None = None) -> int:
             chart = False
     written = write_outputs(result, args.out, chart=chart)
     print(markdown(result))
-    for s in equal_error_lines(result):
-        print(s.line())
+    for how, speedups in (result.equal_error_by_timing or {result.timing: equal_error_lines(result)}).items():
+        for s in speedups:
+            print(f"{how} timing: {s.line()}")
     print("wrote " + ", ".join(str(p) for p in written.values()))
     return 0
 

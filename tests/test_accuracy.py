@@ -113,7 +113,8 @@ def test_buried_vertices_are_dark():
     assert len(deep) > 20
     np.testing.assert_allclose(ray[deep], 0.0, atol=1e-6, err_msg="rays from inside the other sphere all hit")
     np.testing.assert_allclose(disk[deep], 0.0, atol=0.02, err_msg="buried vertices fade to 0")
-    assert plain[deep].mean() > disk[deep].mean() + 0.03, "without the winding test buried vertices stay lighter"
+    # (Without it the walk alone leaves them 0.024 open on average at max_solid_angle 0.05, 0.035 at 0.1.)
+    assert plain[deep].mean() > disk[deep].mean() + 0.015, "without the winding test buried vertices stay lighter"
     error = np.abs(disk - ray)
     assert error.mean() < np.abs(plain - ray).mean(), "fading buried vertices lowers the mean error"
 
@@ -134,9 +135,10 @@ def test_part_folded_into_itself_is_dark():
     inside = ray == 0.0
     assert inside.sum() > 100, "a third of the vertices lie inside the fold"
     np.testing.assert_allclose(disk[inside], 0.0, atol=0.02, err_msg="vertices inside their own part are dark")
-    # Without the fold test the walk leaves some of them open, beyond the tolerance above (0.037 at most since far
-    # footprints take their elements' shapes, 0.06 since the near field reaches 1.5 element reaches, over 0.1 before).
-    assert plain[inside].max() > 0.03, "the walk alone leaves them partly open"
+    # Without the fold test the walk leaves some of them open, beyond the tolerance above (0.025 at most with
+    # max_solid_angle 0.05, 0.037 at 0.1 with far footprints in their elements' shapes, 0.06 before those, over 0.1
+    # before the near field reached 1.5 element reaches).
+    assert plain[inside].max() > 0.022, "the walk alone leaves them partly open"
     np.testing.assert_allclose(disk[~inside], plain[~inside], atol=1e-6, err_msg="outside the fold nothing changes")
     # Measured: mean error 0.0014 with the fold test, 0.0047 without.
     assert np.abs(disk - ray).mean() < 0.003 < np.abs(plain - ray).mean()

@@ -112,7 +112,12 @@ def test_default_grid_covers_both_visibility_modes(tool):
     assert {(s.resolution, s.max_solid_angle) for s in microbuffer if s.near_field == 4.0 and s.refine == 3.0} == {
         (r, m) for r in (8, 12, 16) for m in (0.05, 0.1, 0.2, math.inf)
     }
-    assert {s.near_field for s in microbuffer if (s.resolution, s.max_solid_angle) == (16, 0.1)} == {0.0, 2.0, 4.0, 6.0}
+    assert {s.near_field for s in microbuffer if (s.resolution, s.max_solid_angle) == (16, 0.05)} == {
+        0.0,
+        2.0,
+        4.0,
+        6.0,
+    }
     assert DiskSettings(refine=math.inf, max_solid_angle=math.inf) in grid, "the brute-force microbuffer"
     assert all(math.isinf(s.max_solid_angle) for s in sums), "sum rows refine by distance only, as before"
     assert {(s.passes, s.refine, s.shadow_term) for s in sums} == {
@@ -150,7 +155,7 @@ def test_settings_a_mode_ignores_are_not_told_apart(tool):
 @pytest.mark.parametrize(
     ("options", "label"),
     [
-        ({}, "microbuffer 16, refine 3, msa 0.1, near 4"),
+        ({}, "microbuffer 16, refine 3, msa 0.05, near 4"),
         ({"resolution": 8, "max_solid_angle": math.inf, "near_field": 0.0}, "microbuffer 8, refine 3, msa inf, near 0"),
         ({"refine": math.inf, "max_solid_angle": math.inf}, "microbuffer 16, brute force, near 4"),
         ({"visibility": "sum", "refine": 2.0, "max_solid_angle": math.inf}, "sum, 2 passes, form-factor, refine 2"),
@@ -162,7 +167,7 @@ def test_settings_a_mode_ignores_are_not_told_apart(tool):
             {"visibility": "sum", "max_solid_angle": 0.2, "near_field": 0.0},
             "sum, 2 passes, form-factor, refine 3, msa 0.2, near 0",
         ),
-        ({"leaf_size": 8, "passes": 3}, "microbuffer 16, refine 3, msa 0.1, near 4, leaf size 8"),
+        ({"leaf_size": 8, "passes": 3}, "microbuffer 16, refine 3, msa 0.05, near 4, leaf size 8"),
     ],
 )
 def test_disk_label(tool, options, label):
@@ -316,7 +321,7 @@ def test_outputs_are_written(tool, reduced_sweep):
     for line in table:
         if line["visibility"] == "microbuffer":
             assert line["passes"] == line["shadow_term"] == "" and line["resolution"] in ("8", "16"), line
-            assert line["method"] == "disk microbuffer" and line["max_solid_angle"] in ("0.4", "0.1", "inf"), line
+            assert line["method"] == "disk microbuffer" and line["max_solid_angle"] in ("0.4", "0.05", "inf"), line
         elif line["visibility"] == "sum":
             assert line["resolution"] == "" and line["passes"] == "2" and line["max_solid_angle"] == "inf", line
         else:
@@ -374,7 +379,7 @@ def test_cli_on_the_tiny_demo(tool, tmp_path, capsys):
     assert "Warp rays" in capsys.readouterr().out
     # The grid (one microbuffer 8) misses the default settings; they are added for the speed-ups.
     text = (out / "speed_accuracy.md").read_text()
-    assert "microbuffer 16, refine 3, msa 0.1, near 4 (default)" in text and "microbuffer 8, refine 3, msa 0.4" in text
+    assert "microbuffer 16, refine 3, msa 0.05, near 4 (default)" in text and "microbuffer 8, refine 3, msa 0.4" in text
     assert "disk sum" not in text
 
 

@@ -6,7 +6,7 @@ vertex (fixed seed), then sweeps
 * the disk method (any :class:`warp_ao.occlusion.DiskSettings`; by default the grid of :func:`disk_grid`):
 
   - ``visibility="microbuffer"`` over resolutions 8, 12, 16 x ``max_solid_angle`` 0.05, 0.1, 0.2, inf at
-    refine 3; near fields 0, 3, 6 disk radii at resolution 16 and ``max_solid_angle`` 0.1; brute force
+    refine 3; near fields 0, 3, 6 disk radii at resolution 16 and ``max_solid_angle`` 0.05; brute force
     (refine and ``max_solid_angle`` inf);
   - ``visibility="sum"`` (Bunnell's summed shadow terms) over 1 and 2 passes x refine 2 and 3 x both shadow
     terms, with ``max_solid_angle`` inf (distance refinement only);
@@ -346,7 +346,7 @@ def is_default(settings: DiskSettings) -> bool:
 
 
 def disk_label(settings: DiskSettings) -> str:
-    """Short settings text, e.g. ``"microbuffer 16, refine 3, msa 0.1, near 3"``, ``"sum, 2 passes, form-factor,
+    """Short settings text, e.g. ``"microbuffer 16, refine 3, msa 0.05, near 3"``, ``"sum, 2 passes, form-factor,
     refine 2"``.
 
     The microbuffer always names its resolution, ``max_solid_angle`` (msa, steradians) and near field (disk radii);

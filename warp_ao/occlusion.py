@@ -97,7 +97,10 @@ class DiskSettings:
         shadow_term: ``"form-factor"`` or ``"listing-14-1"`` (``visibility="sum"``).
         refine: Descend into a group when closer than ``refine`` bounding radii; ``math.inf`` is brute force.
         max_solid_angle: Also descend into a group whose area over squared distance (about the solid angle it
-            subtends, steradians) exceeds this: an error-driven criterion; ``math.inf`` turns it off.
+            subtends, steradians) exceeds this: an error-driven criterion; ``math.inf`` turns it off. 0.05 (0.1
+            before far elements took their own shapes) lowers the mean error by 11-20% on the demo and open
+            surfaces and brings the demo's and CesiumMan's own temporal RMS under the reference's noise, for 4-20%
+            more time a frame.
         emitter_side: One of :data:`EMITTER_SIDES`. For the microbuffer it picks which side of a group counts for
             its projected area (a closed part is seen once, through its back-facing side).
         leaf_size: Elements per lowest group.
@@ -131,7 +134,7 @@ class DiskSettings:
     buried: bool = True
     near_field: float = 4.0
     combine: str = "last"
-    max_solid_angle: float = 0.1
+    max_solid_angle: float = 0.05
     elevation_step: float = 0.05
 
     def updated(self, **options) -> DiskSettings:

@@ -1250,7 +1250,8 @@ def write_chart(result: Sweep, path: Path) -> Path:
         for axis in (ax.xaxis, ax.yaxis):
             axis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
             axis.set_minor_formatter(FuncFormatter(_minor_label))
-        ax.set_xlabel(f"seconds per frame ({result.workers} threads, warm)")
+        how = "frames in flight" if result.timing == "bake" else "one frame at a time"
+        ax.set_xlabel(f"seconds per frame ({result.workers} threads, {how}, warm)")
         ax.set_ylabel(name)
         ax.grid(True, which="both", alpha=0.25)
     handles, labels = axes[0].get_legend_handles_labels()

@@ -9,6 +9,7 @@ its peak resident memory (``ru_maxrss``; the largest worker process too, with ``
 
     python tools/crowd_scaling.py                       # 10k, 30k, 100k, 300k, 1M elements, 3 frames, 1 worker
     python tools/crowd_scaling.py --elements 10000 100000 --frames 5 --workers 2
+    python tools/crowd_scaling.py --max-solid-angle 0.1 --out /tmp/crowd   # another group-opening threshold
 """
 
 from __future__ import annotations
@@ -29,14 +30,16 @@ REPO = Path(__file__).resolve().parents[1]
 FIGURES = REPO / "docs" / "figures" / "scaling"
 
 
-def run_one(path: str, frames: int, workers: int) -> None:
+def run_one(path: str, frames: int, workers: int, max_solid_angle: float | None = None) -> None:
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
     import warp_ao
 
     with tempfile.TemporaryDirectory() as tmp:
-        summary = warp_ao.bake(path, Path(tmp) / "out.usdc", frames=f"1:{frames}", workers=workers)
+        summary = warp_ao.bake(
+            path, Path(tmp) / "out.usdc", frames=f"1:{frames}", workers=workers, max_solid_angle=max_solid_angle
+        )
         size = (Path(tmp) / "out.usdc").stat().st_size
     print(
         json.dumps(
@@ -57,17 +60,22 @@ def run_one(path: str, frames: int, workers: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--one", nargs=3, metavar=("SCENE", "FRAMES", "WORKERS"), help=argparse.SUPPRESS)
+    parser.add_argument("--one", nargs=4, metavar=("SCENE", "FRAMES", "WORKERS", "MSA"), help=argparse.SUPPRESS)
     parser.add_argument(
         "--elements", type=int, nargs="+", default=[10_000, 30_000, 100_000, 300_000, 1_000_000], help="targets"
     )
     parser.add_argument("--frames", type=int, default=3, help="frames baked per size")
     parser.add_argument("--workers", type=int, default=1, help="workers (1: one thread, a clean per-element cost)")
     parser.add_argument("--detail", type=float, default=1.0, help="figure tessellation")
+    parser.add_argument(
+        "--max-solid-angle", type=float, help="the disk method's max_solid_angle (default: the library's default)"
+    )
     parser.add_argument("--out", type=Path, default=FIGURES, help="folder of the chart and CSV")
     args = parser.parse_args(argv)
     if args.one:
-        run_one(args.one[0], int(args.one[1]), int(args.one[2]))
+        run_one(
+            args.one[0], int(args.one[1]), int(args.one[2]), None if args.one[3] == "default" else float(args.one[3])
+        )
         return 0
 
     from warp_ao.scenes.crowd import characters_for, write_crowd
@@ -79,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
             scene = write_crowd(
                 Path(tmp) / f"crowd_{target}.usdc", characters=characters, frames=24, detail=args.detail
             )
-            command = [sys.executable, __file__, "--one", str(scene), str(args.frames), str(args.workers)]
+            msa = "default" if args.max_solid_angle is None else repr(args.max_solid_angle)
+            command = [sys.executable, __file__, "--one", str(scene), str(args.frames), str(args.workers), msa]
             t0 = time.perf_counter()
             result = subprocess.run(command, capture_output=True, text=True, timeout=7200)
             if result.returncode != 0:

@@ -98,9 +98,10 @@ class DiskSettings:
         refine: Descend into a group when closer than ``refine`` bounding radii; ``math.inf`` is brute force.
         max_solid_angle: Also descend into a group whose area over squared distance (about the solid angle it
             subtends, steradians) exceeds this: an error-driven criterion; ``math.inf`` turns it off. 0.05 (0.1
-            before far elements took their own shapes) lowers the mean error by 11-20% on the demo and open
-            surfaces and brings the demo's and CesiumMan's own temporal RMS under the reference's noise, for 4-20%
-            more time a frame.
+            before far elements took their own shapes) lowers the mean error by 15-19% on the demo and open
+            surfaces and brings the demo's and CesiumMan's own temporal RMS under the reference's noise, for 4-19%
+            more time a frame on one thread (27-43% on a crowd, whose receivers open distant figures out to 1.4
+            times farther: 0.1 suits a crowd that can spare their accuracy).
         emitter_side: One of :data:`EMITTER_SIDES`. For the microbuffer it picks which side of a group counts for
             its projected area (a closed part is seen once, through its back-facing side).
         leaf_size: Elements per lowest group.

@@ -7,7 +7,8 @@ counted the way a user's ``warp-ao bake`` pays them) and prints one JSON line; t
 * ``bake s``: wall time of :func:`warp_ao.bake` (reading, worker start, frames, merging, saving),
 * ``process s``: wall time of the whole process (Python start and imports included),
 
-and the speed-up of each over ``--workers 1``. Every output is compared bit for bit with the one-worker bake.
+and the speed-up of each over ``--workers 1``; the repeats run in rounds of every configuration in turn. Every output
+is compared bit for bit with the one-worker bake.
 ``cpu s`` is the CPU time of the run and its worker processes (what the work costs regardless of other load on
 the machine). ``--cold`` runs each configuration with an empty Warp kernel cache (``WARP_CACHE_PATH``): the main
 process then compiles every kernel once, and each worker's report shows it compiled nothing (``compiled`` column).
@@ -162,18 +163,21 @@ def main(argv: list[str] | None = None) -> int:
         configs = [(1, "threads")] + [(w, mode) for w in args.workers if w > 1 for mode in ("threads", "frames")]
         for label, scene, frames in scenes:
             reference = None
-            for workers, mode in configs:
-                runs = []
-                for repeat in range(args.repeat):
+            # Rounds of every configuration in turn (one run each), so that a drift of the host's speed over the
+            # minutes the runs take lands on all of them alike instead of on whichever ran last.
+            runs_of = {config: [] for config in configs}
+            for repeat in range(args.repeat):
+                for workers, mode in configs:
                     env = dict(os.environ)
                     if args.cold:
                         env["WARP_CACHE_PATH"] = tempfile.mkdtemp(dir=tmp, prefix="cache-")
                     out = tmp / f"{scene.stem}_{workers}_{mode}_{repeat}.usdc"
-                    runs.append(measure(scene, frames, workers, mode, out, env))
+                    runs_of[(workers, mode)].append(measure(scene, frames, workers, mode, out, env))
                     if reference is None:
                         reference = out
                     elif repeat == 0 and not identical(out, reference):
                         raise RuntimeError(f"{out} differs from {reference}")
+            for (workers, mode), runs in runs_of.items():
                 row = {
                     "scene": label,
                     "workers": workers,

@@ -283,7 +283,7 @@ def test_bake_timing_runs_every_pose_once_per_thread(tool, threads, pose_count):
         return compute
 
     runner = object.__new__(tool._Runner)
-    runner.timing, runner.bakers = "bake", []
+    runner.bakers = []
     runner.computes = [make(k) for k in range(threads)]
     runner._pool = ThreadPoolExecutor(threads)
     try:

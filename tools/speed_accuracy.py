@@ -588,6 +588,13 @@ of its own, so its serial steps (skinning, elements, refit, Python) overlap the 
 the latency of one frame, as the API's :meth:`~warp_ao.bake.FrameBaker.frame` and the preview see it."""
 
 
+def _timing_used(timing: str, workers: int) -> str:
+    """``timing`` checked against :data:`TIMINGS`; with one thread both ways are the same, and called ``"frame"``."""
+    if timing not in TIMINGS:
+        raise ValueError(f"timing must be one of {', '.join(TIMINGS)}, not {timing!r}")
+    return timing if workers > 1 else "frame"
+
+
 class _Runner:
     """One configuration's per-frame compute (points, elements and refit, then the method), timed per :data:`TIMINGS`.
 
@@ -598,11 +605,9 @@ class _Runner:
     """
 
     def __init__(self, scene, row: Row, seed: int, workers: int, timing: str = "bake"):
-        if timing not in TIMINGS:
-            raise ValueError(f"timing must be one of {', '.join(TIMINGS)}, not {timing!r}")
-        self.timing = timing if workers > 1 else "frame"
-        threads = workers if self.timing == "bake" else 1
-        each = 1 if self.timing == "bake" else workers
+        bake = _timing_used(timing, workers) == "bake"
+        threads = workers if bake else 1
+        each = 1 if bake else workers
         self.bakers: list = []
         self.computes: list[Callable] = []
         try:
@@ -630,27 +635,22 @@ class _Runner:
     def _batch(self, poses: Sequence) -> float:
         """Wall seconds per frame of every pose once per thread, frames in flight."""
         import queue
-        import threading
 
         frames: queue.SimpleQueue = queue.SimpleQueue()
         for pose in list(poses) * len(self.computes):
             frames.put(pose)
-        slots: queue.SimpleQueue = queue.SimpleQueue()
-        for compute in self.computes:
-            slots.put(compute)
-        own = threading.local()
 
-        def work() -> None:
-            own.compute = slots.get_nowait()
+        def work(compute: Callable) -> None:
+            # The pool has a thread per computation, so each runs on one thread, taking frames as it frees up.
             while True:
                 try:
                     pose = frames.get_nowait()
                 except queue.Empty:
                     return
-                own.compute(pose)
+                compute(pose)
 
         start = time.perf_counter()
-        jobs = [self._pool.submit(work) for _ in self.computes]
+        jobs = [self._pool.submit(work, compute) for compute in self.computes]
         for job in jobs:
             job.result()
         return (time.perf_counter() - start) / (len(poses) * len(self.computes))
@@ -800,8 +800,7 @@ def sweep(
     workers = _workers(workers)
     if embree is None:
         embree = embree_available()
-    if timing not in TIMINGS:
-        raise ValueError(f"timing must be one of {', '.join(TIMINGS)}, not {timing!r}")
+    timing = _timing_used(timing, workers)
     calibrated = calibrate and workers > 1
     if calibrated:
         from warp_ao.kernels.calibration import thread_scaling
@@ -853,7 +852,7 @@ def sweep(
         needed = {id(s.rows[i]): s.rows[i] for s in speedups for i in range(len(s.rows))}
         disk_row = next(r for r in rows if r.default)
         needed[id(disk_row)] = disk_row
-        timings = [timing, *(t for t in TIMINGS if t != timing)] if workers > 1 else ["frame"]
+        timings = [timing, *(t for t in TIMINGS if t != timing)] if workers > 1 else [timing]
         for how in timings:
             runners = {}
             try:
@@ -898,7 +897,7 @@ def sweep(
         throughput=throughput,
         equal_error=speedups,
         equal_error_by_timing=by_timing,
-        timing=timing if workers > 1 else "frame",
+        timing=timing,
         retime_rounds=rounds,
         machine=machine,
         thread_scaling=scaling,

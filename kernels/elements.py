@@ -20,7 +20,26 @@ from warp_ao.kernels.raytrace import frame_tangent
 wp.set_module_options({"enable_backward": False})
 
 normal_moment_t = wp.types.vector(length=6, dtype=wp.float32)
-"""A symmetric 3 x 3 second moment of normals, ``sum(a n n^T)``, as (xx, yy, zz, xy, xz, yz)."""
+"""A symmetric 3 x 3 second moment (of normals, ``sum(a n n^T)``, or of positions), as (xx, yy, zz, xy, xz, yz)."""
+
+
+@wp.func
+def packed_moment(m: wp.mat33):
+    """The upper triangle of a symmetric 3 x 3 matrix as a :data:`normal_moment_t`."""
+    return normal_moment_t(m[0, 0], m[1, 1], m[2, 2], m[0, 1], m[0, 2], m[1, 2])
+
+
+@wp.func
+def moment_form(moment: normal_moment_t, a: wp.vec3, b: wp.vec3):
+    """``a . M . b`` of a packed symmetric second moment."""
+    return (
+        moment[0] * a[0] * b[0]
+        + moment[1] * a[1] * b[1]
+        + moment[2] * a[2] * b[2]
+        + moment[3] * (a[0] * b[1] + a[1] * b[0])
+        + moment[4] * (a[0] * b[2] + a[2] * b[0])
+        + moment[5] * (a[1] * b[2] + a[2] * b[1])
+    )
 
 
 @wp.func
@@ -61,6 +80,7 @@ def compute_elements_kernel(
     node_centroid_offset: wp.array(dtype=wp.vec3),
     node_axis_major: wp.array(dtype=wp.vec3),
     node_axis_minor: wp.array(dtype=wp.vec3),
+    node_spread: wp.array(dtype=normal_moment_t),
 ):
     vertex = wp.tid()
     normal_sum = wp.vec3(0.0)
@@ -119,9 +139,12 @@ def compute_elements_kernel(
     node_reach[node] = reach
     major = wp.vec3(0.0)
     minor = wp.vec3(0.0)
+    area_spread = normal_moment_t()
     if area_sum > 0.0:
         offset = moment / area_sum
         node_centroid_offset[node] = offset
+        # The groups above sum these about their own centroids (see refit_nodes_kernel).
+        area_spread = packed_moment(second - area * wp.outer(offset, offset))
         if length > 0.0:
             # Covariance about the centroid, in the element's plane: the ellipse with the same second moments has
             # semi-axes twice the square roots of its eigenvalues (a uniform ellipse's are a^2 / 4 and b^2 / 4).
@@ -143,6 +166,7 @@ def compute_elements_kernel(
         node_centroid_offset[node] = wp.vec3(0.0)
     node_axis_major[node] = major
     node_axis_minor[node] = minor
+    node_spread[node] = area_spread
     # Area-weighted outward normal (a third of each adjacent triangle's), oriented so that closed parts enclose
     # positively; open parts bound nothing and carry none. Summed up the tree it gives winding numbers.
     node_dipole[node] = vertex_orientation[vertex] * normal_sum / 6.0
@@ -192,6 +216,7 @@ def compute_elements(
     node_centroid_offset: wp.array,
     node_axis_major: wp.array,
     node_axis_minor: wp.array,
+    node_spread: wp.array,
     *,
     device: str = "cpu",
     record_cmd: bool = False,
@@ -225,6 +250,9 @@ def compute_elements(
             left as they are.
         node_axis_minor: Output minor semi-axis of that ellipse, perpendicular to the major one in the element's
             plane, vec3, shape [node_count].
+        node_spread: Output second moment of the element's area about its centroid, ``integral (x - c) (x - c)^T
+            dA`` (world units to the fourth), :data:`normal_moment_t`, shape [node_count]; inner entries are left as
+            they are.
         device: Warp device.
         record_cmd: Pack the launch without running it and return it (a ``wp.Launch``, run with its ``launch()``):
             every later call of it reads the same arrays, whatever they then hold.
@@ -248,6 +276,7 @@ def compute_elements(
             node_centroid_offset,
             node_axis_major,
             node_axis_minor,
+            node_spread,
         ],
         device=device,
         record_cmd=record_cmd,

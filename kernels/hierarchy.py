@@ -9,7 +9,7 @@ parent's own skip index. Refit runs level by level, deepest first, so children a
 
 import warp as wp
 
-from warp_ao.kernels.elements import normal_moment_t
+from warp_ao.kernels.elements import normal_moment_t, packed_moment
 
 wp.set_module_options({"enable_backward": False})
 
@@ -27,6 +27,7 @@ def refit_nodes_kernel(
     node_flux: wp.array(dtype=wp.vec3),
     node_moment: wp.array(dtype=normal_moment_t),
     node_reach: wp.array(dtype=wp.float32),
+    node_spread: wp.array(dtype=normal_moment_t),
 ):
     node = level_nodes[wp.tid()]
     end = node_skip[node]
@@ -57,11 +58,15 @@ def refit_nodes_kernel(
     # Bounding radius: a sphere about the new centre that covers every child's sphere.
     radius = float(0.0)
     reach = float(0.0)
+    # Second moment of the area about the new centre (parallel axes): the shape of the group's far footprint.
+    spread = normal_moment_t()
     child = node + 1
     while child < end:
         offset = wp.length(node_position[child] - position)
         radius = wp.max(radius, offset + node_radius[child])
         reach = wp.max(reach, offset + node_reach[child])
+        shift = node_position[child] + node_centroid_offset[child] - position
+        spread += node_spread[child] + packed_moment(node_area[child] * wp.outer(shift, shift))
         child = node_skip[child]
     length = wp.length(normal_sum)
     if length > 0.0:
@@ -75,6 +80,7 @@ def refit_nodes_kernel(
     node_flux[node] = flux
     node_moment[node] = moment
     node_reach[node] = reach
+    node_spread[node] = spread
 
 
 @wp.kernel
@@ -116,6 +122,7 @@ def refit_nodes(
     node_moment,
     node_reach,
     node_centroid_offset,
+    node_spread,
     *,
     device="cpu",
     record_cmd: bool = False,
@@ -140,6 +147,9 @@ def refit_nodes(
         node_centroid_offset: Offset from each leaf's vertex to its element's centroid (see
             :func:`warp_ao.kernels.elements.compute_elements`), vec3, shape [node_count]; leaf entries are read.
             Groups are placed at the area-weighted mean of their elements' centroids.
+        node_spread: Second moment of the area about each node's centroid, ``sum over its area of (x - c)(x -
+            c)^T dA`` (world units to the fourth), ``normal_moment_t``, shape [node_count]; leaf entries are read,
+            inner entries written.
         device: Warp device.
         record_cmd: Pack the launches (one per level) without running them and return them, to be run in order.
 
@@ -161,6 +171,7 @@ def refit_nodes(
                 node_flux,
                 node_moment,
                 node_reach,
+                node_spread,
             ],
             device=device,
             record_cmd=record_cmd,
@@ -200,6 +211,7 @@ def bury_emitters_kernel(
     node_area: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
     node_moment: wp.array(dtype=normal_moment_t),
+    node_spread: wp.array(dtype=normal_moment_t),
 ):
     v = wp.tid()
     leaf = vertex_node[v]
@@ -209,10 +221,11 @@ def bury_emitters_kernel(
     node_area[leaf] = node_area[leaf] * open_share
     node_flux[leaf] = node_flux[leaf] * open_share
     node_moment[leaf] = node_moment[leaf] * open_share
+    node_spread[leaf] = node_spread[leaf] * open_share
 
 
 def bury_emitters(
-    vertex_node, winding, node_area, node_flux, node_moment, *, buried: tuple[float, float], device="cpu"
+    vertex_node, winding, node_area, node_flux, node_moment, node_spread, *, buried: tuple[float, float], device="cpu"
 ) -> None:
     """Fade the emitted area of elements buried inside other closed parts to 0 (before :func:`refit_nodes`).
 
@@ -228,6 +241,8 @@ def bury_emitters(
         node_flux: Element vector areas, vec3, shape [node_count]; leaf entries scaled in place.
         node_moment: Element second moments of the normals, ``normal_moment_t``, shape [node_count]; leaf entries
             scaled in place.
+        node_spread: Element second moments of the area, ``normal_moment_t``, shape [node_count]; leaf entries
+            scaled in place.
         buried: Winding numbers ``(low, high)`` over which an element fades from emitting in full to not at all.
         device: Warp device.
     """
@@ -235,6 +250,6 @@ def bury_emitters(
         bury_emitters_kernel,
         dim=vertex_node.shape[0],
         inputs=[vertex_node, winding, float(buried[0]), float(buried[1])],
-        outputs=[node_area, node_flux, node_moment],
+        outputs=[node_area, node_flux, node_moment, node_spread],
         device=device,
     )

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import warp as wp
 
-from warp_ao.kernels.elements import normal_moment_t, projected_moment
+from warp_ao.kernels.elements import moment_form, normal_moment_t, projected_moment
 from warp_ao.kernels.raytrace import frame_tangent
 
 wp.set_module_options({"enable_backward": False})
@@ -405,6 +405,7 @@ def microbuffer_pass_kernel(
     node_centroid_offset: wp.array(dtype=wp.vec3),
     node_axis_major: wp.array(dtype=wp.vec3),
     node_axis_minor: wp.array(dtype=wp.vec3),
+    node_spread: wp.array(dtype=normal_moment_t),
     node_side: wp.array(dtype=wp.int32),
     node_part: wp.array(dtype=wp.int32),
     node_vertex: wp.array(dtype=wp.int32),
@@ -744,7 +745,8 @@ def microbuffer_pass_kernel(
                     # here (its axes' components across the view, in the disk's frame), scaled to the footprint's
                     # area. Round disks of long elements overlap along their short side and leave holes along the
                     # long one, which the cap at 1 per cell turns into light gaps (a wall of 2:1 cells at 5 disk
-                    # radii: 0.333 occluded against 0.364 exact; 0.353 with their shapes). Groups stay round.
+                    # radii: 0.333 occluded against 0.364 exact; 0.353 with their shapes). A group takes the ellipse of
+                    # its area's second moments about its centre in the same way.
                     # In the unit disk a point (dx, dy) from the centre lies at (u1, u2) = inverse(M) (dx, dy) in
                     # the ellipse's own units, M's columns the seen axes.
                     m1x = float(0.0)
@@ -770,6 +772,30 @@ def microbuffer_pass_kernel(
                             m2x = s2x * fit
                             m2y = s2y * fit
                             shaped = True
+                    elif node_area[node] > 0.0:
+                        # A group's footprint: the ellipse with the second moments of its area, seen from here.
+                        # Across the view a displacement w moves the direction by (w - (w.v) v) / r, whose disk
+                        # coordinates are its components along tx and ty.
+                        jx = (tx - wp.dot(tx, v) * v) * inverse_r
+                        jy = (ty - wp.dot(ty, v) * v) * inverse_r
+                        per_area = 4.0 / node_area[node]
+                        spread = node_spread[node]
+                        qxx = per_area * moment_form(spread, jx, jx)
+                        qxy = per_area * moment_form(spread, jx, jy)
+                        qyy = per_area * moment_form(spread, jy, jy)
+                        seen_det = qxx * qyy - qxy * qxy
+                        if qxx > 0.0 and seen_det > 0.0:
+                            seen_area = wp.pi * wp.sqrt(seen_det)
+                            if seen_area > 0.05 * footprint:
+                                # Scaled to the footprint's area; the columns of the Cholesky factor of the scaled
+                                # matrix are axes with that second moment.
+                                fit = footprint / seen_area
+                                l00 = wp.sqrt(qxx * fit)
+                                m1x = l00
+                                m1y = qxy * fit / l00
+                                m2x = 0.0
+                                m2y = wp.sqrt(seen_det / qxx * fit)
+                                shaped = True
                     # (Round: radial semi-axis a_r along (ux, uy), tangential a_t across it, within a_t each way.)
                     inverse_det = float(0.0)
                     extent_x = a_t
@@ -1128,6 +1154,7 @@ def microbuffer_pass(
     node_centroid_offset,
     node_axis_major,
     node_axis_minor,
+    node_spread,
     node_side,
     node_part,
     node_vertex,
@@ -1199,7 +1226,11 @@ def microbuffer_pass(
         node_axis_major, node_axis_minor: Semi-axes of each element's second-moment ellipse (see
             :func:`warp_ao.kernels.elements.compute_elements`), vec3, shape [node_count]; leaf entries are read: a
             far element's footprint takes that ellipse's shape as seen from the receiver, with the area of its
-            disk's footprint (groups, and elements seen edge-on, stay round).
+            disk's footprint (elements seen edge-on stay round).
+        node_spread: Second moment of each node's area about its centroid (see
+            :func:`warp_ao.kernels.hierarchy.refit_nodes`), ``normal_moment_t``, shape [node_count]; inner entries are
+            read: a far group's footprint is the ellipse with those moments as seen from the receiver (the moments'
+            components across the view, in the disk's frame), with the area of its projected footprint.
         cell_weight: Share of the cosine-weighted hemisphere per cell (sums to 1), float32, shape
             [resolution * resolution]; see :func:`cell_table`.
         cell_point: Representative unit direction per cell in the tangent frame (x, y in the disk, z up), vec3,
@@ -1262,6 +1293,7 @@ def microbuffer_pass(
             node_centroid_offset,
             node_axis_major,
             node_axis_minor,
+            node_spread,
             node_side,
             node_part,
             node_vertex,

@@ -113,8 +113,9 @@ def test_buried_vertices_are_dark():
     assert len(deep) > 20
     np.testing.assert_allclose(ray[deep], 0.0, atol=1e-6, err_msg="rays from inside the other sphere all hit")
     np.testing.assert_allclose(disk[deep], 0.0, atol=0.02, err_msg="buried vertices fade to 0")
-    # (Without it the walk alone leaves them 0.024 open on average at max_solid_angle 0.05, 0.051 at 0.1.)
-    assert plain[deep].mean() > disk[deep].mean() + 0.015, "without the winding test buried vertices stay lighter"
+    # (Without it the walk alone leaves them 0.015 open on average: 0.024 with round group footprints, 0.051 at
+    # max_solid_angle 0.1.)
+    assert plain[deep].mean() > disk[deep].mean() + 0.01, "without the winding test buried vertices stay lighter"
     error = np.abs(disk - ray)
     assert error.mean() < np.abs(plain - ray).mean(), "fading buried vertices lowers the mean error"
 

@@ -361,6 +361,81 @@ def test_group_normal_moments_sum_their_triangles():
     np.testing.assert_allclose(moment[0][3:], 0.0, atol=1e-4 * total)
 
 
+def _share_moments(points, tris):
+    """Area, first and second moments about the origin of each vertex's share of its triangles (the quadrilateral
+    vertex, edge midpoint, centroid, edge midpoint: two triangles of a sixth of the area each), float64."""
+    p = points.astype(np.float64)
+    area = np.zeros(len(p))
+    first = np.zeros((len(p), 3))
+    second = np.zeros((len(p), 3, 3))
+    for tri in tris:
+        corners = p[tri]
+        centroid = corners.mean(axis=0)
+        for k in range(3):
+            a, b, c = corners[k], corners[(k + 1) % 3], corners[(k + 2) % 3]
+            for piece in ((a, (a + b) / 2, centroid), (a, centroid, (a + c) / 2)):
+                piece_area = np.linalg.norm(np.cross(piece[1] - piece[0], piece[2] - piece[0])) / 2
+                total = piece[0] + piece[1] + piece[2]
+                area[tri[k]] += piece_area
+                first[tri[k]] += piece_area * total / 3
+                second[tri[k]] += piece_area / 12 * (sum(np.outer(q, q) for q in piece) + np.outer(total, total))
+    return area, first, second
+
+
+def test_group_spreads_are_their_areas_second_moments():
+    """Every node's spread is the second moment of its elements' area about its centroid (what its far footprint's
+    ellipse is drawn from): exact moments of the vertices' shares of a sphere off the origin, summed per node (brute
+    force, float64), against the refit's parallel-axis sums in float32."""
+    points, tris = sphere(0.5, center=(1.0, 2.0, -3.0), segments=24, rings=12)
+    disk = DiskOcclusion(tris, points, workers=1)
+    disk.update(points)
+    area, first, second = _share_moments(points, tris)
+    h = disk.hierarchy
+    spread = disk.node_spread.numpy()
+    position = disk.node_position.numpy()
+    for node in range(h.node_count):
+        inside = h.node_vertex[node : h.node_skip[node]]
+        inside = inside[inside >= 0]
+        a = area[inside].sum()
+        centre = first[inside].sum(axis=0) / a
+        m = second[inside].sum(axis=0) - a * np.outer(centre, centre)
+        expected = [m[0, 0], m[1, 1], m[2, 2], m[0, 1], m[0, 2], m[1, 2]]  # packed as (xx, yy, zz, xy, xz, yz)
+        scale = np.abs(m).max()
+        np.testing.assert_allclose(spread[node], expected, atol=2e-3 * scale + 1e-12, err_msg=f"node {node}")
+        if h.node_skip[node] != node + 1:
+            np.testing.assert_allclose(position[node], centre, atol=1e-5, err_msg="a group sits at its centroid")
+    # A sphere's area spreads evenly: r^2 / 3 on each axis, nothing off it.
+    total = area.sum()
+    np.testing.assert_allclose(spread[0][:3], total * 0.25 / 3, rtol=0.02)
+    np.testing.assert_allclose(spread[0][3:], 0.0, atol=1e-3 * total * 0.25)
+
+
+def test_far_footprints_of_long_groups_tile():
+    """A receiver on a floor facing an open wall of 2:1 cells half a unit away, opened only within 2 bounding radii
+    (every group beyond a far footprint): groups drawn in their own shape read 0.342 occluded against 0.364 exact
+    (round ones read 0.322, measured before the change)."""
+    xs, ys = np.linspace(-2.0, 2.0, 17), np.linspace(0.0, 2.0, 17)
+    wall = np.array([[0.5, y, x] for y in ys for x in xs], np.float32)
+    faces = []
+    for j in range(16):
+        for i in range(16):
+            a = j * 17 + i
+            faces += [[a, a + 17, a + 1], [a + 1, a + 17, a + 18]]
+    patch = np.array([[-0.01, 0, -0.01], [0.01, 0, -0.01], [0.01, 0, 0.01], [-0.01, 0, 0.01], [0, 0, 0]], np.float32)
+    patch_faces = np.array([[0, 4, 1], [1, 4, 2], [2, 4, 3], [3, 4, 0]])
+    points = np.vstack([patch, wall])
+    tris = np.vstack([patch_faces, np.array(faces) + len(patch)])
+    occluded = {}
+    for label, settings in (
+        ("groups", DiskSettings(refine=2.0, near_field=1.0, max_solid_angle=math.inf)),
+        ("exact", DiskSettings(refine=math.inf, near_field=1000.0)),
+    ):
+        accessibility, _ = DiskOcclusion(tris, points, receivers=[4], settings=settings, workers=1).compute(points)
+        occluded[label] = 1.0 - accessibility[0]
+    np.testing.assert_allclose(occluded["exact"], 0.364, atol=0.003, err_msg="the exact buffer's view of the wall")
+    np.testing.assert_allclose(occluded["groups"], occluded["exact"], atol=0.03, err_msg="group footprints' gaps")
+
+
 @wp.kernel
 def projected_area_probe_kernel(
     node_area: wp.array(dtype=wp.float32),

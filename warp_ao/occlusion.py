@@ -266,6 +266,7 @@ class DiskOcclusion:
             self.node_centroid_offset = wp.zeros(node_count, dtype=wp.vec3)
             self.node_axis_major = wp.zeros(node_count, dtype=wp.vec3)
             self.node_axis_minor = wp.zeros(node_count, dtype=wp.vec3)
+            self.node_spread = wp.zeros(node_count, dtype=elements_kernels.normal_moment_t)
             self._ones = wp.ones(node_count, dtype=wp.float32)
             self._node_weight = wp.ones(node_count, dtype=wp.float32)
             self._node_weight_back = wp.ones(node_count, dtype=wp.float32)
@@ -404,6 +405,7 @@ class DiskOcclusion:
             self.node_centroid_offset,
             self.node_axis_major,
             self.node_axis_minor,
+            self.node_spread,
             device=self.device,
             record_cmd=True,
         )
@@ -440,6 +442,7 @@ class DiskOcclusion:
             self.node_moment,
             self.node_reach,
             self.node_centroid_offset,
+            self.node_spread,
             device=self.device,
             record_cmd=True,
         )
@@ -466,6 +469,7 @@ class DiskOcclusion:
             self.node_area,
             self.node_flux,
             self.node_moment,
+            self.node_spread,
             buried=BURIED_WINDING,
             device=self.device,
         )
@@ -487,6 +491,7 @@ class DiskOcclusion:
                 self.node_centroid_offset,
                 self.node_axis_major,
                 self.node_axis_minor,
+                self.node_spread,
                 self._node_side,
                 self._node_part,
                 self._node_vertex,

@@ -1555,8 +1555,29 @@ def surface_steps(
     )
 
 
+# Rook placements (one per row and per column) of n points with the largest least distance between two of them, for
+# each n up to 6 (found by trying every permutation; tests/test_occlusion.py checks them).
+ROOK_COLUMNS = {1: (0,), 2: (0, 1), 3: (0, 1, 2), 4: (1, 3, 0, 2), 5: (0, 2, 4, 1, 3), 6: (0, 2, 4, 1, 3, 5)}
+
+MIN_CELL_RAYS = 6
+"""Fewest near-field rays in a microbuffer cell (with a finite ``elevation_step``): a cell whose one ray an edge
+crosses flips all its share of the hemisphere at once, from one frame to the next."""
+
+
+def _rook_columns(n: int) -> tuple[int, ...]:
+    """Column of each row's point in a rook placement of ``n`` points: the table's, or a coprime stride beyond it."""
+    if n in ROOK_COLUMNS:
+        return ROOK_COLUMNS[n]
+    stride = max(1, round(0.618 * n))
+    while math.gcd(stride, n) != 1:
+        stride += 1
+    return tuple(i * stride % n for i in range(n))
+
+
 @functools.lru_cache(maxsize=16)
-def cell_samples(resolution: int, elevation_step: float, *, supersample: int = 16) -> tuple[np.ndarray, np.ndarray]:
+def cell_samples(
+    resolution: int, elevation_step: float, *, supersample: int = 16, min_rays: int = MIN_CELL_RAYS
+) -> tuple[np.ndarray, np.ndarray]:
     """Near-field ray directions of every microbuffer cell.
 
     A cell is a square of the unit disk, so the directions it stands for span a range of elevations that grows
@@ -1564,12 +1585,17 @@ def cell_samples(resolution: int, elevation_step: float, *, supersample: int = 1
     misses occluders near the horizon (a surface that curves up just beside the receiver). Such cells get one ray
     per ``elevation_step`` of their span in sine of elevation, each through the centroid of an equal share of the
     cell's part of the disk (equal shares of the cosine-weighted hemisphere), split by distance from the centre.
+    Every cell gets at least ``min_rays``: then each share (a band at one distance from the centre) is cut again
+    into as many strips across the cell, and its ray passes through the centroid of one strip, the strips chosen in
+    rook order (:data:`ROOK_COLUMNS`), so that no two rays share a band or a strip. One ray, or a column of rays
+    along the radius, flips a cell's whole share at once when an edge sweeps across it sideways.
 
     Args:
         resolution: Cells per side.
         elevation_step: Largest span of sine of elevation one ray stands for; ``math.inf`` gives every cell the one
             ray through its :func:`cell_table` direction.
         supersample: Samples per cell side used to measure each cell's part of the disk.
+        min_rays: Fewest rays in a cell that holds that many supersamples (with a finite ``elevation_step``).
 
     Returns:
         ``(sample_start, sample_point)``: where each cell's rays start (rays of cell c are ``sample_start[c]`` to
@@ -1590,8 +1616,24 @@ def cell_samples(resolution: int, elevation_step: float, *, supersample: int = 1
         # A rim cell holds only a few of its supersamples inside the disk: no more rays than those (an empty share
         # would give a NaN direction, which no triangle ever blocks).
         split = max(1, min(split, len(x)))
+        rooks = math.isfinite(elevation_step) and split < min(min_rays, len(x))
+        if rooks:
+            split = min(min_rays, len(x))
         if split == 1:
             rays.append(point[cell])
+        elif rooks:
+            # Bands by distance from the centre as below, each ray at one strip across the cell (the strips of the
+            # bands in rook order): rays at distinct heights and distinct azimuths, so an edge that sweeps the cell
+            # either way crosses them one at a time.
+            centre = np.array([x.mean(), y.mean()])
+            across = np.array([-centre[1], centre[0]])
+            across /= max(np.linalg.norm(across), 1.0e-12)
+            column = _rook_columns(split)
+            for band, share in enumerate(np.array_split(np.argsort(r), split)):
+                strips = np.array_split(share[np.argsort(x[share] * across[0] + y[share] * across[1])], split)
+                strip = strips[column[band]] if len(strips[column[band]]) else share
+                px, py = x[strip].mean(), y[strip].mean()
+                rays.append([px, py, np.sqrt(max(0.0, 1.0 - px * px - py * py))])
         else:
             for share in np.array_split(np.argsort(r), split):
                 px, py = x[share].mean(), y[share].mean()

@@ -819,13 +819,14 @@ def test_microbuffer_under_a_disk(height):
 
 
 def test_cell_samples_cover_their_cells():
-    """Near-field rays: unit directions inside their own cell's part of the disk, more of them only by the rim."""
+    """Near-field rays: unit directions inside their own cell's part of the disk; split by elevation alone
+    (``min_rays=1``), more of them only by the rim."""
     resolution = 16
     weight, point = occlusion_kernels.cell_table(resolution)
     start, rays = occlusion_kernels.cell_samples(resolution, math.inf)
     np.testing.assert_array_equal(np.diff(start), (weight > 0).astype(int))
     np.testing.assert_allclose(rays, point[weight > 0], atol=1e-7)
-    start, rays = occlusion_kernels.cell_samples(resolution, 0.2)
+    start, rays = occlusion_kernels.cell_samples(resolution, 0.2, min_rays=1)
     counts = np.diff(start)
     h = 2.0 / resolution
     np.testing.assert_allclose(np.linalg.norm(rays, axis=1), 1.0, atol=1e-6)
@@ -839,6 +840,81 @@ def test_cell_samples_cover_their_cells():
     radius = np.hypot(point[:, 0], point[:, 1])
     assert counts[(weight > 0) & (radius < 0.6)].max() == 1, "cells well inside the rim span little elevation"
     assert counts.max() == 3 and counts.sum() > (weight > 0).sum()
+
+
+def test_cells_hold_their_fewest_rays_in_rook_order():
+    """By default every cell holds at least MIN_CELL_RAYS rays, one per band of distance from the centre (each lower
+    than the last), each band's at its own strip across the cell: in every cell wholly inside the disk they spread
+    over at least 0.45 of its width across the radius, where rays split by elevation alone lie within 0.25 of it."""
+    resolution = 16
+    weight, point = occlusion_kernels.cell_table(resolution)
+    h = 2.0 / resolution
+    fewest = occlusion_kernels.MIN_CELL_RAYS
+    whole = np.flatnonzero(weight >= 0.999 * weight.max())
+
+    def spans(start, rays):
+        out = []
+        for cell in whole:
+            mine = rays[start[cell] : start[cell + 1]].astype(np.float64)
+            across = np.array([-point[cell, 1], point[cell, 0]])
+            across /= max(np.linalg.norm(across), 1e-12)
+            out.append(np.ptp(mine[:, :2] @ across) / h)
+        return np.array(out)
+
+    start, rays = occlusion_kernels.cell_samples(resolution, 0.1)
+    counts = np.diff(start)
+    assert counts[weight > 0].min() == fewest and counts.max() == fewest, "at 0.1 every cell has the fewest"
+    for cell in np.flatnonzero(weight > 0):
+        assert np.all(np.diff(rays[start[cell] : start[cell + 1], 2]) < 0), f"cell {cell}: one ray per band"
+    assert spans(start, rays).min() > 0.45
+    assert spans(*occlusion_kernels.cell_samples(resolution, 0.05, min_rays=1)).max() < 0.25
+    start_fine, _ = occlusion_kernels.cell_samples(resolution, 0.05)
+    assert np.diff(start_fine).max() > fewest, "finer steps still split the rim cells further"
+
+
+def test_rook_columns_spread_their_points_most():
+    """Each table entry is a permutation whose least distance between two of its points (row, column) is the
+    largest any permutation of that size reaches (every permutation tried)."""
+    import itertools
+
+    def least(columns):
+        pts = np.array(list(enumerate(columns)), float)
+        return min(np.hypot(*(a - b)) for a, b in itertools.combinations(pts, 2)) if len(pts) > 1 else 1.0
+
+    for n, columns in occlusion_kernels.ROOK_COLUMNS.items():
+        assert sorted(columns) == list(range(n))
+        assert least(columns) >= max(least(p) for p in itertools.permutations(range(n))) - 1e-12, n
+
+
+def _sheet_over_receiver(edge, height=1.0):
+    """A receiver on a small floor patch (vertex 4, normal +Y) under a wide sheet at ``height`` that covers x >
+    ``edge`` (normal down, 12 x 12 quads): the sheet blocks (1 - edge / sqrt(edge^2 + height^2)) / 2."""
+    patch = np.array([[-0.01, 0, -0.01], [0.01, 0, -0.01], [0.01, 0, 0.01], [-0.01, 0, 0.01], [0, 0, 0]], np.float32)
+    patch_faces = np.array([[0, 4, 1], [1, 4, 2], [2, 4, 3], [3, 4, 0]])
+    xs, zs = np.linspace(edge, edge + 40.0, 13), np.linspace(-20.0, 20.0, 13)
+    sheet = np.array([[x, height, z] for z in zs for x in xs], np.float32)
+    faces = [[j * 13 + i, j * 13 + i + 1, j * 13 + i + 13] for j in range(12) for i in range(12)]
+    faces += [[j * 13 + i + 1, j * 13 + i + 14, j * 13 + i + 13] for j in range(12) for i in range(12)]
+    return np.vstack([patch, sheet]), np.vstack([patch_faces, np.array(faces) + len(patch)])
+
+
+def test_an_edge_sweeping_overhead_crosses_the_rays_one_at_a_time():
+    """A sheet's edge moved across the zenith in steps of 0.005 (every triangle exact): the result follows the closed
+    form within 0.006 and changes by at most 0.007 a step (the true change is about 0.0025). With rays split by
+    elevation alone (the rays in a column along the radius) an edge along the grid's columns flipped whole cells at
+    once: 0.025 off, steps up to 0.046, measured before the change."""
+    settings = DiskSettings(refine=math.inf, max_solid_angle=math.inf, near_field=math.inf)
+    edges = np.linspace(-0.4, 0.4, 161)
+    got = []
+    for edge in edges:
+        points, tris = _sheet_over_receiver(edge)
+        accessibility, _ = DiskOcclusion(tris, points, receivers=[4], settings=settings, workers=1).compute(points)
+        got.append(accessibility[0])
+    got = np.array(got)
+    expected = 1.0 - 0.5 * (1.0 - edges / np.sqrt(edges**2 + 1.0))
+    np.testing.assert_allclose(got, expected, atol=0.006, err_msg="under a sheet's edge")
+    assert np.abs(np.diff(got)).max() < 0.007, np.abs(np.diff(got)).max()
+    assert np.sqrt(np.mean((np.diff(got) - np.diff(expected)) ** 2)) < 0.002, "the change follows the true change"
 
 
 @pytest.mark.parametrize("resolution", [1, 3, 4, 8, 12, 16])

@@ -435,8 +435,8 @@ def bake(
         refine: Descend into a group closer than this many bounding radii.
         max_solid_angle: Also descend into a group whose area over squared distance exceeds this (steradians).
         near_field: Use exact triangle form factors for elements closer than this many disk radii.
-        elevation_step: Microbuffer near field: one ray per this span of sine of elevation in the cells by the rim
-            (``math.inf``: one ray per cell); see :class:`warp_ao.occlusion.DiskSettings`.
+        elevation_step: Microbuffer near field: one ray per this span of sine of elevation in the cells by the rim,
+            at least 6 in every cell (``math.inf``: one ray per cell); see :class:`warp_ao.occlusion.DiskSettings`.
         emitter_side: ``"auto"``, ``"back"``, ``"front"`` or ``"both"``.
         samples: Rays per vertex for ``method="raytrace"``.
         seed: Random seed for ``method="raytrace"``.

@@ -117,8 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--elevation-step",
         type=_elevation_step,
         default=disk.elevation_step,
-        help="microbuffer near field: one ray per this much sine of elevation in the cells by the rim (inf: one ray "
-        "per cell)",
+        help="microbuffer near field: one ray per this much sine of elevation in the cells by the rim, at least 6 "
+        "in every cell (inf: one ray per cell)",
     )
     bake.add_argument(
         "--emitter-side", choices=EMITTER_SIDES, default=disk.emitter_side, help="which side of a disk shadows"

@@ -117,9 +117,10 @@ class DiskSettings:
             Hoberock & Jia's near field). With the sum, 0 keeps disks everywhere; the microbuffer rasterises an
             element's triangles within :data:`NEAR_REACH` times its reach whatever this is.
         elevation_step: Microbuffer near field: a cell whose directions span more than this in sine of elevation
-            (towards the rim; the outermost reach from the horizon to 0.48) gets one ray per step of its span
-            instead of one ray through its centroid, which misses occluders near the horizon; ``math.inf`` gives
-            every cell one ray.
+            (towards the rim; the outermost reach from the horizon to 0.48) gets one ray per step of its span, and
+            every cell at least :data:`warp_ao.kernels.occlusion.MIN_CELL_RAYS` (6) at distinct heights and
+            azimuths, instead of one ray through its centroid, which misses occluders near the horizon and flips
+            the whole cell when an edge crosses it; ``math.inf`` gives every cell one ray.
         combine: ``visibility="sum"``: how the last two passes make the result: ``"last"`` (the last pass), ``"blend"``
             (0.6 last + 0.4 previous, the GPU Gems 2 CD), ``"weighted-min"`` (0.7 min + 0.3 max, GPU Gems 3).
     """
@@ -136,7 +137,7 @@ class DiskSettings:
     near_field: float = 4.0
     combine: str = "last"
     max_solid_angle: float = 0.05
-    elevation_step: float = 0.05
+    elevation_step: float = 0.1
 
     def updated(self, **options) -> DiskSettings:
         """A copy with the options that are not None replaced, validated."""

@@ -275,10 +275,16 @@ def test_element_shapes_are_their_areas_second_moment_ellipses():
     assert np.all(np.abs(major[interior, 0]) > np.abs(major[interior, 2])), "stretched along x: so are its elements"
 
 
-def test_far_footprints_of_long_elements_tile():
-    """A receiver on a floor facing an open wall of 2:1 cells 5 disk radii away, every element a far footprint:
-    drawn in their own shape the footprints tile the wall as the triangles do (round ones overlap along the short
-    side and leave holes along the long one: 0.333 occluded against 0.364 exact, measured before the change)."""
+def _receiver_facing(occluder):
+    """A receiver on a small floor patch (vertex 4, normal +Y) with an occluder's ``(points, triangles)`` added."""
+    patch = np.array([[-0.01, 0, -0.01], [0.01, 0, -0.01], [0.01, 0, 0.01], [-0.01, 0, 0.01], [0, 0, 0]], np.float32)
+    patch_faces = np.array([[0, 4, 1], [1, 4, 2], [2, 4, 3], [3, 4, 0]])
+    points, faces = occluder
+    return np.vstack([patch, points]), np.vstack([patch_faces, np.asarray(faces) + len(patch)])
+
+
+def _wall_of_long_cells():
+    """An open wall at x = 0.5, 4 wide and 2 high, of 16 x 16 cells twice as wide as high: points, triangles."""
     xs, ys = np.linspace(-2.0, 2.0, 17), np.linspace(0.0, 2.0, 17)
     wall = np.array([[0.5, y, x] for y in ys for x in xs], np.float32)
     faces = []
@@ -286,10 +292,14 @@ def test_far_footprints_of_long_elements_tile():
         for i in range(16):
             a = j * 17 + i
             faces += [[a, a + 17, a + 1], [a + 1, a + 17, a + 18]]
-    patch = np.array([[-0.01, 0, -0.01], [0.01, 0, -0.01], [0.01, 0, 0.01], [-0.01, 0, 0.01], [0, 0, 0]], np.float32)
-    patch_faces = np.array([[0, 4, 1], [1, 4, 2], [2, 4, 3], [3, 4, 0]])
-    points = np.vstack([patch, wall])
-    tris = np.vstack([patch_faces, np.array(faces) + len(patch)])
+    return wall, np.array(faces)
+
+
+def test_far_footprints_of_long_elements_tile():
+    """A receiver on a floor facing an open wall of 2:1 cells 5 disk radii away, every element a far footprint:
+    drawn in their own shape the footprints tile the wall as the triangles do (round ones overlap along the short
+    side and leave holes along the long one: 0.333 occluded against 0.364 exact, measured before the change)."""
+    points, tris = _receiver_facing(_wall_of_long_cells())
     occluded = {}
     for label, near_field in (("far", 1.0), ("exact", 1000.0)):
         settings = DiskSettings(refine=math.inf, near_field=near_field)
@@ -414,17 +424,7 @@ def test_far_footprints_of_long_groups_tile():
     """A receiver on a floor facing an open wall of 2:1 cells half a unit away, opened only within 2 bounding radii
     (every group beyond a far footprint): groups drawn in their own shape read 0.342 occluded against 0.364 exact
     (round ones read 0.322, measured before the change)."""
-    xs, ys = np.linspace(-2.0, 2.0, 17), np.linspace(0.0, 2.0, 17)
-    wall = np.array([[0.5, y, x] for y in ys for x in xs], np.float32)
-    faces = []
-    for j in range(16):
-        for i in range(16):
-            a = j * 17 + i
-            faces += [[a, a + 17, a + 1], [a + 1, a + 17, a + 18]]
-    patch = np.array([[-0.01, 0, -0.01], [0.01, 0, -0.01], [0.01, 0, 0.01], [-0.01, 0, 0.01], [0, 0, 0]], np.float32)
-    patch_faces = np.array([[0, 4, 1], [1, 4, 2], [2, 4, 3], [3, 4, 0]])
-    points = np.vstack([patch, wall])
-    tris = np.vstack([patch_faces, np.array(faces) + len(patch)])
+    points, tris = _receiver_facing(_wall_of_long_cells())
     occluded = {}
     for label, settings in (
         ("groups", DiskSettings(refine=2.0, near_field=1.0, max_solid_angle=math.inf)),
@@ -887,15 +887,13 @@ def test_rook_columns_spread_their_points_most():
 
 
 def _sheet_over_receiver(edge, height=1.0):
-    """A receiver on a small floor patch (vertex 4, normal +Y) under a wide sheet at ``height`` that covers x >
-    ``edge`` (normal down, 12 x 12 quads): the sheet blocks (1 - edge / sqrt(edge^2 + height^2)) / 2."""
-    patch = np.array([[-0.01, 0, -0.01], [0.01, 0, -0.01], [0.01, 0, 0.01], [-0.01, 0, 0.01], [0, 0, 0]], np.float32)
-    patch_faces = np.array([[0, 4, 1], [1, 4, 2], [2, 4, 3], [3, 4, 0]])
+    """The floor receiver of :func:`_receiver_facing` under a wide sheet at ``height`` that covers x > ``edge``
+    (normal down, 12 x 12 quads): the sheet blocks (1 - edge / sqrt(edge^2 + height^2)) / 2."""
     xs, zs = np.linspace(edge, edge + 40.0, 13), np.linspace(-20.0, 20.0, 13)
     sheet = np.array([[x, height, z] for z in zs for x in xs], np.float32)
     faces = [[j * 13 + i, j * 13 + i + 1, j * 13 + i + 13] for j in range(12) for i in range(12)]
     faces += [[j * 13 + i + 1, j * 13 + i + 14, j * 13 + i + 13] for j in range(12) for i in range(12)]
-    return np.vstack([patch, sheet]), np.vstack([patch_faces, np.array(faces) + len(patch)])
+    return _receiver_facing((sheet, faces))
 
 
 def test_an_edge_sweeping_overhead_crosses_the_rays_one_at_a_time():

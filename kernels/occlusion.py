@@ -1585,10 +1585,11 @@ def cell_samples(
     misses occluders near the horizon (a surface that curves up just beside the receiver). Such cells get one ray
     per ``elevation_step`` of their span in sine of elevation, each through the centroid of an equal share of the
     cell's part of the disk (equal shares of the cosine-weighted hemisphere), split by distance from the centre.
-    Every cell gets at least ``min_rays``: then each share (a band at one distance from the centre) is cut again
-    into as many strips across the cell, and its ray passes through the centroid of one strip, the strips chosen in
-    rook order (:data:`ROOK_COLUMNS`), so that no two rays share a band or a strip. One ray, or a column of rays
-    along the radius, flips a cell's whole share at once when an edge sweeps across it sideways.
+    With a finite ``elevation_step`` every cell gets at least ``min_rays``: then each share (a band at one distance
+    from the centre) is cut again into as many strips across the cell, and its ray passes through the centroid of
+    one strip, the strips chosen in rook order (:data:`ROOK_COLUMNS`), so that no two rays share a band or a strip.
+    One ray, or a column of rays along the radius, flips a cell's whole share at once when an edge sweeps across it
+    sideways.
 
     Args:
         resolution: Cells per side.

@@ -450,7 +450,7 @@ def chart(scene: SceneInput, out: Path, *, samples: int, say) -> list[str]:
     result.scene_name = scene.name
     folder = out / scene.name
     speed_accuracy.write_outputs(result, folder, chart=True)
-    by_timing = result.equal_error_by_timing or {result.timing: speed_accuracy.equal_error_lines(result)}
+    by_timing = speed_accuracy.equal_error_by_timing(result)
     return [f"{scene.name}, {how} timing: {s.line()}" for how, lines in by_timing.items() for s in lines]
 
 

@@ -993,6 +993,11 @@ def equal_error_lines(result: Sweep) -> list[EqualError]:
     return result.equal_error or equal_error(result.rows)
 
 
+def equal_error_by_timing(result: Sweep) -> dict[str, list[EqualError]]:
+    """:func:`equal_error_lines` for each timing the sweep re-timed, else under the rows' own timing."""
+    return result.equal_error_by_timing or {result.timing: equal_error_lines(result)}
+
+
 def _machine_sentence(machine: dict) -> str:
     if not machine:
         return ""
@@ -1432,7 +1437,7 @@ def main(argv: list[str] | None = None) -> int:
             chart = False
     written = write_outputs(result, args.out, chart=chart)
     print(markdown(result))
-    for how, speedups in (result.equal_error_by_timing or {result.timing: equal_error_lines(result)}).items():
+    for how, speedups in equal_error_by_timing(result).items():
         for s in speedups:
             print(f"{how} timing: {s.line()}")
     print("wrote " + ", ".join(str(p) for p in written.values()))

@@ -417,6 +417,7 @@ def microbuffer_pass_kernel(
     vertex_triangle_start: wp.array(dtype=wp.int32),
     vertex_triangles: wp.array(dtype=wp.int32),
     cell_weight: wp.array(dtype=wp.float32),
+    cell_inverse_weight: wp.array(dtype=wp.float32),
     cell_point: wp.array(dtype=wp.vec3),
     cell_sample_start: wp.array(dtype=wp.int32),
     cell_sample: wp.array(dtype=wp.vec3),
@@ -688,7 +689,7 @@ def microbuffer_pass_kernel(
                 )
                 # Footprint in the unit disk of the tangent plane (Nusselt's analogue): solid angle times cos_r, so
                 # equal areas of the disk are equal shares of the cosine-weighted hemisphere.
-                footprint = wp.min(projected * wp.max(cos_r, 0.0) / r2, wp.pi)
+                footprint = wp.min(projected * wp.max(cos_r, 0.0) * (inverse_r * inverse_r), wp.pi)
                 cx_f = wp.dot(v, tx)
                 cy_f = wp.dot(v, ty)
                 if footprint < 0.25 * wp.pi * h * h:
@@ -707,20 +708,27 @@ def microbuffer_pass_kernel(
                     y1 = wp.clamp(iy + 1, 0, grid - 1) * grid
                     corners = wp.vec4i(y0 + x0, y0 + x1, y1 + x0, y1 + x1)
                     shares = wp.vec4((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
+                    # Each cell's share of the disk, inverted once per buffer (0 outside the disk).
+                    inverse = wp.vec4(
+                        cell_inverse_weight[corners[0]],
+                        cell_inverse_weight[corners[1]],
+                        cell_inverse_weight[corners[2]],
+                        cell_inverse_weight[corners[3]],
+                    )
                     share_sum = float(0.0)
                     for corner in range(4):
-                        if cell_weight[corners[corner]] > 0.0:
+                        if inverse[corner] > 0.0:
                             share_sum += shares[corner]
                     if share_sum > 0.0:
-                        scale = footprint / (wp.pi * share_sum)
+                        scale = footprint / share_sum
                         for corner in range(4):
-                            cell = corners[corner]
-                            weight = cell_weight[cell]
-                            if weight > 0.0:
-                                # Divided by the cell's own share of the disk: rim cells are only partly inside.
+                            if inverse[corner] > 0.0:
+                                # Over the cell's own share of the disk: rim cells are only partly inside.
+                                cell = corners[corner]
                                 before = cover[cell]
-                                cover[cell] = before + shares[corner] * scale / weight
-                                if before < 1.0 and cover[cell] >= 1.0:
+                                after = before + shares[corner] * scale * inverse[corner]
+                                cover[cell] = after
+                                if before < 1.0 and after >= 1.0:
                                     full += 1
                 else:
                     # A small cap of directions maps to an ellipse in the disk: its radial axis shrinks by
@@ -1166,6 +1174,7 @@ def microbuffer_pass(
     vertex_triangle_start,
     vertex_triangles,
     cell_weight,
+    cell_inverse_weight,
     cell_point,
     cell_sample_start,
     cell_sample,
@@ -1233,6 +1242,8 @@ def microbuffer_pass(
             components across the view, in the disk's frame), with the area of its projected footprint.
         cell_weight: Share of the cosine-weighted hemisphere per cell (sums to 1), float32, shape
             [resolution * resolution]; see :func:`cell_table`.
+        cell_inverse_weight: ``1 / (pi * cell_weight)`` per cell, 0 outside the disk, float32, shape
+            [resolution * resolution]: a footprint's area in the disk times it is the share of the cell it covers.
         cell_point: Representative unit direction per cell in the tangent frame (x, y in the disk, z up), vec3,
             shape [resolution * resolution].
         cell_sample_start, cell_sample: Near-field rays of each cell, from :func:`cell_samples`: int32, shape
@@ -1305,6 +1316,7 @@ def microbuffer_pass(
             vertex_triangle_start,
             vertex_triangles,
             cell_weight,
+            cell_inverse_weight,
             cell_point,
             cell_sample_start,
             cell_sample,

@@ -249,6 +249,10 @@ class DiskOcclusion:
             self.node_moment = wp.zeros(node_count, dtype=elements_kernels.normal_moment_t)
             cell_weight, cell_point = occlusion_kernels.cell_table(self.settings.resolution)
             self._cell_weight = wp.array(cell_weight, dtype=wp.float32)
+            inverse = np.zeros_like(cell_weight, dtype=np.float32)
+            inside = cell_weight > 0.0
+            inverse[inside] = 1.0 / (np.pi * cell_weight[inside].astype(np.float32))
+            self._cell_inverse_weight = wp.array(inverse, dtype=wp.float32)
             self._cell_point = wp.array(cell_point, dtype=wp.vec3)
             sample_start, sample_point = occlusion_kernels.cell_samples(
                 self.settings.resolution, self.settings.elevation_step
@@ -504,6 +508,7 @@ class DiskOcclusion:
                 self._tri_start,
                 self._tri_ids,
                 self._cell_weight,
+                self._cell_inverse_weight,
                 self._cell_point,
                 self._cell_sample_start,
                 self._cell_sample,

@@ -886,6 +886,30 @@ def test_rook_columns_spread_their_points_most():
         assert least(columns) >= max(least(p) for p in itertools.permutations(range(n))) - 1e-12, n
 
 
+def test_rook_columns_beyond_the_table_stride_coprime():
+    """Beyond the table (more rays per cell than 6, up to MAX_CELL_SAMPLES) the columns come from a stride coprime to
+    n: a rook placement whose nearest two points are at least a knight's move apart (sqrt 5), and at least 0.79 of the
+    best any permutation reaches where trying them all is cheap (n = 7: 2.24 against 2.83; 8: the best, 2.83)."""
+    import itertools
+
+    def least(columns):
+        pts = np.array(list(enumerate(columns)), float)
+        return min(np.hypot(*(a - b)) for a, b in itertools.combinations(pts, 2))
+
+    for n in range(max(occlusion_kernels.ROOK_COLUMNS) + 1, occlusion_kernels.MAX_CELL_SAMPLES + 1):
+        columns = occlusion_kernels._rook_columns(n)
+        assert sorted(columns) == list(range(n)), n
+        assert least(columns) >= math.sqrt(5.0) - 1e-12, n
+    for n in (7, 8):
+        best = max(least(p) for p in itertools.permutations(range(n)))
+        assert least(occlusion_kernels._rook_columns(n)) >= 0.79 * best, n
+    # A floor of 8 rays takes them: every cell of the buffer then holds 8, one per band.
+    start, rays = occlusion_kernels.cell_samples(16, 0.1, min_rays=8)
+    weight, _ = occlusion_kernels.cell_table(16)
+    counts = np.diff(start)
+    assert counts[weight > 0].min() == 8 and counts.max() <= occlusion_kernels.MAX_CELL_SAMPLES
+
+
 def _sheet_over_receiver(edge, height=1.0):
     """The floor receiver of :func:`_receiver_facing` under a wide sheet at ``height`` that covers x > ``edge``
     (normal down, 12 x 12 quads): the sheet blocks (1 - edge / sqrt(edge^2 + height^2)) / 2."""

@@ -4,9 +4,9 @@ Each vertex becomes an element with
 - position: the vertex itself,
 - normal: the normalised, area-weighted sum of the adjacent triangle normals,
 - area: one third of the adjacent triangles' areas,
-- shape: the axes of the ellipse with the same second moments as the vertex's share of its triangles (the region
-  between its edges' midpoints and the triangles' centroids), so that far footprints of long elements tile as the
-  triangles do instead of overlapping as round disks.
+- spread: the second moment of the vertex's share of its triangles (the region between its edges' midpoints and
+  the triangles' centroids) about its centroid, so that far footprints of long elements take the shape of that share
+  and tile as the triangles do instead of overlapping as round disks.
 
 The vertex-to-triangle adjacency is a CSR table built once from the topology, so every element is a
 gather over its own triangles: no atomics, and the same sum order on every device.
@@ -14,8 +14,6 @@ gather over its own triangles: no atomics, and the same sum order on every devic
 
 import numpy as np
 import warp as wp
-
-from warp_ao.kernels.raytrace import frame_tangent
 
 wp.set_module_options({"enable_backward": False})
 
@@ -78,8 +76,6 @@ def compute_elements_kernel(
     node_moment: wp.array(dtype=normal_moment_t),
     node_reach: wp.array(dtype=wp.float32),
     node_centroid_offset: wp.array(dtype=wp.vec3),
-    node_axis_major: wp.array(dtype=wp.vec3),
-    node_axis_minor: wp.array(dtype=wp.vec3),
     node_spread: wp.array(dtype=normal_moment_t),
 ):
     vertex = wp.tid()
@@ -137,35 +133,14 @@ def compute_elements_kernel(
     node_radius[node] = wp.sqrt(area / wp.pi)
     # How far the element's own triangles reach: a sliver's far corners lie well outside its disk.
     node_reach[node] = reach
-    major = wp.vec3(0.0)
-    minor = wp.vec3(0.0)
     area_spread = normal_moment_t()
     if area_sum > 0.0:
         offset = moment / area_sum
         node_centroid_offset[node] = offset
-        # The groups above sum these about their own centroids (see refit_nodes_kernel).
+        # The second moment about the centroid; the groups above sum these about their own (see refit_nodes_kernel).
         area_spread = packed_moment(second - area * wp.outer(offset, offset))
-        if length > 0.0:
-            # Covariance about the centroid, in the element's plane: the ellipse with the same second moments has
-            # semi-axes twice the square roots of its eigenvalues (a uniform ellipse's are a^2 / 4 and b^2 / 4).
-            covariance = second / area - wp.outer(offset, offset)
-            n = normal_sum / length
-            t1 = frame_tangent(n)
-            t2 = wp.cross(n, t1)
-            cov_11 = wp.dot(t1, covariance * t1)
-            cov_12 = wp.dot(t1, covariance * t2)
-            cov_22 = wp.dot(t2, covariance * t2)
-            middle = 0.5 * (cov_11 + cov_22)
-            spread = wp.sqrt(0.25 * (cov_11 - cov_22) * (cov_11 - cov_22) + cov_12 * cov_12)
-            angle = 0.5 * wp.atan2(2.0 * cov_12, cov_11 - cov_22)
-            e1 = wp.cos(angle) * t1 + wp.sin(angle) * t2
-            e2 = wp.cross(n, e1)
-            major = 2.0 * wp.sqrt(wp.max(middle + spread, 0.0)) * e1
-            minor = 2.0 * wp.sqrt(wp.max(middle - spread, 0.0)) * e2
     else:
         node_centroid_offset[node] = wp.vec3(0.0)
-    node_axis_major[node] = major
-    node_axis_minor[node] = minor
     node_spread[node] = area_spread
     # Area-weighted outward normal (a third of each adjacent triangle's), oriented so that closed parts enclose
     # positively; open parts bound nothing and carry none. Summed up the tree it gives winding numbers.
@@ -214,8 +189,6 @@ def compute_elements(
     node_moment: wp.array,
     node_reach: wp.array,
     node_centroid_offset: wp.array,
-    node_axis_major: wp.array,
-    node_axis_minor: wp.array,
     node_spread: wp.array,
     *,
     device: str = "cpu",
@@ -245,11 +218,6 @@ def compute_elements(
             float32, shape [node_count].
         node_centroid_offset: Output offset from each vertex to the centroid of its element's area (its third of
             every adjacent triangle; world units), vec3, shape [node_count]; inner entries are left as they are.
-        node_axis_major: Output major semi-axis of the ellipse with the same second moments as the element's area,
-            in its plane (world units; zero for a degenerate element), vec3, shape [node_count]; inner entries are
-            left as they are.
-        node_axis_minor: Output minor semi-axis of that ellipse, perpendicular to the major one in the element's
-            plane, vec3, shape [node_count].
         node_spread: Output second moment of the element's area about its centroid, ``integral (x - c) (x - c)^T
             dA`` (world units to the fourth), :data:`normal_moment_t`, shape [node_count]; inner entries are left as
             they are.
@@ -274,8 +242,6 @@ def compute_elements(
             node_moment,
             node_reach,
             node_centroid_offset,
-            node_axis_major,
-            node_axis_minor,
             node_spread,
         ],
         device=device,

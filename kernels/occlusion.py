@@ -403,8 +403,6 @@ def microbuffer_pass_kernel(
     node_moment: wp.array(dtype=normal_moment_t),
     node_reach: wp.array(dtype=wp.float32),
     node_centroid_offset: wp.array(dtype=wp.vec3),
-    node_axis_major: wp.array(dtype=wp.vec3),
-    node_axis_minor: wp.array(dtype=wp.vec3),
     node_spread: wp.array(dtype=normal_moment_t),
     node_side: wp.array(dtype=wp.int32),
     node_part: wp.array(dtype=wp.int32),
@@ -749,12 +747,11 @@ def microbuffer_pass_kernel(
                         inward = wp.max(1.0 - a_r, 0.0)
                         cx_f = ux * inward
                         cy_f = uy * inward
-                    # An element's footprint takes its own shape: the ellipse of its area's second moments seen from
-                    # here (its axes' components across the view, in the disk's frame), scaled to the footprint's
-                    # area. Round disks of long elements overlap along their short side and leave holes along the
-                    # long one, which the cap at 1 per cell turns into light gaps (a wall of 2:1 cells at 5 disk
-                    # radii: 0.333 occluded against 0.364 exact; 0.353 with their shapes). A group takes the ellipse of
-                    # its area's second moments about its centre in the same way.
+                    # An element's or a group's footprint takes its own shape: the ellipse with the second moments of
+                    # its area about its centre as seen from here, scaled to the footprint's area. Round disks of long
+                    # elements overlap along their short side and leave holes along the long one, which the cap at 1
+                    # per cell turns into light gaps (a wall of 2:1 cells at 5 disk radii: 0.333 occluded against
+                    # 0.364 exact; 0.353 with their shapes).
                     # In the unit disk a point (dx, dy) from the centre lies at (u1, u2) = inverse(M) (dx, dy) in
                     # the ellipse's own units, M's columns the seen axes.
                     m1x = float(0.0)
@@ -762,28 +759,10 @@ def microbuffer_pass_kernel(
                     m2x = float(0.0)
                     m2y = float(0.0)
                     shaped = bool(False)
-                    if leaf:
-                        major = node_axis_major[node]
-                        minor = node_axis_minor[node]
-                        seen_major = (major - wp.dot(major, v) * v) * inverse_r
-                        seen_minor = (minor - wp.dot(minor, v) * v) * inverse_r
-                        s1x = wp.dot(seen_major, tx)
-                        s1y = wp.dot(seen_major, ty)
-                        s2x = wp.dot(seen_minor, tx)
-                        s2y = wp.dot(seen_minor, ty)
-                        seen_area = wp.pi * wp.abs(s1x * s2y - s2x * s1y)
-                        # (An element seen edge-on has no shape left to draw: the round rule's soft edge stands.)
-                        if seen_area > 0.05 * footprint:
-                            fit = wp.sqrt(footprint / seen_area)
-                            m1x = s1x * fit
-                            m1y = s1y * fit
-                            m2x = s2x * fit
-                            m2y = s2y * fit
-                            shaped = True
-                    elif node_area[node] > 0.0:
-                        # A group's footprint: the ellipse with the second moments of its area, seen from here.
+                    if node_area[node] > 0.0:
                         # Across the view a displacement w moves the direction by (w - (w.v) v) / r, whose disk
-                        # coordinates are its components along tx and ty.
+                        # coordinates are its components along tx and ty. (Seen edge-on there is no shape left to
+                        # draw: the round rule's soft edge stands.)
                         jx = (tx - wp.dot(tx, v) * v) * inverse_r
                         jy = (ty - wp.dot(ty, v) * v) * inverse_r
                         per_area = 4.0 / node_area[node]
@@ -1160,8 +1139,6 @@ def microbuffer_pass(
     node_moment,
     node_reach,
     node_centroid_offset,
-    node_axis_major,
-    node_axis_minor,
     node_spread,
     node_side,
     node_part,
@@ -1232,14 +1209,11 @@ def microbuffer_pass(
             leaf's triangles exactly, however far its disk, float32, shape [node_count].
         node_centroid_offset: As in :func:`occlusion_pass`: a far element's footprint is that of a disk at its
             centroid.
-        node_axis_major, node_axis_minor: Semi-axes of each element's second-moment ellipse (see
-            :func:`warp_ao.kernels.elements.compute_elements`), vec3, shape [node_count]; leaf entries are read: a
-            far element's footprint takes that ellipse's shape as seen from the receiver, with the area of its
-            disk's footprint (elements seen edge-on stay round).
-        node_spread: Second moment of each node's area about its centroid (see
-            :func:`warp_ao.kernels.hierarchy.refit_nodes`), ``normal_moment_t``, shape [node_count]; inner entries are
-            read: a far group's footprint is the ellipse with those moments as seen from the receiver (the moments'
-            components across the view, in the disk's frame), with the area of its projected footprint.
+        node_spread: Second moment of each node's area about its centroid (elements': see
+            :func:`warp_ao.kernels.elements.compute_elements`; groups': :func:`warp_ao.kernels.hierarchy.refit_nodes`),
+            ``normal_moment_t``, shape [node_count]: a far element's or group's footprint is the ellipse with those
+            moments as seen from the receiver (the moments' components across the view, in the disk's frame), with
+            the area of its projected footprint (seen edge-on it stays round).
         cell_weight: Share of the cosine-weighted hemisphere per cell (sums to 1), float32, shape
             [resolution * resolution]; see :func:`cell_table`.
         cell_inverse_weight: ``1 / (pi * cell_weight)`` per cell, 0 outside the disk, float32, shape
@@ -1302,8 +1276,6 @@ def microbuffer_pass(
             node_moment,
             node_reach,
             node_centroid_offset,
-            node_axis_major,
-            node_axis_minor,
             node_spread,
             node_side,
             node_part,

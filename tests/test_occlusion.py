@@ -230,10 +230,12 @@ def _polygon_moments(polygon):
     return area, first, np.array([[xx, xy], [xy, yy]])
 
 
-def test_element_shapes_are_their_areas_second_moment_ellipses():
-    """Each element's axes are those of the ellipse with the second moments of its vertex's share of the adjacent
-    triangles (a uniform ellipse with semi-axes a, b has moments a^2 / 4, b^2 / 4): checked against Green's-theorem
-    moments of the quadrilaterals (vertex, edge midpoint, centroid, edge midpoint) of a jittered, stretched grid."""
+def test_element_spreads_are_their_shares_second_moments():
+    """Each element's spread is the second moment of its vertex's share of the adjacent triangles about its centroid
+    (its far footprint is the ellipse with those moments: semi-axes twice the square roots of the covariance's
+    eigenvalues, as a uniform ellipse with semi-axes a, b has moments a^2 / 4, b^2 / 4): checked against
+    Green's-theorem moments of the quadrilaterals (vertex, edge midpoint, centroid, edge midpoint) of a jittered,
+    stretched grid, axes and all."""
     rng = np.random.default_rng(5)
     points, counts, indices = grid(7, size=2.0)
     points = points * np.array([2.0, 1.0, 1.0], np.float32)
@@ -242,8 +244,10 @@ def test_element_shapes_are_their_areas_second_moment_ellipses():
     disk = DiskOcclusion(tris, points, workers=1)
     disk.update(points)
     node = disk.hierarchy.vertex_node
-    major = disk.node_axis_major.numpy()[node].astype(np.float64)
-    minor = disk.node_axis_minor.numpy()[node].astype(np.float64)
+    # The grid lies in the XZ plane: the packed (xx, yy, zz, xy, xz, yz) moment's x and z entries.
+    packed = disk.node_spread.numpy()[node].astype(np.float64)
+    spread = np.stack([np.stack([packed[:, 0], packed[:, 4]], -1), np.stack([packed[:, 4], packed[:, 2]], -1)], -2)
+    elements_area = disk.node_area.numpy()[node].astype(np.float64)
     p = points[:, [0, 2]].astype(np.float64)  # the grid's plane (normal +Y)
     area = np.zeros(len(p))
     first = np.zeros((len(p), 2))
@@ -260,19 +264,23 @@ def test_element_shapes_are_their_areas_second_moment_ellipses():
             second[tri[k]] += qs
     mean = first / area[:, None]
     covariance = second / area[:, None, None] - np.einsum("vi,vj->vij", mean, mean)
+    np.testing.assert_allclose(elements_area, area, rtol=1e-5)
+    np.testing.assert_allclose(spread, second - area[:, None, None] * np.einsum("vi,vj->vij", mean, mean), atol=2e-7)
+    np.testing.assert_allclose(np.abs(packed[:, [1, 3, 5]]), 0.0, atol=1e-9, err_msg="nothing out of the plane")
+    # The ellipse of those moments: its semi-axes and its major axis, against the quads' own.
     values, vectors = np.linalg.eigh(covariance)
-    np.testing.assert_allclose(np.linalg.norm(major, axis=1), 2 * np.sqrt(values[:, 1]), rtol=2e-3, atol=1e-6)
-    np.testing.assert_allclose(np.linalg.norm(minor, axis=1), 2 * np.sqrt(values[:, 0]), rtol=2e-3, atol=1e-6)
-    np.testing.assert_allclose(np.abs(major[:, 1]) + np.abs(minor[:, 1]), 0.0, atol=1e-6, err_msg="in the plane")
+    own_values, own_vectors = np.linalg.eigh(spread / elements_area[:, None, None])
+    np.testing.assert_allclose(2 * np.sqrt(own_values), 2 * np.sqrt(values), rtol=2e-3, atol=1e-6)
     # Directions where the two axes differ clearly (on a stretched grid: every vertex).
     distinct = values[:, 1] > 1.2 * values[:, 0]
     assert distinct.mean() > 0.9
-    along = np.abs(np.einsum("vi,vi->v", major[:, [0, 2]] / np.linalg.norm(major, axis=1)[:, None], vectors[:, :, 1]))
+    along = np.abs(np.einsum("vi,vi->v", own_vectors[:, :, 1], vectors[:, :, 1]))
     np.testing.assert_allclose(along[distinct], 1.0, atol=1e-3, err_msg="major axis along the larger moment")
     interior = np.ones((7, 7), bool)
     interior[[0, -1], :] = interior[:, [0, -1]] = False
     interior = interior.ravel()
-    assert np.all(np.abs(major[interior, 0]) > np.abs(major[interior, 2])), "stretched along x: so are its elements"
+    major = own_vectors[:, :, 1]
+    assert np.all(np.abs(major[interior, 0]) > np.abs(major[interior, 1])), "stretched along x: so are its elements"
 
 
 def _receiver_facing(occluder):

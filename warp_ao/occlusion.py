@@ -269,8 +269,6 @@ class DiskOcclusion:
             self.node_radius = wp.zeros(node_count, dtype=wp.float32)
             self.node_reach = wp.zeros(node_count, dtype=wp.float32)
             self.node_centroid_offset = wp.zeros(node_count, dtype=wp.vec3)
-            self.node_axis_major = wp.zeros(node_count, dtype=wp.vec3)
-            self.node_axis_minor = wp.zeros(node_count, dtype=wp.vec3)
             self.node_spread = wp.zeros(node_count, dtype=elements_kernels.normal_moment_t)
             self._ones = wp.ones(node_count, dtype=wp.float32)
             self._node_weight = wp.ones(node_count, dtype=wp.float32)
@@ -408,8 +406,6 @@ class DiskOcclusion:
             self.node_moment,
             self.node_reach,
             self.node_centroid_offset,
-            self.node_axis_major,
-            self.node_axis_minor,
             self.node_spread,
             device=self.device,
             record_cmd=True,
@@ -494,8 +490,6 @@ class DiskOcclusion:
                 self.node_moment,
                 self.node_reach,
                 self.node_centroid_offset,
-                self.node_axis_major,
-                self.node_axis_minor,
                 self.node_spread,
                 self._node_side,
                 self._node_part,

@@ -43,12 +43,7 @@ def moment_form(moment: normal_moment_t, a: wp.vec3, b: wp.vec3):
 @wp.func
 def projected_moment(moment: normal_moment_t, v: wp.vec3):
     """``v . M . v`` of a packed second moment: ``sum(a (n . v)^2)`` over the area it sums."""
-    return (
-        moment[0] * v[0] * v[0]
-        + moment[1] * v[1] * v[1]
-        + moment[2] * v[2] * v[2]
-        + 2.0 * (moment[3] * v[0] * v[1] + moment[4] * v[0] * v[2] + moment[5] * v[1] * v[2])
-    )
+    return moment_form(moment, v, v)
 
 
 @wp.func

@@ -1,5 +1,6 @@
 """The disk method: shadow terms against closed forms, elements, and the hierarchy against a brute-force sum."""
 
+import itertools
 import math
 
 import numpy as np
@@ -880,15 +881,16 @@ def test_cells_hold_their_fewest_rays_in_rook_order():
     assert np.diff(start_fine).max() > fewest, "finer steps still split the rim cells further"
 
 
+def _least_rook_distance(columns):
+    """Least distance between two of the points (row, column) of a rook placement; 1 for a single point."""
+    pts = np.array(list(enumerate(columns)), float)
+    return min(np.hypot(*(a - b)) for a, b in itertools.combinations(pts, 2)) if len(pts) > 1 else 1.0
+
+
 def test_rook_columns_spread_their_points_most():
     """Each table entry is a permutation whose least distance between two of its points (row, column) is the
     largest any permutation of that size reaches (every permutation tried)."""
-    import itertools
-
-    def least(columns):
-        pts = np.array(list(enumerate(columns)), float)
-        return min(np.hypot(*(a - b)) for a, b in itertools.combinations(pts, 2)) if len(pts) > 1 else 1.0
-
+    least = _least_rook_distance
     for n, columns in occlusion_kernels.ROOK_COLUMNS.items():
         assert sorted(columns) == list(range(n))
         assert least(columns) >= max(least(p) for p in itertools.permutations(range(n))) - 1e-12, n
@@ -898,12 +900,7 @@ def test_rook_columns_beyond_the_table_stride_coprime():
     """Beyond the table (more rays per cell than 6, up to MAX_CELL_SAMPLES) the columns come from a stride coprime to
     n: a rook placement whose nearest two points are at least a knight's move apart (sqrt 5), and at least 0.79 of the
     best any permutation reaches where trying them all is cheap (n = 7: 2.24 against 2.83; 8: the best, 2.83)."""
-    import itertools
-
-    def least(columns):
-        pts = np.array(list(enumerate(columns)), float)
-        return min(np.hypot(*(a - b)) for a, b in itertools.combinations(pts, 2))
-
+    least = _least_rook_distance
     for n in range(max(occlusion_kernels.ROOK_COLUMNS) + 1, occlusion_kernels.MAX_CELL_SAMPLES + 1):
         columns = occlusion_kernels._rook_columns(n)
         assert sorted(columns) == list(range(n)), n

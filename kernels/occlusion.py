@@ -16,12 +16,21 @@ from warp_ao.kernels.raytrace import frame_tangent
 
 wp.set_module_options({"enable_backward": False})
 
-MAX_CELLS = 256
-"""Cells of the largest microbuffer (16 x 16)."""
+MAX_CELLS = 576
+"""Cells of the largest microbuffer (24 x 24)."""
 _microbuffer_t = wp.types.vector(length=MAX_CELLS, dtype=wp.float32)
 _cell_mask_t = wp.types.vector(length=MAX_CELLS, dtype=wp.int32)
 MAX_CELL_SAMPLES = 16
 """Near-field rays per cell at most: one bit each of the cell's int32 mask of blocked rays."""
+
+FOOTPRINT_EDGE = wp.constant(0.1)
+"""Narrowest soft edge of a far footprint (an ellipse's coverage ramps from 1 to 0 across it), in units of the
+disk's radius: a cell's width up to 20 x 20 cells, where it is the anti-aliasing filter; on a finer grid the ramp
+stays this wide. Neighbouring elements' ellipses do not tile their surface, and the ramps, overlapping across the
+seams, fill the gaps the cap at 1 per cell would otherwise leave (a cell's width at 24 x 24, 0.083, left open
+sheets seen through their far footprints lighter: mean error over every frame 0.0060 on the open surfaces scene
+against 0.0048 at 0.1; 0.09 and 0.095 gave 0.0053 and 0.0050 there, 0.0033 and 0.0034 on the shells, against
+0.0036 at 0.1)."""
 
 SHADOW_LISTING_14_1 = wp.constant(0)
 """GPU Gems 2 listing 14-1: ``(1 - 1/sqrt(1 + A/(pi r^2))) * sat(dot(n_e, v)) * sat(4 dot(n_r, v))``."""
@@ -474,6 +483,7 @@ def microbuffer_pass_kernel(
             tx = wp.normalize(along)
             ty = wp.cross(n, tx)
     h = 2.0 / float(grid)
+    edge_width = wp.max(h, FOOTPRINT_EDGE)
     # Near-field rays leave from just above the surface, as the ray tracer's do: the receiver's own triangles and
     # those of vertices split at seams then block what they block a ray.
     origin = p + ray_offset * (n + vertex_step[my_vertex])
@@ -814,7 +824,7 @@ def microbuffer_pass_kernel(
                             edge = 1.0e9
                             if sq > 1.0e-6:
                                 edge = (1.0 - sq) * offset / sq
-                            coverage = wp.clamp(edge / h + 0.5, 0.0, 1.0)
+                            coverage = wp.clamp(edge / edge_width + 0.5, 0.0, 1.0)
                             before = cover[cell]
                             cover[cell] = before + coverage
                             if cell_weight[cell] > 0.0 and before < 1.0 and cover[cell] >= 1.0:
@@ -1254,7 +1264,7 @@ def microbuffer_pass(
         The recorded launch with ``record_cmd``, else None.
     """
     if not 1 <= resolution * resolution <= MAX_CELLS:
-        raise ValueError(f"microbuffer resolution must be 1 to 16, got {resolution}")
+        raise ValueError(f"microbuffer resolution must be 1 to {math.isqrt(MAX_CELLS)}, got {resolution}")
     if not near_reach >= 1.0:
         raise ValueError(f"near_reach must be at least 1, got {near_reach}")
     low, high = buried if buried is not None else (1.0e30, 2.0e30)
@@ -1565,10 +1575,11 @@ def cell_samples(
     """Near-field ray directions of every microbuffer cell.
 
     A cell is a square of the unit disk, so the directions it stands for span a range of elevations that grows
-    towards the rim: an outermost cell reaches from the horizon to 29 degrees (sine 0.48). One ray through its centroid
-    misses occluders near the horizon (a surface that curves up just beside the receiver). Such cells get one ray
-    per ``elevation_step`` of their span in sine of elevation, each through the centroid of an equal share of the
-    cell's part of the disk (equal shares of the cosine-weighted hemisphere), split by distance from the centre.
+    towards the rim: an outermost cell reaches from the horizon to 26 degrees at 24 x 24 (sine 0.44; 29 degrees at
+    16 x 16). One ray through its centroid misses occluders near the horizon (a surface that curves up just beside
+    the receiver). Such cells get one ray per ``elevation_step`` of their span in sine of elevation, each through
+    the centroid of an equal share of the cell's part of the disk (equal shares of the cosine-weighted hemisphere),
+    split by distance from the centre.
     With a finite ``elevation_step`` every cell gets at least ``min_rays``: then each share (a band at one distance
     from the centre) is cut again into as many strips across the cell, and its ray passes through the centroid of
     one strip, the strips chosen in rook order (:data:`ROOK_COLUMNS`), so that no two rays share a band or a strip.

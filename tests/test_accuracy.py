@@ -136,13 +136,14 @@ def test_part_folded_into_itself_is_dark():
     inside = ray == 0.0
     assert inside.sum() > 100, "a third of the vertices lie inside the fold"
     np.testing.assert_allclose(disk[inside], 0.0, atol=0.02, err_msg="vertices inside their own part are dark")
-    # Without the fold test the walk leaves some of them open, beyond the tolerance above (0.025 at most with
-    # max_solid_angle 0.05, 0.037 at 0.1 with far footprints in their elements' shapes, 0.06 before those, over 0.1
-    # before the near field reached 1.5 element reaches).
-    assert plain[inside].max() > 0.022, "the walk alone leaves them partly open"
+    # Without the fold test the walk leaves some of them open (0.020 at most with 24 x 24 cells; 0.028 with 16 x 16,
+    # 0.037 at max_solid_angle 0.1 with far footprints in their elements' shapes, 0.06 before those, over 0.1 before
+    # the near field reached 1.5 element reaches).
+    assert plain[inside].max() > 0.015, "the walk alone leaves them partly open"
     np.testing.assert_allclose(disk[~inside], plain[~inside], atol=1e-6, err_msg="outside the fold nothing changes")
-    # Measured: mean error 0.0014 with the fold test, 0.0047 without.
-    assert np.abs(disk - ray).mean() < 0.003 < np.abs(plain - ray).mean()
+    # Measured: mean error 0.0013 with the fold test, 0.0028 without (0.0013 and 0.0034 with 16 x 16 cells).
+    assert np.abs(disk - ray).mean() < 0.002
+    assert np.abs(plain - ray).mean() > 1.8 * np.abs(disk - ray).mean(), "the fold test halves the mean error"
 
 
 def test_arm_beside_a_torso_is_not_shadowed_twice():

@@ -211,7 +211,7 @@ def _write_broken(tmp_path: Path, kind: str) -> Path:
         ("good", ["--frames", "3:1:x"], "frame spec"),
         ("good", ["--mesh", "/World/Nothing"], "/World/Nothing"),
         ("good", ["--mesh", "not a path"], "mesh path"),
-        ("good", ["--resolution", "20"], "resolution"),
+        ("good", ["--resolution", "25"], "resolution"),
         ("good", ["--device", "gpu7"], "device 'gpu7' is not available"),
     ],
 )
@@ -353,7 +353,7 @@ def test_visibility_flag_is_recorded(tmp_path, visibility):
     out = tmp_path / f"{visibility}.usdc"
     assert main(["bake", str(src), "-o", str(out), "--visibility", visibility, "--quiet"]) == 0
     recorded = json.loads(Sdf.Layer.FindOrOpen(str(out)).customLayerData["warp_ao"])
-    assert recorded["visibility"] == visibility and recorded["resolution"] == 16
+    assert recorded["visibility"] == visibility and recorded["resolution"] == 24
     ao = warp_ao.usd.reader.read_baked_primvar(out, "ao")
     torso = ao["/World/Figure/Body/Torso"][1.0]
     assert np.isfinite(torso).all() and 0.0 <= torso.min() and torso.max() <= 1.0

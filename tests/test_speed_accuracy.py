@@ -110,9 +110,9 @@ def test_default_grid_covers_both_visibility_modes(tool):
     assert len(grid) == len(set(grid)) == 3 * 4 + 3 + 1 + 2 * 2 * 2, "12 res x msa, 3 more near fields, brute, 8 sum"
     assert [tool.is_default(s) for s in grid].count(True) == 1 and DiskSettings() in grid
     assert {(s.resolution, s.max_solid_angle) for s in microbuffer if s.near_field == 4.0 and s.refine == 3.0} == {
-        (r, m) for r in (8, 12, 16) for m in (0.05, 0.1, 0.2, math.inf)
+        (r, m) for r in (8, 16, 24) for m in (0.05, 0.1, 0.2, math.inf)
     }
-    assert {s.near_field for s in microbuffer if (s.resolution, s.max_solid_angle) == (16, 0.05)} == {
+    assert {s.near_field for s in microbuffer if (s.resolution, s.max_solid_angle) == (24, 0.05)} == {
         0.0,
         2.0,
         4.0,
@@ -142,7 +142,7 @@ def test_settings_a_mode_ignores_are_not_told_apart(tool):
     assert tool.is_default(a) and not tool.is_default(b)
     assert tool.unique_settings([DiskSettings(), a, b, DiskSettings(visibility="sum")]) == [DiskSettings(), b]
     row = tool.Row("disk", tool.disk_label(a), 1.0, 0.1, 0.2, settings=a)
-    assert row.setting("passes") is None and row.setting("resolution") == 16 and row.visibility == "microbuffer"
+    assert row.setting("passes") is None and row.setting("resolution") == 24 and row.visibility == "microbuffer"
     assert (
         row.method == "disk microbuffer"
         and tool.Row("warp", "4 rays", 1.0, 0.1, 0.2, samples=4).setting("refine") is None
@@ -155,9 +155,9 @@ def test_settings_a_mode_ignores_are_not_told_apart(tool):
 @pytest.mark.parametrize(
     ("options", "label"),
     [
-        ({}, "microbuffer 16, refine 3, msa 0.05, near 4"),
+        ({}, "microbuffer 24, refine 3, msa 0.05, near 4"),
         ({"resolution": 8, "max_solid_angle": math.inf, "near_field": 0.0}, "microbuffer 8, refine 3, msa inf, near 0"),
-        ({"refine": math.inf, "max_solid_angle": math.inf}, "microbuffer 16, brute force, near 4"),
+        ({"refine": math.inf, "max_solid_angle": math.inf}, "microbuffer 24, brute force, near 4"),
         ({"visibility": "sum", "refine": 2.0, "max_solid_angle": math.inf}, "sum, 2 passes, form-factor, refine 2"),
         (
             {"visibility": "sum", "passes": 1, "shadow_term": "listing-14-1", "refine": math.inf},
@@ -167,7 +167,7 @@ def test_settings_a_mode_ignores_are_not_told_apart(tool):
             {"visibility": "sum", "max_solid_angle": 0.2, "near_field": 0.0},
             "sum, 2 passes, form-factor, refine 3, msa 0.2, near 0",
         ),
-        ({"leaf_size": 8, "passes": 3}, "microbuffer 16, refine 3, msa 0.05, near 4, leaf size 8"),
+        ({"leaf_size": 8, "passes": 3}, "microbuffer 24, refine 3, msa 0.05, near 4, leaf size 8"),
     ],
 )
 def test_disk_label(tool, options, label):
@@ -320,7 +320,7 @@ def test_outputs_are_written(tool, reduced_sweep):
     assert {"1.5", "inf", "3"} == {r["refine"] for r in table if r["family"] == "disk"}
     for line in table:
         if line["visibility"] == "microbuffer":
-            assert line["passes"] == line["shadow_term"] == "" and line["resolution"] in ("8", "16"), line
+            assert line["passes"] == line["shadow_term"] == "" and line["resolution"] in ("8", "24"), line
             assert line["method"] == "disk microbuffer" and line["max_solid_angle"] in ("0.4", "0.05", "inf"), line
         elif line["visibility"] == "sum":
             assert line["resolution"] == "" and line["passes"] == "2" and line["max_solid_angle"] == "inf", line
@@ -379,7 +379,7 @@ def test_cli_on_the_tiny_demo(tool, tmp_path, capsys):
     assert "Warp rays" in capsys.readouterr().out
     # The grid (one microbuffer 8) misses the default settings; they are added for the speed-ups.
     text = (out / "speed_accuracy.md").read_text()
-    assert "microbuffer 16, refine 3, msa 0.05, near 4 (default)" in text and "microbuffer 8, refine 3, msa 0.4" in text
+    assert "microbuffer 24, refine 3, msa 0.05, near 4 (default)" in text and "microbuffer 8, refine 3, msa 0.4" in text
     assert "disk sum" not in text
 
 

@@ -5,8 +5,8 @@ vertex (fixed seed), then sweeps
 
 * the disk method (any :class:`warp_ao.occlusion.DiskSettings`; by default the grid of :func:`disk_grid`):
 
-  - ``visibility="microbuffer"`` over resolutions 8, 12, 16 x ``max_solid_angle`` 0.05, 0.1, 0.2, inf at
-    refine 3; near fields 0, 3, 6 disk radii at resolution 16 and ``max_solid_angle`` 0.05; brute force
+  - ``visibility="microbuffer"`` over resolutions 8, 16, 24 x ``max_solid_angle`` 0.05, 0.1, 0.2, inf at
+    refine 3; near fields 0, 3, 6 disk radii at resolution 24 and ``max_solid_angle`` 0.05; brute force
     (refine and ``max_solid_angle`` inf);
   - ``visibility="sum"`` (Bunnell's summed shadow terms) over 1 and 2 passes x refine 2 and 3 x both shadow
     terms, with ``max_solid_angle`` inf (distance refinement only);
@@ -34,7 +34,7 @@ reach the error of the default disk settings, over the disk's time.
 
     python tools/speed_accuracy.py SCENE.usd --frames 1,24,48 --out docs/figures/scene
     python tools/speed_accuracy.py --demo --out docs/figures/demo
-    python tools/speed_accuracy.py --demo --visibilities microbuffer --resolutions 16 --near-fields "" --out DIR
+    python tools/speed_accuracy.py --demo --visibilities microbuffer --resolutions 24 --near-fields "" --out DIR
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ VISIBILITY_NAMES = {"microbuffer": "disk microbuffer", "sum": "disk sum"}
 """Method column of the disk rows, per :attr:`DiskSettings.visibility`."""
 
 DEFAULT_VISIBILITIES = ("microbuffer", "sum")
-DEFAULT_RESOLUTIONS = (8, 12, 16)
+DEFAULT_RESOLUTIONS = (8, 16, 24)
 DEFAULT_MAX_SOLID_ANGLES = (0.05, 0.1, 0.2, math.inf)
 DEFAULT_MICROBUFFER_REFINE = 3.0
 DEFAULT_NEAR_FIELDS = (0.0, 2.0, 4.0, 6.0)
@@ -1318,7 +1318,7 @@ def main(argv: list[str] | None = None) -> int:
     grid.add_argument(
         "--resolutions",
         default=",".join(map(str, DEFAULT_RESOLUTIONS)),
-        help="microbuffer cells per side, 2 to 16, crossed with --max-solid-angles (default %(default)s)",
+        help="microbuffer cells per side, 2 to 24, crossed with --max-solid-angles (default %(default)s)",
     )
     grid.add_argument(
         "--max-solid-angles",

@@ -78,8 +78,8 @@ the two agree (its reach is about 2.6 disk radii); an irregular one (a coarse me
 radii and more) is a poor disk well beyond 4 of its radii. Measured: RiggedFigure's mean error 0.0052 -> 0.0044,
 coarse tessellation 0.0035 -> 0.0031, the other scenes within 0.0001."""
 
-MAX_RESOLUTION = 16
-"""Largest microbuffer: 16 x 16 cells over the unit disk (about 200 inside it)."""
+MAX_RESOLUTION = 24
+"""Largest microbuffer: 24 x 24 cells over the unit disk (484 inside it)."""
 
 EMITTER_SIDES = ("auto", "back", "front", "both")
 """Which side of an emitter casts shadows; ``auto`` is back for closed parts and both sides for open parts."""
@@ -91,7 +91,13 @@ class DiskSettings:
 
     Attributes:
         visibility: One of :data:`VISIBILITIES`.
-        resolution: Cells per side of the microbuffer (``visibility="microbuffer"``), 2 to 16.
+        resolution: Cells per side of the microbuffer (``visibility="microbuffer"``), 2 to :data:`MAX_RESOLUTION`.
+            24 (16 before) gives occluders that lie one behind another near the horizon cells of their own: a rim
+            cell of 16 x 16 spans the horizon to 29 degrees, and it sums their footprints where the nearest hides
+            the rest (seen from a finger, the far sides of the fingers beside it lie 2.7 deep, on average, in the
+            directions they block; the finger read 0.884 against 0.918). Mean error over every frame falls by 2-20% on every scene of
+            ``tools/failures.py`` (open surfaces 0.0057 -> 0.0048, pass oscillation 0.0095 -> 0.0076, the shells
+            0.0040 -> 0.0036), for 12-32% more time a frame on one thread.
         passes: Occlusion passes of ``visibility="sum"``; pass k > 1 weights each emitter by its own accessibility
             from pass k - 1. The microbuffer needs one pass.
         shadow_term: ``"form-factor"`` or ``"listing-14-1"`` (``visibility="sum"``).
@@ -117,8 +123,8 @@ class DiskSettings:
             Hoberock & Jia's near field). With the sum, 0 keeps disks everywhere; the microbuffer rasterises an
             element's triangles within :data:`NEAR_REACH` times its reach whatever this is.
         elevation_step: Microbuffer near field: a cell whose directions span more than this in sine of elevation
-            (towards the rim; the outermost reach from the horizon to 0.48) gets one ray per step of its span, and
-            every cell at least :data:`warp_ao.kernels.occlusion.MIN_CELL_RAYS` (6) at distinct heights and
+            (towards the rim; the outermost reach from the horizon to 0.44 at 24 x 24) gets one ray per step of its
+            span, and every cell at least :data:`warp_ao.kernels.occlusion.MIN_CELL_RAYS` (6) at distinct heights and
             azimuths, instead of one ray through its centroid, which misses occluders near the horizon and flips
             the whole cell when an edge crosses it; ``math.inf`` gives every cell one ray.
         combine: ``visibility="sum"``: how the last two passes make the result: ``"last"`` (the last pass), ``"blend"``
@@ -126,7 +132,7 @@ class DiskSettings:
     """
 
     visibility: str = "microbuffer"
-    resolution: int = 16
+    resolution: int = 24
     passes: int = 2
     shadow_term: str = "form-factor"
     refine: float = 3.0

@@ -23,14 +23,21 @@ _cell_mask_t = wp.types.vector(length=MAX_CELLS, dtype=wp.int32)
 MAX_CELL_SAMPLES = 16
 """Near-field rays per cell at most: one bit each of the cell's int32 mask of blocked rays."""
 
-FOOTPRINT_EDGE = wp.constant(0.1)
+SPLAT_SIZE = wp.constant(0.1)
+"""Footprints narrower than this (a disk of this diameter, in units of the buffer disk's radius; a cell's width up
+to 20 x 20 cells, the cell's width on coarser grids) are shared bilinearly among the four nearest cells instead of
+drawn as ellipses. A splat keeps its area exactly, and on a finer grid it is also the cheaper of the two: at 24 x 24
+splats only below one cell's width (0.083, with a soft edge of 0.1) took 5-10% more time a frame on one thread, for
+a mean error over every frame from 8% lower to 5% higher on the failure scenes (open surfaces 0.0048 against 0.0052,
+the demo 0.0044 against 0.0042, the shells 0.0036 against 0.0034)."""
+
+FOOTPRINT_EDGE = wp.constant(0.115)
 """Narrowest soft edge of a far footprint (an ellipse's coverage ramps from 1 to 0 across it), in units of the
-disk's radius: a cell's width up to 20 x 20 cells, where it is the anti-aliasing filter; on a finer grid the ramp
-stays this wide. Neighbouring elements' ellipses do not tile their surface, and the ramps, overlapping across the
-seams, fill the gaps the cap at 1 per cell would otherwise leave (a cell's width at 24 x 24, 0.083, left open
-sheets seen through their far footprints lighter: mean error over every frame 0.0060 on the open surfaces scene
-against 0.0048 at 0.1; 0.09 and 0.095 gave 0.0053 and 0.0050 there, 0.0033 and 0.0034 on the shells, against
-0.0036 at 0.1)."""
+buffer disk's radius; the cell's width on grids of 17 x 17 and coarser, where it is the anti-aliasing filter.
+Neighbouring elements' ellipses do not tile their surface, and the ramps, overlapping across the seams, fill the gaps
+the cap at 1 per cell would otherwise leave: with the splats of :data:`SPLAT_SIZE` at 24 x 24, the mean error over
+every frame of the open surfaces scene (sheets seen through their far footprints) is 0.0054, 0.0052 and 0.0050 at
+0.11, 0.115 and 0.12, and the shells' 0.0034, 0.0034 and 0.0035 (open surfaces 0.0062 at 0.1)."""
 
 SHADOW_LISTING_14_1 = wp.constant(0)
 """GPU Gems 2 listing 14-1: ``(1 - 1/sqrt(1 + A/(pi r^2))) * sat(dot(n_e, v)) * sat(4 dot(n_r, v))``."""
@@ -484,6 +491,7 @@ def microbuffer_pass_kernel(
             ty = wp.cross(n, tx)
     h = 2.0 / float(grid)
     edge_width = wp.max(h, FOOTPRINT_EDGE)
+    splat_area = 0.25 * wp.pi * wp.max(h, SPLAT_SIZE) * wp.max(h, SPLAT_SIZE)
     # Near-field rays leave from just above the surface, as the ray tracer's do: the receiver's own triangles and
     # those of vertices split at seams then block what they block a ray.
     origin = p + ray_offset * (n + vertex_step[my_vertex])
@@ -700,10 +708,10 @@ def microbuffer_pass_kernel(
                 footprint = wp.min(projected * wp.max(cos_r, 0.0) * (inverse_r * inverse_r), wp.pi)
                 cx_f = wp.dot(v, tx)
                 cy_f = wp.dot(v, ty)
-                if footprint < 0.25 * wp.pi * h * h:
-                    # Smaller than a cell (radius under half a cell): share it bilinearly among the four nearest
-                    # cells (binning it into one would leave aliased holes between the cells that many small
-                    # footprints happen to miss).
+                if footprint < splat_area:
+                    # Smaller than a cell (radius under half a cell, or under SPLAT_SIZE / 2): share it bilinearly
+                    # among the four nearest cells (binning it into one would leave aliased holes between the cells
+                    # that many small footprints happen to miss).
                     gx = (cx_f + 1.0) / h - 0.5
                     gy = (cy_f + 1.0) / h - 0.5
                     ix = int(wp.floor(gx))

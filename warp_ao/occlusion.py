@@ -95,9 +95,9 @@ class DiskSettings:
             24 (16 before) gives occluders that lie one behind another near the horizon cells of their own: a rim
             cell of 16 x 16 spans the horizon to 29 degrees, and it sums their footprints where the nearest hides
             the rest (seen from a finger, the far sides of the fingers beside it lie 2.7 deep, on average, in the
-            directions they block; the finger read 0.884 against 0.918). Mean error over every frame falls by 2-20% on every scene of
-            ``tools/failures.py`` (open surfaces 0.0057 -> 0.0048, pass oscillation 0.0095 -> 0.0076, the shells
-            0.0040 -> 0.0036), for 12-32% more time a frame on one thread.
+            directions they block; the finger read 0.884 against 0.918). Mean error over every frame falls by 7-20%
+            on every scene of ``tools/failures.py`` (open surfaces 0.0057 -> 0.0052, pass oscillation 0.0095 ->
+            0.0075, the shells 0.0040 -> 0.0034), for 14-26% more time a frame on one thread.
         passes: Occlusion passes of ``visibility="sum"``; pass k > 1 weights each emitter by its own accessibility
             from pass k - 1. The microbuffer needs one pass.
         shadow_term: ``"form-factor"`` or ``"listing-14-1"`` (``visibility="sum"``).

@@ -491,7 +491,8 @@ def microbuffer_pass_kernel(
             ty = wp.cross(n, tx)
     h = 2.0 / float(grid)
     edge_width = wp.max(h, FOOTPRINT_EDGE)
-    splat_area = 0.25 * wp.pi * wp.max(h, SPLAT_SIZE) * wp.max(h, SPLAT_SIZE)
+    splat_width = wp.max(h, SPLAT_SIZE)
+    splat_area = 0.25 * wp.pi * splat_width * splat_width
     # Near-field rays leave from just above the surface, as the ray tracer's do: the receiver's own triangles and
     # those of vertices split at seams then block what they block a ray.
     origin = p + ray_offset * (n + vertex_step[my_vertex])
@@ -709,9 +710,9 @@ def microbuffer_pass_kernel(
                 cx_f = wp.dot(v, tx)
                 cy_f = wp.dot(v, ty)
                 if footprint < splat_area:
-                    # Smaller than a cell (radius under half a cell, or under SPLAT_SIZE / 2): share it bilinearly
-                    # among the four nearest cells (binning it into one would leave aliased holes between the cells
-                    # that many small footprints happen to miss).
+                    # Narrower than splat_width (a cell, or SPLAT_SIZE on finer grids): share it bilinearly among
+                    # the four nearest cells (binning it into one would leave aliased holes between the cells that
+                    # many small footprints happen to miss).
                     gx = (cx_f + 1.0) / h - 0.5
                     gy = (cy_f + 1.0) / h - 0.5
                     ix = int(wp.floor(gx))

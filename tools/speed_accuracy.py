@@ -1297,6 +1297,8 @@ def write_outputs(result: Sweep, out: Path, *, chart: bool = True) -> dict[str, 
 
 
 def main(argv: list[str] | None = None) -> int:
+    from warp_ao.occlusion import MAX_RESOLUTION
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("scene", nargs="?", type=Path, help="input USD file")
     parser.add_argument("--demo", action="store_true", help="generate the demo scene and use it")
@@ -1318,7 +1320,8 @@ def main(argv: list[str] | None = None) -> int:
     grid.add_argument(
         "--resolutions",
         default=",".join(map(str, DEFAULT_RESOLUTIONS)),
-        help="microbuffer cells per side, 2 to 24, crossed with --max-solid-angles (default %(default)s)",
+        help=f"microbuffer cells per side, 2 to {MAX_RESOLUTION}, crossed with --max-solid-angles "
+        "(default %(default)s)",
     )
     grid.add_argument(
         "--max-solid-angles",

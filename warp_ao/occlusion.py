@@ -20,6 +20,7 @@ Two ways to turn the hierarchy into visibility (:attr:`DiskSettings.visibility`)
 from __future__ import annotations
 
 import dataclasses
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -78,8 +79,9 @@ the two agree (its reach is about 2.6 disk radii); an irregular one (a coarse me
 radii and more) is a poor disk well beyond 4 of its radii. Measured: RiggedFigure's mean error 0.0052 -> 0.0044,
 coarse tessellation 0.0035 -> 0.0031, the other scenes within 0.0001."""
 
-MAX_RESOLUTION = 24
-"""Largest microbuffer: 24 x 24 cells over the unit disk (484 inside it)."""
+MAX_RESOLUTION = math.isqrt(occlusion_kernels.MAX_CELLS)
+"""Largest microbuffer, cells per side: the kernels' fixed buffer of ``MAX_CELLS`` (24 x 24 cells over the unit
+disk, 484 inside it)."""
 
 EMITTER_SIDES = ("auto", "back", "front", "both")
 """Which side of an emitter casts shadows; ``auto`` is back for closed parts and both sides for open parts."""

@@ -380,31 +380,62 @@ def node_projected_area(
     leaf: bool,
     side: wp.int32,
     v: wp.vec3,
-    isotropic: float,
+    leaf_share: float,
     moment_share: float,
 ):
     """Area of a node's ``side`` (a ``SIDE_*``) projected along the unit direction ``v`` from receiver to node."""
     area = node_area[node]
     flux = node_flux[node]
     flux_v = wp.dot(flux, v)
-    # Both sides together project sum(a |n.v|), at least |flux.v| (all that is left where normals agree).
+    # Both sides together project sum(a |n.v|), at least |flux.v| (all that is left where normals agree). The
+    # surface curves, so what it shows depends on the direction: the sum lies between |flux.v| and its
+    # Cauchy-Schwarz bound sqrt(area * v.M.v), M the second moment of the normals (the bound is exact for a flat
+    # patch, along a cylinder's axis and along a crease, 2/sqrt(3) too big for a sphere): take a share of the gap,
+    # an element's (its triangles folding over a crease) or a group's.
     both_v = wp.abs(flux_v)
+    bound = wp.sqrt(wp.max(area * projected_moment(node_moment[node], v), 0.0))
+    share = moment_share
     if leaf:
-        # An element's triangles that fold over a crease (its area beyond |flux|) show as a convex blob's would, a
-        # quarter from every direction.
-        both_v += 2.0 * isotropic * wp.max(area - wp.length(flux), 0.0)
-    else:
-        # A group's surface curves, so what it shows depends on the direction: sum(a |n.v|) lies between |flux.v|
-        # and its Cauchy-Schwarz bound sqrt(area * v.M.v), M the second moment of the normals (the bound is exact
-        # for a flat patch and along a cylinder's axis, 2/sqrt(3) too big for a sphere): take a share of the gap.
-        bound = wp.sqrt(wp.max(area * projected_moment(node_moment[node], v), 0.0))
-        both_v += moment_share * wp.max(bound - both_v, 0.0)
+        share = leaf_share
+    both_v += share * wp.max(bound - both_v, 0.0)
     # One side is half of both sides plus or minus the directed part: max(n.v, 0) = (|n.v| + n.v) / 2.
     if side == SIDE_BACK:
         return 0.5 * (both_v + flux_v)
     if side == SIDE_FRONT or side == SIDE_INVERTED:
         return 0.5 * (both_v - flux_v)
     return both_v
+
+
+@wp.func
+def below_horizon(height: float, radius: float, reach: float, same_part: bool):
+    """A node wholly below the receiver's horizon, triangles and all (or, on the receiver's own part, its disks):
+    nothing in it can block the hemisphere."""
+    return height < -wp.max(radius, reach) or (same_part and height < -radius)
+
+
+@wp.func
+def in_near_field(
+    r2: float,
+    radius: float,
+    reach: float,
+    same_part: bool,
+    near_squared: float,
+    near_other_squared: float,
+    near_reach_squared: float,
+):
+    """An element close enough, in disk radii (those of another part from farther away) or in reach, to shadow with
+    its exact triangles."""
+    limit = near_squared
+    if not same_part:
+        limit = near_other_squared
+    return r2 < limit * radius * radius or r2 < near_reach_squared * reach * reach
+
+
+@wp.func
+def fold_layer(union: float, layer: float):
+    """Cover of a cell once a part's footprints (``layer``, summed) join those of the parts before it (``union``):
+    occluders of different parts in one cell are counted as independent, not as side by side."""
+    return 1.0 - (1.0 - union) * (1.0 - wp.min(layer, 1.0))
 
 
 @wp.kernel
@@ -418,6 +449,7 @@ def microbuffer_pass_kernel(
     node_flux: wp.array(dtype=wp.vec3),
     node_moment: wp.array(dtype=normal_moment_t),
     node_reach: wp.array(dtype=wp.float32),
+    node_near: wp.array(dtype=wp.vec2),
     node_centroid_offset: wp.array(dtype=wp.vec3),
     node_spread: wp.array(dtype=normal_moment_t),
     node_side: wp.array(dtype=wp.int32),
@@ -440,8 +472,9 @@ def microbuffer_pass_kernel(
     refine_squared: float,
     max_solid_angle: float,
     near_squared: float,
+    near_other_squared: float,
     near_reach_squared: float,
-    isotropic: float,
+    leaf_share: float,
     moment_share: float,
     ray_offset: float,
     buried_low: float,
@@ -496,8 +529,15 @@ def microbuffer_pass_kernel(
     # Near-field rays leave from just above the surface, as the ray tracer's do: the receiver's own triangles and
     # those of vertices split at seams then block what they block a ray.
     origin = p + ray_offset * (n + vertex_step[my_vertex])
-    # Covered share of each cell of the receiver's hemisphere, summed over occluders and capped at 1 when read.
+    # Covered share of each cell of the receiver's hemisphere by the far footprints of one part (the part of
+    # ``layer``), summed; and by those of the parts before it in the cell, as independent occluders. Footprints of
+    # one part tile its surface side by side, so they add (capped at 1); those of different parts lie one behind
+    # another as often as beside each other (seen from a finger, the next fingers' far sides lie 2.7 deep in the
+    # directions they block), so a cell's parts combine as 1 - prod(1 - cover).
     cover = _microbuffer_t()
+    union = _microbuffer_t()
+    # 0: no footprint yet; part + 1 for a node of one part; -(node + 1) for a group of several.
+    layer = _cell_mask_t()
     # Near-field rays of each cell that some exact triangle blocks, one bit per ray: a union, so triangles that
     # share an edge or overlap (a closed part's front and back) block each ray once.
     blocked = _cell_mask_t()
@@ -522,21 +562,30 @@ def microbuffer_pass_kernel(
         reach = node_reach[node]
         height = wp.dot(d, n)
         below = height < -rad
-        if height < -wp.max(rad, reach) or (below and node_part[node] == my_part):
-            # Wholly below the horizon, triangles and all (or, on the receiver's own part, its disks): nothing in it
-            # can block the hemisphere.
+        same_part = node_part[node] == my_part
+        if below_horizon(height, rad, reach, same_part):
             node = skip
             continue
-        if not leaf and (
-            r2 < refine_squared * rad * rad
-            or r2 < reach * reach
-            or (not below and node_area[node] > max_solid_angle * r2)
-        ):
-            # Too close for the group's footprint: descend into its children (the next node in preorder).
-            node = node + 1
-            continue
+        if not leaf:
+            # Within node_near an element below may be in the near field (see near_radii): the walk must reach it.
+            near_open = node_near[node][1]
+            if same_part:
+                near_open = node_near[node][0]
+            if (
+                r2 < refine_squared * rad * rad
+                or r2 < reach * reach
+                or r2 < near_open * near_open
+                or (not below and node_area[node] > max_solid_angle * r2)
+            ):
+                # Too close for the group's footprint: descend into its children (the next node in preorder).
+                node = node + 1
+                continue
         # Close in disk radii, or in reach: a long or bent element is a poor disk further out than a compact one.
-        near = leaf and node != me and (r2 < near_squared * rad * rad or r2 < near_reach_squared * reach * reach)
+        near = (
+            leaf
+            and node != me
+            and in_near_field(r2, rad, reach, same_part, near_squared, near_other_squared, near_reach_squared)
+        )
         if near:
             # Near field: the exact triangles of a close element, through each cell's rays (see cell_samples).
             emitter = node_vertex[node]
@@ -547,9 +596,9 @@ def microbuffer_pass_kernel(
                 ic = triangles[3 * tri + 2]
                 # Each triangle is met through each corner whose element is near: rasterise it once. Leave it to a
                 # lower-numbered corner (not the receiver's own) whose element the walk is sure to reach as near:
-                # the receiver lies within that element's reach, so every group above it holds the receiver
-                # within its reach too and is opened, and its disk is not wholly below the horizon, so no group
-                # above it is skipped as below.
+                # it is in the near field, so every group above it holds the receiver within its node_near and is
+                # opened, and it is not below the horizon, so no group above it is skipped as below. (Deferring
+                # only to corners within their reach, as before, drew a third of the triangles twice or more.)
                 deferred = bool(False)
                 for c in range(3):
                     corner = triangles[3 * tri + c]
@@ -557,10 +606,20 @@ def microbuffer_pass_kernel(
                         corner_node = vertex_node[corner]
                         if corner_node != me:
                             to_corner = node_position[corner_node] - p
+                            corner_radius = node_radius[corner_node]
                             corner_reach = node_reach[corner_node]
-                            if wp.dot(to_corner, to_corner) < corner_reach * corner_reach and wp.dot(
-                                to_corner, n
-                            ) >= -wp.min(node_radius[corner_node], corner_reach):
+                            corner_same = node_part[corner_node] == my_part
+                            if not below_horizon(
+                                wp.dot(to_corner, n), corner_radius, corner_reach, corner_same
+                            ) and in_near_field(
+                                wp.dot(to_corner, to_corner),
+                                corner_radius,
+                                corner_reach,
+                                corner_same,
+                                near_squared,
+                                near_other_squared,
+                                near_reach_squared,
+                            ):
                                 deferred = True
                 if deferred:
                     continue
@@ -648,7 +707,7 @@ def microbuffer_pass_kernel(
                     for cy in range(y0, y1 + 1):
                         for cx in range(x0, x1 + 1):
                             cell = cy * grid + cx
-                            if cell_weight[cell] > 0.0 and cover[cell] < 1.0:
+                            if cell_weight[cell] > 0.0 and cover[cell] < 1.0 and union[cell] < 1.0:
                                 first_sample = cell_sample_start[cell]
                                 count = cell_sample_start[cell + 1] - first_sample
                                 mask = blocked[cell]
@@ -687,6 +746,7 @@ def microbuffer_pass_kernel(
                                     if mask == (1 << count) - 1:
                                         # Every ray blocked, front faces or not: the cell is shut either way.
                                         cover[cell] = 1.0
+                                        union[cell] = 1.0
                                         full += 1
         elif node != me and r2 > 0.0:
             if leaf:
@@ -698,11 +758,14 @@ def microbuffer_pass_kernel(
             cos_r = wp.dot(n, v)
             sin_max = wp.min(rad * inverse_r, 1.0)
             if cos_r > -sin_max:
+                layer_key = node_part[node] + 1
+                if layer_key <= 0:
+                    layer_key = -1 - node
                 # Projected area of the side that can be seen from here. A closed part is seen once, through the
                 # surface that shows the receiver its back (its front surface hides the same directions); an open
                 # sheet shows either side.
                 projected = node_projected_area(
-                    node_area, node_flux, node_moment, node, leaf, node_side[node], v, isotropic, moment_share
+                    node_area, node_flux, node_moment, node, leaf, node_side[node], v, leaf_share, moment_share
                 )
                 # Footprint in the unit disk of the tangent plane (Nusselt's analogue): solid angle times cos_r, so
                 # equal areas of the disk are equal shares of the cosine-weighted hemisphere.
@@ -742,10 +805,14 @@ def microbuffer_pass_kernel(
                             if inverse[corner] > 0.0:
                                 # Over the cell's own share of the disk: rim cells are only partly inside.
                                 cell = corners[corner]
+                                if layer[cell] != layer_key:
+                                    union[cell] = fold_layer(union[cell], cover[cell])
+                                    cover[cell] = 0.0
+                                    layer[cell] = layer_key
                                 before = cover[cell]
                                 after = before + shares[corner] * scale * inverse[corner]
                                 cover[cell] = after
-                                if before < 1.0 and after >= 1.0:
+                                if before < 1.0 and after >= 1.0 and union[cell] < 1.0:
                                     full += 1
                 else:
                     # A small cap of directions maps to an ellipse in the disk: its radial axis shrinks by
@@ -834,16 +901,21 @@ def microbuffer_pass_kernel(
                             if sq > 1.0e-6:
                                 edge = (1.0 - sq) * offset / sq
                             coverage = wp.clamp(edge / edge_width + 0.5, 0.0, 1.0)
+                            if coverage > 0.0 and layer[cell] != layer_key:
+                                union[cell] = fold_layer(union[cell], cover[cell])
+                                cover[cell] = 0.0
+                                layer[cell] = layer_key
                             before = cover[cell]
                             cover[cell] = before + coverage
-                            if cell_weight[cell] > 0.0 and before < 1.0 and cover[cell] >= 1.0:
+                            if cell_weight[cell] > 0.0 and before < 1.0 and cover[cell] >= 1.0 and union[cell] < 1.0:
                                 full += 1
         node = skip
     visible = float(0.0)
     weight_sum = float(0.0)
     local_bent = wp.vec3(0.0)
     for cell in range(grid * grid):
-        open_share = cell_weight[cell] * (1.0 - wp.min(cover[cell], 1.0))
+        cover[cell] = fold_layer(union[cell], cover[cell])
+        open_share = cell_weight[cell] * (1.0 - cover[cell])
         mask = blocked[cell]
         if mask != 0 and cover[cell] < 1.0:
             # Far footprints cover the rays that no exact triangle blocks as they cover the cell; the rays that only
@@ -1147,6 +1219,93 @@ def scatter_weights(receiver_node, accessibility, node_weight, *, device: str = 
     )
 
 
+@wp.kernel
+def near_radii_kernel(
+    level_nodes: wp.array(dtype=wp.int32),
+    node_skip: wp.array(dtype=wp.int32),
+    node_position: wp.array(dtype=wp.vec3),
+    node_radius: wp.array(dtype=wp.float32),
+    node_reach: wp.array(dtype=wp.float32),
+    near_field: float,
+    near_field_other: float,
+    near_reach: float,
+    node_near: wp.array(dtype=wp.vec2),
+):
+    node = level_nodes[wp.tid()]
+    end = node_skip[node]
+    position = node_position[node]
+    near = wp.vec2(0.0)
+    child = node + 1
+    while child < end:
+        child_near = node_near[child]
+        if node_skip[child] == child + 1:
+            # A leaf is in the near field within these distances (see in_near_field).
+            reach = near_reach * node_reach[child]
+            child_near = wp.vec2(
+                wp.max(near_field * node_radius[child], reach), wp.max(near_field_other * node_radius[child], reach)
+            )
+        offset = wp.length(node_position[child] - position)
+        near = wp.vec2(wp.max(near[0], offset + child_near[0]), wp.max(near[1], offset + child_near[1]))
+        child = node_skip[child]
+    node_near[node] = near
+
+
+def near_radii(
+    levels,
+    node_skip,
+    node_position,
+    node_radius,
+    node_reach,
+    node_near,
+    *,
+    near_field: float,
+    near_field_other: float | None = None,
+    near_reach: float = 1.0,
+    device: str = "cpu",
+    record_cmd: bool = False,
+):
+    """Set every group's near radius after the refit, deepest level first: how close a receiver must come for an
+    element below it to be in its near field (``near_field`` disk radii, ``near_field_other`` for a receiver of
+    another part, or ``near_reach`` times the element's reach).
+
+    Args:
+        levels: Inner-node indices per depth, deepest first, each an int32 ``wp.array``.
+        node_skip, node_position, node_radius, node_reach: The refitted hierarchy
+            (:func:`warp_ao.kernels.hierarchy.refit_nodes`).
+        node_near: Output near radii (world units) for a receiver of the same part (x) and of another part (y),
+            vec2, shape [node_count]; inner entries written.
+        near_field, near_field_other, near_reach: As in :func:`microbuffer_pass`.
+        device: Warp device.
+        record_cmd: Pack the launches (one per level) without running them and return them, to be run in order.
+
+    Returns:
+        The recorded launches with ``record_cmd``, else None.
+    """
+    near_other = near_field if near_field_other is None else max(near_field, near_field_other)
+    recorded = []
+    for level in levels:
+        launch = wp.launch(
+            near_radii_kernel,
+            dim=level.shape[0],
+            inputs=[
+                level,
+                node_skip,
+                node_position,
+                node_radius,
+                node_reach,
+                float(min(near_field, 1.0e18)),
+                float(min(near_other, 1.0e18)),
+                float(near_reach),
+            ],
+            outputs=[node_near],
+            device=device,
+            record_cmd=record_cmd,
+        )
+        if record_cmd:
+            recorded.append(launch)
+    return recorded if record_cmd else None
+
+
 def microbuffer_pass(
     receiver_node,
     node_skip,
@@ -1157,6 +1316,7 @@ def microbuffer_pass(
     node_flux,
     node_moment,
     node_reach,
+    node_near,
     node_centroid_offset,
     node_spread,
     node_side,
@@ -1182,9 +1342,10 @@ def microbuffer_pass(
     refine: float,
     near_field: float,
     ray_offset: float,
+    near_field_other: float | None = None,
     near_reach: float = 1.0,
     max_solid_angle: float = 1.0e30,
-    isotropic: float = 0.25,
+    leaf_share: float = 0.5,
     moment_share: float = 0.66,
     buried: tuple[float, float] | None = (0.3, 0.6),
     disk_cells: int,
@@ -1226,6 +1387,10 @@ def microbuffer_pass(
         node_reach: Radius about each node's position that covers its elements' triangles (see
             :func:`warp_ao.kernels.hierarchy.refit_nodes`): a receiver within it opens the group, and rasterises a
             leaf's triangles exactly, however far its disk, float32, shape [node_count].
+        node_near: Radius about each group's position within which an element below it may be in the near field
+            of a receiver of the same part (x) or of another part (y), from :func:`near_radii` with the same near
+            fields: a receiver within it opens the group, so the walk reaches every near element, float32 pairs,
+            vec2, shape [node_count] (leaf entries unused).
         node_centroid_offset: As in :func:`occlusion_pass`: a far element's footprint is that of a disk at its
             centroid.
         node_spread: Second moment of each node's area about its centroid (elements': see
@@ -1247,17 +1412,17 @@ def microbuffer_pass(
         accessibility: Output per-receiver accessibility in [0, 1], float32, shape [receiver_count].
         bent_normal: Output per-receiver unit bent normal (mean open direction, world space), vec3,
             shape [receiver_count].
-        resolution: Cells per side of the grid, at most 16.
+        resolution: Cells per side of the grid, at most ``isqrt(MAX_CELLS)`` (24).
         refine: Descend into a group closer than this many bounding radii.
         max_solid_angle: Also descend into a group whose area over squared distance exceeds this (steradians).
         near_field: Rasterise the exact triangles of elements closer than this many disk radii.
         ray_offset: Near-field rays start this far above the receiver (world units), like the ray tracer's.
-        near_reach: Also rasterise them within this many times their ``node_reach``; at least 1 (a triangle is left
-            to a corner element whose reach holds the receiver, which must then be near).
-        isotropic: Projected share of the part of an element's area whose normals cancel (a convex blob shows a
-            quarter of its area from every direction).
-        moment_share: Share of the gap between ``|flux . v|`` and ``sqrt(area * v . moment . v)`` that a group's
-            two sides project beyond the first (``sqrt(3) / 2`` makes a sphere exact; the default is fitted to the
+        near_field_other: The same for elements of other parts than the receiver's; default ``near_field``, and
+            never less.
+        near_reach: Also rasterise them within this many times their ``node_reach``.
+        leaf_share: Share of the gap between ``|flux . v|`` and ``sqrt(area * v . moment . v)`` that an element's
+            two sides project beyond the first (its triangles folding over a crease).
+        moment_share: The same for a group (``sqrt(3) / 2`` makes a sphere exact; the default is fitted to the
             ray-traced references of the failure scenes).
         buried: Winding numbers of other closed parts over which a receiver fades to buried (accessibility 0);
             None turns it off.
@@ -1274,8 +1439,9 @@ def microbuffer_pass(
     """
     if not 1 <= resolution * resolution <= MAX_CELLS:
         raise ValueError(f"microbuffer resolution must be 1 to {math.isqrt(MAX_CELLS)}, got {resolution}")
-    if not near_reach >= 1.0:
-        raise ValueError(f"near_reach must be at least 1, got {near_reach}")
+    if not near_reach >= 0.0:
+        raise ValueError(f"near_reach must be >= 0, got {near_reach}")
+    near_other = near_field if near_field_other is None else max(near_field, near_field_other)
     low, high = buried if buried is not None else (1.0e30, 2.0e30)
     if receiver_count is None:
         receiver_count = receiver_node.shape[0] - receiver_start
@@ -1294,6 +1460,7 @@ def microbuffer_pass(
             node_flux,
             node_moment,
             node_reach,
+            node_near,
             node_centroid_offset,
             node_spread,
             node_side,
@@ -1316,8 +1483,9 @@ def microbuffer_pass(
             float(min(refine * refine, 3.0e38)),
             float(max_solid_angle),
             float(min(near_field * near_field, 3.0e38)),
+            float(min(near_other * near_other, 3.0e38)),
             float(near_reach * near_reach),
-            float(isotropic),
+            float(leaf_share),
             float(moment_share),
             float(ray_offset),
             float(low),

@@ -539,6 +539,152 @@ def test_group_projected_area_brackets_the_exact_sum():
     assert np.all(high - low > 0.1 * exact), "a closed surface's normals cancel: the bracket is wide"
 
 
+@wp.kernel
+def leaf_projected_area_probe_kernel(
+    node_area: wp.array(dtype=wp.float32),
+    node_flux: wp.array(dtype=wp.vec3),
+    node_moment: wp.array(dtype=occlusion_kernels.normal_moment_t),
+    node: int,
+    side: wp.int32,
+    directions: wp.array(dtype=wp.vec3),
+    leaf_share: float,
+    out: wp.array(dtype=float),
+):
+    i = wp.tid()
+    out[i] = occlusion_kernels.node_projected_area(
+        node_area, node_flux, node_moment, node, True, side, directions[i], leaf_share, 0.66
+    )
+
+
+CREASE_DIRECTIONS = [
+    # along the crease, across it between the faces, into one face, skew
+    (1.0, 0.0, 0.0),
+    (0.0, math.sqrt(0.5), math.sqrt(0.5)),
+    (0.0, math.sqrt(0.5), -math.sqrt(0.5)),
+    (0.0, 1.0, 0.0),
+    (0.48, 0.6, 0.64),
+]
+
+
+@pytest.mark.parametrize("side", [BACK, FRONT, BOTH])
+@pytest.mark.parametrize("leaf_share", [0.0, 0.5, 1.0])
+def test_leaf_projected_area_follows_its_crease(side, leaf_share):
+    """An element folded over a right-angle crease: its two sides show |flux . v| plus ``leaf_share`` of the gap to
+    sqrt(area v.M.v), from its own triangle thirds in float64 (0 seen along the crease, where the old isotropic
+    quarter of the folded area showed the same from every direction)."""
+    # Vertex 0 on the crease (the x axis) between a face in the plane z = 0 and one in the plane y = 0.
+    points = np.array([[0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, 0, 1], [-1, 0, 0]], dtype=np.float32)
+    tris = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 4], [0, 4, 3]], dtype=np.int32)
+    disk = DiskOcclusion(tris, points, workers=1)
+    disk.update(points)
+    node = int(disk.hierarchy.vertex_node[0])
+    directions = np.asarray(CREASE_DIRECTIONS)
+    out = wp.zeros(len(directions), dtype=float)
+    wp.launch(
+        leaf_projected_area_probe_kernel,
+        dim=len(directions),
+        inputs=[
+            disk.node_area,
+            disk.node_flux,
+            disk.node_moment,
+            node,
+            side,
+            wp.array(directions, dtype=wp.vec3),
+            float(leaf_share),
+        ],
+        outputs=[out],
+    )
+    p = points.astype(np.float64)
+    cross = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
+    third = np.linalg.norm(cross, axis=1) / 6.0  # vertex 0's share of each triangle
+    normal = cross / np.linalg.norm(cross, axis=1, keepdims=True)
+    cos = normal @ directions.T  # [triangles, directions]
+    flux_v = (third[:, None] * cos).sum(axis=0)
+    bound = np.sqrt(third.sum() * (third[:, None] * cos**2).sum(axis=0))
+    both = np.abs(flux_v) + leaf_share * np.maximum(bound - np.abs(flux_v), 0.0)
+    expected = {BACK: 0.5 * (both + flux_v), FRONT: 0.5 * (both - flux_v), BOTH: both}[side]
+    np.testing.assert_allclose(out.numpy(), expected, rtol=1e-5, atol=1e-7)
+    assert out.numpy()[0] == pytest.approx(0.0, abs=1e-7), "seen along its crease a fold shows nothing"
+
+
+def test_near_radii_hold_every_near_element():
+    """A group's near radius is at least the distance to each element below it plus that element's near field
+    (disk radii, or 1.5 reaches): a receiver in an element's near field is within it, so the walk opens every group
+    above the element and reaches it (the triangles the element draws for its corners depend on that)."""
+    from warp_ao.occlusion import NEAR_REACH
+
+    points, triangles, start = small_scene()
+    settings = DiskSettings(near_field=4.0, near_field_other=7.0)
+    disk = DiskOcclusion(triangles, points, start, settings=settings, workers=1)
+    disk.update(points)
+    h = disk.hierarchy
+    position = disk.node_position.numpy().astype(np.float64)
+    radius = disk.node_radius.numpy()
+    reach = disk.node_reach.numpy()
+    near = disk.node_near.numpy()
+    leaves = np.nonzero(h.node_vertex >= 0)[0]
+    own = np.maximum(4.0 * radius[leaves], NEAR_REACH * reach[leaves])
+    other = np.maximum(7.0 * radius[leaves], NEAR_REACH * reach[leaves])
+    inner = np.nonzero(h.node_vertex < 0)[0]
+    assert len(inner) > 10
+    for node in inner:
+        below = leaves[(leaves > node) & (leaves < h.node_skip[node])]
+        index = np.searchsorted(leaves, below)
+        offset = np.linalg.norm(position[below] - position[node], axis=1)
+        np.testing.assert_array_less((offset + own[index]).max(), near[node, 0] * (1 + 1e-5) + 1e-6)
+        np.testing.assert_array_less((offset + other[index]).max(), near[node, 1] * (1 + 1e-5) + 1e-6)
+    assert np.all(near[inner, 1] >= near[inner, 0])
+
+
+def _stacked_plates(count=3, gap=0.06):
+    """Thin boxes stacked with gaps of about one element: separate parts one behind another near the horizon."""
+    from warp_ao.scenes.primitives import box
+
+    points, triangles, offset = [], [], 0
+    for k in range(count):
+        bp, bc, bi = box((1.2, 0.06, 1.2), (0.0, k * (0.06 + gap), 0.0), subdivisions=(8, 1, 8))
+        points.append(bp)
+        triangles.append(triangulate(bc, bi) + offset)
+        offset += len(bp)
+    points = np.concatenate(points).astype(np.float32)
+    return points, np.concatenate(triangles), np.array([0, len(points)])
+
+
+def test_other_parts_near_field_against_exact_cells():
+    """Stacked plates: each plate's neighbours lie 1 to 7 disk radii away, one behind another near its horizon,
+    where far footprints of other parts can only be combined as independent occluders. With the default near
+    field for other parts (7 radii) the buffer is 0.0007 in mean from its exact cells (every triangle through the
+    cells' rays, at 120 seeded receivers), at 4 radii (the near field of the receiver's own part) 0.0027."""
+    points, triangles, start = _stacked_plates()
+    receivers = np.random.default_rng(11).choice(len(points), 120, replace=False)
+    errors = {}
+    for near_field_other in (DiskSettings().near_field_other, 4.0):
+        settings = DiskSettings(near_field_other=near_field_other, buried=False)
+        disk = DiskOcclusion(triangles, points, start, settings=settings, workers=1)
+        got, _ = disk.compute(points)
+        if not errors:
+            exact = microbuffer_reference(
+                points,
+                triangles,
+                resolution=settings.resolution,
+                ray_offset=disk.ray_offset,
+                elevation_step=settings.elevation_step,
+                receivers=receivers,
+            )
+        errors[near_field_other] = np.abs(got[receivers] - exact).mean()
+    assert DiskSettings().near_field_other == 7.0
+    assert errors[7.0] < 0.0015, errors
+    assert errors[7.0] < 0.5 * errors[4.0], errors
+
+
+def test_near_field_settings_are_checked():
+    from warp_ao.scene import InputError
+
+    with pytest.raises(InputError, match="near_field_other"):
+        DiskSettings(near_field_other=-1.0).validate()
+    assert DiskSettings().updated(near_field_other=2.0).near_field_other == 2.0
+
+
 def test_left_handed_flips_normals():
     points, counts, indices = grid(5)
     right = DiskOcclusion(triangulate(counts, indices), points, workers=1)
@@ -724,7 +870,7 @@ def test_triangulate_polygons():
     np.testing.assert_array_equal(triangulate(counts, indices, left_handed=True)[:, [0, 2, 1]], tris)
 
 
-def microbuffer_reference(points, triangles, *, resolution, ray_offset, elevation_step):
+def microbuffer_reference(points, triangles, *, resolution, ray_offset, elevation_step, receivers=None):
     """The microbuffer with every triangle exact, in float64 numpy: each cell's any-hit rays (:func:`cell_samples`)
     against all triangles, the cell open in the share of its rays that hit nothing.
 
@@ -744,8 +890,9 @@ def microbuffer_reference(points, triangles, *, resolution, ray_offset, elevatio
     ray_cell = np.repeat(np.arange(len(weight)), np.diff(start))
     ray_weight = weight[ray_cell] / np.diff(start)[ray_cell]
     a, e1, e2 = p[tri[:, 0]], p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]
-    result = np.zeros(len(p))
-    for i in range(len(p)):
+    receivers = np.arange(len(p)) if receivers is None else np.asarray(receivers)
+    result = np.zeros(len(receivers))
+    for slot, i in enumerate(receivers):
         n = normal[i]
         first = tri[np.nonzero((tri == i).any(axis=1))[0][0]]
         other = first[0] if first[0] != i else first[1]
@@ -765,7 +912,7 @@ def microbuffer_reference(points, triangles, *, resolution, ray_offset, elevatio
         v = np.einsum("ck,tk->ct", w, qvec) * inv
         t = np.einsum("tk,tk->t", e2, qvec)[None, :] * inv
         hit = (ok & (u >= 0) & (u <= 1) & (v >= 0) & (u + v <= 1) & (t > 0)).any(axis=1)
-        result[i] = (ray_weight * ~hit).sum() / weight.sum()
+        result[slot] = (ray_weight * ~hit).sum() / weight.sum()
     return result
 
 

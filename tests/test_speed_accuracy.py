@@ -155,9 +155,14 @@ def test_settings_a_mode_ignores_are_not_told_apart(tool):
 @pytest.mark.parametrize(
     ("options", "label"),
     [
-        ({}, "microbuffer 24, refine 3, msa 0.05, near 4"),
-        ({"resolution": 8, "max_solid_angle": math.inf, "near_field": 0.0}, "microbuffer 8, refine 3, msa inf, near 0"),
-        ({"refine": math.inf, "max_solid_angle": math.inf}, "microbuffer 24, brute force, near 4"),
+        ({}, "microbuffer 24, refine 3, msa 0.05, near 4, other 7"),
+        (
+            {"resolution": 8, "max_solid_angle": math.inf, "near_field": 0.0},
+            "microbuffer 8, refine 3, msa inf, near 0, other 7",
+        ),
+        ({"refine": math.inf, "max_solid_angle": math.inf}, "microbuffer 24, brute force, near 4, other 7"),
+        ({"near_field": 8.0}, "microbuffer 24, refine 3, msa 0.05, near 8, other 8"),
+        ({"near_field_other": 4.0}, "microbuffer 24, refine 3, msa 0.05, near 4, other 4"),
         ({"visibility": "sum", "refine": 2.0, "max_solid_angle": math.inf}, "sum, 2 passes, form-factor, refine 2"),
         (
             {"visibility": "sum", "passes": 1, "shadow_term": "listing-14-1", "refine": math.inf},
@@ -167,7 +172,7 @@ def test_settings_a_mode_ignores_are_not_told_apart(tool):
             {"visibility": "sum", "max_solid_angle": 0.2, "near_field": 0.0},
             "sum, 2 passes, form-factor, refine 3, msa 0.2, near 0",
         ),
-        ({"leaf_size": 8, "passes": 3}, "microbuffer 24, refine 3, msa 0.05, near 4, leaf size 8"),
+        ({"leaf_size": 8, "passes": 3}, "microbuffer 24, refine 3, msa 0.05, near 4, other 7, leaf size 8"),
     ],
 )
 def test_disk_label(tool, options, label):
@@ -379,7 +384,8 @@ def test_cli_on_the_tiny_demo(tool, tmp_path, capsys):
     assert "Warp rays" in capsys.readouterr().out
     # The grid (one microbuffer 8) misses the default settings; they are added for the speed-ups.
     text = (out / "speed_accuracy.md").read_text()
-    assert "microbuffer 24, refine 3, msa 0.05, near 4 (default)" in text and "microbuffer 8, refine 3, msa 0.4" in text
+    assert "microbuffer 24, refine 3, msa 0.05, near 4, other 7 (default)" in text
+    assert "microbuffer 8, refine 3, msa 0.4" in text
     assert "disk sum" not in text
 
 

@@ -469,7 +469,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE)
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder of failures.md / failures.json")
     parser.add_argument("--chart", action="store_true", help="also the speed-accuracy chart per scene")
-    parser.add_argument("--charts", type=Path, default=DEFAULT_OUT, help="folder of the charts (default --out)")
+    parser.add_argument("--charts", type=Path, default=None, help="folder of the charts (default --out)")
     args = parser.parse_args(argv)
 
     import warp as wp
@@ -503,7 +503,7 @@ def main(argv: list[str] | None = None) -> int:
             scene, methods, args.cache, samples=args.reference_samples, second=not args.no_second_reference, say=say
         )
         if args.chart:
-            speedups += chart(scene, args.charts, samples=args.reference_samples, say=say)
+            speedups += chart(scene, args.charts or args.out, samples=args.reference_samples, say=say)
     usage = speed_accuracy.machine_usage(snapshot, speed_accuracy._cpu_snapshot())
     text = markdown(rows, methods, samples=args.reference_samples, load=(load_before, os.getloadavg()), usage=usage)
     if speedups:

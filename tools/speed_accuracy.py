@@ -87,6 +87,7 @@ SETTING_FIELDS = (
     "refine",
     "max_solid_angle",
     "near_field",
+    "near_field_other",
     "emitter_side",
     "leaf_size",
     "branching",
@@ -96,7 +97,10 @@ SETTING_FIELDS = (
 )
 """Every :class:`DiskSettings` field, in the order of the CSV columns."""
 
-IGNORED_FIELDS = {"microbuffer": ("passes", "shadow_term", "combine"), "sum": ("resolution", "elevation_step")}
+IGNORED_FIELDS = {
+    "microbuffer": ("passes", "shadow_term", "combine"),
+    "sum": ("resolution", "elevation_step", "near_field_other"),
+}
 """Settings a visibility mode does not read: blank in the CSV, left out of labels, not told apart when deduplicating."""
 
 
@@ -346,10 +350,11 @@ def is_default(settings: DiskSettings) -> bool:
 
 
 def disk_label(settings: DiskSettings) -> str:
-    """Short settings text, e.g. ``"microbuffer 16, refine 3, msa 0.05, near 3"``, ``"sum, 2 passes, form-factor,
-    refine 2"``.
+    """Short settings text, e.g. ``"microbuffer 16, refine 3, msa 0.05, near 3, other 7"``, ``"sum, 2 passes,
+    form-factor, refine 2"``.
 
-    The microbuffer always names its resolution, ``max_solid_angle`` (msa, steradians) and near field (disk radii);
+    The microbuffer always names its resolution, ``max_solid_angle`` (msa, steradians) and near fields (disk radii,
+    "other" for other parts than the receiver's);
     the sum names ``max_solid_angle`` only when finite and the near field only when not the default. Refine ``inf``
     is "brute force" (every element, so msa no longer matters). Other fields are named where not the default.
     """
@@ -369,6 +374,8 @@ def disk_label(settings: DiskSettings) -> str:
             parts.append(f"msa {_number(settings.max_solid_angle)}")
     if settings.visibility == "microbuffer" or settings.near_field != base.near_field:
         parts.append(f"near {settings.near_field:g}")
+    if settings.visibility == "microbuffer":
+        parts.append(f"other {max(settings.near_field, settings.near_field_other):g}")
     ignored = IGNORED_FIELDS.get(settings.visibility, ())
     for name in ("emitter_side", "leaf_size", "branching", "buried", "combine", "elevation_step"):
         value = getattr(settings, name)

@@ -54,6 +54,7 @@ def ambient_occlusion(
     refine: float | None = None,
     max_solid_angle: float | None = None,
     near_field: float | None = None,
+    near_field_other: float | None = None,
     emitter_side: str | None = None,
     samples: int = 256,
     seed: int = 0,
@@ -75,6 +76,7 @@ def ambient_occlusion(
         refine: Descend into groups closer than this many bounding radii (``math.inf``: brute force).
         max_solid_angle: Also descend into groups whose area over squared distance exceeds this (steradians).
         near_field: Use exact triangle form factors for elements closer than this many disk radii.
+        near_field_other: Microbuffer: the same for elements of other parts than the receiver's.
         emitter_side: ``"auto"``, ``"back"``, ``"front"`` or ``"both"``.
         samples: Rays per vertex for ``method="raytrace"``.
         seed: Random seed for ``method="raytrace"``.
@@ -96,6 +98,7 @@ def ambient_occlusion(
             refine=refine,
             max_solid_angle=max_solid_angle,
             near_field=near_field,
+            near_field_other=near_field_other,
             emitter_side=emitter_side,
         ),
         samples=samples,

@@ -391,6 +391,7 @@ def bake(
     refine: float | None = None,
     max_solid_angle: float | None = None,
     near_field: float | None = None,
+    near_field_other: float | None = None,
     elevation_step: float | None = None,
     emitter_side: str | None = None,
     samples: int = 256,
@@ -435,6 +436,7 @@ def bake(
         refine: Descend into a group closer than this many bounding radii.
         max_solid_angle: Also descend into a group whose area over squared distance exceeds this (steradians).
         near_field: Use exact triangle form factors for elements closer than this many disk radii.
+        near_field_other: Microbuffer: the same for elements of other parts than the receiver's.
         elevation_step: Microbuffer near field: one ray per this span of sine of elevation in the cells by the rim,
             at least 6 in every cell (``math.inf``: one ray per cell); see :class:`warp_ao.occlusion.DiskSettings`.
         emitter_side: ``"auto"``, ``"back"``, ``"front"`` or ``"both"``.
@@ -492,6 +494,7 @@ def bake(
         refine=refine,
         max_solid_angle=max_solid_angle,
         near_field=near_field,
+        near_field_other=near_field_other,
         elevation_step=elevation_step,
         emitter_side=emitter_side,
     )

@@ -114,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="exact triangle form factors for disks closer than this many radii (0: disks only)",
     )
     bake.add_argument(
+        "--near-field-other",
+        type=_non_negative,
+        default=disk.near_field_other,
+        help="microbuffer: the near field for disks of other parts than the receiver's (never below --near-field)",
+    )
+    bake.add_argument(
         "--elevation-step",
         type=_elevation_step,
         default=disk.elevation_step,
@@ -260,6 +266,7 @@ def _run_bake(args) -> int:
             refine=args.refine,
             max_solid_angle=args.max_solid_angle,
             near_field=args.near_field,
+            near_field_other=args.near_field_other,
             elevation_step=args.elevation_step,
             emitter_side=args.emitter_side,
             samples=args.samples,

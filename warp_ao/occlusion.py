@@ -63,8 +63,14 @@ COMBINES = ("last", "blend", "weighted-min")
 VISIBILITIES = ("microbuffer", "sum")
 """How occluders combine: rasterised into a hemisphere buffer, or Bunnell's summed shadow terms with passes."""
 
-ISOTROPIC = 0.25
-"""Projected share of an element's area whose normals cancel: a convex closed blob shows a quarter of its area."""
+LEAF_MOMENT_SHARE = 0.5
+"""Far footprints of elements: the share of the gap between an element's net projected area ``|flux . v|`` and its
+bound ``sqrt(area * v . moment . v)`` that its two sides add, as :data:`MOMENT_SHARE` is for groups. Its triangles
+that fold over a crease show little along the crease and most across it, where the isotropic quarter of the folded
+area (before) drew them the same from every direction: a stack of boxes' crease vertices read 0.633 against 0.666 at
+the frame the boxes close in on each other. Measured at ``near_field_other`` 7 (mean error over every frame / own
+temporal RMS): pass oscillation 0.00609 / 0.00267 with the isotropic quarter, 0.00589 / 0.00253 at 0.5 and 0.00590 /
+0.00250 at 0.66; CesiumMan 0.00192, 0.00200 and 0.00213; near contact 0.00224, 0.00236 and 0.00244."""
 
 MOMENT_SHARE = 0.66
 """Far footprints of groups: the share of the gap between a group's net projected area ``|flux . v|`` and its bound
@@ -124,6 +130,13 @@ class DiskSettings:
             each cell's rays (microbuffer, see ``elevation_step``), or as horizon-clipped form factors (sum;
             Hoberock & Jia's near field). With the sum, 0 keeps disks everywhere; the microbuffer rasterises an
             element's triangles within :data:`NEAR_REACH` times its reach whatever this is.
+        near_field_other: Microbuffer: the near field for elements of other parts than the receiver's (never less
+            than ``near_field``). Far footprints of different parts in one cell can only be combined as independent
+            occluders, and parts that lie one behind another near the horizon (fingers beside fingers, a stack of
+            plates) or tile a cell side by side are neither: their exact triangles make a union of the cell's rays.
+            7 (4 before) brings the own temporal RMS of near contact and pass oscillation under the references'
+            noise (0.00274 -> 0.00204 and 0.00349 -> 0.00253, noise 0.00244 and 0.00272), for 1.2-1.4x the time a
+            frame on those scenes and the shells, and about 1.0x on a character of one part.
         elevation_step: Microbuffer near field: a cell whose directions span more than this in sine of elevation
             (towards the rim; the outermost reach from the horizon to 0.44 at 24 x 24) gets one ray per step of its
             span, and every cell at least :data:`warp_ao.kernels.occlusion.MIN_CELL_RAYS` (6) at distinct heights and
@@ -143,6 +156,7 @@ class DiskSettings:
     branching: int = 4
     buried: bool = True
     near_field: float = 4.0
+    near_field_other: float = 7.0
     combine: str = "last"
     max_solid_angle: float = 0.05
     elevation_step: float = 0.1
@@ -169,6 +183,8 @@ class DiskSettings:
             raise InputError(f"max_solid_angle must be >= 0 steradians, got {self.max_solid_angle}")
         if not self.near_field >= 0.0:
             raise InputError(f"near_field must be >= 0 disk radii, got {self.near_field}")
+        if not self.near_field_other >= 0.0:
+            raise InputError(f"near_field_other must be >= 0 disk radii, got {self.near_field_other}")
         if not self.elevation_step > 0.0:
             raise InputError(f"elevation_step must be > 0, got {self.elevation_step}")
         if self.combine not in COMBINES:
@@ -276,6 +292,7 @@ class DiskOcclusion:
             self.node_area = wp.zeros(node_count, dtype=wp.float32)
             self.node_radius = wp.zeros(node_count, dtype=wp.float32)
             self.node_reach = wp.zeros(node_count, dtype=wp.float32)
+            self.node_near = wp.zeros(node_count, dtype=wp.vec2)
             self.node_centroid_offset = wp.zeros(node_count, dtype=wp.vec3)
             self.node_spread = wp.zeros(node_count, dtype=elements_kernels.normal_moment_t)
             self._ones = wp.ones(node_count, dtype=wp.float32)
@@ -439,7 +456,7 @@ class DiskOcclusion:
             command.launch()
 
     def _record_refit(self) -> list[wp.Launch]:
-        return hierarchy_kernels.refit_nodes(
+        launches = hierarchy_kernels.refit_nodes(
             self._levels,
             self._node_skip,
             self.node_position,
@@ -455,6 +472,21 @@ class DiskOcclusion:
             device=self.device,
             record_cmd=True,
         )
+        if self.settings.visibility == "microbuffer":
+            launches += occlusion_kernels.near_radii(
+                self._levels,
+                self._node_skip,
+                self.node_position,
+                self.node_radius,
+                self.node_reach,
+                self.node_near,
+                near_field=self.settings.near_field,
+                near_field_other=self.settings.near_field_other,
+                near_reach=NEAR_REACH,
+                device=self.device,
+                record_cmd=True,
+            )
+        return launches
 
     def _bury(self) -> None:
         """Winding numbers of the other closed parts at every vertex; buried elements stop emitting."""
@@ -497,6 +529,7 @@ class DiskOcclusion:
                 self.node_flux,
                 self.node_moment,
                 self.node_reach,
+                self.node_near,
                 self.node_centroid_offset,
                 self.node_spread,
                 self._node_side,
@@ -521,9 +554,10 @@ class DiskOcclusion:
                 refine=self.settings.refine,
                 max_solid_angle=min(self.settings.max_solid_angle, 1.0e30),
                 near_field=self.settings.near_field,
+                near_field_other=self.settings.near_field_other,
                 ray_offset=self.ray_offset,
                 near_reach=NEAR_REACH,
-                isotropic=ISOTROPIC,
+                leaf_share=LEAF_MOMENT_SHARE,
                 moment_share=MOMENT_SHARE,
                 buried=BURIED_WINDING if self.settings.buried else None,
                 disk_cells=self._disk_cells,

@@ -1365,7 +1365,9 @@ def microbuffer_pass(
     and far footprints cover the rest of the cell as they cover it, except the rays that only front faces of closed
     parts block: such a ray goes on to a back face, which far footprints may already stand for, so those rays and
     the footprints count as nested shares of the cell (the larger one), not as a union. Distant elements and groups
-    add the footprint of their visible projected area.
+    add the footprint of their visible projected area: one part's footprints in a cell add up (capped at 1), and
+    the parts in a cell combine as independent occluders. Elements of other parts than the receiver's are exact
+    out to ``near_field_other`` disk radii.
     A receiver on a closed part that winds inward (``vertex_orientation`` -1) faces the volume it encloses, where
     every ray meets the part again: it is 0 without a walk.
 

@@ -1060,7 +1060,8 @@ def markdown(result: Sweep) -> str:
         "Disk settings: *microbuffer N* rasterises occluders into N x N cells per receiver, *sum* adds Bunnell's "
         "shadow terms over passes; *refine* descends into groups closer than that many bounding radii (*brute "
         "force*: every element), *msa* (max_solid_angle) also into groups subtending more steradians, *near* "
-        "shadows with exact triangles within that many disk radii. Unnamed settings are DiskSettings() defaults; "
+        "shadows with exact triangles within that many disk radii (*other*: those of other parts than the "
+        "receiver's). Unnamed settings are DiskSettings() defaults; "
         "the sum rows use msa inf unless named.",
         "",
         "| method | settings | s/frame | mean abs | P95 | RMSE | max | Pareto |",

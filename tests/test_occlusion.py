@@ -450,27 +450,32 @@ def projected_area_probe_kernel(
     node_area: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
     node_moment: wp.array(dtype=occlusion_kernels.normal_moment_t),
+    node: int,
+    leaf: bool,
     side: wp.int32,
     directions: wp.array(dtype=wp.vec3),
-    moment_share: float,
+    share: float,
     out: wp.array(dtype=float),
 ):
     i = wp.tid()
-    # The root: a group of every element.
+    # ``share`` is the element's share for a leaf, the group's otherwise.
     out[i] = occlusion_kernels.node_projected_area(
-        node_area, node_flux, node_moment, 0, False, side, directions[i], 0.25, moment_share
+        node_area, node_flux, node_moment, node, leaf, side, directions[i], share, share
     )
 
 
-def _root_projected_area(points, tris, directions, side, share):
+def _projected_area(points, tris, directions, side, share, *, vertex=None):
+    """A node's projected area along each direction: the root (a group of every element), or ``vertex``'s element."""
     disk = DiskOcclusion(tris, points, workers=1)
     disk.update(points)
+    node = 0 if vertex is None else int(disk.hierarchy.vertex_node[vertex])
+    share = float(share)
     directions = wp.array(np.asarray(directions, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3)
     out = wp.zeros(directions.shape[0], dtype=float)
     wp.launch(
         projected_area_probe_kernel,
         dim=out.shape[0],
-        inputs=[disk.node_area, disk.node_flux, disk.node_moment, side, directions, float(share)],
+        inputs=[disk.node_area, disk.node_flux, disk.node_moment, node, vertex is not None, side, directions, share],
         outputs=[out],
     )
     return out.numpy()
@@ -518,7 +523,7 @@ def test_group_projected_area_against_closed_forms(shape, direction, side, share
         points, tris = sphere(0.5, segments=48, rings=24)
     else:
         points, tris = tube()
-    got = _root_projected_area(points, tris, [direction], side, share)[0]
+    got = _projected_area(points, tris, [direction], side, share)[0]
     exact = _exact_projected_area(points, tris, [direction], side)[0]
     np.testing.assert_allclose(exact, closed_form, rtol=0.01, atol=1e-6, err_msg="the mesh is close to its shape")
     np.testing.assert_allclose(got, exact, rtol=rtol, atol=1e-5, err_msg=f"{shape} along {direction}")
@@ -533,27 +538,10 @@ def test_group_projected_area_brackets_the_exact_sum():
     directions = rng.normal(size=(64, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     exact = _exact_projected_area(points, tris, directions, BOTH)
-    low = _root_projected_area(points, tris, directions, BOTH, 0.0)
-    high = _root_projected_area(points, tris, directions, BOTH, 1.0)
+    low = _projected_area(points, tris, directions, BOTH, 0.0)
+    high = _projected_area(points, tris, directions, BOTH, 1.0)
     assert np.all(low <= exact * (1 + 1e-4)) and np.all(exact <= high * (1 + 1e-4))
     assert np.all(high - low > 0.1 * exact), "a closed surface's normals cancel: the bracket is wide"
-
-
-@wp.kernel
-def leaf_projected_area_probe_kernel(
-    node_area: wp.array(dtype=wp.float32),
-    node_flux: wp.array(dtype=wp.vec3),
-    node_moment: wp.array(dtype=occlusion_kernels.normal_moment_t),
-    node: int,
-    side: wp.int32,
-    directions: wp.array(dtype=wp.vec3),
-    leaf_share: float,
-    out: wp.array(dtype=float),
-):
-    i = wp.tid()
-    out[i] = occlusion_kernels.node_projected_area(
-        node_area, node_flux, node_moment, node, True, side, directions[i], leaf_share, 0.66
-    )
 
 
 CREASE_DIRECTIONS = [
@@ -575,25 +563,8 @@ def test_leaf_projected_area_follows_its_crease(side, leaf_share):
     # Vertex 0 on the crease (the x axis) between a face in the plane z = 0 and one in the plane y = 0.
     points = np.array([[0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, 0, 1], [-1, 0, 0]], dtype=np.float32)
     tris = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 4], [0, 4, 3]], dtype=np.int32)
-    disk = DiskOcclusion(tris, points, workers=1)
-    disk.update(points)
-    node = int(disk.hierarchy.vertex_node[0])
     directions = np.asarray(CREASE_DIRECTIONS)
-    out = wp.zeros(len(directions), dtype=float)
-    wp.launch(
-        leaf_projected_area_probe_kernel,
-        dim=len(directions),
-        inputs=[
-            disk.node_area,
-            disk.node_flux,
-            disk.node_moment,
-            node,
-            side,
-            wp.array(directions, dtype=wp.vec3),
-            float(leaf_share),
-        ],
-        outputs=[out],
-    )
+    got = _projected_area(points, tris, directions, side, float(leaf_share), vertex=0)
     p = points.astype(np.float64)
     cross = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
     third = np.linalg.norm(cross, axis=1) / 6.0  # vertex 0's share of each triangle
@@ -603,8 +574,8 @@ def test_leaf_projected_area_follows_its_crease(side, leaf_share):
     bound = np.sqrt(third.sum() * (third[:, None] * cos**2).sum(axis=0))
     both = np.abs(flux_v) + leaf_share * np.maximum(bound - np.abs(flux_v), 0.0)
     expected = {BACK: 0.5 * (both + flux_v), FRONT: 0.5 * (both - flux_v), BOTH: both}[side]
-    np.testing.assert_allclose(out.numpy(), expected, rtol=1e-5, atol=1e-7)
-    assert out.numpy()[0] == pytest.approx(0.0, abs=1e-7), "seen along its crease a fold shows nothing"
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-7)
+    assert got[0] == pytest.approx(0.0, abs=1e-7), "seen along its crease a fold shows nothing"
 
 
 def test_near_radii_hold_every_near_element():

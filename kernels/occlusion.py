@@ -414,6 +414,13 @@ def below_horizon(height: float, radius: float, reach: float, same_part: bool):
 
 
 @wp.func
+def near_field_squared(radius: float, reach: float, near_squared: float, near_reach_squared: float):
+    """Squared distance within which an element of this disk radius and reach shadows with its exact triangles
+    (``near_squared``: squared disk radii; ``near_reach_squared``: squared reaches); see :func:`near_radii`."""
+    return wp.max(near_squared * radius * radius, near_reach_squared * reach * reach)
+
+
+@wp.func
 def in_near_field(
     r2: float,
     radius: float,
@@ -428,7 +435,7 @@ def in_near_field(
     limit = near_squared
     if not same_part:
         limit = near_other_squared
-    return r2 < limit * radius * radius or r2 < near_reach_squared * reach * reach
+    return r2 < near_field_squared(radius, reach, limit, near_reach_squared)
 
 
 @wp.func
@@ -1226,9 +1233,9 @@ def near_radii_kernel(
     node_position: wp.array(dtype=wp.vec3),
     node_radius: wp.array(dtype=wp.float32),
     node_reach: wp.array(dtype=wp.float32),
-    near_field: float,
-    near_field_other: float,
-    near_reach: float,
+    near_squared: float,
+    near_other_squared: float,
+    near_reach_squared: float,
     node_near: wp.array(dtype=wp.vec2),
 ):
     node = level_nodes[wp.tid()]
@@ -1239,15 +1246,25 @@ def near_radii_kernel(
     while child < end:
         child_near = node_near[child]
         if node_skip[child] == child + 1:
-            # A leaf is in the near field within these distances (see in_near_field).
-            reach = near_reach * node_reach[child]
+            # A leaf is in the near field within these distances (the rule of in_near_field).
+            radius = node_radius[child]
+            reach = node_reach[child]
             child_near = wp.vec2(
-                wp.max(near_field * node_radius[child], reach), wp.max(near_field_other * node_radius[child], reach)
+                wp.sqrt(near_field_squared(radius, reach, near_squared, near_reach_squared)),
+                wp.sqrt(near_field_squared(radius, reach, near_other_squared, near_reach_squared)),
             )
         offset = wp.length(node_position[child] - position)
         near = wp.vec2(wp.max(near[0], offset + child_near[0]), wp.max(near[1], offset + child_near[1]))
         child = node_skip[child]
     node_near[node] = near
+
+
+def _near_field_squares(near_field: float, near_field_other: float | None, near_reach: float) -> list[float]:
+    """The squared near fields the kernels compare squared distances with: the receiver's own part's and other
+    parts' (never less than its own; default the same) in disk radii, and the one in reaches. The walk and the near
+    radii that guarantee it must use the same three."""
+    near_other = near_field if near_field_other is None else max(near_field, near_field_other)
+    return [float(min(x * x, 3.0e38)) for x in (near_field, near_other, near_reach)]
 
 
 def near_radii(
@@ -1281,7 +1298,6 @@ def near_radii(
     Returns:
         The recorded launches with ``record_cmd``, else None.
     """
-    near_other = near_field if near_field_other is None else max(near_field, near_field_other)
     recorded = []
     for level in levels:
         launch = wp.launch(
@@ -1293,9 +1309,7 @@ def near_radii(
                 node_position,
                 node_radius,
                 node_reach,
-                float(min(near_field, 1.0e18)),
-                float(min(near_other, 1.0e18)),
-                float(near_reach),
+                *_near_field_squares(near_field, near_field_other, near_reach),
             ],
             outputs=[node_near],
             device=device,
@@ -1443,7 +1457,6 @@ def microbuffer_pass(
         raise ValueError(f"microbuffer resolution must be 1 to {math.isqrt(MAX_CELLS)}, got {resolution}")
     if not near_reach >= 0.0:
         raise ValueError(f"near_reach must be >= 0, got {near_reach}")
-    near_other = near_field if near_field_other is None else max(near_field, near_field_other)
     low, high = buried if buried is not None else (1.0e30, 2.0e30)
     if receiver_count is None:
         receiver_count = receiver_node.shape[0] - receiver_start
@@ -1484,9 +1497,7 @@ def microbuffer_pass(
             int(resolution),
             float(min(refine * refine, 3.0e38)),
             float(max_solid_angle),
-            float(min(near_field * near_field, 3.0e38)),
-            float(min(near_other * near_other, 3.0e38)),
-            float(near_reach * near_reach),
+            *_near_field_squares(near_field, near_field_other, near_reach),
             float(leaf_share),
             float(moment_share),
             float(ray_offset),

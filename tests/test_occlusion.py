@@ -634,14 +634,7 @@ def test_other_parts_near_field_against_exact_cells():
         disk = DiskOcclusion(triangles, points, start, settings=settings, workers=1)
         got, _ = disk.compute(points)
         if not errors:
-            exact = microbuffer_reference(
-                points,
-                triangles,
-                resolution=settings.resolution,
-                ray_offset=disk.ray_offset,
-                elevation_step=settings.elevation_step,
-                receivers=receivers,
-            )
+            exact = exact_cells(disk, points, triangles, receivers=receivers)
         errors[near_field_other] = np.abs(got[receivers] - exact).mean()
     assert DiskSettings().near_field_other == 7.0
     assert errors[7.0] < 0.0015, errors
@@ -887,6 +880,18 @@ def microbuffer_reference(points, triangles, *, resolution, ray_offset, elevatio
     return result
 
 
+def exact_cells(disk, points, triangles, receivers=None):
+    """:func:`microbuffer_reference` with a :class:`DiskOcclusion`'s buffer and ray origins."""
+    return microbuffer_reference(
+        points,
+        triangles,
+        resolution=disk.settings.resolution,
+        ray_offset=disk.ray_offset,
+        elevation_step=disk.settings.elevation_step,
+        receivers=receivers,
+    )
+
+
 def small_scene():
     """A coarse sphere resting close over a coarse ground: near contact, open and closed parts."""
     sp, st = sphere(0.5, (0.0, 0.55, 0.0), segments=10, rings=6)
@@ -902,13 +907,7 @@ def test_microbuffer_without_hierarchy_equals_ray_casting():
     settings = DiskSettings(refine=math.inf, max_solid_angle=math.inf, near_field=math.inf, buried=False)
     disk = DiskOcclusion(triangles, points, start, settings=settings)
     got, _ = disk.compute(points)
-    expected = microbuffer_reference(
-        points,
-        triangles,
-        resolution=settings.resolution,
-        ray_offset=disk.ray_offset,
-        elevation_step=settings.elevation_step,
-    )
+    expected = exact_cells(disk, points, triangles)
     # A ray that grazes an edge may round either way in float32: one cell is at most 0.7 per cent.
     np.testing.assert_allclose(got, expected, atol=0.015, err_msg="exact microbuffer != ray casting per cell")
     assert np.abs(got - expected).mean() < 1e-3

@@ -490,11 +490,15 @@ def microbuffer_pass_kernel(
     receiver_offset: wp.int32,
     accessibility: wp.array(dtype=wp.float32),
     bent_normal: wp.array(dtype=wp.vec3),
+    walk_count: wp.array(dtype=wp.vec3i),
 ):
     i = wp.tid() + receiver_offset
     me = receiver_node[i]
     p = node_position[me]
     n = node_normal[me]
+    # What the walk did, for cost studies (an empty array records nothing): receivers that return before it none.
+    if walk_count.shape[0] > i:
+        walk_count[i] = wp.vec3i(0, 0, 0)
     if wp.length(n) == 0.0:
         # A degenerate element has no hemisphere: open, as the disk sum leaves it.
         accessibility[i] = 1.0
@@ -559,7 +563,11 @@ def microbuffer_pass_kernel(
     full = int(0)
     node_count = node_skip.shape[0]
     node = int(0)
+    visited = int(0)
+    footprints = int(0)
+    near_triangles = int(0)
     while node < node_count and full < disk_cells:
+        visited += 1
         d = node_position[node] - p
         r2 = wp.dot(d, d)
         skip = node_skip[node]
@@ -638,6 +646,7 @@ def microbuffer_pass_kernel(
                 hc = wp.dot(qc, n)
                 if ha <= 0.0 and hb <= 0.0 and hc <= 0.0:
                     continue
+                near_triangles += 1
                 # Bounds in disk coordinates of the triangle clipped to the upper half-space: its edges are
                 # great-circle arcs between the clipped corners' directions.
                 bounds = wp.vec4(1.0e9, -1.0e9, 1.0e9, -1.0e9)
@@ -765,6 +774,7 @@ def microbuffer_pass_kernel(
             cos_r = wp.dot(n, v)
             sin_max = wp.min(rad * inverse_r, 1.0)
             if cos_r > -sin_max:
+                footprints += 1
                 layer_key = node_part[node] + 1
                 if layer_key <= 0:
                     layer_key = -1 - node
@@ -955,6 +965,8 @@ def microbuffer_pass_kernel(
         bent_normal[i] = bent / length
     else:
         bent_normal[i] = n
+    if walk_count.shape[0] > i:
+        walk_count[i] = wp.vec3i(visited, footprints, near_triangles)
 
 
 @wp.struct
@@ -1365,6 +1377,7 @@ def microbuffer_pass(
     disk_cells: int,
     receiver_start: int = 0,
     receiver_count: int | None = None,
+    walk_count=None,
     device: str = "cpu",
     record_cmd: bool = False,
 ):
@@ -1446,6 +1459,8 @@ def microbuffer_pass(
             walking (its accessibility is 0 whatever else it would meet).
         receiver_start: First receiver of this launch.
         receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
+        walk_count: Optional output per receiver: nodes the walk visited, far footprints it drew and near triangles
+            it rasterised (0 for receivers that need no walk), vec3i, shape [receiver_count]; None records nothing.
         device: Warp device.
         record_cmd: Pack the launch without running it and return it (a ``wp.Launch``, run with its ``launch()``):
             every later call of it reads the same arrays, whatever they then hold.
@@ -1462,6 +1477,8 @@ def microbuffer_pass(
         receiver_count = receiver_node.shape[0] - receiver_start
     if receiver_count <= 0:
         return
+    if walk_count is None:
+        walk_count = wp.empty(0, dtype=wp.vec3i, device=device)
     return wp.launch(
         microbuffer_pass_kernel,
         dim=receiver_count,
@@ -1506,7 +1523,7 @@ def microbuffer_pass(
             int(disk_cells),
             int(receiver_start),
         ],
-        outputs=[accessibility, bent_normal],
+        outputs=[accessibility, bent_normal, walk_count],
         device=device,
         record_cmd=record_cmd,
     )

@@ -1306,3 +1306,52 @@ def test_burial_flags_mark_whole_closed_parts():
         np.testing.assert_array_equal(
             np.sort(h.node_vertex[below][leaves[below]]), np.sort(h.node_vertex[leaves & (h.node_part == part)])
         )
+
+
+def test_walk_draws_each_near_triangle_once():
+    """With every element exact, each receiver's walk rasterises every triangle with a corner above its tangent
+    plane once: the count is the number of such triangles, found in numpy (each triangle is met through each near
+    corner, and left to one), and no far footprint is drawn."""
+    points, triangles, start = small_scene()
+    settings = DiskSettings(refine=math.inf, max_solid_angle=math.inf, near_field=math.inf, buried=False)
+    disk = DiskOcclusion(triangles, points, start, settings=settings)
+    accessibility, _ = disk.compute(points)
+    counts = disk.walk_counts()
+    position, normal, _ = (a.astype(np.float64) for a in disk.elements())
+    origin = position + disk.ray_offset * (normal + disk.surface_steps())
+    corner_height = (
+        np.einsum("tcj,rj->rtc", position[triangles], normal) - np.einsum("rj,rj->r", origin, normal)[:, None, None]
+    )
+    expected = (corner_height > 0.0).any(axis=2).sum(axis=1)
+    # A receiver whose every cell is shut stops early; the others see every triangle above their horizon.
+    walked = accessibility > 0.0
+    assert walked.sum() > 0.9 * len(points)
+    np.testing.assert_array_equal(counts[walked, 2], expected[walked])
+    np.testing.assert_array_equal(counts[:, 1], 0)
+    assert (counts[walked, 0] <= disk.hierarchy.node_count).all()
+
+
+def test_walk_cost_grows_with_the_log_of_the_element_count():
+    """The hierarchy keeps distant work cheap: on ever larger grids of the same spacing, the nodes a receiver at the
+    centre visits grow by about the same step each time the element count quadruples (log n), not fourfold."""
+    visited = []
+    for n in (17, 33, 65, 129):
+        points, counts, indices = grid(n, size=0.05 * (n - 1))
+        triangles = triangulate(counts, indices)
+        centre = (n // 2) * n + n // 2
+        disk = DiskOcclusion(triangles, points, receivers=[centre])
+        disk.compute(points)
+        visited.append(int(disk.walk_counts()[0, 0]))
+    steps = np.diff(visited)
+    assert visited[0] > 0 and (steps > 0).all(), visited
+    # Quadrupling the elements adds a roughly constant number of visits (measured 244, 264, 220), and the grid of
+    # 58x the elements costs each receiver 3.3x.
+    assert steps.max() < 1.5 * steps.min(), visited
+    assert visited[-1] < 0.1 * (129 / 17) ** 2 * visited[0], visited
+
+
+def test_walk_counts_need_the_microbuffer():
+    points, triangles, start = small_scene()
+    disk = DiskOcclusion(triangles, points, start, settings=DiskSettings(visibility="sum"))
+    with pytest.raises(ValueError, match="microbuffer"):
+        disk.walk_counts()

@@ -347,6 +347,7 @@ class DiskOcclusion:
             self._accessibility = wp.zeros(len(self.receivers), dtype=wp.float32)
             self._bent = wp.zeros(len(self.receivers), dtype=wp.vec3)
             self._winding = wp.zeros(len(self.receivers), dtype=wp.float32)
+            self._walk_count = wp.zeros(len(self.receivers), dtype=wp.vec3i)
         # Load (compile or fetch from the kernel cache) before threads race to do it.
         for module in (elements_kernels, hierarchy_kernels, occlusion_kernels):
             wp.load_module(module, device=device)
@@ -563,6 +564,7 @@ class DiskOcclusion:
                 disk_cells=self._disk_cells,
                 receiver_start=first,
                 receiver_count=n,
+                walk_count=self._walk_count,
                 device=self.device,
                 record_cmd=True,
             )
@@ -714,6 +716,22 @@ class DiskOcclusion:
             shape [vertex_count, 3].
         """
         return self._surface_step.numpy().copy()
+
+    def walk_counts(self) -> np.ndarray:
+        """What each receiver's walk did in the last :meth:`compute`, for cost studies (the microbuffer's cost grows
+        with them: see ``tools/crowd_scaling.py``).
+
+        Returns:
+            Per receiver: hierarchy nodes visited, far footprints drawn into its buffer and near-field triangles
+            rasterised (0, 0, 0 where the receiver needs no walk: degenerate, facing inward or buried in full),
+            int32, shape [receiver_count, 3].
+
+        Raises:
+            ValueError: The settings' visibility is ``"sum"``, whose passes keep no counts.
+        """
+        if self.settings.visibility != "microbuffer":
+            raise ValueError("walk counts are kept by the microbuffer visibility only")
+        return self._walk_count.numpy().reshape(-1, 3).astype(np.int32)
 
     def elements(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """This frame's disk elements in vertex order.

@@ -129,35 +129,44 @@ def nlogn_fit(n, per_element):
     return a, b, math.exp(-a / b) if b > 0 else float("nan")
 
 
-def sampled(args) -> int:
-    """``--sample-receivers``: per-receiver cost and walk counts against element count (see the module docstring)."""
-    import numpy as np
-
+def crowd_rows(args, options, what: str):
+    """Write each ``--elements`` crowd and run ``this script *options(scene)`` on it in a fresh process; yields each
+    size's JSON row with ``characters``, ``process_seconds`` and ``load`` added."""
     from warp_ao.scenes.crowd import characters_for, write_crowd
 
-    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for target in args.elements:
             characters = characters_for(target, args.detail)
             scene = write_crowd(
                 Path(tmp) / f"crowd_{target}.usdc", characters=characters, frames=24, detail=args.detail
             )
-            command = [sys.executable, __file__, "--one-sampled", str(scene), str(args.frames),
-                       str(args.sample_receivers)]  # fmt: skip
-            result = subprocess.run(command, capture_output=True, text=True, timeout=7200)
-            if result.returncode != 0:
-                raise RuntimeError(f"sampled walk of {scene} failed:\n{result.stderr}")
-            row = json.loads(result.stdout.strip().splitlines()[-1])
-            row.update(characters=characters, load=os.getloadavg()[0])
-            rows.append(row)
-            scene.unlink()
-            print(
-                f"{row['elements']:>10,} elements ({characters} figures): {row['us_per_receiver']:.1f} us a "
-                f"receiver, {row['visited']:.0f} nodes visited, {row['footprints']:.0f} footprints, "
-                f"{row['near_triangles']:.1f} near triangles; projected {row['projected_seconds_per_frame']:.2f} "
-                f"s/frame; peak RSS {row['peak_rss_mb']:.0f} MB, load {row['load']:.2f}",
-                flush=True,
+            t0 = time.perf_counter()
+            result = subprocess.run(
+                [sys.executable, __file__, *options(scene)], capture_output=True, text=True, timeout=7200
             )
+            if result.returncode != 0:
+                raise RuntimeError(f"{what} of {scene} failed:\n{result.stderr}")
+            row = json.loads(result.stdout.strip().splitlines()[-1])
+            row.update(characters=characters, process_seconds=time.perf_counter() - t0, load=os.getloadavg()[0])
+            scene.unlink()
+            yield row
+
+
+def sampled(args) -> int:
+    """``--sample-receivers``: per-receiver cost and walk counts against element count (see the module docstring)."""
+    import numpy as np
+
+    rows = []
+    options = lambda scene: ["--one-sampled", str(scene), str(args.frames), str(args.sample_receivers)]  # noqa: E731
+    for row in crowd_rows(args, options, "sampled walk"):
+        rows.append(row)
+        print(
+            f"{row['elements']:>10,} elements ({row['characters']} figures): {row['us_per_receiver']:.1f} us a "
+            f"receiver, {row['visited']:.0f} nodes visited, {row['footprints']:.0f} footprints, "
+            f"{row['near_triangles']:.1f} near triangles; projected {row['projected_seconds_per_frame']:.2f} "
+            f"s/frame; peak RSS {row['peak_rss_mb']:.0f} MB, load {row['load']:.2f}",
+            flush=True,
+        )
     n = np.array([r["elements"] for r in rows], dtype=np.float64)
     us = np.array([r["us_per_receiver"] for r in rows])
     visited = np.array([r["visited"] for r in rows])
@@ -235,31 +244,17 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0
 
-    from warp_ao.scenes.crowd import characters_for, write_crowd
-
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for target in args.elements:
-            characters = characters_for(target, args.detail)
-            scene = write_crowd(
-                Path(tmp) / f"crowd_{target}.usdc", characters=characters, frames=24, detail=args.detail
-            )
-            msa = "default" if args.max_solid_angle is None else repr(args.max_solid_angle)
-            command = [sys.executable, __file__, "--one", str(scene), str(args.frames), str(args.workers), msa]
-            t0 = time.perf_counter()
-            result = subprocess.run(command, capture_output=True, text=True, timeout=7200)
-            if result.returncode != 0:
-                raise RuntimeError(f"bake of {scene} failed:\n{result.stderr}")
-            row = json.loads(result.stdout.strip().splitlines()[-1])
-            row.update(characters=characters, process_seconds=time.perf_counter() - t0, load=os.getloadavg()[0])
-            rows.append(row)
-            scene.unlink()
-            worker = f" (largest worker {row['worker_peak_rss_mb']:.0f} MB)" if args.workers > 1 else ""
-            print(
-                f"{row['elements']:>10,} elements ({characters} figures): {row['seconds_per_frame']:.3f} s/frame, "
-                f"peak RSS {row['peak_rss_mb']:.0f} MB{worker}, load {row['load']:.2f}",
-                flush=True,
-            )
+    msa = "default" if args.max_solid_angle is None else repr(args.max_solid_angle)
+    options = lambda scene: ["--one", str(scene), str(args.frames), str(args.workers), msa]  # noqa: E731
+    for row in crowd_rows(args, options, "bake"):
+        rows.append(row)
+        worker = f" (largest worker {row['worker_peak_rss_mb']:.0f} MB)" if args.workers > 1 else ""
+        print(
+            f"{row['elements']:>10,} elements ({row['characters']} figures): {row['seconds_per_frame']:.3f} "
+            f"s/frame, peak RSS {row['peak_rss_mb']:.0f} MB{worker}, load {row['load']:.2f}",
+            flush=True,
+        )
     import numpy as np
 
     n = np.array([r["elements"] for r in rows], dtype=np.float64)

@@ -901,6 +901,13 @@ def microbuffer_pass_kernel(
                     for cy in range(y0, y1 + 1):
                         for cx in range(x0, x1 + 1):
                             cell = cy * grid + cx
+                            # Cells outside the disk count for nothing, and a cell shut by the parts before this
+                            # one's, or by this part already, stays shut: the same result without the edge's sqrts
+                            # (3.5-7% of a frame).
+                            if cell_weight[cell] == 0.0 or union[cell] >= 1.0:
+                                continue
+                            if layer[cell] == layer_key and cover[cell] >= 1.0:
+                                continue
                             cp = cell_point[cell]
                             dx = cp[0] - cx_f
                             dy = cp[1] - cy_f

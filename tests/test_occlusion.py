@@ -1183,8 +1183,10 @@ def test_inside_of_an_inward_closed_shell_is_shut():
     sp, st = sphere(0.5, (0.0, 0.6, 0.0))
     inward = st[:, ::-1]
     start = np.array([0, len(sp)])
-    got, _ = DiskOcclusion(inward, sp, start).compute(sp)
+    shut = DiskOcclusion(inward, sp, start)
+    got, _ = shut.compute(sp)
     np.testing.assert_array_equal(got, 0.0)
+    np.testing.assert_array_equal(shut.walk_counts(), 0, err_msg="a shut receiver needs no walk")
     outward, _ = DiskOcclusion(st, sp, start).compute(sp)
     np.testing.assert_allclose(outward, 1.0, atol=0.02, err_msg="a lone convex sphere is open")
     bowl = st[sp[st].mean(axis=1)[:, 1] < 0.6][:, ::-1]

@@ -14,11 +14,30 @@ from warp_ao.kernels.elements import normal_moment_t, packed_moment
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.func
+def near_field_squared(radius: float, reach: float, near_squared: float, near_reach_squared: float):
+    """Squared distance within which an element of this disk radius and reach shadows with its exact triangles
+    (``near_squared``: squared disk radii; ``near_reach_squared``: squared reaches). The microbuffer walk's rule
+    (``in_near_field``) and the groups' near radii (:func:`refit_nodes`) share it."""
+    return wp.max(near_squared * radius * radius, near_reach_squared * reach * reach)
+
+
+def near_field_squares(near_field: float, near_field_other: float | None, near_reach: float) -> list[float]:
+    """The squared near fields the kernels compare squared distances with: the receiver's own part's and other
+    parts' (never less than its own; default the same) in disk radii, and the one in reaches. The walk and the near
+    radii that guarantee it must use the same three."""
+    near_other = near_field if near_field_other is None else max(near_field, near_field_other)
+    return [float(min(x * x, 3.0e38)) for x in (near_field, near_other, near_reach)]
+
+
 @wp.kernel
 def refit_nodes_kernel(
     level_nodes: wp.array(dtype=wp.int32),
     node_skip: wp.array(dtype=wp.int32),
     node_centroid_offset: wp.array(dtype=wp.vec3),
+    near_squared: float,
+    near_other_squared: float,
+    near_reach_squared: float,
     node_position: wp.array(dtype=wp.vec3),
     node_normal: wp.array(dtype=wp.vec3),
     node_area: wp.array(dtype=wp.float32),
@@ -28,6 +47,7 @@ def refit_nodes_kernel(
     node_moment: wp.array(dtype=normal_moment_t),
     node_reach: wp.array(dtype=wp.float32),
     node_spread: wp.array(dtype=normal_moment_t),
+    node_near: wp.array(dtype=wp.vec2),
 ):
     node = level_nodes[wp.tid()]
     end = node_skip[node]
@@ -60,6 +80,9 @@ def refit_nodes_kernel(
     reach = float(0.0)
     # Second moment of the area about the new centre (parallel axes): the shape of the group's far footprint.
     spread = normal_moment_t()
+    # Near radii: how close a receiver of the same part (x) or of another part (y) must come for an element below
+    # to be in its near field; a leaf child's from its own radius and reach, a group child's as refitted already.
+    near = wp.vec2(0.0)
     child = node + 1
     while child < end:
         offset = wp.length(node_position[child] - position)
@@ -67,6 +90,15 @@ def refit_nodes_kernel(
         reach = wp.max(reach, offset + node_reach[child])
         shift = node_position[child] + node_centroid_offset[child] - position
         spread += node_spread[child] + packed_moment(node_area[child] * wp.outer(shift, shift))
+        child_near = node_near[child]
+        if node_skip[child] == child + 1:
+            child_radius = node_radius[child]
+            child_reach = node_reach[child]
+            child_near = wp.vec2(
+                wp.sqrt(near_field_squared(child_radius, child_reach, near_squared, near_reach_squared)),
+                wp.sqrt(near_field_squared(child_radius, child_reach, near_other_squared, near_reach_squared)),
+            )
+        near = wp.vec2(wp.max(near[0], offset + child_near[0]), wp.max(near[1], offset + child_near[1]))
         child = node_skip[child]
     length = wp.length(normal_sum)
     if length > 0.0:
@@ -81,6 +113,7 @@ def refit_nodes_kernel(
     node_moment[node] = moment
     node_reach[node] = reach
     node_spread[node] = spread
+    node_near[node] = near
 
 
 @wp.kernel
@@ -123,7 +156,11 @@ def refit_nodes(
     node_reach,
     node_centroid_offset,
     node_spread,
+    node_near,
     *,
+    near_field: float,
+    near_field_other: float | None = None,
+    near_reach: float = 1.0,
     device="cpu",
     record_cmd: bool = False,
 ):
@@ -150,18 +187,24 @@ def refit_nodes(
         node_spread: Second moment of the area about each node's centroid, ``sum over its area of (x - c)(x -
             c)^T dA`` (world units to the fourth), ``normal_moment_t``, shape [node_count]; leaf entries are read,
             inner entries written.
+        node_near: Near radii (world units) for a receiver of the same part (x) and of another part (y): within
+            them an element below the group may be in the receiver's near field (``near_field`` disk radii,
+            ``near_field_other`` for another part, or ``near_reach`` times the element's reach; the microbuffer walk
+            opens a group so close), vec2, shape [node_count]; inner entries written.
+        near_field, near_field_other, near_reach: As in :func:`warp_ao.kernels.occlusion.microbuffer_pass`.
         device: Warp device.
         record_cmd: Pack the launches (one per level) without running them and return them, to be run in order.
 
     Returns:
         The recorded launches with ``record_cmd``, else None.
     """
+    near_squares = near_field_squares(near_field, near_field_other, near_reach)
     recorded = []
     for level in levels:
         launch = wp.launch(
             refit_nodes_kernel,
             dim=level.shape[0],
-            inputs=[level, node_skip, node_centroid_offset],
+            inputs=[level, node_skip, node_centroid_offset, *near_squares],
             outputs=[
                 node_position,
                 node_normal,
@@ -172,6 +215,7 @@ def refit_nodes(
                 node_moment,
                 node_reach,
                 node_spread,
+                node_near,
             ],
             device=device,
             record_cmd=record_cmd,

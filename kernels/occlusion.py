@@ -12,6 +12,7 @@ import numpy as np
 import warp as wp
 
 from warp_ao.kernels.elements import moment_form, normal_moment_t, projected_moment
+from warp_ao.kernels.hierarchy import near_field_squared, near_field_squares
 from warp_ao.kernels.raytrace import frame_tangent
 
 wp.set_module_options({"enable_backward": False})
@@ -414,13 +415,6 @@ def below_horizon(height: float, radius: float, reach: float, same_part: bool):
 
 
 @wp.func
-def near_field_squared(radius: float, reach: float, near_squared: float, near_reach_squared: float):
-    """Squared distance within which an element of this disk radius and reach shadows with its exact triangles
-    (``near_squared``: squared disk radii; ``near_reach_squared``: squared reaches); see :func:`near_radii`."""
-    return wp.max(near_squared * radius * radius, near_reach_squared * reach * reach)
-
-
-@wp.func
 def in_near_field(
     r2: float,
     radius: float,
@@ -582,7 +576,7 @@ def microbuffer_pass_kernel(
             node = skip
             continue
         if not leaf:
-            # Within node_near an element below may be in the near field (see near_radii): the walk must reach it.
+            # Within node_near an element below may be in the near field (see refit_nodes): the walk must reach it.
             near_open = node_near[node][1]
             if same_part:
                 near_open = node_near[node][0]
@@ -1245,100 +1239,6 @@ def scatter_weights(receiver_node, accessibility, node_weight, *, device: str = 
     )
 
 
-@wp.kernel
-def near_radii_kernel(
-    level_nodes: wp.array(dtype=wp.int32),
-    node_skip: wp.array(dtype=wp.int32),
-    node_position: wp.array(dtype=wp.vec3),
-    node_radius: wp.array(dtype=wp.float32),
-    node_reach: wp.array(dtype=wp.float32),
-    near_squared: float,
-    near_other_squared: float,
-    near_reach_squared: float,
-    node_near: wp.array(dtype=wp.vec2),
-):
-    node = level_nodes[wp.tid()]
-    end = node_skip[node]
-    position = node_position[node]
-    near = wp.vec2(0.0)
-    child = node + 1
-    while child < end:
-        child_near = node_near[child]
-        if node_skip[child] == child + 1:
-            # A leaf is in the near field within these distances (the rule of in_near_field).
-            radius = node_radius[child]
-            reach = node_reach[child]
-            child_near = wp.vec2(
-                wp.sqrt(near_field_squared(radius, reach, near_squared, near_reach_squared)),
-                wp.sqrt(near_field_squared(radius, reach, near_other_squared, near_reach_squared)),
-            )
-        offset = wp.length(node_position[child] - position)
-        near = wp.vec2(wp.max(near[0], offset + child_near[0]), wp.max(near[1], offset + child_near[1]))
-        child = node_skip[child]
-    node_near[node] = near
-
-
-def _near_field_squares(near_field: float, near_field_other: float | None, near_reach: float) -> list[float]:
-    """The squared near fields the kernels compare squared distances with: the receiver's own part's and other
-    parts' (never less than its own; default the same) in disk radii, and the one in reaches. The walk and the near
-    radii that guarantee it must use the same three."""
-    near_other = near_field if near_field_other is None else max(near_field, near_field_other)
-    return [float(min(x * x, 3.0e38)) for x in (near_field, near_other, near_reach)]
-
-
-def near_radii(
-    levels,
-    node_skip,
-    node_position,
-    node_radius,
-    node_reach,
-    node_near,
-    *,
-    near_field: float,
-    near_field_other: float | None = None,
-    near_reach: float = 1.0,
-    device: str = "cpu",
-    record_cmd: bool = False,
-):
-    """Set every group's near radius after the refit, deepest level first: how close a receiver must come for an
-    element below it to be in its near field (``near_field`` disk radii, ``near_field_other`` for a receiver of
-    another part, or ``near_reach`` times the element's reach).
-
-    Args:
-        levels: Inner-node indices per depth, deepest first, each an int32 ``wp.array``.
-        node_skip, node_position, node_radius, node_reach: The refitted hierarchy
-            (:func:`warp_ao.kernels.hierarchy.refit_nodes`).
-        node_near: Output near radii (world units) for a receiver of the same part (x) and of another part (y),
-            vec2, shape [node_count]; inner entries written.
-        near_field, near_field_other, near_reach: As in :func:`microbuffer_pass`.
-        device: Warp device.
-        record_cmd: Pack the launches (one per level) without running them and return them, to be run in order.
-
-    Returns:
-        The recorded launches with ``record_cmd``, else None.
-    """
-    recorded = []
-    for level in levels:
-        launch = wp.launch(
-            near_radii_kernel,
-            dim=level.shape[0],
-            inputs=[
-                level,
-                node_skip,
-                node_position,
-                node_radius,
-                node_reach,
-                *_near_field_squares(near_field, near_field_other, near_reach),
-            ],
-            outputs=[node_near],
-            device=device,
-            record_cmd=record_cmd,
-        )
-        if record_cmd:
-            recorded.append(launch)
-    return recorded if record_cmd else None
-
-
 def microbuffer_pass(
     receiver_node,
     node_skip,
@@ -1424,9 +1324,10 @@ def microbuffer_pass(
             :func:`warp_ao.kernels.hierarchy.refit_nodes`): a receiver within it opens the group, and rasterises a
             leaf's triangles exactly, however far its disk, float32, shape [node_count].
         node_near: Radius about each group's position within which an element below it may be in the near field
-            of a receiver of the same part (x) or of another part (y), from :func:`near_radii` with the same near
-            fields: a receiver within it opens the group, so the walk reaches every near element, float32 pairs,
-            vec2, shape [node_count] (leaf entries unused).
+            of a receiver of the same part (x) or of another part (y), from
+            :func:`warp_ao.kernels.hierarchy.refit_nodes` with the same near fields: a receiver within it opens the
+            group, so the walk reaches every near element, float32 pairs, vec2, shape [node_count] (leaf entries
+            unused).
         node_centroid_offset: As in :func:`occlusion_pass`: a far element's footprint is that of a disk at its
             centroid.
         node_spread: Second moment of each node's area about its centroid (elements': see
@@ -1521,7 +1422,7 @@ def microbuffer_pass(
             int(resolution),
             float(min(refine * refine, 3.0e38)),
             float(max_solid_angle),
-            *_near_field_squares(near_field, near_field_other, near_reach),
+            *near_field_squares(near_field, near_field_other, near_reach),
             float(leaf_share),
             float(moment_share),
             float(ray_offset),

@@ -457,7 +457,7 @@ class DiskOcclusion:
             command.launch()
 
     def _record_refit(self) -> list[wp.Launch]:
-        launches = hierarchy_kernels.refit_nodes(
+        return hierarchy_kernels.refit_nodes(
             self._levels,
             self._node_skip,
             self.node_position,
@@ -470,24 +470,13 @@ class DiskOcclusion:
             self.node_reach,
             self.node_centroid_offset,
             self.node_spread,
+            self.node_near,
+            near_field=self.settings.near_field,
+            near_field_other=self.settings.near_field_other,
+            near_reach=NEAR_REACH,
             device=self.device,
             record_cmd=True,
         )
-        if self.settings.visibility == "microbuffer":
-            launches += occlusion_kernels.near_radii(
-                self._levels,
-                self._node_skip,
-                self.node_position,
-                self.node_radius,
-                self.node_reach,
-                self.node_near,
-                near_field=self.settings.near_field,
-                near_field_other=self.settings.near_field_other,
-                near_reach=NEAR_REACH,
-                device=self.device,
-                record_cmd=True,
-            )
-        return launches
 
     def _bury(self) -> None:
         """Winding numbers of the other closed parts at every vertex; buried elements stop emitting."""

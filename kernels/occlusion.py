@@ -925,7 +925,7 @@ def microbuffer_pass_kernel(
                                 layer[cell] = layer_key
                             before = cover[cell]
                             cover[cell] = before + coverage
-                            if cell_weight[cell] > 0.0 and before < 1.0 and cover[cell] >= 1.0 and union[cell] < 1.0:
+                            if before < 1.0 and cover[cell] >= 1.0 and union[cell] < 1.0:
                                 full += 1
         node = skip
     visible = float(0.0)

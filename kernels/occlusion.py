@@ -1673,6 +1673,12 @@ MIN_CELL_RAYS = 6
 crosses flips all its share of the hemisphere at once, from one frame to the next."""
 
 
+def _split_bounds(count: int, parts: int) -> list[int]:
+    """Where ``np.array_split`` of ``count`` items into ``parts`` cuts: ``parts + 1`` offsets from 0 to ``count``."""
+    size, extra = divmod(count, parts)
+    return [k * size + min(k, extra) for k in range(parts + 1)]
+
+
 def _rook_columns(n: int) -> tuple[int, ...]:
     """Column of each row's point in a rook placement of ``n`` points: the table's, or a coprime stride beyond it."""
     if n in ROOK_COLUMNS:
@@ -1712,17 +1718,20 @@ def cell_samples(
         ``(sample_start, sample_point)``: where each cell's rays start (rays of cell c are ``sample_start[c]`` to
         ``sample_start[c + 1] - 1``; none for cells outside the disk), int32, shape [resolution^2 + 1]; and the unit
         ray directions in the tangent frame (x, y in the disk, z up), float32, shape [ray_count, 3]. Both are
-        read-only: one table serves every baker of the same settings (building it takes about 10 ms).
+        read-only: one table serves every baker of the same settings (building it takes about 60 ms at 24 x 24).
     """
     weight, point = cell_table(resolution, supersample=supersample)
     sample_x, sample_y, sample_inside = _cell_supersamples(resolution, supersample)
+    sample_r = np.hypot(sample_x, sample_y)
+    sample_z = np.sqrt(np.maximum(0.0, 1.0 - sample_r * sample_r))
     counts = np.zeros(resolution * resolution, dtype=np.int64)
     rays = []
+    # Sums by np.add.reduce over 1-d arrays, as ndarray.mean takes them (one call less each): the table is the same
+    # to the bit as the straightforward form's, in about half the time.
     for cell in np.flatnonzero(weight > 0.0):
         inside = sample_inside[cell]
         x, y = sample_x[cell][inside], sample_y[cell][inside]
-        r = np.hypot(x, y)
-        z = np.sqrt(np.maximum(0.0, 1.0 - r * r))
+        r, z = sample_r[cell][inside], sample_z[cell][inside]
         split = int(np.clip(np.ceil((z.max() - z.min()) / elevation_step), 1, MAX_CELL_SAMPLES)) if len(x) else 1
         # A rim cell holds only a few of its supersamples inside the disk: no more rays than those (an empty share
         # would give a NaN direction, which no triangle ever blocks).
@@ -1730,26 +1739,30 @@ def cell_samples(
         rooks = math.isfinite(elevation_step) and split < min(min_rays, len(x))
         if rooks:
             split = min(min_rays, len(x))
+        counts[cell] = split
         if split == 1:
             rays.append(point[cell])
-        elif rooks:
+            continue
+        order = np.argsort(r)
+        bands = _split_bounds(len(x), split)
+        if rooks:
             # Bands by distance from the centre as below, each ray at one strip across the cell (the strips of the
             # bands in rook order): rays at distinct heights and distinct azimuths, so an edge that sweeps the cell
             # either way crosses them one at a time.
-            centre = np.array([x.mean(), y.mean()])
-            across = np.array([-centre[1], centre[0]])
+            centre_x, centre_y = np.add.reduce(x) / len(x), np.add.reduce(y) / len(y)
+            across = np.array([-centre_y, centre_x])
             across /= max(np.linalg.norm(across), 1.0e-12)
+            along_across = x * across[0] + y * across[1]
             column = _rook_columns(split)
-            for band, share in enumerate(np.array_split(np.argsort(r), split)):
-                strips = np.array_split(share[np.argsort(x[share] * across[0] + y[share] * across[1])], split)
-                strip = strips[column[band]] if len(strips[column[band]]) else share
-                px, py = x[strip].mean(), y[strip].mean()
-                rays.append([px, py, np.sqrt(max(0.0, 1.0 - px * px - py * py))])
-        else:
-            for share in np.array_split(np.argsort(r), split):
-                px, py = x[share].mean(), y[share].mean()
-                rays.append([px, py, np.sqrt(max(0.0, 1.0 - px * px - py * py))])
-        counts[cell] = split
+        for band in range(split):
+            share = order[bands[band] : bands[band + 1]]
+            if rooks:
+                strips = _split_bounds(len(share), split)
+                first, last = strips[column[band]], strips[column[band] + 1]
+                if last > first:
+                    share = share[np.argsort(along_across[share])][first:last]
+            px, py = np.add.reduce(x[share]) / len(share), np.add.reduce(y[share]) / len(share)
+            rays.append([px, py, math.sqrt(max(0.0, 1.0 - px * px - py * py))])
     start = np.zeros(resolution * resolution + 1, dtype=np.int32)
     np.cumsum(counts, out=start[1:])
     rays = np.asarray(rays, dtype=np.float32).reshape(-1, 3)

@@ -312,7 +312,8 @@ class DiskOcclusion:
             # a closed part alone can still fold into itself (the self-burial pass after the walk).
             closed = self.settings.buried and bool((self.vertex_orientation != 0).any())
             leaf_parts = h.node_part[h.node_vertex >= 0]
-            self._burial = closed and len(np.unique(leaf_parts)) > 1
+            # (Not len(np.unique(...)) > 1: numpy 2.4's plain unique imports numpy.ma, 80 ms on the first call.)
+            self._burial = closed and bool((leaf_parts != leaf_parts[0]).any())
             self._self_burial = closed
             self._vertex_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
             self._surface_step = wp.zeros(self.vertex_count, dtype=wp.vec3)

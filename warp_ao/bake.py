@@ -82,6 +82,7 @@ class BakeSummary:
             it compiled (none when the kernel cache is warm).
         resumed_frames: Frames taken from the chunks of an earlier run (``resume``).
         worker_restarts: Times the local worker pool broke (a worker died) and was replaced.
+        occluding_only: Meshes inside native instances that occluded but were not baked (no ``deinstance``).
     """
 
     output_path: str
@@ -96,13 +97,17 @@ class BakeSummary:
     workers: list[dict] = field(default_factory=list)
     resumed_frames: int = 0
     worker_restarts: int = 0
+    occluding_only: int = 0
 
     def line(self) -> str:
         """One-line summary for the CLI."""
-        return (
+        text = (
             f"baked {self.frame_count} frames of {self.mesh_count} meshes ({self.element_count:,} elements, "
             f"{self.method}) to {self.output_path} in {self.seconds:.1f} s: {self.seconds_per_frame:.3f} s per frame"
         )
+        if self.occluding_only:
+            text += f"; {self.occluding_only} meshes inside instances occluded only (--deinstance bakes them)"
+        return text
 
 
 class FrameBaker:
@@ -382,6 +387,7 @@ def bake(
     *,
     frames: str | None = None,
     meshes: list[str] | None = None,
+    deinstance: bool = False,
     method: str = "disk",
     settings: DiskSettings | None = None,
     visibility: str | None = None,
@@ -424,7 +430,11 @@ def bake(
         output_path: Output layer; ``.usdc``/``.usd`` is binary, ``.usda`` text. May be None with ``chunk_output``
             (a farm job that only writes its chunks; ``warp-ao stitch`` combines them).
         frames: USD frame spec (``"1:48"``, ``"101:109x2"``); default the stage's start to end in steps of 1.
-        meshes: Prim paths to bake (meshes or their ancestors); default all. Every mesh occludes regardless.
+        meshes: Prim paths to bake (meshes or their ancestors); default all. Every mesh occludes regardless,
+            meshes inside native instances (instance proxies) included.
+        deinstance: Also bake the meshes inside native instances: the output layer makes the instances that hold
+            them non-instanceable (``instanceable = false``), since an opinion inside an instance does not count.
+            Without it such meshes only occlude (:attr:`BakeSummary.occluding_only` counts them).
         method: ``"disk"`` (the hierarchy of disk elements), ``"raytrace"`` (Warp rays) or ``"embree"`` (the same
             rays through Embree; needs ``pip install warp-ao[embree]``).
         settings: Every setting of the disk method (default :class:`DiskSettings()`); the options below, when
@@ -515,6 +525,7 @@ def bake(
     job = BakeJob(
         input_path=str(Path(input_path).resolve()),
         meshes=tuple(meshes) if meshes else None,
+        deinstance=deinstance,
         method=method,
         settings=settings,
         samples=samples,
@@ -526,7 +537,7 @@ def bake(
     )
     pool = None
     try:
-        reader = StageReader(input_path, mesh_paths=meshes)
+        reader = StageReader(input_path, mesh_paths=meshes, deinstance=deinstance)
         times = reader.frames(frames)
         scene = reader.scene
         lit = lighting == "auto" and bool(scene.light_paths)
@@ -546,6 +557,7 @@ def bake(
             "frames": frames or f"{times[0]:g}:{times[-1]:g}",
             "bent_normals": bent_normals,
             "display_color": display_color,
+            "deinstance": deinstance,
         }
         if method == "disk":
             # JSON has no infinity: write it as the string "inf".
@@ -581,40 +593,42 @@ def bake(
         chunked = mode == "frames" or chunk_output is not None or resume or scheduler is not None
         if not chunked:
             layer = OutputLayer(output_path, input_path, scene, settings=recorded)
-            return _bake_serial(
+            summary = _bake_serial(
                 reader, layer, times, scene, started=started, static=static, chunk_size=size, progress=progress,
                 baker_options=dict(method=method, settings=settings, samples=samples, seed=seed, workers=workers,
                                    device=device, lighting=job.lighting, grouping_pose=job.grouping_pose),
                 primvar_options=dict(bent_normals=bent_normals, display_color=display_color), repair=repair,
             )  # fmt: skip
-        from warp_ao.distribute import run_chunked
+        else:
+            from warp_ao.distribute import run_chunked
 
-        job = dataclasses.replace(
-            job,
-            input_stamp=input_stamp(input_path),
-            threads=1 if mode == "frames" or scheduler else workers,
-            recorded={k: v for k, v in recorded.items() if k != "frames"},
-            static=static,
-        )
-        summary = run_chunked(
-            job,
-            reader,
-            times,
-            output_path=output_path,
-            output_settings=recorded,
-            chunk_output=chunk_output,
-            chunk_size=size,
-            resume=resume,
-            scheduler=scheduler,
-            workers=workers,
-            pool=pool,
-            progress=progress,
-        )
-        pool = None  # run_chunked owns and stops it
-        summary.parallel = "dask" if scheduler else mode
+            job = dataclasses.replace(
+                job,
+                input_stamp=input_stamp(input_path),
+                threads=1 if mode == "frames" or scheduler else workers,
+                recorded={k: v for k, v in recorded.items() if k != "frames"},
+                static=static,
+            )
+            summary = run_chunked(
+                job,
+                reader,
+                times,
+                output_path=output_path,
+                output_settings=recorded,
+                chunk_output=chunk_output,
+                chunk_size=size,
+                resume=resume,
+                scheduler=scheduler,
+                workers=workers,
+                pool=pool,
+                progress=progress,
+            )
+            pool = None  # run_chunked owns and stops it
+            summary.parallel = "dask" if scheduler else mode
     finally:
         if pool is not None:
             pool.shutdown(terminate=True)
+    summary.occluding_only = sum(1 for m in scene.meshes if m.instance is not None and not m.target)
     summary.seconds = time.perf_counter() - started
     return summary
 

@@ -132,6 +132,12 @@ def build_parser() -> argparse.ArgumentParser:
     bake.add_argument("--samples", type=_positive_int, default=256, help="rays per vertex for --method raytrace")
     bake.add_argument("--seed", type=int, default=0, help="random seed for --method raytrace")
     bake.add_argument("--mesh", action="append", metavar="PRIM_PATH", help="bake only these meshes (repeatable)")
+    bake.add_argument(
+        "--deinstance",
+        action="store_true",
+        help="also bake meshes inside native instances, which the output makes non-instanceable (without it they "
+        "only occlude: an opinion inside an instance does not count)",
+    )
     bake.add_argument("--no-bent-normal", action="store_true", help="do not author primvars:bentNormal")
     bake.add_argument(
         "--display-color",
@@ -258,6 +264,7 @@ def _run_bake(args) -> int:
             args.output,
             frames=args.frames,
             meshes=args.mesh,
+            deinstance=args.deinstance,
             method=args.method,
             visibility=args.visibility,
             resolution=args.resolution,
@@ -307,7 +314,7 @@ def _run_stitch(args) -> int:
 def _run_info(args) -> int:
     from warp_ao.usd.reader import StageReader
 
-    reader = StageReader(args.input)
+    reader = StageReader(args.input, deinstance=True)  # lists every mesh, whether a bake could author it or not
     scene = reader.scene
     frames = reader.frames()
     print(f"{args.input}")
@@ -329,6 +336,8 @@ def _run_info(args) -> int:
             kind = "animated transform"
         else:
             kind = "static"
+        if mesh.instance is not None:
+            kind += f", inside instance {mesh.instance} (occludes; baked with --deinstance)"
         print(f"  mesh {mesh.path}: {mesh.point_count:,} points, {len(mesh.face_vertex_counts):,} faces, {kind}")
     print(f"  {len(scene.meshes)} meshes, {scene.vertex_count:,} elements")
     for path in scene.light_paths:

@@ -59,6 +59,7 @@ class BakeJob:
     Attributes:
         input_path: Absolute path of the input stage (every worker must see it).
         meshes: Prim paths to bake, or None for all.
+        deinstance: Also bake meshes inside native instances (see :func:`warp_ao.bake.bake`).
         method, settings, samples, seed, device, lighting, grouping_pose: As for :class:`warp_ao.bake.FrameBaker`.
         bent_normals, display_color: As for :func:`warp_ao.bake.bake`.
         threads: Threads per launch inside each worker.
@@ -79,6 +80,7 @@ class BakeJob:
     display_color: str
     device: str
     threads: int
+    deinstance: bool = False
     lighting: object = None
     grouping_pose: object = field(default=None, compare=False)
     repair: bool = True
@@ -90,8 +92,8 @@ class BakeJob:
     def key(self) -> str:
         """Identifies the reader and baker a worker may reuse across chunks."""
         text = json.dumps(
-            [self.input_path, self.input_stamp, self.meshes, self.method, asdict(self.settings), self.samples,
-             self.seed, self.device, self.threads, str(self.lighting)],
+            [self.input_path, self.input_stamp, self.meshes, self.deinstance, self.method, asdict(self.settings),
+             self.samples, self.seed, self.device, self.threads, str(self.lighting)],
             sort_keys=True,
             default=str,
         )  # fmt: skip
@@ -122,7 +124,9 @@ class _WorkerState:
         if reader is None and scene is None:
             from warp_ao.usd.reader import StageReader
 
-            reader = StageReader(job.input_path, mesh_paths=list(job.meshes) if job.meshes else None)
+            reader = StageReader(
+                job.input_path, mesh_paths=list(job.meshes) if job.meshes else None, deinstance=job.deinstance
+            )
         if baker is None:
             baker = FrameBaker(
                 scene if scene is not None else reader.scene,

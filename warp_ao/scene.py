@@ -83,6 +83,9 @@ class Mesh:
         has_display_color: True when the input authors the mesh's own ``primvars:displayColor`` (never replaced).
         albedo: Diffuse albedo per point in [0, 1] (its displayColor, else a bound UsdPreviewSurface's
             diffuseColor, else 0.5), float32, shape [point_count, 3]; None when not read.
+        instance: For a mesh inside a native USD instance (an instance proxy), the path of the instanceable prim
+            it belongs to; None otherwise. It occludes like any mesh, but is baked only when the bake de-instances
+            it (primvars cannot be authored inside an instance).
     """
 
     path: str
@@ -96,6 +99,7 @@ class Mesh:
     target: bool = True
     has_display_color: bool = False
     albedo: np.ndarray | None = None
+    instance: str | None = None
 
     @property
     def point_count(self) -> int:

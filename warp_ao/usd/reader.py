@@ -50,6 +50,21 @@ def _is_taking_part(prim: Usd.Prim) -> bool:
     return imageable.ComputePurpose() in (UsdGeom.Tokens.default_, UsdGeom.Tokens.render)
 
 
+def enclosing_instances(prim: Usd.Prim) -> list[str]:
+    """Paths of the instanceable prims that hold ``prim`` (an instance proxy), innermost first; empty for a prim
+    outside every instance. Nested instancing gives more than one: all must be made non-instanceable before an
+    opinion at ``prim``'s path counts."""
+    found = []
+    if not prim.IsInstanceProxy():
+        return found
+    prim = prim.GetParent()
+    while prim and not prim.IsPseudoRoot():
+        if prim.IsInstance():
+            found.append(str(prim.GetPath()))
+        prim = prim.GetParent()
+    return found
+
+
 def transform_might_vary(prim: Usd.Prim) -> bool:
     """True when the local-to-world transform of ``prim`` (its own or an ancestor's) may change over time."""
     while prim and not prim.IsPseudoRoot():
@@ -95,25 +110,37 @@ class StageReader:
     Args:
         path: Input USD file.
         mesh_paths: Prim paths to bake (meshes, or ancestors of meshes); None bakes every mesh. All meshes occlude.
+        deinstance: Also bake meshes inside native instances (instance proxies), which the output then makes
+            non-instanceable; otherwise they only occlude.
 
     Raises:
-        InputError: Unreadable file, no meshes, a bad mesh path, or invalid topology or influences.
+        InputError: Unreadable file, no meshes, nothing to bake (every mesh inside an instance, without
+            ``deinstance``), a bad mesh path, or invalid topology or influences.
     """
 
-    def __init__(self, path: str | os.PathLike, *, mesh_paths: list[str] | None = None):
+    def __init__(self, path: str | os.PathLike, *, mesh_paths: list[str] | None = None, deinstance: bool = False):
         from warp_ao.usd.skel import SkelReader
 
         self.path = Path(path)
         self.stage = open_stage(self.path)
         stage = self.stage
-        prims = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh) and _is_taking_part(p)]
+        # Meshes inside native instances (instance proxies) occlude like the rest: a wall of instanced bricks
+        # shadows the character beside it.
+        prims = [
+            p
+            for p in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies())
+            if p.IsA(UsdGeom.Mesh) and _is_taking_part(p)
+        ]
         if not prims:
             raise InputError(f"no visible meshes in {self.path}")
-        targets = self._targets(prims, mesh_paths)
+        targets = self._targets(prims, mesh_paths, deinstance)
         self._skel = SkelReader(stage, [p.GetPath() for p in prims])
         meshes = []
         for prim in prims:
-            meshes.append(self._read_mesh(prim, str(prim.GetPath()) in targets))
+            mesh = self._read_mesh(prim, str(prim.GetPath()) in targets)
+            instances = enclosing_instances(prim)
+            mesh.instance = instances[-1] if instances else None
+            meshes.append(mesh)
         self._prims = prims
         from warp_ao.usd.lights import LightReader, read_albedo
 
@@ -134,10 +161,22 @@ class StageReader:
             lights_animated=self._lights.might_vary(),
         )
 
-    def _targets(self, prims: list[Usd.Prim], mesh_paths: list[str] | None) -> set[str]:
+    def _targets(self, prims: list[Usd.Prim], mesh_paths: list[str] | None, deinstance: bool) -> set[str]:
         all_paths = [str(p.GetPath()) for p in prims]
+        bakeable = {str(p.GetPath()) for p in prims if deinstance or not p.IsInstanceProxy()}
+
+        def inside_instances(paths, where: str) -> InputError:
+            instances = sorted({enclosing_instances(self.stage.GetPrimAtPath(p))[-1] for p in paths})
+            named = ", ".join(instances[:3]) + (f" and {len(instances) - 3} more" if len(instances) > 3 else "")
+            return InputError(
+                f"the meshes {where} are inside native instances ({named}), which cannot take primvars: "
+                "pass --deinstance to bake them (the output makes those instances non-instanceable)"
+            )
+
         if not mesh_paths:
-            return set(all_paths)
+            if not bakeable:
+                raise inside_instances(all_paths, f"of {self.path}")
+            return bakeable
         targets: set[str] = set()
         for text in mesh_paths:
             if not Sdf.Path.IsValidPathString(text) or not Sdf.Path(text).IsAbsolutePath():
@@ -146,7 +185,9 @@ class StageReader:
             below = [p for p in all_paths if Sdf.Path(p).HasPrefix(path)]
             if not below:
                 raise InputError(f"no visible mesh at or below {text}")
-            targets.update(below)
+            if not bakeable.intersection(below):
+                raise inside_instances(below, f"at or below {text}")
+            targets.update(bakeable.intersection(below))
         return targets
 
     def _read_mesh(self, prim: Usd.Prim, target: bool) -> Mesh:

@@ -205,6 +205,8 @@ class SkelReader:
         self.bindings: dict[str, SkinBinding] = {}
         self.skipped: dict[str, str] = {}
         self._skel_queries: list[UsdSkel.SkeletonQuery] = []
+        # The skeleton prims themselves: an instance's skeleton query is its prototype's, placed nowhere.
+        self._skel_prims: list[Usd.Prim] = []
         self._targets: dict[str, _Target] = {}
         self._normalize = normalize_weights
         wanted = None if mesh_paths is None else {str(p) for p in mesh_paths}
@@ -242,6 +244,7 @@ class SkelReader:
                         Skeleton(path=str(skel.GetPath()), joint_count=len(skel_query.GetJointOrder()))
                     )
                     self._skel_queries.append(skel_query)
+                    self._skel_prims.append(skel.GetPrim())
                 for q in targets:
                     path = str(q.GetPrim().GetPath())
                     if path in self.bindings or path in self.skipped:
@@ -379,14 +382,14 @@ class SkelReader:
         t = Usd.TimeCode(time)
         xform_cache = UsdGeom.XformCache(t)
         skinning, to_world = [], []
-        for skel, skel_query in zip(self.skeletons, self._skel_queries, strict=True):
+        for skel, skel_query, skel_prim in zip(self.skeletons, self._skel_queries, self._skel_prims, strict=True):
             xforms = skel_query.ComputeSkinningTransforms(t)
             arr = np.array(xforms, dtype=np.float64).reshape(-1, 4, 4) if xforms is not None else None
             if arr is None or len(arr) != skel.joint_count:
                 raise InputError(f"{skel.path}: UsdSkel cannot compute skinning transforms at time {time}")
             if not np.all(np.isfinite(arr)):
                 raise InputError(f"{skel.path}: joint transforms at time {time} contain NaN or infinite values")
-            world = np.array(xform_cache.GetLocalToWorldTransform(skel_query.GetPrim()), dtype=np.float64)
+            world = np.array(xform_cache.GetLocalToWorldTransform(skel_prim), dtype=np.float64)
             if not np.all(np.isfinite(world)):
                 raise InputError(f"{skel.path}: local-to-world transform at time {time} is not finite")
             skinning.append(arr)

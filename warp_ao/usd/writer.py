@@ -218,6 +218,8 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
       can miss the skin: 1.15 instead of 1.45 high on CesiumMan's first frame.)
     - Repairs of the asset's own validation errors that a stronger layer can fix
       (:func:`warp_ao.usd.validate.repair_known_issues`); the asset's materials and bindings stay as they are.
+    - ``instanceable = false`` on the native instances that hold baked meshes (a ``deinstance`` bake), without which
+      their primvars would not count (:func:`deinstance_baked`).
 
     Args:
         layer: The output layer (it sublayers the input).
@@ -225,7 +227,8 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
         repair: Also repair the asset's known validation errors.
 
     Returns:
-        ``{"extents_hint": [SkelRoot paths given one], "repairs": [one line per repair]}``.
+        ``{"extents_hint": [SkelRoot paths given one], "repairs": [one line per repair], "deinstanced": [instance
+        paths]}``.
     """
     from pxr import Usd, UsdGeom, UsdSkel
 
@@ -278,5 +281,33 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
             else:
                 layer.SetTimeSample(spec.path, float(t), value)
         hinted.append(str(prim.GetPath()))
+    deinstanced = deinstance_baked(layer, stage)
     repairs = repair_known_issues(layer, stage) if repair else []
-    return {"extents_hint": hinted, "repairs": repairs}
+    return {"extents_hint": hinted, "repairs": repairs, "deinstanced": deinstanced}
+
+
+def deinstance_baked(layer: Sdf.Layer, stage) -> list[str]:
+    """Make non-instanceable (``instanceable = false``, in ``layer``) every native instance of ``stage`` that holds a
+    mesh ``layer`` bakes (authors ``primvars:ao`` on): opinions at paths inside an instance are ignored while it
+    stays instanceable.
+
+    Returns:
+        The instances' paths, sorted.
+    """
+    from warp_ao.usd.reader import enclosing_instances
+
+    prim_paths: list[Sdf.Path] = []
+
+    def visit(path: Sdf.Path) -> None:
+        if path.IsPropertyPath() and path.name == "primvars:ao":
+            prim_paths.append(path.GetPrimPath())
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    instances = set()
+    for path in prim_paths:
+        prim = stage.GetPrimAtPath(path)
+        if prim and prim.IsInstanceProxy():
+            instances.update(enclosing_instances(prim))
+    for path in sorted(instances):
+        Sdf.CreatePrimInLayer(layer, path).instanceable = False
+    return sorted(instances)

@@ -1,0 +1,183 @@
+"""Native USD instancing: meshes inside instances (instance proxies) occlude, and ``--deinstance`` bakes them.
+
+Each case bakes one stage twice, once with some prims instanceable and once with none, and compares the composed
+results: every mesh sees the same occluders at the same places, so the values must be the same to the bit.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from pxr import Gf, Sdf, Usd, UsdGeom
+
+import warp_ao
+from warp_ao.cli import main
+from warp_ao.scenes import primitives
+from warp_ao.scenes.failures import write_near_contact
+
+PILLARS = [(0.45, 0.0), (-0.45, 0.0), (0.0, 0.45)]
+
+
+def write_pillars(path, *, instanceable: bool):
+    """A ground plane and three pillars, each an instance (or not) of one class prim's box."""
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(1)
+    UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    stage.CreateClassPrim("/_Pillar")  # abstract: only its instances take part
+    primitives.define_mesh(stage, "/_Pillar/Geom", *primitives.box((0.25, 1.5, 0.25), (0.0, 0.75, 0.0), subdivisions=2))
+    for k, (x, z) in enumerate(PILLARS):
+        pillar = UsdGeom.Xform.Define(stage, f"/World/Pillar{k}")
+        pillar.GetPrim().GetInherits().AddInherit("/_Pillar")
+        pillar.AddTranslateOp().Set(Gf.Vec3d(x, 0.0, z))
+        pillar.GetPrim().SetInstanceable(instanceable)
+    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(2.0, 12))
+    stage.GetRootLayer().Save()
+    return path
+
+
+def write_pair(path, source, *, instanceable: bool):
+    """Two references to one skinned figure side by side; the second instanceable (or not)."""
+    stage = Usd.Stage.CreateNew(str(path))
+    reference = Usd.Stage.Open(str(source))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.GetStageUpAxis(reference))
+    stage.SetStartTimeCode(reference.GetStartTimeCode())
+    stage.SetEndTimeCode(reference.GetEndTimeCode())
+    stage.SetTimeCodesPerSecond(reference.GetTimeCodesPerSecond())
+    UsdGeom.Xform.Define(stage, "/Shot")
+    for k, name in enumerate(["A", "B"]):
+        figure = UsdGeom.Xform.Define(stage, f"/Shot/{name}")
+        figure.GetPrim().GetReferences().AddReference(str(source))
+        figure.AddTranslateOp().Set(Gf.Vec3d(0.6 * k, 0.0, 0.15 * k))
+        figure.GetPrim().SetInstanceable(instanceable and k == 1)
+    stage.GetRootLayer().Save()
+    return path
+
+
+def baked(path) -> dict[str, dict[float, np.ndarray]]:
+    """``primvars:ao`` of every prim of the composed output that has it, by time."""
+    stage = Usd.Stage.Open(str(path))
+    values = {}
+    for prim in stage.Traverse():
+        attribute = prim.GetAttribute("primvars:ao")
+        if attribute and attribute.HasValue():
+            times = attribute.GetTimeSamples() or [Usd.TimeCode.Default()]
+            values[str(prim.GetPath())] = {
+                float(t) if not isinstance(t, Usd.TimeCode) else -1.0: np.asarray(attribute.Get(t)) for t in times
+            }
+    return values
+
+
+def assert_same(got, expected, paths):
+    assert sorted(got) == sorted(paths)
+    for path in paths:
+        assert sorted(got[path]) == sorted(expected[path]), path
+        for t in expected[path]:
+            np.testing.assert_array_equal(got[path][t], expected[path][t], err_msg=f"{path} at {t}")
+
+
+@pytest.fixture(scope="module")
+def pillars(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("pillars")
+    flat = write_pillars(folder / "flat.usda", instanceable=False)
+    out = folder / "flat_ao.usda"
+    warp_ao.bake(flat, out, workers=1)
+    return write_pillars(folder / "instanced.usda", instanceable=True), baked(out)
+
+
+def test_instanced_meshes_occlude_without_being_baked(pillars, tmp_path):
+    """Without ``deinstance`` the pillars' proxies shadow the ground exactly as real pillars do; they are not baked,
+    and the output authors nothing inside an instance."""
+    instanced, flat = pillars
+    before = instanced.read_bytes()
+    out = tmp_path / "ao.usda"
+    summary = warp_ao.bake(instanced, out, workers=1)
+    assert summary.mesh_count == 1 and summary.occluding_only == 3
+    assert "3 meshes inside instances occluded only (--deinstance bakes them)" in summary.line()
+    assert summary.element_count == sum(len(v[-1.0]) for v in flat.values()), "every mesh is an element source"
+    assert_same(baked(out), flat, ["/World/Ground"])
+    # The pillars do shadow: alone the ground would be open (1) everywhere; the vertices they stand on are shut.
+    ground = flat["/World/Ground"][-1.0]
+    assert ground.mean() < 0.93 and ground.min() < 0.05, (ground.mean(), ground.min())
+    layer = Sdf.Layer.FindOrOpen(str(out))
+    assert not layer.GetPrimAtPath("/World/Pillar0"), "no opinion inside (or on) an instance"
+    assert json.loads(layer.customLayerData["warp_ao"])["deinstanced"] == []
+    assert instanced.read_bytes() == before
+
+
+def test_deinstance_bakes_the_instances(pillars, tmp_path, capsys):
+    """With ``--deinstance`` every mesh is baked, to the same values as the scene without instancing, and the output
+    makes the pillars non-instanceable so that their primvars count."""
+    instanced, flat = pillars
+    out = tmp_path / "ao.usdc"
+    assert main(["bake", str(instanced), "-o", str(out), "--deinstance", "--workers", "1"]) == 0
+    assert "occluded only" not in capsys.readouterr().out
+    assert_same(baked(out), flat, sorted(flat))
+    stage = Usd.Stage.Open(str(out))
+    assert not any(stage.GetPrimAtPath(f"/World/Pillar{k}").IsInstance() for k in range(3))
+    recorded = json.loads(Sdf.Layer.FindOrOpen(str(out)).customLayerData["warp_ao"])
+    assert recorded["deinstance"] is True
+    assert recorded["deinstanced"] == ["/World/Pillar0", "/World/Pillar1", "/World/Pillar2"]
+
+
+def test_deinstance_through_farm_chunks(pillars, tmp_path):
+    """Chunk layers stitched into one output de-instance as the serial bake does."""
+    instanced, flat = pillars
+    chunks = tmp_path / "chunks"
+    assert main(["bake", str(instanced), "--chunk-output", str(chunks), "--deinstance", "--quiet"]) == 0
+    out = tmp_path / "stitched.usda"
+    assert main(["stitch", str(chunks), "-o", str(out), "--quiet"]) == 0
+    assert_same(baked(out), flat, sorted(flat))
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--mesh", "/World/Pillar1"], "the meshes at or below /World/Pillar1 are inside native instances"),
+        (["--mesh", "/World/Pillar1/Geom"], "(/World/Pillar1), which cannot take primvars: pass --deinstance"),
+    ],
+)
+def test_naming_an_instanced_mesh_needs_deinstance(pillars, tmp_path, capsys, extra, message):
+    instanced, _ = pillars
+    out = tmp_path / "ao.usda"
+    assert main(["bake", str(instanced), "-o", str(out), *extra]) == 1
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not list(tmp_path.iterdir()), "no file left behind"
+
+
+def test_a_stage_of_instances_only_needs_deinstance(tmp_path, capsys):
+    src = write_pillars(tmp_path / "instanced.usda", instanceable=True)
+    stage = Usd.Stage.Open(str(src))
+    stage.RemovePrim("/World/Ground")
+    stage.Save()
+    assert main(["bake", str(src), "-o", str(tmp_path / "ao.usda")]) == 1
+    err = capsys.readouterr().err
+    assert "are inside native instances (/World/Pillar0, /World/Pillar1, /World/Pillar2)" in err
+    assert main(["bake", str(src), "-o", str(tmp_path / "ao.usda"), "--deinstance", "--quiet"]) == 0
+    assert main(["info", str(src)]) == 0
+    assert "inside instance /World/Pillar2 (occludes; baked with --deinstance)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("deinstance", [False, True])
+def test_skinned_instances_are_skinned_in_place(tmp_path, deinstance):
+    """A skinned figure inside an instance is posed by its own skeleton at the instance's place (UsdSkel's skeleton
+    query is the prototype's, which sits nowhere): the same values as a figure that is not instanced."""
+    figure = write_near_contact(tmp_path / "figure.usda", frames=3, detail=0.5)
+    flat_out, out = tmp_path / "flat_ao.usdc", tmp_path / "ao.usdc"
+    warp_ao.bake(write_pair(tmp_path / "flat.usda", figure, instanceable=False), flat_out, workers=1)
+    summary = warp_ao.bake(
+        write_pair(tmp_path / "pair.usda", figure, instanceable=True), out, deinstance=deinstance, workers=1
+    )
+    flat = baked(flat_out)
+    paths = sorted(p for p in flat if deinstance or p.startswith("/Shot/A/"))
+    assert len(paths) == (8 if deinstance else 4)
+    assert summary.occluding_only == (0 if deinstance else 4)
+    assert_same(baked(out), flat, paths)
+    # The figures shadow each other: without the second, the first is more open.
+    alone_out = tmp_path / "alone_ao.usdc"
+    warp_ao.bake(figure, alone_out, workers=1)
+    alone = baked(alone_out)["/World/Figure/Torso"]
+    assert np.mean(flat["/Shot/A/Figure/Torso"][2.0]) < np.mean(alone[2.0]) - 0.005

@@ -15,25 +15,35 @@ from warp_ao.cli import main
 from warp_ao.scenes import primitives
 from warp_ao.scenes.failures import write_near_contact
 
-PILLARS = [(0.45, 0.0), (-0.45, 0.0), (0.0, 0.45)]
+PILLARS = [(0.5, 0.0), (-0.5, 0.0), (0.0, 0.5)]  # exact in float32, as PointInstancer positions are
 
 
-def write_pillars(path, *, instanceable: bool):
-    """A ground plane and three pillars, each an instance (or not) of one class prim's box."""
+def write_pillars(path, *, instanceable: bool = False, point_instancer: bool = False):
+    """A ground plane and three pillars: copies of one class prim's box, native instances of it, or the instances of
+    a PointInstancer whose prototype is that box."""
     stage = Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     stage.SetStartTimeCode(1)
     stage.SetEndTimeCode(1)
     UsdGeom.Xform.Define(stage, "/World")
     stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
-    stage.CreateClassPrim("/_Pillar")  # abstract: only its instances take part
-    primitives.define_mesh(stage, "/_Pillar/Geom", *primitives.box((0.25, 1.5, 0.25), (0.0, 0.75, 0.0), subdivisions=2))
-    for k, (x, z) in enumerate(PILLARS):
-        pillar = UsdGeom.Xform.Define(stage, f"/World/Pillar{k}")
-        pillar.GetPrim().GetInherits().AddInherit("/_Pillar")
-        pillar.AddTranslateOp().Set(Gf.Vec3d(x, 0.0, z))
-        pillar.GetPrim().SetInstanceable(instanceable)
     primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(2.0, 12))
+    pillar = primitives.box((0.25, 1.5, 0.25), (0.0, 0.75, 0.0), subdivisions=2)
+    if point_instancer:
+        instancer = UsdGeom.PointInstancer.Define(stage, "/World/Pillars")
+        UsdGeom.Xform.Define(stage, "/World/Pillars/Prototypes/Pillar")
+        primitives.define_mesh(stage, "/World/Pillars/Prototypes/Pillar/Geom", *pillar)
+        instancer.CreatePrototypesRel().SetTargets(["/World/Pillars/Prototypes/Pillar"])
+        instancer.CreateProtoIndicesAttr([0] * len(PILLARS))
+        instancer.CreatePositionsAttr([Gf.Vec3f(x, 0.0, z) for x, z in PILLARS])
+    else:
+        stage.CreateClassPrim("/_Pillar")  # abstract: only its instances take part
+        primitives.define_mesh(stage, "/_Pillar/Geom", *pillar)
+        for k, (x, z) in enumerate(PILLARS):
+            placed = UsdGeom.Xform.Define(stage, f"/World/Pillar{k}")
+            placed.GetPrim().GetInherits().AddInherit("/_Pillar")
+            placed.AddTranslateOp().Set(Gf.Vec3d(x, 0.0, z))
+            placed.GetPrim().SetInstanceable(instanceable)
     stage.GetRootLayer().Save()
     return path
 
@@ -81,7 +91,7 @@ def assert_same(got, expected, paths):
 @pytest.fixture(scope="module")
 def pillars(tmp_path_factory):
     folder = tmp_path_factory.mktemp("pillars")
-    flat = write_pillars(folder / "flat.usda", instanceable=False)
+    flat = write_pillars(folder / "flat.usda")
     out = folder / "flat_ao.usda"
     warp_ao.bake(flat, out, workers=1)
     return write_pillars(folder / "instanced.usda", instanceable=True), baked(out)
@@ -153,6 +163,7 @@ def test_a_stage_of_instances_only_needs_deinstance(tmp_path, capsys):
     stage = Usd.Stage.Open(str(src))
     stage.RemovePrim("/World/Ground")
     stage.Save()
+    stage = None
     assert main(["bake", str(src), "-o", str(tmp_path / "ao.usda")]) == 1
     err = capsys.readouterr().err
     assert "are inside native instances (/World/Pillar0, /World/Pillar1, /World/Pillar2)" in err
@@ -181,3 +192,39 @@ def test_skinned_instances_are_skinned_in_place(tmp_path, deinstance):
     warp_ao.bake(figure, alone_out, workers=1)
     alone = baked(alone_out)["/World/Figure/Torso"]
     assert np.mean(flat["/Shot/A/Figure/Torso"][2.0]) < np.mean(alone[2.0]) - 0.005
+
+
+def test_point_instancer_instances_occlude(pillars, tmp_path, capsys):
+    """A PointInstancer's instances shadow the ground as the same boxes placed by hand do (to the bit), its prototype
+    occludes nowhere else (not at its own place in the hierarchy), and nothing of it is baked."""
+    _, flat = pillars
+    src = write_pillars(tmp_path / "instancer.usda", point_instancer=True)
+    out = tmp_path / "ao.usda"
+    summary = warp_ao.bake(src, out, workers=1)
+    assert summary.mesh_count == 1
+    assert summary.element_count == sum(len(v[-1.0]) for v in flat.values())
+    assert_same(baked(out), flat, ["/World/Ground"])
+    assert not Sdf.Layer.FindOrOpen(str(out)).GetPrimAtPath("/World/Pillars")
+    assert main(["info", str(src)]) == 0
+    listed = capsys.readouterr().out
+    assert "PointInstancer /World/Pillars: 3 instances of 1 prototype meshes, 78 points, static" in listed
+
+
+def test_point_instancer_follows_its_animation(tmp_path):
+    """Time-sampled positions move the instances every frame: the ground under a pillar that rises off it opens."""
+    src = write_pillars(tmp_path / "instancer.usda", point_instancer=True)
+    stage = Usd.Stage.Open(str(src))
+    stage.SetEndTimeCode(3)
+    positions = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Pillars")).GetPositionsAttr()
+    for t in (1, 2, 3):
+        positions.Set([Gf.Vec3f(x, 0.5 * (t - 1), z) for x, z in PILLARS], t)
+    stage.Save()
+    stage = None
+    out = tmp_path / "ao.usdc"
+    warp_ao.bake(src, out, workers=1)
+    ground = baked(out)["/World/Ground"]
+    means = [float(ground[t].mean()) for t in (1.0, 2.0, 3.0)]
+    assert means[0] < means[1] < means[2], means
+    flat_out = tmp_path / "flat_ao.usdc"
+    warp_ao.bake(write_pillars(tmp_path / "flat.usda"), flat_out, workers=1)
+    np.testing.assert_array_equal(ground[1.0], baked(flat_out)["/World/Ground"][-1.0])

@@ -324,7 +324,11 @@ def _run_info(args) -> int:
     )
     for skeleton in scene.skeletons:
         print(f"  skeleton {skeleton.path}: {skeleton.joint_count} joints")
+    placed: dict[str, list] = {}
     for mesh in scene.meshes:
+        if mesh.point_instance is not None:
+            placed.setdefault(mesh.point_instance[0], []).append(mesh)
+            continue
         if mesh.skin is not None:
             kind = f"skinned ({mesh.skin.method}, {mesh.skin.joint_indices.shape[1]} influences"
             if mesh.skin.blend_shapes is not None:
@@ -339,6 +343,13 @@ def _run_info(args) -> int:
         if mesh.instance is not None:
             kind += f", inside instance {mesh.instance} (occludes; baked with --deinstance)"
         print(f"  mesh {mesh.path}: {mesh.point_count:,} points, {len(mesh.face_vertex_counts):,} faces, {kind}")
+    for instancer, copies in placed.items():
+        instances = len({m.point_instance[1] for m in copies})
+        kind = "animated" if any(m.animated_transform or m.animated_points for m in copies) else "static"
+        print(
+            f"  PointInstancer {instancer}: {instances:,} instances of {len({m.path for m in copies})} prototype "
+            f"meshes, {sum(m.point_count for m in copies):,} points, {kind}, occlude only"
+        )
     print(f"  {len(scene.meshes)} meshes, {scene.vertex_count:,} elements")
     for path in scene.light_paths:
         print(f"  light {path}{' (animated)' if scene.lights_animated else ''}")

@@ -86,6 +86,8 @@ class Mesh:
         instance: For a mesh inside a native USD instance (an instance proxy), the path of the instanceable prim
             it belongs to; None otherwise. It occludes like any mesh, but is baked only when the bake de-instances
             it (primvars cannot be authored inside an instance).
+        point_instance: For one instance of a PointInstancer's prototype mesh, ``(instancer path, instance index)``
+            (``path`` is then the prototype mesh's); it occludes where the instancer places it and is never baked.
     """
 
     path: str
@@ -100,6 +102,7 @@ class Mesh:
     has_display_color: bool = False
     albedo: np.ndarray | None = None
     instance: str | None = None
+    point_instance: tuple[str, int] | None = None
 
     @property
     def point_count(self) -> int:

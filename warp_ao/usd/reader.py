@@ -65,6 +65,21 @@ def enclosing_instances(prim: Usd.Prim) -> list[str]:
     return found
 
 
+def _instances_might_vary(instancer: UsdGeom.PointInstancer) -> bool:
+    """True when a PointInstancer's instances may move: its own transform or any attribute that places them."""
+    attributes = (
+        instancer.GetPositionsAttr(),
+        instancer.GetOrientationsAttr(),
+        instancer.GetOrientationsfAttr() if hasattr(instancer, "GetOrientationsfAttr") else None,
+        instancer.GetScalesAttr(),
+        instancer.GetVelocitiesAttr(),
+        instancer.GetAngularVelocitiesAttr(),
+        instancer.GetProtoIndicesAttr(),
+    )
+    varying = any(a is not None and a.ValueMightBeTimeVarying() for a in attributes)
+    return varying or transform_might_vary(instancer.GetPrim())
+
+
 def transform_might_vary(prim: Usd.Prim) -> bool:
     """True when the local-to-world transform of ``prim`` (its own or an ancestor's) may change over time."""
     while prim and not prim.IsPseudoRoot():
@@ -125,14 +140,19 @@ class StageReader:
         self.stage = open_stage(self.path)
         stage = self.stage
         # Meshes inside native instances (instance proxies) occlude like the rest: a wall of instanced bricks
-        # shadows the character beside it.
-        prims = [
-            p
-            for p in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies())
-            if p.IsA(UsdGeom.Mesh) and _is_taking_part(p)
-        ]
+        # shadows the character beside it. A PointInstancer's prototypes are drawn only where it places them.
+        prims, instancers = [], []
+        walk = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies()))
+        for prim in walk:
+            if prim.IsA(UsdGeom.PointInstancer):
+                walk.PruneChildren()
+                if _is_taking_part(prim):
+                    instancers.append(prim)
+            elif prim.IsA(UsdGeom.Mesh) and _is_taking_part(prim):
+                prims.append(prim)
         if not prims:
-            raise InputError(f"no visible meshes in {self.path}")
+            outside = " outside PointInstancers (whose instances only occlude)" if instancers else ""
+            raise InputError(f"no visible meshes{outside} in {self.path}")
         targets = self._targets(prims, mesh_paths, deinstance)
         self._skel = SkelReader(stage, [p.GetPath() for p in prims])
         meshes = []
@@ -142,6 +162,17 @@ class StageReader:
             mesh.instance = instances[-1] if instances else None
             meshes.append(mesh)
         self._prims = prims
+        # Each PointInstancer instance of a prototype mesh: (instancer, instance, mesh-to-instance transform).
+        self._instancers = [UsdGeom.PointInstancer(prim) for prim in instancers]
+        self._instance_counts = []
+        self._placed: list[tuple[int, int, np.ndarray]] = []
+        for index, instancer in enumerate(self._instancers):
+            for instance, prim, relative in self._point_instances(instancer):
+                self._placed.append((index, instance, relative))
+                mesh = self._read_mesh(prim, False, skinned=False)
+                mesh.point_instance = (str(instancer.GetPath()), instance)
+                mesh.animated_transform = mesh.animated_transform or _instances_might_vary(instancer)
+                meshes.append(mesh)
         from warp_ao.usd.lights import LightReader, read_albedo
 
         for mesh, albedo in zip(meshes, read_albedo(stage, [m.path for m in meshes]), strict=True):
@@ -190,7 +221,36 @@ class StageReader:
             targets.update(bakeable.intersection(below))
         return targets
 
-    def _read_mesh(self, prim: Usd.Prim, target: bool) -> Mesh:
+    def _point_instances(self, instancer: UsdGeom.PointInstancer) -> list[tuple[int, Usd.Prim, np.ndarray]]:
+        """``(instance, prototype mesh prim, mesh-to-prototype-root transform)`` for every mesh of every instance that
+        the instancer shows at the earliest time (its mask applied; hidden instances stay out for the whole bake)."""
+        time = Usd.TimeCode.EarliestTime()
+        cache = UsdGeom.XformCache(time)
+        prototypes = []
+        for target in instancer.GetPrototypesRel().GetForwardedTargets():
+            root = self.stage.GetPrimAtPath(target)
+            found = []
+            walk = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies())) if root else iter(())
+            for prim in walk:
+                if prim.IsA(UsdGeom.PointInstancer):
+                    walk.PruneChildren()  # nested instancers are not expanded
+                elif prim.IsA(UsdGeom.Mesh) and _is_taking_part(prim):
+                    to_root = _matrix(cache.GetLocalToWorldTransform(prim)) @ np.linalg.inv(
+                        _matrix(cache.GetLocalToWorldTransform(root))
+                    )
+                    found.append((prim, to_root))
+            prototypes.append(found)
+        proto_indices = np.asarray(instancer.GetProtoIndicesAttr().Get(time) or [], dtype=np.int64)
+        self._instance_counts.append(len(proto_indices))
+        mask = instancer.ComputeMaskAtTime(time)
+        placed = []
+        for instance, proto in enumerate(proto_indices):
+            if (len(mask) and not mask[instance]) or not 0 <= proto < len(prototypes):
+                continue
+            placed.extend((instance, prim, to_root) for prim, to_root in prototypes[proto])
+        return placed
+
+    def _read_mesh(self, prim: Usd.Prim, target: bool, *, skinned: bool = True) -> Mesh:
         mesh = UsdGeom.Mesh(prim)
         path = str(prim.GetPath())
         points_attr = mesh.GetPointsAttr()
@@ -211,7 +271,7 @@ class StageReader:
             raise InputError(
                 f"mesh {path}: faceVertexCounts sum to {counts.sum()} but there are {len(indices)} indices"
             )
-        skin = self._skel.binding_for(path)
+        skin = self._skel.binding_for(path) if skinned else None
         return Mesh(
             path=path,
             rest_points=points,
@@ -224,6 +284,23 @@ class StageReader:
             target=target,
             has_display_color=mesh.GetDisplayColorPrimvar().HasAuthoredValue(),
         )
+
+    def _instance_placements(self, code, cache) -> list[np.ndarray]:
+        """Per PointInstancer, each instance's prototype-root-to-world transform at ``code``, shape
+        [instance_count, 4, 4] (row vectors: the instance transform, then the instancer's own)."""
+        placements = []
+        for instancer, count in zip(self._instancers, self._instance_counts, strict=True):
+            transforms = instancer.ComputeInstanceTransformsAtTime(
+                code, code, UsdGeom.PointInstancer.IncludeProtoXform, UsdGeom.PointInstancer.IgnoreMask
+            )
+            transforms = np.array(transforms or [], dtype=np.float64).reshape(-1, 4, 4)
+            if len(transforms) != count:
+                raise InputError(
+                    f"PointInstancer {instancer.GetPath()} has {len(transforms)} instances at time "
+                    f"{code.GetValue():g} and {count} at its earliest time; changing instance counts is not supported"
+                )
+            placements.append(transforms @ _matrix(cache.GetLocalToWorldTransform(instancer.GetPrim())))
+        return placements
 
     def frames(self, spec: str | None = None) -> list[float]:
         """Time codes to bake (see :func:`parse_frames`)."""
@@ -241,9 +318,16 @@ class StageReader:
         transforms, skeleton_to_world, weights = self._skel.pose(time)
         pose.skinning_transforms = transforms
         pose.skeleton_to_world = skeleton_to_world
-        for prim, mesh in zip(self._prims, self.scene.meshes, strict=True):
-            # Skinned points are in skeleton space, but a mesh bound for blend shapes only stays in mesh space.
-            matrix = _matrix(cache.GetLocalToWorldTransform(prim))
+        placements = self._instance_placements(code, cache)
+        for k, mesh in enumerate(self.scene.meshes):
+            if k < len(self._prims):
+                prim = self._prims[k]
+                # Skinned points are in skeleton space, but a mesh bound for blend shapes only stays in mesh space.
+                matrix = _matrix(cache.GetLocalToWorldTransform(prim))
+            else:
+                instancer, instance, to_root = self._placed[k - len(self._prims)]
+                prim = self.stage.GetPrimAtPath(mesh.path)
+                matrix = to_root @ placements[instancer][instance]
             if not np.isfinite(matrix).all():
                 raise InputError(f"mesh {mesh.path} has NaN or inf in its transform at time {time:g}")
             pose.mesh_to_world.append(matrix)

@@ -205,9 +205,11 @@ def test_point_instancer_instances_occlude(pillars, tmp_path, capsys):
     assert summary.element_count == sum(len(v[-1.0]) for v in flat.values())
     assert_same(baked(out), flat, ["/World/Ground"])
     assert not Sdf.Layer.FindOrOpen(str(out)).GetPrimAtPath("/World/Pillars")
+    assert main(["preview", str(out), "-o", str(tmp_path / "frame.png")]) == 0, "the preview draws the instances"
     assert main(["info", str(src)]) == 0
     listed = capsys.readouterr().out
     assert "PointInstancer /World/Pillars: 3 instances of 1 prototype meshes, 78 points, static" in listed
+    assert "(the first of 3 instances; buried 0.0-0.0%)" in listed, "one hygiene line for the instances"
 
 
 def test_point_instancer_follows_its_animation(tmp_path):

@@ -278,8 +278,18 @@ def scene_hygiene(scene: Scene, pose: FramePose | None = None) -> list[MeshHygie
 
 
 def report_lines(reports: list[MeshHygiene]) -> list[str]:
-    """Printable report: one line per mesh, then a summary line."""
-    lines = [r.line() for r in reports]
+    """Printable report: one line per mesh (one for all the PointInstancer instances of a prototype mesh, which share
+    its path: the first one's, with the range of their buried shares), then a summary line."""
+    by_path: dict[str, list[MeshHygiene]] = {}
+    for report in reports:
+        by_path.setdefault(report.path, []).append(report)
+    lines = []
+    for group in by_path.values():
+        line = group[0].line()
+        if len(group) > 1:
+            shares = [100.0 * r.buried_share for r in group]
+            line += f" (the first of {len(group):,} instances; buried {min(shares):.1f}-{max(shares):.1f}%)"
+        lines.append(line)
     shells = sum(len(r.shells) for r in reports)
     open_shells = sum(r.open_shell_count for r in reports)
     inverted = sum(s.orientation == "inverted" for r in reports for s in r.shells)

@@ -304,7 +304,7 @@ class PreviewRenderer:
         from warp_ao.usd.reader import StageReader
 
         self.path = Path(path)
-        self.reader = StageReader(path)
+        self.reader = StageReader(path, deinstance=True)  # every mesh it draws, baked or not
         self.scene = self.reader.scene
         self.device = device
         self.workers = workers or default_workers()

@@ -342,6 +342,8 @@ def _run_info(args) -> int:
             kind = "static"
         if mesh.instance is not None:
             kind += f", inside instance {mesh.instance} (occludes; baked with --deinstance)"
+        if mesh.implicit is not None:
+            kind = f"{mesh.implicit} tessellated, {kind}, occludes only"
         print(f"  mesh {mesh.path}: {mesh.point_count:,} points, {len(mesh.face_vertex_counts):,} faces, {kind}")
     for instancer, copies in placed.items():
         instances = len({m.point_instance[1] for m in copies})

@@ -88,6 +88,8 @@ class Mesh:
             it (primvars cannot be authored inside an instance).
         point_instance: For one instance of a PointInstancer's prototype mesh, ``(instancer path, instance index)``
             (``path`` is then the prototype mesh's); it occludes where the instancer places it and is never baked.
+        implicit: For a tessellated implicit surface (``UsdGeom.Sphere``, ``Cube``, ...), its type name; it occludes
+            and is never baked.
     """
 
     path: str
@@ -103,6 +105,7 @@ class Mesh:
     albedo: np.ndarray | None = None
     instance: str | None = None
     point_instance: tuple[str, int] | None = None
+    implicit: str | None = None
 
     @property
     def point_count(self) -> int:

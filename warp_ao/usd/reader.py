@@ -1,7 +1,9 @@
 """Reading a stage into a :class:`warp_ao.scene.Scene` plus per-frame poses.
 
 Every visible ``UsdGeom.Mesh`` (purpose default or render) takes part: skinned through UsdSkel, animated by
-transforms or time-sampled points, or static. Everything that leaves this module is plain numpy.
+transforms or time-sampled points, or static. Meshes inside native instances take part too (baked only when
+de-instanced), as do each PointInstancer instance of a prototype mesh and the implicit surfaces
+(:mod:`warp_ao.usd.implicit`), which only occlude. Everything that leaves this module is plain numpy.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
 
 from warp_ao.scene import FramePose, InputError, Mesh, Scene
+from warp_ao.usd.implicit import implicit_type, shape_might_vary, tessellate
 
 
 def open_stage(path: str | os.PathLike) -> Usd.Stage:
@@ -141,7 +144,8 @@ class StageReader:
         stage = self.stage
         # Meshes inside native instances (instance proxies) occlude like the rest: a wall of instanced bricks
         # shadows the character beside it. A PointInstancer's prototypes are drawn only where it places them.
-        prims, instancers = [], []
+        # Implicit surfaces (a Cube floor) occlude as tessellations.
+        prims, implicits, instancers = [], [], []
         walk = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies()))
         for prim in walk:
             if prim.IsA(UsdGeom.PointInstancer):
@@ -150,6 +154,8 @@ class StageReader:
                     instancers.append(prim)
             elif prim.IsA(UsdGeom.Mesh) and _is_taking_part(prim):
                 prims.append(prim)
+            elif implicit_type(prim) and _is_taking_part(prim):
+                implicits.append(prim)
         if not prims:
             outside = " outside PointInstancers (whose instances only occlude)" if instancers else ""
             raise InputError(f"no visible meshes{outside} in {self.path}")
@@ -161,7 +167,8 @@ class StageReader:
             instances = enclosing_instances(prim)
             mesh.instance = instances[-1] if instances else None
             meshes.append(mesh)
-        self._prims = prims
+        meshes.extend(self._read_implicit(prim) for prim in implicits)
+        self._prims = prims + implicits
         # Each PointInstancer instance of a prototype mesh: (instancer, instance, mesh-to-instance transform).
         self._instancers = [UsdGeom.PointInstancer(prim) for prim in instancers]
         self._instance_counts = []
@@ -169,7 +176,7 @@ class StageReader:
         for index, instancer in enumerate(self._instancers):
             for instance, prim, relative in self._point_instances(instancer):
                 self._placed.append((index, instance, relative))
-                mesh = self._read_mesh(prim, False, skinned=False)
+                mesh = self._read_implicit(prim) if implicit_type(prim) else self._read_mesh(prim, False, skinned=False)
                 mesh.point_instance = (str(instancer.GetPath()), instance)
                 mesh.animated_transform = mesh.animated_transform or _instances_might_vary(instancer)
                 meshes.append(mesh)
@@ -234,7 +241,7 @@ class StageReader:
             for prim in walk:
                 if prim.IsA(UsdGeom.PointInstancer):
                     walk.PruneChildren()  # nested instancers are not expanded
-                elif prim.IsA(UsdGeom.Mesh) and _is_taking_part(prim):
+                elif (prim.IsA(UsdGeom.Mesh) or implicit_type(prim)) and _is_taking_part(prim):
                     to_root = _matrix(cache.GetLocalToWorldTransform(prim)) @ np.linalg.inv(
                         _matrix(cache.GetLocalToWorldTransform(root))
                     )
@@ -249,6 +256,20 @@ class StageReader:
                 continue
             placed.extend((instance, prim, to_root) for prim, to_root in prototypes[proto])
         return placed
+
+    @staticmethod
+    def _read_implicit(prim: Usd.Prim) -> Mesh:
+        points, counts, indices = tessellate(prim)
+        return Mesh(
+            path=str(prim.GetPath()),
+            rest_points=points,
+            face_vertex_counts=counts,
+            face_vertex_indices=indices,
+            animated_points=shape_might_vary(prim),
+            animated_transform=transform_might_vary(prim),
+            target=False,
+            implicit=str(prim.GetTypeName()),
+        )
 
     def _read_mesh(self, prim: Usd.Prim, target: bool, *, skinned: bool = True) -> Mesh:
         mesh = UsdGeom.Mesh(prim)
@@ -336,7 +357,9 @@ class StageReader:
                 pose.blend_shape_weights.append(weights.get(mesh.path))
                 continue
             pose.blend_shape_weights.append(None)
-            if mesh.animated_points:
+            if mesh.animated_points and mesh.implicit is not None:
+                pose.points.append(tessellate(prim, code)[0])
+            elif mesh.animated_points:
                 points = UsdGeom.Mesh(prim).GetPointsAttr().Get(code)
                 points = np.asarray(points, dtype=np.float32).reshape(-1, 3) if points is not None else None
                 if points is not None and len(points) != mesh.point_count:

@@ -81,6 +81,20 @@ def transform_points_kernel(
 
 
 @wp.kernel
+def transform_mesh_points_kernel(
+    points: wp.array(dtype=wp.vec3),
+    point_mesh: wp.array(dtype=wp.int32),
+    point_target: wp.array(dtype=wp.int32),
+    matrices: wp.array(dtype=wp.mat44),
+    out: wp.array(dtype=wp.vec3),
+):
+    """``out[point_target[i]] = points[i]`` transformed by its mesh's affine ``matrices[point_mesh[i]]`` (column
+    convention): the rigid meshes of a scene in one launch, whatever their number."""
+    i = wp.tid()
+    out[point_target[i]] = wp.transform_point(matrices[point_mesh[i]], points[i])
+
+
+@wp.kernel
 def blend_shape_transform_kernel(
     rest_points: wp.array(dtype=wp.vec3),
     bs_point_start: wp.array(dtype=wp.int32),
@@ -392,6 +406,31 @@ def transform_points(points, matrix, *, out=None, device="cpu") -> wp.array:
             transform_points_kernel, dim=pts.shape[0], inputs=[pts, _to_warp_mat44(m)], outputs=[dst], device=device
         )
     return dst
+
+
+def transform_mesh_points(points, point_mesh, point_target, matrices, *, out, device="cpu") -> None:
+    """Transform the points of many meshes, each by its own affine 4x4, in one launch (rigid and time-sampled meshes).
+
+    Args:
+        points: Every mesh's points, concatenated, ``wp.array(dtype=wp.vec3)`` of point_count on ``device``.
+        point_mesh: Which of ``matrices`` transforms each point, ``wp.array(dtype=wp.int32)`` of point_count.
+        point_target: Where each transformed point goes in ``out``, ``wp.array(dtype=wp.int32)`` of point_count.
+        matrices: Affine transforms, float64, shape [mesh_count, 4, 4], row convention (``p' = p @ M``).
+        out: Output ``wp.array(dtype=wp.vec3)``; only the targets are written.
+        device: Warp device.
+    """
+    m = _as_matrices(matrices, "matrices")
+    if not points.shape[0]:
+        return
+    # The same float32 column-convention matrices as transform_points' (the values are the same to the bit).
+    columns = np.ascontiguousarray(np.transpose(m, (0, 2, 1)).astype(np.float32))
+    wp.launch(
+        transform_mesh_points_kernel,
+        dim=points.shape[0],
+        inputs=[points, point_mesh, point_target, wp.array(columns, dtype=wp.mat44, device=device)],
+        outputs=[out],
+        device=device,
+    )
 
 
 class SkinningData:

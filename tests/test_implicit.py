@@ -160,3 +160,35 @@ def test_a_bad_radius_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "Sphere /World/Ball has radius -0.5; it must be finite and positive" in err and err.count("\n") == 1
     assert not out.exists()
+
+
+def test_an_implicit_floor_bounces_its_own_colour(tmp_path):
+    """A red Cube floor's albedo is its constant displayColor at every point of its tessellation, and under a
+    distant light it bounces red light onto the underside of a white ball above it."""
+    from pxr import UsdLux
+
+    from warp_ao.usd.lights import read_albedo
+    from warp_ao.usd.reader import read_baked_primvar
+
+    stage = Usd.Stage.CreateNew(str(tmp_path / "lit.usda"))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.Xform.Define(stage, "/World")
+    ball = UsdGeom.Mesh(primitives.define_mesh(stage, "/World/Ball", *primitives.uv_sphere(0.3, (0, 0.45, 0), 24, 12)))
+    ball.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set([(0.9, 0.9, 0.9)])
+    floor = UsdGeom.Cube.Define(stage, "/World/Floor")
+    floor.GetSizeAttr().Set(1.0)
+    floor.AddScaleOp().Set(Gf.Vec3f(4.0, 0.1, 4.0))
+    floor.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set([(0.8, 0.1, 0.1)])
+    sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
+    sun.CreateIntensityAttr(2.0)
+    UsdGeom.XformCommonAPI(sun).SetRotate(Gf.Vec3f(-60.0, 0.0, 0.0))
+    stage.GetRootLayer().Save()
+    count = len(tessellate(floor.GetPrim())[0])
+    albedo = read_albedo(stage, ["/World/Floor", "/World/Floor"], point_counts=[count, count])
+    assert albedo[0] is albedo[1], "read once for a repeated path"
+    np.testing.assert_allclose(albedo[0], np.broadcast_to([0.8, 0.1, 0.1], (count, 3)), rtol=1e-6)
+    out = tmp_path / "lit_ao.usda"
+    warp_ao.bake(tmp_path / "lit.usda", out, workers=1)
+    indirect = read_baked_primvar(out, "indirectIrradiance")["/World/Ball"]
+    underside = indirect[next(iter(indirect))][0]  # the bottom pole faces the floor
+    assert underside[0] > 3.0 * underside[1] > 0.0, underside

@@ -52,7 +52,14 @@ class SceneGeometry:
             self._skinning = [
                 skinning(m.rest_points, m.skin, device=device) if m.skin is not None else None for m in scene.meshes
             ]
-            self._rest = [wp.array(m.rest_points, dtype=wp.vec3) if m.skin is None else None for m in scene.meshes]
+        # Rigid and time-sampled meshes (no skinning) move by one launch for all of them: a PointInstancer's
+        # thousands of instances cost one launch, not one each. The first frame places them all; later frames only
+        # those that move.
+        rigid = [i for i, m in enumerate(scene.meshes) if m.skin is None]
+        self._rigid_all = _RigidBatch(scene, rigid, self.mesh_vertex_start, device)
+        self._rigid_moving = _RigidBatch(
+            scene, [i for i in rigid if not scene.meshes[i].is_static], self.mesh_vertex_start, device
+        )
         self._done_static = False
         self.origin: np.ndarray | None = None
 
@@ -75,25 +82,18 @@ class SceneGeometry:
         shift = np.eye(4)
         shift[3, :3] = -self.origin
         for index, mesh in enumerate(self.scene.meshes):
-            if mesh.is_static and self._done_static:
+            if mesh.skin is None or (mesh.is_static and self._done_static):
                 continue
             start = int(self.mesh_vertex_start[index])
-            out = self.points[start : start + mesh.point_count]
-            if mesh.skin is not None:
-                skeleton = mesh.skin.skeleton_index
-                self._skinning[index].skin(
-                    pose.skinning_transforms[skeleton],
-                    pose.skeleton_to_world[skeleton] @ shift,
-                    blend_shape_weights=pose.blend_shape_weights[index],
-                    mesh_to_world=pose.mesh_to_world[index] @ shift,
-                    out=out,
-                )
-            else:
-                source = self._rest[index]
-                if pose.points[index] is not None:
-                    source = wp.array(pose.points[index], dtype=wp.vec3, device=self.device)
-                transform = pose.mesh_to_world[index] @ shift
-                skinning_kernels.transform_points(source, transform, out=out, device=self.device)
+            skeleton = mesh.skin.skeleton_index
+            self._skinning[index].skin(
+                pose.skinning_transforms[skeleton],
+                pose.skeleton_to_world[skeleton] @ shift,
+                blend_shape_weights=pose.blend_shape_weights[index],
+                mesh_to_world=pose.mesh_to_world[index] @ shift,
+                out=self.points[start : start + mesh.point_count],
+            )
+        (self._rigid_moving if self._done_static else self._rigid_all).update(pose, shift, self.points)
         self._done_static = True
         return self.points
 
@@ -114,6 +114,41 @@ class SceneGeometry:
             mesh = int(np.searchsorted(self.mesh_vertex_start, first, side="right") - 1)
             raise InputError(f"mesh {self.scene.meshes[mesh].path} has NaN or inf in its deformed points")
         return host
+
+
+class _RigidBatch:
+    """Meshes without skinning that one launch transforms: their points concatenated (rest points, replaced by a
+    frame's sampled points where a mesh has them), the mesh of each point and where it goes in the scene's points."""
+
+    def __init__(self, scene: Scene, meshes: list[int], mesh_vertex_start: np.ndarray, device: str):
+        self.meshes = meshes
+        self.device = device
+        counts = [scene.meshes[i].point_count for i in meshes]
+        self.start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.rest = [scene.meshes[i].rest_points for i in meshes]
+        self.host = np.concatenate(self.rest).astype(np.float32) if meshes else np.zeros((0, 3), np.float32)
+        self.sampled = [k for k, i in enumerate(meshes) if scene.meshes[i].animated_points]
+        target = [np.arange(mesh_vertex_start[i], mesh_vertex_start[i + 1]) for i in meshes]
+        with wp.ScopedDevice(device):
+            self.points = wp.array(self.host, dtype=wp.vec3)
+            self.point_mesh = wp.array(np.repeat(np.arange(len(meshes)), counts).astype(np.int32), dtype=wp.int32)
+            self.point_target = wp.array(
+                np.concatenate(target).astype(np.int32) if meshes else np.zeros(0, np.int32), dtype=wp.int32
+            )
+
+    def update(self, pose: FramePose, shift: np.ndarray, out: wp.array) -> None:
+        """Write this frame's world points (minus the scene origin: ``shift``) of the batch's meshes into ``out``."""
+        if not self.meshes:
+            return
+        if self.sampled:
+            for k in self.sampled:
+                sampled = pose.points[self.meshes[k]]
+                self.host[self.start[k] : self.start[k + 1]] = self.rest[k] if sampled is None else sampled
+            self.points.assign(self.host)
+        matrices = np.stack([pose.mesh_to_world[i] @ shift for i in self.meshes])
+        skinning_kernels.transform_mesh_points(
+            self.points, self.point_mesh, self.point_target, matrices, out=out, device=self.device
+        )
 
 
 def _scene_origin(pose: FramePose) -> np.ndarray:

@@ -8,6 +8,7 @@ de-instanced), as do each PointInstancer instance of a prototype mesh and the im
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -173,16 +174,22 @@ class StageReader:
         self._instancers = [UsdGeom.PointInstancer(prim) for prim in instancers]
         self._instance_counts = []
         self._placed: list[tuple[int, int, np.ndarray]] = []
+        prototype_meshes: dict[str, Mesh] = {}  # read once, shared by every instance
         for index, instancer in enumerate(self._instancers):
+            moving = _instances_might_vary(instancer)
             for instance, prim, relative in self._point_instances(instancer):
                 self._placed.append((index, instance, relative))
-                mesh = self._read_implicit(prim) if implicit_type(prim) else self._read_mesh(prim, False, skinned=False)
-                mesh.point_instance = (str(instancer.GetPath()), instance)
-                mesh.animated_transform = mesh.animated_transform or _instances_might_vary(instancer)
+                key = str(prim.GetPath())
+                if key not in prototype_meshes:
+                    read = self._read_implicit if implicit_type(prim) else self._read_mesh
+                    prototype_meshes[key] = read(prim, False, skinned=False)
+                mesh = dataclasses.replace(prototype_meshes[key], point_instance=(str(instancer.GetPath()), instance))
+                mesh.animated_transform = mesh.animated_transform or moving
                 meshes.append(mesh)
         from warp_ao.usd.lights import LightReader, read_albedo
 
-        for mesh, albedo in zip(meshes, read_albedo(stage, [m.path for m in meshes]), strict=True):
+        albedos = read_albedo(stage, [m.path for m in meshes], point_counts=[m.point_count for m in meshes])
+        for mesh, albedo in zip(meshes, albedos, strict=True):
             mesh.albedo = albedo
         self._lights = LightReader(stage, base_path=self.path.parent)
         default_prim = stage.GetDefaultPrim()
@@ -258,7 +265,7 @@ class StageReader:
         return placed
 
     @staticmethod
-    def _read_implicit(prim: Usd.Prim) -> Mesh:
+    def _read_implicit(prim: Usd.Prim, target: bool = False, *, skinned: bool = False) -> Mesh:
         points, counts, indices = tessellate(prim)
         return Mesh(
             path=str(prim.GetPath()),

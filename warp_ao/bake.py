@@ -548,7 +548,7 @@ def bake(
         job = dataclasses.replace(
             job,
             lighting=lighting_settings if lit else None,
-            grouping_pose=reader.pose(reader.frames()[0]),
+            grouping_pose=reader.pose(reader.frames()[0], hide=False),
             repair=repair,
         )
         recorded = {

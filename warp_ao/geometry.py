@@ -86,11 +86,12 @@ class SceneGeometry:
                 continue
             start = int(self.mesh_vertex_start[index])
             skeleton = mesh.skin.skeleton_index
+            hidden = _hidden(pose, index)
             self._skinning[index].skin(
                 pose.skinning_transforms[skeleton],
-                pose.skeleton_to_world[skeleton] @ shift,
+                _collapsed(pose.skeleton_to_world[skeleton] @ shift, hidden),
                 blend_shape_weights=pose.blend_shape_weights[index],
-                mesh_to_world=pose.mesh_to_world[index] @ shift,
+                mesh_to_world=_collapsed(pose.mesh_to_world[index] @ shift, hidden),
                 out=self.points[start : start + mesh.point_count],
             )
         (self._rigid_moving if self._done_static else self._rigid_all).update(pose, shift, self.points)
@@ -145,10 +146,24 @@ class _RigidBatch:
                 sampled = pose.points[self.meshes[k]]
                 self.host[self.start[k] : self.start[k + 1]] = self.rest[k] if sampled is None else sampled
             self.points.assign(self.host)
-        matrices = np.stack([pose.mesh_to_world[i] @ shift for i in self.meshes])
+        matrices = np.stack([_collapsed(pose.mesh_to_world[i] @ shift, _hidden(pose, i)) for i in self.meshes])
         skinning_kernels.transform_mesh_points(
             self.points, self.point_mesh, self.point_target, matrices, out=out, device=self.device
         )
+
+
+def _hidden(pose: FramePose, mesh: int) -> bool:
+    return bool(pose.hidden) and pose.hidden[mesh]
+
+
+def _collapsed(matrix: np.ndarray, hidden: bool) -> np.ndarray:
+    """``matrix``, or for a hidden mesh its translation alone with no extent: every point on one spot, where its
+    zero-area elements occlude nothing (and keep the hierarchy's bounds where the mesh is)."""
+    if not hidden:
+        return matrix
+    collapsed = np.zeros((4, 4))
+    collapsed[3] = matrix[3]
+    return collapsed
 
 
 def _scene_origin(pose: FramePose) -> np.ndarray:

@@ -90,6 +90,8 @@ class Mesh:
             (``path`` is then the prototype mesh's); it occludes where the instancer places it and is never baked.
         implicit: For a tessellated implicit surface (``UsdGeom.Sphere``, ``Cube``, ...), its type name; it occludes
             and is never baked.
+        animated_visibility: True when its visibility (or an ancestor's) has time samples: on a frame where it is
+            hidden it occludes nothing (:attr:`FramePose.hidden`).
     """
 
     path: str
@@ -106,6 +108,7 @@ class Mesh:
     instance: str | None = None
     point_instance: tuple[str, int] | None = None
     implicit: str | None = None
+    animated_visibility: bool = False
 
     @property
     def point_count(self) -> int:
@@ -113,7 +116,7 @@ class Mesh:
 
     @property
     def is_static(self) -> bool:
-        return self.skin is None and not self.animated_points and not self.animated_transform
+        return self.skin is None and not (self.animated_points or self.animated_transform or self.animated_visibility)
 
 
 @dataclass
@@ -130,6 +133,8 @@ class FramePose:
         points: Per mesh, time-sampled points in mesh space float32 shape [point_count, 3], or None to use
             ``rest_points``.
         lights: The stage's UsdLux lights at this time, in world space (:class:`warp_ao.lighting.Light`).
+        hidden: Per mesh, True when it is invisible at this time (it then collapses to a point, which occludes
+            nothing); empty when no mesh is.
     """
 
     skinning_transforms: list[np.ndarray] = field(default_factory=list)
@@ -138,6 +143,7 @@ class FramePose:
     blend_shape_weights: list[np.ndarray | None] = field(default_factory=list)
     points: list[np.ndarray | None] = field(default_factory=list)
     lights: list = field(default_factory=list)
+    hidden: list[bool] = field(default_factory=list)
 
 
 @dataclass

@@ -47,11 +47,27 @@ def _matrix(m) -> np.ndarray:
     return np.array(m, dtype=np.float64).reshape(4, 4)
 
 
+def visibility_might_vary(prim: Usd.Prim) -> bool:
+    """True when the visibility of ``prim`` or of an ancestor has time samples."""
+    while prim and not prim.IsPseudoRoot():
+        imageable = UsdGeom.Imageable(prim)
+        if imageable and imageable.GetVisibilityAttr().ValueMightBeTimeVarying():
+            return True
+        prim = prim.GetParent()
+    return False
+
+
 def _is_taking_part(prim: Usd.Prim) -> bool:
+    """Purpose default or render, and visible at the earliest time or at some later time."""
     imageable = UsdGeom.Imageable(prim)
-    if imageable.ComputeVisibility(Usd.TimeCode.EarliestTime()) == UsdGeom.Tokens.invisible:
+    if imageable.ComputePurpose() not in (UsdGeom.Tokens.default_, UsdGeom.Tokens.render):
         return False
-    return imageable.ComputePurpose() in (UsdGeom.Tokens.default_, UsdGeom.Tokens.render)
+    visible = imageable.ComputeVisibility(Usd.TimeCode.EarliestTime()) != UsdGeom.Tokens.invisible
+    return visible or visibility_might_vary(prim)
+
+
+def _is_hidden(prim: Usd.Prim, code) -> bool:
+    return UsdGeom.Imageable(prim).ComputeVisibility(code) == UsdGeom.Tokens.invisible
 
 
 def enclosing_instances(prim: Usd.Prim) -> list[str]:
@@ -165,10 +181,13 @@ class StageReader:
         meshes = []
         for prim in prims:
             mesh = self._read_mesh(prim, str(prim.GetPath()) in targets)
+            mesh.animated_visibility = visibility_might_vary(prim)
             instances = enclosing_instances(prim)
             mesh.instance = instances[-1] if instances else None
             meshes.append(mesh)
-        meshes.extend(self._read_implicit(prim) for prim in implicits)
+        for prim in implicits:
+            meshes.append(self._read_implicit(prim))
+            meshes[-1].animated_visibility = visibility_might_vary(prim)
         self._prims = prims + implicits
         # Each PointInstancer instance of a prototype mesh: (instancer, instance, mesh-to-instance transform).
         self._instancers = [UsdGeom.PointInstancer(prim) for prim in instancers]
@@ -185,6 +204,7 @@ class StageReader:
                     prototype_meshes[key] = read(prim, False, skinned=False)
                 mesh = dataclasses.replace(prototype_meshes[key], point_instance=(str(instancer.GetPath()), instance))
                 mesh.animated_transform = mesh.animated_transform or moving
+                mesh.animated_visibility = visibility_might_vary(prim) or visibility_might_vary(instancer.GetPrim())
                 meshes.append(mesh)
         from warp_ao.usd.lights import LightReader, read_albedo
 
@@ -334,8 +354,13 @@ class StageReader:
         """Time codes to bake (see :func:`parse_frames`)."""
         return parse_frames(self.stage, spec)
 
-    def pose(self, time: float) -> FramePose:
+    def pose(self, time: float, *, hide: bool = True) -> FramePose:
         """Everything that changes per frame at ``time``, as plain arrays.
+
+        Args:
+            time: The time code.
+            hide: Mark the meshes invisible at ``time`` (:attr:`FramePose.hidden`); False for a pose that groups
+                elements, which wants every mesh where it is.
 
         Raises:
             InputError: NaN or inf in this frame's points or transforms.
@@ -359,6 +384,7 @@ class StageReader:
             if not np.isfinite(matrix).all():
                 raise InputError(f"mesh {mesh.path} has NaN or inf in its transform at time {time:g}")
             pose.mesh_to_world.append(matrix)
+            pose.hidden.append(hide and mesh.animated_visibility and _is_hidden(prim, code))
             if mesh.skin is not None:
                 pose.points.append(None)
                 pose.blend_shape_weights.append(weights.get(mesh.path))

@@ -1,0 +1,76 @@
+"""Animated visibility: a mesh occludes on the frames it is visible, and nothing on the frames it is hidden."""
+
+import numpy as np
+import pytest
+from pxr import Usd, UsdGeom
+
+import warp_ao
+from warp_ao.scenes import primitives
+
+
+def write_ball_over_ground(path, *, visibility=None, ancestor=False, ball=True):
+    """A ground plane and a ball just above it over frames 1..3; ``visibility`` maps frames to ``"inherited"`` or
+    ``"invisible"`` on the ball (or on an Xform above it)."""
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(3)
+    UsdGeom.Xform.Define(stage, "/World")
+    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(3.0, 16))
+    # A second, always visible occluder, so that the ground never sees a static scene.
+    primitives.define_mesh(stage, "/World/Post", *primitives.box((0.2, 1.0, 0.2), (1.0, 0.5, 0.0), 2))
+    if ball:
+        UsdGeom.Xform.Define(stage, "/World/Group")
+        mesh = primitives.define_mesh(stage, "/World/Group/Ball", *primitives.uv_sphere(0.4, (0.0, 0.45, 0.0), 24, 12))
+        if visibility:
+            target = UsdGeom.Imageable(stage.GetPrimAtPath("/World/Group")) if ancestor else UsdGeom.Imageable(mesh)
+            for t, value in visibility.items():
+                target.GetVisibilityAttr().Set(value, t)
+    stage.GetRootLayer().Save()
+    return path
+
+
+def ground(path) -> dict[float, np.ndarray]:
+    stage = Usd.Stage.Open(str(path))
+    attribute = stage.GetPrimAtPath("/World/Ground").GetAttribute("primvars:ao")
+    times = attribute.GetTimeSamples()
+    return {float(t): np.asarray(attribute.Get(t)) for t in times} or {
+        t: np.asarray(attribute.Get()) for t in (1, 2, 3)
+    }
+
+
+@pytest.fixture(scope="module")
+def references(tmp_path_factory):
+    """The ground with the ball always there, and with no ball at all."""
+    folder = tmp_path_factory.mktemp("visibility")
+    out = {}
+    for name, ball in [("with", True), ("without", False)]:
+        warp_ao.bake(write_ball_over_ground(folder / f"{name}.usda", ball=ball), folder / f"{name}_ao.usda", workers=1)
+        out[name] = ground(folder / f"{name}_ao.usda")[1.0 if name == "with" else 1]
+    centre = 8 * 17 + 8
+    assert out["with"][centre] < 0.5 < 0.9 < out["without"][centre], "the ball shadows the ground under it"
+    return out
+
+
+@pytest.mark.parametrize("ancestor", [False, True])
+@pytest.mark.parametrize(
+    "visibility",
+    [
+        {1: "inherited", 2: "invisible", 3: "inherited"},
+        {1: "invisible", 2: "inherited", 3: "invisible"},  # hidden at the start: it still takes part later
+    ],
+)
+def test_hidden_frames_occlude_nothing(tmp_path, references, visibility, ancestor):
+    src = write_ball_over_ground(tmp_path / "ball.usda", visibility=visibility, ancestor=ancestor)
+    out = tmp_path / "ao.usda"
+    summary = warp_ao.bake(src, out, workers=1)
+    assert summary.mesh_count == 3
+    baked = ground(out)
+    for t, value in visibility.items():
+        expected = references["with" if value == "inherited" else "without"]
+        # Visible: the same scene to the bit. Hidden: the ball's zero-area elements where it stood change the
+        # upper groups' sums only by rounding.
+        np.testing.assert_allclose(baked[float(t)], expected, atol=1e-5, rtol=0, err_msg=f"frame {t}")
+    stage = Usd.Stage.Open(str(out))
+    ball = stage.GetPrimAtPath("/World/Group/Ball").GetAttribute("primvars:ao")
+    assert all(np.isfinite(np.asarray(ball.Get(t))).all() for t in (1, 2, 3)), "hidden frames too are finite"

@@ -180,6 +180,9 @@ def _write_broken(tmp_path: Path, kind: str) -> Path:
         points, counts, indices = primitives.grid_plane(1.0, 3)
         points[4, 1] = np.nan
         primitives.define_mesh(stage, "/World/Plane", points, counts, indices)
+    elif kind == "bad_holes":
+        plane = primitives.define_mesh(stage, "/World/Plane", *primitives.grid_plane(1.0, 3))
+        plane.CreateHoleIndicesAttr([2, 9])  # 9 faces: 0..8
     elif kind == "nan_transform":
         xform = UsdGeom.Xform.Define(stage, "/World/Mover")
         xform.AddTranslateOp().Set(Gf.Vec3d(0.0, float("nan"), 0.0))
@@ -207,6 +210,7 @@ def _write_broken(tmp_path: Path, kind: str) -> Path:
         ("no_meshes", [], "no visible meshes"),
         ("nan_points", [], "NaN"),
         ("nan_transform", [], "NaN"),
+        ("bad_holes", [], "mesh /World/Plane has hole indices outside its 9 faces"),
         ("bad_influences", [], "/World/Rig/Plane"),
         ("good", ["--frames", "3:1:x"], "frame spec"),
         ("good", ["--mesh", "/World/Nothing"], "/World/Nothing"),

@@ -74,3 +74,34 @@ def test_hidden_frames_occlude_nothing(tmp_path, references, visibility, ancesto
     stage = Usd.Stage.Open(str(out))
     ball = stage.GetPrimAtPath("/World/Group/Ball").GetAttribute("primvars:ao")
     assert all(np.isfinite(np.asarray(ball.Get(t))).all() for t in (1, 2, 3)), "hidden frames too are finite"
+
+
+def test_hole_faces_occlude_nothing(tmp_path):
+    """A roof whose faces are all holes (``holeIndices``) leaves the ground as open as no roof; one with a hole in
+    the middle shadows it exactly as the same roof with those faces removed."""
+    points, counts, indices = primitives.grid_plane(3.0, 12, height=0.6)
+    middle = [k * 12 + i for k in range(4, 8) for i in range(4, 8)]
+    values = {}
+    for name, holes, kept in [
+        ("all holes", np.arange(len(counts)), None),
+        ("middle holes", middle, None),
+        ("middle removed", None, np.setdiff1d(np.arange(len(counts)), middle)),
+        ("no roof", None, np.zeros(0, dtype=np.int64)),
+    ]:
+        stage = Usd.Stage.CreateNew(str(tmp_path / f"{name}.usda"))
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        UsdGeom.Xform.Define(stage, "/World")
+        primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(3.0, 16))
+        faces = indices.reshape(-1, 4)
+        if kept is None:
+            roof = primitives.define_mesh(stage, "/World/Roof", points, counts, indices)
+            roof.CreateHoleIndicesAttr(np.asarray(holes, dtype=np.int32).tolist())
+        elif len(kept):
+            primitives.define_mesh(stage, "/World/Roof", points, counts[kept], faces[kept].ravel())
+        stage.GetRootLayer().Save()
+        out = tmp_path / f"{name}_ao.usda"
+        warp_ao.bake(tmp_path / f"{name}.usda", out, workers=1)
+        values[name] = ground(out)[1]
+    np.testing.assert_array_equal(values["middle holes"], values["middle removed"])
+    assert values["middle holes"].min() < 0.9, "the rest of the roof shadows the ground"
+    np.testing.assert_allclose(values["all holes"], values["no roof"], atol=1e-6)

@@ -11,7 +11,7 @@ import warp as wp
 
 from warp_ao.kernels import skinning as skinning_kernels
 from warp_ao.parallel import checked_device
-from warp_ao.scene import FramePose, InputError, Scene, triangulate
+from warp_ao.scene import FramePose, InputError, Scene
 
 
 class SceneGeometry:
@@ -37,7 +37,7 @@ class SceneGeometry:
         self.mesh_vertex_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         triangles, rest = [], []
         for mesh, start in zip(scene.meshes, self.mesh_vertex_start[:-1], strict=True):
-            tris = triangulate(mesh.face_vertex_counts, mesh.face_vertex_indices, left_handed=mesh.left_handed)
+            tris = mesh.triangles()
             triangles.append(tris + np.int32(start))
             points = mesh.rest_points.astype(np.float64)
             if mesh.skin is not None and mesh.skin.joint_indices.shape[1] > 0:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from warp_ao.scene import FramePose, Scene, triangulate
+from warp_ao.scene import FramePose, Scene
 from warp_ao.topology import connected_components, weld_vertices
 
 BURIED_WINDING = 0.5 + 1e-3
@@ -218,7 +218,7 @@ def mesh_hygiene(scene: Scene, points: np.ndarray | None = None) -> list[MeshHyg
     welded_counts, offset = [], 0
     for index, mesh in enumerate(scene.meshes):
         n = mesh.point_count
-        tris = triangulate(mesh.face_vertex_counts, mesh.face_vertex_indices, left_handed=mesh.left_handed)
+        tris = mesh.triangles()
         mesh_parts, welded = _mesh_parts(all_points[offset : offset + n], tris.astype(np.int64), offset, index)
         parts += mesh_parts
         welded_counts.append(welded)

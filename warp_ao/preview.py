@@ -355,7 +355,9 @@ class PreviewRenderer:
             else:  # constant
                 ids = np.zeros(len(mesh.face_vertex_indices), dtype=np.int32)
             # Triangulating the element ids instead of the vertex ids keeps the fan order of SceneGeometry.
-            self._corner_maps[key] = triangulate(counts, ids, left_handed=mesh.left_handed).reshape(-1)
+            self._corner_maps[key] = triangulate(
+                counts, ids, left_handed=mesh.left_handed, hole_indices=mesh.hole_indices
+            ).reshape(-1)
         return self._corner_maps[key]
 
     def _stage(self, path: str | os.PathLike | None):
@@ -403,7 +405,7 @@ class PreviewRenderer:
         stage = self._stage(source)
         parts, components, found = [], 1, False
         for index, mesh in enumerate(self.scene.meshes):
-            tri_count = int(np.maximum(mesh.face_vertex_counts - 2, 0).sum())
+            tri_count = len(mesh.triangles())
             values = np.full((tri_count * 3, 3), np.nan, dtype=np.float32)
             read = read_primvar(stage, mesh.path, primvar, time)
             if read is not None:

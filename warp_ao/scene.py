@@ -92,6 +92,7 @@ class Mesh:
             and is never baked.
         animated_visibility: True when its visibility (or an ancestor's) has time samples: on a frame where it is
             hidden it occludes nothing (:attr:`FramePose.hidden`).
+        hole_indices: Faces that are holes (USD's ``holeIndices``), int32, shape [hole_count]: no surface there.
     """
 
     path: str
@@ -109,10 +110,20 @@ class Mesh:
     point_instance: tuple[str, int] | None = None
     implicit: str | None = None
     animated_visibility: bool = False
+    hole_indices: np.ndarray | None = None
 
     @property
     def point_count(self) -> int:
         return len(self.rest_points)
+
+    def triangles(self) -> np.ndarray:
+        """The mesh's fan triangulation (:func:`triangulate`), holes left out, int32, shape [triangle_count, 3]."""
+        return triangulate(
+            self.face_vertex_counts,
+            self.face_vertex_indices,
+            left_handed=self.left_handed,
+            hole_indices=self.hole_indices,
+        )
 
     @property
     def is_static(self) -> bool:
@@ -170,13 +181,20 @@ class Scene:
         return sum(m.point_count for m in self.meshes)
 
 
-def triangulate(face_vertex_counts: np.ndarray, face_vertex_indices: np.ndarray, *, left_handed: bool = False):
+def triangulate(
+    face_vertex_counts: np.ndarray,
+    face_vertex_indices: np.ndarray,
+    *,
+    left_handed: bool = False,
+    hole_indices: np.ndarray | None = None,
+):
     """Fan-triangulate polygons of any size, with right-handed winding.
 
     Args:
         face_vertex_counts: Vertices per face, shape [face_count]. Faces with fewer than 3 vertices are dropped.
         face_vertex_indices: Flattened vertex indices, shape [sum(face_vertex_counts)].
         left_handed: Reverse each triangle so that the right-hand rule gives the face normal USD means.
+        hole_indices: Faces that are holes (USD's ``holeIndices``): dropped, as renderers draw nothing there.
 
     Returns:
         Triangle vertex indices, int32, shape [triangle_count, 3].
@@ -191,6 +209,8 @@ def triangulate(face_vertex_counts: np.ndarray, face_vertex_indices: np.ndarray,
         )
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     tri_per_face = np.maximum(counts - 2, 0)
+    if hole_indices is not None and len(hole_indices):
+        tri_per_face[np.asarray(hole_indices, dtype=np.int64)] = 0
     face_of_tri = np.repeat(np.arange(len(counts)), tri_per_face)
     # k-th triangle of a face fans from its first vertex: (0, k+1, k+2).
     k = np.arange(len(face_of_tri)) - np.repeat(np.cumsum(tri_per_face) - tri_per_face, tri_per_face)

@@ -319,6 +319,9 @@ class StageReader:
             raise InputError(
                 f"mesh {path}: faceVertexCounts sum to {counts.sum()} but there are {len(indices)} indices"
             )
+        holes = np.asarray(mesh.GetHoleIndicesAttr().Get(time) or [], dtype=np.int32)
+        if len(holes) and (holes.min() < 0 or holes.max() >= len(counts)):
+            raise InputError(f"mesh {path} has hole indices outside its {len(counts)} faces")
         skin = self._skel.binding_for(path) if skinned else None
         return Mesh(
             path=path,
@@ -331,6 +334,7 @@ class StageReader:
             animated_transform=skin is None and transform_might_vary(prim),
             target=target,
             has_display_color=mesh.GetDisplayColorPrimvar().HasAuthoredValue(),
+            hole_indices=holes if len(holes) else None,
         )
 
     def _instance_placements(self, code, cache) -> list[np.ndarray]:

@@ -230,3 +230,21 @@ def test_point_instancer_follows_its_animation(tmp_path):
     flat_out = tmp_path / "flat_ao.usdc"
     warp_ao.bake(write_pillars(tmp_path / "flat.usda"), flat_out, workers=1)
     np.testing.assert_array_equal(ground[1.0], baked(flat_out)["/World/Ground"][-1.0])
+
+
+def test_a_hidden_point_instancer_occludes_nothing(pillars, tmp_path):
+    """A PointInstancer hidden on a frame (its own animated visibility) leaves the ground as open as no pillars."""
+    _, flat = pillars
+    src = write_pillars(tmp_path / "instancer.usda", point_instancer=True)
+    stage = Usd.Stage.Open(str(src))
+    stage.SetEndTimeCode(2)
+    visibility = UsdGeom.Imageable(stage.GetPrimAtPath("/World/Pillars")).GetVisibilityAttr()
+    visibility.Set(UsdGeom.Tokens.inherited, 1)
+    visibility.Set(UsdGeom.Tokens.invisible, 2)
+    stage.Save()
+    stage = None
+    out = tmp_path / "ao.usdc"
+    warp_ao.bake(src, out, workers=1)
+    ground = baked(out)["/World/Ground"]
+    np.testing.assert_allclose(ground[1.0], flat["/World/Ground"][-1.0], atol=1e-6)
+    np.testing.assert_allclose(ground[2.0], 1.0, atol=1e-5, err_msg="no pillars: an open plane")

@@ -202,9 +202,10 @@ class StageReader:
                 if key not in prototype_meshes:
                     read = self._read_implicit if implicit_type(prim) else self._read_mesh
                     prototype_meshes[key] = read(prim, False, skinned=False)
+                    # (The prototype lies below the instancer: its visibility includes the instancer's.)
+                    prototype_meshes[key].animated_visibility = visibility_might_vary(prim)
                 mesh = dataclasses.replace(prototype_meshes[key], point_instance=(str(instancer.GetPath()), instance))
                 mesh.animated_transform = mesh.animated_transform or moving
-                mesh.animated_visibility = visibility_might_vary(prim) or visibility_might_vary(instancer.GetPrim())
                 meshes.append(mesh)
         from warp_ao.usd.lights import LightReader, read_albedo
 

@@ -232,20 +232,26 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
     """
     from pxr import Usd, UsdGeom, UsdSkel
 
+    from warp_ao.usd.reader import enclosing_instances
     from warp_ao.usd.validate import repair_known_issues
 
     stage = Usd.Stage.Open(str(input_path))
     times = sorted(layer.ListAllTimeSamples())
+    # Before the hints: a SkelRoot inside an instance this layer de-instances gets one too.
+    deinstanced = deinstance_baked(layer, stage)
+    predicate = Usd.TraverseInstanceProxies()
     hinted = []
-    for prim in stage.Traverse():
-        if not prim.IsA(UsdSkel.Root) or prim.IsInstanceProxy():
+    for prim in Usd.PrimRange.Stage(stage, predicate):
+        if not prim.IsA(UsdSkel.Root):
             continue
+        if prim.IsInstanceProxy() and not set(enclosing_instances(prim)) <= set(deinstanced):
+            continue  # an opinion inside an instance would not count
         if UsdGeom.ModelAPI(prim).GetExtentsHintAttr().HasAuthoredValue():
             continue  # the asset's own hint is kept
         root = UsdSkel.Root(prim)
         cache = UsdSkel.Cache()
-        cache.Populate(root, Usd.PrimDefaultPredicate)
-        bindings = cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate)
+        cache.Populate(root, predicate)
+        bindings = cache.ComputeSkelBindings(root, predicate)
         if not bindings:
             continue
         samples = {}
@@ -281,7 +287,6 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
             else:
                 layer.SetTimeSample(spec.path, float(t), value)
         hinted.append(str(prim.GetPath()))
-    deinstanced = deinstance_baked(layer, stage)
     repairs = repair_known_issues(layer, stage) if repair else []
     return {"extents_hint": hinted, "repairs": repairs, "deinstanced": deinstanced}
 

@@ -105,3 +105,21 @@ def test_hole_faces_occlude_nothing(tmp_path):
     np.testing.assert_array_equal(values["middle holes"], values["middle removed"])
     assert values["middle holes"].min() < 0.9, "the rest of the roof shadows the ground"
     np.testing.assert_allclose(values["all holes"], values["no roof"], atol=1e-6)
+
+
+def test_farm_chunks_of_a_visibility_change_match_the_serial_bake(tmp_path):
+    """Frame chunks baked apart (each reading the stage again) and stitched give the serial bake's values."""
+    from warp_ao.cli import main
+
+    src = write_ball_over_ground(tmp_path / "ball.usda", visibility={1: "invisible", 2: "inherited", 3: "invisible"})
+    serial = tmp_path / "serial.usda"
+    warp_ao.bake(src, serial, workers=1)
+    chunks = tmp_path / "chunks"
+    for frames in ("1:2", "3"):
+        assert main(["bake", str(src), "--frames", frames, "--chunk-output", str(chunks), "--quiet"]) == 0
+    stitched = tmp_path / "stitched.usda"
+    assert main(["stitch", str(chunks), "-o", str(stitched), "--quiet"]) == 0
+    expected, got = ground(serial), ground(stitched)
+    assert sorted(got) == sorted(expected) == [1.0, 2.0, 3.0]
+    for t in expected:
+        np.testing.assert_array_equal(got[t], expected[t], err_msg=f"frame {t}")

@@ -225,19 +225,28 @@ def mesh_hygiene(scene: Scene, points: np.ndarray | None = None) -> list[MeshHyg
         offset += n
 
     buried = np.zeros(len(all_points), dtype=bool)
+    # Points sorted along x: each closed shell's box takes its candidates from one slice, not from every point
+    # (a PointInstancer's 20,000 rocks over 160k points: 2 minutes -> seconds).
+    by_x = np.argsort(all_points[:, 0], kind="stable")
+    sorted_x = all_points[by_x, 0]
+    own = np.zeros(len(all_points), dtype=bool)
     for part in parts:
         if not part.closed or len(part.triangles) == 0:
             continue
         corners = all_points[np.unique(part.triangles)]
         lo, hi = corners.min(axis=0), corners.max(axis=0)
-        inside_box = np.all((all_points >= lo) & (all_points <= hi), axis=1)
-        inside_box[part.vertices] = False  # a shell does not bury itself
-        inside_box &= ~buried
-        candidates = np.flatnonzero(inside_box)
+        near = np.sort(by_x[np.searchsorted(sorted_x, lo[0], "left") : np.searchsorted(sorted_x, hi[0], "right")])
+        own[part.vertices] = True  # a shell does not bury itself
+        keep = np.all((all_points[near] >= lo) & (all_points[near] <= hi), axis=1) & ~own[near] & ~buried[near]
+        own[part.vertices] = False
+        candidates = near[keep]
         if len(candidates):
             w = winding_numbers(all_points, part.triangles, all_points[candidates])
             buried[candidates[np.abs(w) > BURIED_WINDING]] = True
 
+    by_mesh: list[list[_Part]] = [[] for _ in scene.meshes]
+    for part in parts:
+        by_mesh[part.mesh].append(part)
     reports, offset = [], 0
     for index, mesh in enumerate(scene.meshes):
         n = mesh.point_count
@@ -249,8 +258,7 @@ def mesh_hygiene(scene: Scene, points: np.ndarray | None = None) -> list[MeshHyg
                 signed_volume=p.volume,
                 buried_share=float(buried[p.vertices].mean()) if len(p.vertices) else 0.0,
             )
-            for p in parts
-            if p.mesh == index
+            for p in by_mesh[index]
         ]
         shells.sort(key=lambda s: -s.vertex_count)
         reports.append(

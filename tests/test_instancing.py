@@ -248,3 +248,25 @@ def test_a_hidden_point_instancer_occludes_nothing(pillars, tmp_path):
     ground = baked(out)["/World/Ground"]
     np.testing.assert_allclose(ground[1.0], flat["/World/Ground"][-1.0], atol=1e-6)
     np.testing.assert_allclose(ground[2.0], 1.0, atol=1e-5, err_msg="no pillars: an open plane")
+
+
+def test_point_instancer_invisible_ids_follow_the_frames(pillars, tmp_path):
+    """Time-sampled ``invisibleIds`` hide instances frame by frame: hiding all three leaves an open ground, and the
+    frame that hides none shadows as the boxes placed by hand."""
+    _, flat = pillars
+    src = write_pillars(tmp_path / "instancer.usda", point_instancer=True)
+    stage = Usd.Stage.Open(str(src))
+    stage.SetEndTimeCode(3)
+    instancer = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Pillars"))
+    instancer.CreateIdsAttr([10, 11, 12])
+    invisible = instancer.CreateInvisibleIdsAttr()
+    for t, ids in [(1, []), (2, [10, 11, 12]), (3, [11])]:
+        invisible.Set(ids, t)
+    stage.Save()
+    stage = None
+    out = tmp_path / "ao.usdc"
+    warp_ao.bake(src, out, workers=1)
+    ground = baked(out)["/World/Ground"]
+    np.testing.assert_allclose(ground[1.0], flat["/World/Ground"][-1.0], atol=1e-6)
+    np.testing.assert_allclose(ground[2.0], 1.0, atol=1e-5, err_msg="every instance hidden: an open plane")
+    assert ground[1.0].mean() < ground[3.0].mean() < ground[2.0].mean(), "one of three hidden: in between"

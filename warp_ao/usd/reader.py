@@ -100,6 +100,11 @@ def _instances_might_vary(instancer: UsdGeom.PointInstancer) -> bool:
     return varying or transform_might_vary(instancer.GetPrim())
 
 
+def _mask_might_vary(instancer: UsdGeom.PointInstancer) -> bool:
+    """True when the instances a PointInstancer hides (``invisibleIds``) may change over time."""
+    return instancer.GetInvisibleIdsAttr().ValueMightBeTimeVarying()
+
+
 def transform_might_vary(prim: Usd.Prim) -> bool:
     """True when the local-to-world transform of ``prim`` (its own or an ancestor's) may change over time."""
     while prim and not prim.IsPseudoRoot():
@@ -196,6 +201,7 @@ class StageReader:
         prototype_meshes: dict[str, Mesh] = {}  # read once, shared by every instance
         for index, instancer in enumerate(self._instancers):
             moving = _instances_might_vary(instancer)
+            masked = _mask_might_vary(instancer)
             for instance, prim, relative in self._point_instances(instancer):
                 self._placed.append((index, instance, relative))
                 key = str(prim.GetPath())
@@ -206,6 +212,7 @@ class StageReader:
                     prototype_meshes[key].animated_visibility = visibility_might_vary(prim)
                 mesh = dataclasses.replace(prototype_meshes[key], point_instance=(str(instancer.GetPath()), instance))
                 mesh.animated_transform = mesh.animated_transform or moving
+                mesh.animated_visibility = mesh.animated_visibility or masked
                 meshes.append(mesh)
         from warp_ao.usd.lights import LightReader, read_albedo
 
@@ -258,7 +265,8 @@ class StageReader:
 
     def _point_instances(self, instancer: UsdGeom.PointInstancer) -> list[tuple[int, Usd.Prim, np.ndarray]]:
         """``(instance, prototype mesh prim, mesh-to-prototype-root transform)`` for every mesh of every instance that
-        the instancer shows at the earliest time (its mask applied; hidden instances stay out for the whole bake)."""
+        the instancer may show: its mask at the earliest time applied, unless ``invisibleIds`` has time samples (then
+        every instance, hidden frame by frame: :meth:`_masks`)."""
         time = Usd.TimeCode.EarliestTime()
         cache = UsdGeom.XformCache(time)
         prototypes = []
@@ -277,7 +285,7 @@ class StageReader:
             prototypes.append(found)
         proto_indices = np.asarray(instancer.GetProtoIndicesAttr().Get(time) or [], dtype=np.int64)
         self._instance_counts.append(len(proto_indices))
-        mask = instancer.ComputeMaskAtTime(time)
+        mask = [] if _mask_might_vary(instancer) else instancer.ComputeMaskAtTime(time)
         placed = []
         for instance, proto in enumerate(proto_indices):
             if (len(mask) and not mask[instance]) or not 0 <= proto < len(prototypes):
@@ -377,7 +385,12 @@ class StageReader:
         pose.skinning_transforms = transforms
         pose.skeleton_to_world = skeleton_to_world
         placements = self._instance_placements(code, cache)
+        # Per instancer, this frame's mask where invisibleIds has time samples (the others were applied once).
+        masks = [
+            instancer.ComputeMaskAtTime(code) if _mask_might_vary(instancer) else None for instancer in self._instancers
+        ]
         for k, mesh in enumerate(self.scene.meshes):
+            masked = False
             if k < len(self._prims):
                 prim = self._prims[k]
                 # Skinned points are in skeleton space, but a mesh bound for blend shapes only stays in mesh space.
@@ -386,10 +399,12 @@ class StageReader:
                 instancer, instance, to_root = self._placed[k - len(self._prims)]
                 prim = self.stage.GetPrimAtPath(mesh.path)
                 matrix = to_root @ placements[instancer][instance]
+                mask = masks[instancer]
+                masked = mask is not None and len(mask) > 0 and not mask[instance]
             if not np.isfinite(matrix).all():
                 raise InputError(f"mesh {mesh.path} has NaN or inf in its transform at time {time:g}")
             pose.mesh_to_world.append(matrix)
-            pose.hidden.append(hide and mesh.animated_visibility and _is_hidden(prim, code))
+            pose.hidden.append(hide and mesh.animated_visibility and (masked or _is_hidden(prim, code)))
             if mesh.skin is not None:
                 pose.points.append(None)
                 pose.blend_shape_weights.append(weights.get(mesh.path))

@@ -208,6 +208,9 @@ def test_point_instancer_instances_occlude(pillars, tmp_path, capsys):
     assert main(["preview", str(out), "-o", str(tmp_path / "frame.png")]) == 0, "the preview draws the instances"
     assert main(["info", str(src)]) == 0
     listed = capsys.readouterr().out
+    assert main(["bake", str(src), "-o", str(tmp_path / "x.usda"), "--mesh", "/World/Pillars/Prototypes"]) == 1
+    err = capsys.readouterr().err
+    assert "is inside PointInstancer /World/Pillars, whose instances occlude but cannot be baked" in err
     assert "PointInstancer /World/Pillars: 3 instances of 1 prototype meshes, 78 points, static" in listed
     assert "(the first of 3 instances; buried 0.0-0.0%)" in listed, "one hygiene line for the instances"
 

@@ -257,6 +257,13 @@ class StageReader:
             path = Sdf.Path(text)
             below = [p for p in all_paths if Sdf.Path(p).HasPrefix(path)]
             if not below:
+                prim = self.stage.GetPrimAtPath(path)
+                while prim and not prim.IsPseudoRoot() and not prim.IsA(UsdGeom.PointInstancer):
+                    prim = prim.GetParent()
+                if prim and prim.IsA(UsdGeom.PointInstancer):
+                    raise InputError(
+                        f"{text} is inside PointInstancer {prim.GetPath()}, whose instances occlude but cannot be baked"
+                    )
                 raise InputError(f"no visible mesh at or below {text}")
             if not bakeable.intersection(below):
                 raise inside_instances(below, f"at or below {text}")

@@ -153,6 +153,12 @@ def test_a_cube_floor_matches_the_same_box_as_a_mesh(tmp_path):
     assert values[0].min() < 0.5, "the floor shadows the ball's underside"
 
 
+def test_naming_an_implicit_surface_says_it_has_no_vertices(tmp_path, capsys):
+    src = sphere_over_ground(tmp_path / "s.usda", [1.0])
+    assert main(["bake", str(src), "-o", str(tmp_path / "ao.usda"), "--mesh", "/World/Ball"]) == 1
+    assert "/World/Ball is an implicit Sphere: it occludes, but has no vertices to bake" in capsys.readouterr().err
+
+
 def test_a_bad_radius_is_one_line(tmp_path, capsys):
     src = sphere_over_ground(tmp_path / "s.usda", [1.0], radius=-0.5)
     out = tmp_path / "ao.usda"

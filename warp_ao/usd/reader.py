@@ -258,6 +258,9 @@ class StageReader:
             below = [p for p in all_paths if Sdf.Path(p).HasPrefix(path)]
             if not below:
                 prim = self.stage.GetPrimAtPath(path)
+                if prim and implicit_type(prim):
+                    kind = prim.GetTypeName()
+                    raise InputError(f"{text} is an implicit {kind}: it occludes, but has no vertices to bake")
                 while prim and not prim.IsPseudoRoot() and not prim.IsA(UsdGeom.PointInstancer):
                     prim = prim.GetParent()
                 if prim and prim.IsA(UsdGeom.PointInstancer):

@@ -235,36 +235,32 @@ def test_point_instancer_follows_its_animation(tmp_path):
     np.testing.assert_array_equal(ground[1.0], baked(flat_out)["/World/Ground"][-1.0])
 
 
-def test_a_hidden_point_instancer_occludes_nothing(pillars, tmp_path):
-    """A PointInstancer hidden on a frame (its own animated visibility) leaves the ground as open as no pillars."""
-    _, flat = pillars
-    src = write_pillars(tmp_path / "instancer.usda", point_instancer=True)
-    stage = Usd.Stage.Open(str(src))
-    stage.SetEndTimeCode(2)
-    visibility = UsdGeom.Imageable(stage.GetPrimAtPath("/World/Pillars")).GetVisibilityAttr()
-    visibility.Set(UsdGeom.Tokens.inherited, 1)
-    visibility.Set(UsdGeom.Tokens.invisible, 2)
-    stage.Save()
-    stage = None
-    out = tmp_path / "ao.usdc"
-    warp_ao.bake(src, out, workers=1)
-    ground = baked(out)["/World/Ground"]
-    np.testing.assert_allclose(ground[1.0], flat["/World/Ground"][-1.0], atol=1e-6)
-    np.testing.assert_allclose(ground[2.0], 1.0, atol=1e-5, err_msg="no pillars: an open plane")
+def hide_the_instancer(instancer):
+    """Its own visibility: hidden on frame 2 only."""
+    visibility = UsdGeom.Imageable(instancer).GetVisibilityAttr()
+    for t, value in [(1, UsdGeom.Tokens.inherited), (2, UsdGeom.Tokens.invisible), (3, UsdGeom.Tokens.inherited)]:
+        visibility.Set(value, t)
 
 
-def test_point_instancer_invisible_ids_follow_the_frames(pillars, tmp_path):
-    """Time-sampled ``invisibleIds`` hide instances frame by frame: hiding all three leaves an open ground, and the
-    frame that hides none shadows as the boxes placed by hand."""
-    _, flat = pillars
-    src = write_pillars(tmp_path / "instancer.usda", point_instancer=True)
-    stage = Usd.Stage.Open(str(src))
-    stage.SetEndTimeCode(3)
-    instancer = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Pillars"))
+def hide_by_invisible_ids(instancer):
+    """Time-sampled ``invisibleIds``: none hidden, then all three, then one."""
     instancer.CreateIdsAttr([10, 11, 12])
     invisible = instancer.CreateInvisibleIdsAttr()
     for t, ids in [(1, []), (2, [10, 11, 12]), (3, [11])]:
         invisible.Set(ids, t)
+
+
+@pytest.mark.parametrize(
+    "hide, third_frame", [(hide_the_instancer, "all shown"), (hide_by_invisible_ids, "one hidden")]
+)
+def test_hidden_point_instances_occlude_nothing(pillars, tmp_path, hide, third_frame):
+    """Instances hidden on a frame, by the instancer's visibility or by ``invisibleIds``, leave the ground as open
+    as no pillars; shown, they shadow it as the boxes placed by hand."""
+    _, flat = pillars
+    src = write_pillars(tmp_path / "instancer.usda", point_instancer=True)
+    stage = Usd.Stage.Open(str(src))
+    stage.SetEndTimeCode(3)
+    hide(UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Pillars")))
     stage.Save()
     stage = None
     out = tmp_path / "ao.usdc"
@@ -272,4 +268,7 @@ def test_point_instancer_invisible_ids_follow_the_frames(pillars, tmp_path):
     ground = baked(out)["/World/Ground"]
     np.testing.assert_allclose(ground[1.0], flat["/World/Ground"][-1.0], atol=1e-6)
     np.testing.assert_allclose(ground[2.0], 1.0, atol=1e-5, err_msg="every instance hidden: an open plane")
-    assert ground[1.0].mean() < ground[3.0].mean() < ground[2.0].mean(), "one of three hidden: in between"
+    if third_frame == "all shown":
+        np.testing.assert_allclose(ground[3.0], ground[1.0], atol=1e-6)
+    else:
+        assert ground[1.0].mean() < ground[3.0].mean() < ground[2.0].mean(), "one of three hidden: in between"

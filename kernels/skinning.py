@@ -17,8 +17,9 @@ matrices transposed to Warp's column convention. Per-joint data are combined on 
 frame (``geomBind @ skinning @ skelToWorld`` for linear blend skinning), so the kernels only do float32 sums.
 
 Main entry points: :class:`SkinningData` (static arrays of one mesh, uploaded once; ``skin()`` per frame),
-:func:`skin_points` (one-shot convenience), :func:`transform_points` (rigid 4x4 transform of points),
-:func:`dual_quaternion_joints` and :func:`linear_blend_joint_matrices` (host-side per-joint preparation).
+:func:`skin_points` (one-shot convenience), :func:`transform_mesh_points` (a rigid 4x4 per mesh, many meshes in
+one launch; :func:`transform_points` for one), :func:`dual_quaternion_joints` and
+:func:`linear_blend_joint_matrices` (host-side per-joint preparation).
 """
 
 from __future__ import annotations
@@ -67,17 +68,6 @@ def quat_rotate_xyzw(q: wp.vec4, v: wp.vec3):
     u = wp.vec3(q[0], q[1], q[2])
     t = 2.0 * wp.cross(u, v)
     return v + q[3] * t + wp.cross(u, t)
-
-
-@wp.kernel
-def transform_points_kernel(
-    points: wp.array(dtype=wp.vec3),
-    matrix: wp.mat44,
-    out: wp.array(dtype=wp.vec3),
-):
-    """``out[i] = points[i]`` transformed by the affine ``matrix`` (column convention)."""
-    i = wp.tid()
-    out[i] = wp.transform_point(matrix, points[i])
 
 
 @wp.kernel
@@ -387,7 +377,7 @@ def _output_array(out, count: int, device) -> wp.array:
 
 
 def transform_points(points, matrix, *, out=None, device="cpu") -> wp.array:
-    """Transform points by one affine 4x4 (transform-animated and time-sampled meshes).
+    """Transform points by one affine 4x4: :func:`transform_mesh_points` for a single mesh.
 
     Args:
         points: Points, shape [point_count, 3] (numpy, float32) or a ``wp.array(dtype=wp.vec3)`` on ``device``.
@@ -399,12 +389,13 @@ def transform_points(points, matrix, *, out=None, device="cpu") -> wp.array:
         Transformed points, ``wp.array(dtype=wp.vec3)``, shape [point_count].
     """
     pts = _points_array(points, device)
-    m = _as_matrices(matrix, "matrix", 1)[0]
-    dst = _output_array(out, pts.shape[0], device)
-    if pts.shape[0]:
-        wp.launch(
-            transform_points_kernel, dim=pts.shape[0], inputs=[pts, _to_warp_mat44(m)], outputs=[dst], device=device
-        )
+    m = _as_matrices(matrix, "matrix", 1)
+    count = pts.shape[0]
+    dst = _output_array(out, count, device)
+    with wp.ScopedDevice(device):
+        point_mesh = wp.zeros(count, dtype=wp.int32)
+        point_target = wp.array(np.arange(count, dtype=np.int32), dtype=wp.int32)
+    transform_mesh_points(pts, point_mesh, point_target, m, out=dst, device=device)
     return dst
 
 
@@ -422,7 +413,7 @@ def transform_mesh_points(points, point_mesh, point_target, matrices, *, out, de
     m = _as_matrices(matrices, "matrices")
     if not points.shape[0]:
         return
-    # The same float32 column-convention matrices as transform_points' (the values are the same to the bit).
+    # Float32 in Warp's column convention, as _to_warp_mat44 gives one matrix.
     columns = np.ascontiguousarray(np.transpose(m, (0, 2, 1)).astype(np.float32))
     wp.launch(
         transform_mesh_points_kernel,

@@ -250,6 +250,28 @@ def test_transform_points_and_reused_output():
     _assert_world_close(out.numpy(), _apply(points, m), _size(points), "transform_points")
 
 
+def test_transform_mesh_points_gives_each_mesh_its_own_matrix():
+    """Three meshes' points, each by its own affine matrix, land where their targets say (here in reverse order)."""
+    rng = np.random.default_rng(6)
+    counts = [7, 1, 12]
+    points = rng.normal(size=(sum(counts), 3)).astype(np.float32)
+    matrices = np.tile(np.eye(4), (3, 1, 1))
+    for m in matrices:
+        m[:3, :3] = _random_rotation(rng) * rng.uniform(0.5, 2.0)
+        m[3, :3] = rng.normal(size=3) * 10.0
+    mesh = np.repeat(np.arange(3), counts).astype(np.int32)
+    target = np.arange(len(points))[::-1].astype(np.int32)
+    out = wp.zeros(len(points), dtype=wp.vec3)
+    skinning.transform_mesh_points(
+        wp.array(points, dtype=wp.vec3), wp.array(mesh, dtype=wp.int32), wp.array(target, dtype=wp.int32), matrices,
+        out=out,
+    )  # fmt: skip
+    expected = np.empty_like(points, dtype=np.float64)
+    for k in range(3):
+        expected[target[mesh == k]] = _apply(points[mesh == k], matrices[k])
+    _assert_world_close(out.numpy(), expected, _size(points), "transform_mesh_points")
+
+
 @pytest.mark.parametrize("method", skinning.SKINNING_METHODS)
 def test_replayed_skinning_launch_sees_each_frame(method):
     """A SkinningData packs its launch on the first frame and replays it while the arrays are the same (a baker's

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from pxr import Usd, UsdGeom
 
-from warp_ao.scenes.primitives import MeshArrays, box, grid_plane, revolve
+from warp_ao.scenes.primitives import MeshArrays, box, grid_plane, revolve, uv_sphere
 
 IMPLICIT_TYPES = ("Sphere", "Cube", "Cylinder", "Cone", "Capsule", "Plane")
 """Schema type names read as occluders."""
@@ -24,6 +24,16 @@ CUBE_SUBDIVISIONS = 6
 
 PLANE_SUBDIVISIONS = 8
 """Quads along each side of a plane."""
+
+_SIZES = {
+    "Sphere": ("radius",),
+    "Cube": ("size",),
+    "Cylinder": ("radius", "height"),
+    "Cone": ("radius", "height"),
+    "Capsule": ("radius", "height"),
+    "Plane": ("width", "length"),
+}
+"""The attributes that size each type (the round ones and the plane also have an ``axis``)."""
 
 # Proper rotations (determinant +1, so outward windings stay outward) from the generators' +Y axis to each axis,
 # as row-vector matrices (p @ R).
@@ -67,8 +77,8 @@ def tessellate(prim: Usd.Prim, time=None) -> MeshArrays:
     face_vertex_indices)`` with outward windings (float32 points [P, 3], int32 counts and indices).
 
     Raises:
-        InputError: A size or radius that is not finite and positive (a Plane's may be zero only if the other is
-            not), or an unknown axis.
+        InputError: A size or radius that is not finite and positive (a Capsule's height may be 0), or an unknown
+            axis.
     """
     from warp_ao.scene import InputError
 
@@ -76,17 +86,9 @@ def tessellate(prim: Usd.Prim, time=None) -> MeshArrays:
     kind = implicit_type(prim)
     path = prim.GetPath()
     try:
-        sizes = {
-            "Sphere": ("radius",),
-            "Cube": ("size",),
-            "Cylinder": ("radius", "height"),
-            "Cone": ("radius", "height"),
-            "Capsule": ("radius", "height"),
-            "Plane": ("width", "length"),
-        }[kind]
-        values = {name: float(_value(prim, name, time)) for name in sizes}
+        values = {name: float(_value(prim, name, time)) for name in _SIZES[kind]}
         axis = str(_value(prim, "axis", time)) if kind not in ("Sphere", "Cube") else "Y"
-    except (KeyError, ValueError) as error:
+    except ValueError as error:
         raise InputError(f"{kind} {path} has no {error}") from None
     if axis not in _FROM_Y:
         raise InputError(f"{kind} {path} has axis {axis!r}; expected X, Y or Z")
@@ -99,9 +101,7 @@ def tessellate(prim: Usd.Prim, time=None) -> MeshArrays:
         raise InputError(f"{kind} {path} has {bad[0]} {values[bad[0]]:g}; it must be finite and positive")
     n = SEGMENTS
     if kind == "Sphere":
-        r = values["radius"]
-        theta = np.pi * np.arange(1, n // 2) / (n // 2)
-        return revolve(-r * np.cos(theta), r * np.sin(theta), n, bottom=-r, top=r)
+        return uv_sphere(values["radius"], segments=n, rings=n // 2)
     if kind == "Cube":
         return box(values["size"], subdivisions=CUBE_SUBDIVISIONS)
     if kind == "Plane":

@@ -194,20 +194,23 @@ class StageReader:
             meshes.append(self._read_implicit(prim))
             meshes[-1].animated_visibility = visibility_might_vary(prim)
         self._prims = prims + implicits
-        # Each PointInstancer instance of a prototype mesh: (instancer, instance, mesh-to-instance transform).
+        # Each PointInstancer instance of a prototype mesh: (instancer, instance, mesh-to-instance transform,
+        # prototype mesh prim).
         self._instancers = [UsdGeom.PointInstancer(prim) for prim in instancers]
         self._instance_counts = []
-        self._placed: list[tuple[int, int, np.ndarray]] = []
+        self._placed: list[tuple[int, int, np.ndarray, Usd.Prim]] = []
         prototype_meshes: dict[str, Mesh] = {}  # read once, shared by every instance
         for index, instancer in enumerate(self._instancers):
             moving = _instances_might_vary(instancer)
             masked = _mask_might_vary(instancer)
             for instance, prim, relative in self._point_instances(instancer):
-                self._placed.append((index, instance, relative))
+                self._placed.append((index, instance, relative, prim))
                 key = str(prim.GetPath())
                 if key not in prototype_meshes:
-                    read = self._read_implicit if implicit_type(prim) else self._read_mesh
-                    prototype_meshes[key] = read(prim, False, skinned=False)
+                    if implicit_type(prim):
+                        prototype_meshes[key] = self._read_implicit(prim)
+                    else:
+                        prototype_meshes[key] = self._read_mesh(prim, False, skinned=False)
                     # (The prototype lies below the instancer: its visibility includes the instancer's.)
                     prototype_meshes[key].animated_visibility = visibility_might_vary(prim)
                 mesh = dataclasses.replace(prototype_meshes[key], point_instance=(str(instancer.GetPath()), instance))
@@ -276,7 +279,7 @@ class StageReader:
     def _point_instances(self, instancer: UsdGeom.PointInstancer) -> list[tuple[int, Usd.Prim, np.ndarray]]:
         """``(instance, prototype mesh prim, mesh-to-prototype-root transform)`` for every mesh of every instance that
         the instancer may show: its mask at the earliest time applied, unless ``invisibleIds`` has time samples (then
-        every instance, hidden frame by frame: :meth:`_masks`)."""
+        every instance, hidden frame by frame in :meth:`pose`)."""
         time = Usd.TimeCode.EarliestTime()
         cache = UsdGeom.XformCache(time)
         prototypes = []
@@ -304,7 +307,7 @@ class StageReader:
         return placed
 
     @staticmethod
-    def _read_implicit(prim: Usd.Prim, target: bool = False, *, skinned: bool = False) -> Mesh:
+    def _read_implicit(prim: Usd.Prim) -> Mesh:
         points, counts, indices = tessellate(prim)
         return Mesh(
             path=str(prim.GetPath()),
@@ -399,6 +402,14 @@ class StageReader:
         masks = [
             instancer.ComputeMaskAtTime(code) if _mask_might_vary(instancer) else None for instancer in self._instancers
         ]
+        hidden: dict[str, bool] = {}  # a prototype's visibility, once for all its instances
+
+        def is_hidden(prim: Usd.Prim) -> bool:
+            key = str(prim.GetPath())
+            if key not in hidden:
+                hidden[key] = _is_hidden(prim, code)
+            return hidden[key]
+
         for k, mesh in enumerate(self.scene.meshes):
             masked = False
             if k < len(self._prims):
@@ -406,15 +417,14 @@ class StageReader:
                 # Skinned points are in skeleton space, but a mesh bound for blend shapes only stays in mesh space.
                 matrix = _matrix(cache.GetLocalToWorldTransform(prim))
             else:
-                instancer, instance, to_root = self._placed[k - len(self._prims)]
-                prim = self.stage.GetPrimAtPath(mesh.path)
+                instancer, instance, to_root, prim = self._placed[k - len(self._prims)]
                 matrix = to_root @ placements[instancer][instance]
                 mask = masks[instancer]
                 masked = mask is not None and len(mask) > 0 and not mask[instance]
             if not np.isfinite(matrix).all():
                 raise InputError(f"mesh {mesh.path} has NaN or inf in its transform at time {time:g}")
             pose.mesh_to_world.append(matrix)
-            pose.hidden.append(hide and mesh.animated_visibility and (masked or _is_hidden(prim, code)))
+            pose.hidden.append(hide and mesh.animated_visibility and (masked or is_hidden(prim)))
             if mesh.skin is not None:
                 pose.points.append(None)
                 pose.blend_shape_weights.append(weights.get(mesh.path))

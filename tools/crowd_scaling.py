@@ -202,12 +202,18 @@ def sampled(args) -> int:
     for ax in (ax_t, ax_v):
         ax.set_xlabel("elements (vertices), log scale")
         ax.set_ylim(bottom=0)
+    save_chart(fig, (ax_t, ax_v), args.out, "crowd_sampled")
+    return 0
+
+
+def save_chart(fig, axes, out: Path, stem: str) -> None:
+    """Grid and legend on every axis, then ``out/stem.png`` beside the ``out/stem.csv`` already written."""
+    for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    fig.savefig(args.out / "crowd_sampled.png", dpi=120)
-    print(f"wrote {args.out / 'crowd_sampled.png'} and {args.out / 'crowd_sampled.csv'}")
-    return 0
+    fig.savefig(out / f"{stem}.png", dpi=120)
+    print(f"wrote {out / (stem + '.png')} and {out / (stem + '.csv')}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -293,19 +299,13 @@ def main(argv: list[str] | None = None) -> int:
     ax_t.set_xlabel("elements (vertices)")
     ax_t.set_ylabel("seconds per frame")
     ax_t.set_title(f"Crowd bake: s/frame, fit n^{k:.2f} ({args.workers} worker{'s' if args.workers > 1 else ''})")
-    ax_t.grid(True, which="both", alpha=0.3)
-    ax_t.legend()
     ax_m.loglog(n, [r["peak_rss_mb"] for r in rows], "o-", color="C1", label="baking process")
     if args.workers > 1:
         ax_m.loglog(n, [r["worker_peak_rss_mb"] for r in rows], "s--", color="C2", label="largest worker")
     ax_m.set_xlabel("elements (vertices)")
     ax_m.set_ylabel("peak RSS (MB)")
     ax_m.set_title(f"Peak memory ({args.frames} frames)")
-    ax_m.grid(True, which="both", alpha=0.3)
-    ax_m.legend()
-    fig.tight_layout()
-    fig.savefig(args.out / "crowd_scaling.png", dpi=120)
-    print(f"wrote {args.out / 'crowd_scaling.png'} and {args.out / 'crowd_scaling.csv'}")
+    save_chart(fig, (ax_t, ax_m), args.out, "crowd_scaling")
     return 0
 
 

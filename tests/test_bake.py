@@ -1,6 +1,7 @@
 """End to end: the CLI and API bake real stages; the output layer follows the conventions; bad input fails cleanly."""
 
 import hashlib
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -390,3 +391,18 @@ def test_elevation_step_must_be_positive(tmp_path, capsys, value):
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith("warp-ao bake: error: argument --elevation-step:"), err
     assert not (tmp_path / "out.usdc").exists()
+
+
+@pytest.mark.parametrize("command", ["bake", "stitch", "info", "compare", "preview", "report", "demo"])
+def test_help_shows_each_default_once(capsys, command):
+    """Every option's help names its default at most once, and never a bare None or False."""
+    with pytest.raises(SystemExit) as stop:
+        main([command, "--help"])
+    assert stop.value.code == 0
+    out = capsys.readouterr().out
+    text = " ".join(out.split())  # argparse wraps at the terminal width
+    assert "(default: None)" not in text and "(default: False)" not in text
+    for option in re.split(r"\n(?=  \S)", out):  # one block per option or positional
+        assert option.count("(default:") <= 1, option
+    if command == "bake":
+        assert "(default: stage range)" in text and "(default: 24)" in text

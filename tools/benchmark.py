@@ -21,6 +21,7 @@ from pathlib import Path
 import warp as wp
 
 import warp_ao
+from warp_ao.cli import HelpFormatter
 from warp_ao.parallel import default_workers
 from warp_ao.scenes.demo import write_demo
 
@@ -32,7 +33,7 @@ def run(input_path: Path, output_path: Path, *, workers: int, method: str, sampl
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--detail", type=float, default=2.6, help="demo tessellation scale (2.6 is about 35k vertices)")
     parser.add_argument("--frames", type=int, default=24, help="frames to bake")
     parser.add_argument("--method", default="disk", choices=("disk", "raytrace"))

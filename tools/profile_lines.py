@@ -33,6 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from warp_ao.cli import HelpFormatter
+
 REPO = Path(__file__).resolve().parents[1]
 SOURCE = REPO / "kernels" / "occlusion.py"
 LINE_TABLES = {"cpu_compiler_flags": "-debug-info-kind=line-tables-only -dwarf-version=4", "lineinfo": True}
@@ -159,7 +161,7 @@ def report(samples: collections.Counter, obj: str, top: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--input", type=Path, help="USD file to profile (default: the generated demo)")
     parser.add_argument("--stage", choices=("occlusion", "update"), default="occlusion", help="what to loop over")
     parser.add_argument("--seconds", type=float, default=10.0, help="how long to loop under perf")

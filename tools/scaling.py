@@ -19,6 +19,7 @@ import time
 import numpy as np
 import warp as wp
 
+from warp_ao.cli import HelpFormatter
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
 from warp_ao.parallel import default_workers
 from warp_ao.scene import triangulate
@@ -58,7 +59,7 @@ def measure(segments: int, *, workers: int, repeats: int, settings: DiskSettings
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--max-elements", type=int, default=1_000_000, help="largest scene to time")
     parser.add_argument("--workers", type=int, default=default_workers(), help="threads per pass")
     parser.add_argument("--repeats", type=int, default=3, help="timed repetitions per size (median)")

@@ -53,6 +53,21 @@ def _unit_interval(text: str) -> float:
     return value
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows an option's default in its help unless the help states it already or there is none to show.
+
+    A description keeps its own line breaks (the tools' module docstrings hold example commands).
+    argparse's own formatter appends ``(default: None)`` to options without a default and ``(default: False)`` to
+    flags, and a second default to help that names its own ("stage range", "all").
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "(default" in text or action.default is None or action.default is False:
+            return text
+        return super()._get_help_string(action)
+
+
 _refine = _at_least(1.0, "bounding radii")
 
 _elevation_step = _at_least(0.0, "sine of elevation per ray, or 'inf'", strict=True)
@@ -70,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = HelpFormatter
 
     bake = commands.add_parser(
         "bake", help="bake ao, bent normals and, with UsdLux lights, irradiance", formatter_class=fmt

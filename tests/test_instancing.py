@@ -235,6 +235,60 @@ def test_point_instancer_follows_its_animation(tmp_path):
     np.testing.assert_array_equal(ground[1.0], baked(flat_out)["/World/Ground"][-1.0])
 
 
+def write_nested_pillars(path, *, cycle: bool = False):
+    """The three pillars of :func:`write_pillars` as instances of PointInstancers nested in the prototypes of an
+    outer one: its instance 0 (at x = 0.5) holds an instancer of two pillars (at x = 0 and x = -1 in it), its instance
+    1 one pillar (at z = 0.5). With ``cycle``, the pair's instancer also instances its own group."""
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(1)
+    UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(2.0, 12))
+    pillar = primitives.box((0.25, 1.5, 0.25), (0.0, 0.75, 0.0), subdivisions=2)
+    outer = UsdGeom.PointInstancer.Define(stage, "/World/Rows")
+    groups = []
+    for name, positions in [("Pair", [(0.0, 0.0, 0.0), (-1.0, 0.0, 0.0)]), ("Single", [(0.0, 0.0, 0.5)])]:
+        group = f"/World/Rows/Prototypes/{name}"
+        UsdGeom.Xform.Define(stage, group)
+        inner = UsdGeom.PointInstancer.Define(stage, f"{group}/Pillars")
+        UsdGeom.Xform.Define(stage, f"{group}/Pillars/Prototypes/Pillar")
+        primitives.define_mesh(stage, f"{group}/Pillars/Prototypes/Pillar/Geom", *pillar)
+        looped = cycle and name == "Pair"
+        inner.CreatePrototypesRel().SetTargets([f"{group}/Pillars/Prototypes/Pillar"] + ([group] if looped else []))
+        inner.CreateProtoIndicesAttr([0] * len(positions) + ([1] if looped else []))
+        inner.CreatePositionsAttr([Gf.Vec3f(*p) for p in positions] + ([Gf.Vec3f(0.0, 2.0, 0.0)] if looped else []))
+        groups.append(group)
+    outer.CreatePrototypesRel().SetTargets(groups)
+    outer.CreateProtoIndicesAttr([0, 1])
+    outer.CreatePositionsAttr([Gf.Vec3f(0.5, 0.0, 0.0), Gf.Vec3f(0.0)])
+    stage.GetRootLayer().Save()
+    return path
+
+
+def test_nested_point_instancers_are_expanded(pillars, tmp_path, capsys):
+    """Instancers inside an instancer's prototypes place their instances through both levels: the ground is shadowed
+    as by the boxes placed by hand, to the bit; a prototype that instances itself is a one-line error."""
+    _, flat = pillars
+    src = write_nested_pillars(tmp_path / "nested.usda")
+    out = tmp_path / "ao.usda"
+    summary = warp_ao.bake(src, out, workers=1)
+    assert summary.element_count == sum(len(v[-1.0]) for v in flat.values())
+    assert_same(baked(out), flat, ["/World/Ground"])
+    assert main(["info", str(src)]) == 0
+    listed = capsys.readouterr().out
+    assert "PointInstancer /World/Rows: 2 instances of 2 prototype meshes, 78 points, static" in listed, listed
+    looped = write_nested_pillars(tmp_path / "cycle.usda", cycle=True)
+    assert main(["bake", str(looped), "-o", str(tmp_path / "x.usda")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(
+        "PointInstancer /World/Rows/Prototypes/Pair/Pillars is nested inside its own prototypes: "
+        "/World/Rows -> /World/Rows/Prototypes/Pair/Pillars -> /World/Rows/Prototypes/Pair/Pillars"
+    ), err
+    assert not (tmp_path / "x.usda").exists()
+
+
 def hide_the_instancer(instancer):
     """Its own visibility: hidden on frame 2 only."""
     visibility = UsdGeom.Imageable(instancer).GetVisibilityAttr()
@@ -272,3 +326,28 @@ def test_hidden_point_instances_occlude_nothing(pillars, tmp_path, hide, third_f
         np.testing.assert_allclose(ground[3.0], ground[1.0], atol=1e-6)
     else:
         assert ground[1.0].mean() < ground[3.0].mean() < ground[2.0].mean(), "one of three hidden: in between"
+
+
+def test_nested_point_instancers_follow_their_animation(pillars, tmp_path):
+    """A nested instancer's time-sampled positions and ``invisibleIds`` move and hide its instances frame by frame:
+    frame 1 is the boxes placed by hand, the pair lifted off the ground on frame 2 opens it, and the single pillar
+    hidden as well on frame 3 opens it further."""
+    _, flat = pillars
+    src = write_nested_pillars(tmp_path / "nested.usda")
+    stage = Usd.Stage.Open(str(src))
+    stage.SetEndTimeCode(3)
+    pair = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Rows/Prototypes/Pair/Pillars"))
+    for t, lift in [(1, 0.0), (2, 0.5), (3, 0.5)]:
+        pair.GetPositionsAttr().Set([Gf.Vec3f(0.0, lift, 0.0), Gf.Vec3f(-1.0, lift, 0.0)], t)
+    single = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Rows/Prototypes/Single/Pillars"))
+    single.CreateIdsAttr([7])
+    for t, ids in [(1, []), (2, []), (3, [7])]:
+        single.CreateInvisibleIdsAttr().Set(ids, t)
+    stage.Save()
+    stage = None
+    out = tmp_path / "ao.usdc"
+    warp_ao.bake(src, out, workers=1)
+    ground = baked(out)["/World/Ground"]
+    np.testing.assert_array_equal(ground[1.0], flat["/World/Ground"][-1.0])
+    means = [float(ground[t].mean()) for t in (1.0, 2.0, 3.0)]
+    assert means[0] < means[1] < means[2] < 1.0, means

@@ -2,8 +2,8 @@
 
 Every visible ``UsdGeom.Mesh`` (purpose default or render) takes part: skinned through UsdSkel, animated by
 transforms or time-sampled points, or static. Meshes inside native instances take part too (baked only when
-de-instanced), as do each PointInstancer instance of a prototype mesh and the implicit surfaces
-(:mod:`warp_ao.usd.implicit`), which only occlude. Everything that leaves this module is plain numpy.
+de-instanced), as do each PointInstancer instance of a prototype mesh (instancers nested in prototypes expanded) and
+the implicit surfaces (:mod:`warp_ao.usd.implicit`), which only occlude. Everything that leaves this module is plain numpy.
 """
 
 from __future__ import annotations
@@ -194,29 +194,34 @@ class StageReader:
             meshes.append(self._read_implicit(prim))
             meshes[-1].animated_visibility = visibility_might_vary(prim)
         self._prims = prims + implicits
-        # Each PointInstancer instance of a prototype mesh: (instancer, instance, mesh-to-instance transform,
-        # prototype mesh prim).
-        self._instancers = [UsdGeom.PointInstancer(prim) for prim in instancers]
-        self._instance_counts = []
-        self._placed: list[tuple[int, int, np.ndarray, Usd.Prim]] = []
+        # Each PointInstancer instance of a prototype mesh: (levels, mesh-to-prototype-root transform, prototype mesh
+        # prim), where levels are the (instancer, instance) pairs that place it, the innermost first: a mesh of a
+        # prototype that holds a PointInstancer of its own sits in an instance of that one, inside the outer one's.
+        self._instancers: list[UsdGeom.PointInstancer] = []
+        self._instancer_parents: list[tuple[int, np.ndarray] | None] = []  # nested: (outer, to its prototype root)
+        self._instance_counts: list[int] = []
+        self._placed: list[tuple[tuple[tuple[int, int], ...], np.ndarray, Usd.Prim]] = []
+        for prim in instancers:
+            self._placed.extend(self._point_instances(UsdGeom.PointInstancer(prim)))
+        moving = [_instances_might_vary(instancer) for instancer in self._instancers]
+        masked = [_mask_might_vary(instancer) for instancer in self._instancers]
         prototype_meshes: dict[str, Mesh] = {}  # read once, shared by every instance
-        for index, instancer in enumerate(self._instancers):
-            moving = _instances_might_vary(instancer)
-            masked = _mask_might_vary(instancer)
-            for instance, prim, relative in self._point_instances(instancer):
-                self._placed.append((index, instance, relative, prim))
-                key = str(prim.GetPath())
-                if key not in prototype_meshes:
-                    if implicit_type(prim):
-                        prototype_meshes[key] = self._read_implicit(prim)
-                    else:
-                        prototype_meshes[key] = self._read_mesh(prim, False, skinned=False)
-                    # (The prototype lies below the instancer: its visibility includes the instancer's.)
-                    prototype_meshes[key].animated_visibility = visibility_might_vary(prim)
-                mesh = dataclasses.replace(prototype_meshes[key], point_instance=(str(instancer.GetPath()), instance))
-                mesh.animated_transform = mesh.animated_transform or moving
-                mesh.animated_visibility = mesh.animated_visibility or masked
-                meshes.append(mesh)
+        for levels, _, prim in self._placed:
+            key = str(prim.GetPath())
+            if key not in prototype_meshes:
+                if implicit_type(prim):
+                    prototype_meshes[key] = self._read_implicit(prim)
+                else:
+                    prototype_meshes[key] = self._read_mesh(prim, False, skinned=False)
+                # (The prototype lies below the instancer: its visibility includes the instancer's.)
+                prototype_meshes[key].animated_visibility = visibility_might_vary(prim)
+            outer, instance = levels[-1]
+            mesh = dataclasses.replace(
+                prototype_meshes[key], point_instance=(str(self._instancers[outer].GetPath()), instance)
+            )
+            mesh.animated_transform = mesh.animated_transform or any(moving[k] for k, _ in levels)
+            mesh.animated_visibility = mesh.animated_visibility or any(masked[k] for k, _ in levels)
+            meshes.append(mesh)
         from warp_ao.usd.lights import LightReader, read_albedo
 
         albedos = read_albedo(stage, [m.path for m in meshes], point_counts=[m.point_count for m in meshes])
@@ -276,10 +281,35 @@ class StageReader:
             targets.update(bakeable.intersection(below))
         return targets
 
-    def _point_instances(self, instancer: UsdGeom.PointInstancer) -> list[tuple[int, Usd.Prim, np.ndarray]]:
-        """``(instance, prototype mesh prim, mesh-to-prototype-root transform)`` for every mesh of every instance that
-        the instancer may show: its mask at the earliest time applied, unless ``invisibleIds`` has time samples (then
-        every instance, hidden frame by frame in :meth:`pose`)."""
+    def _point_instances(
+        self,
+        instancer: UsdGeom.PointInstancer,
+        parent: tuple[int, np.ndarray] | None = None,
+        outer_paths: tuple[str, ...] = (),
+    ) -> list[tuple[tuple[tuple[int, int], ...], np.ndarray, Usd.Prim]]:
+        """``(levels, mesh-to-prototype-root transform, prototype mesh prim)`` for every mesh of every instance that
+        the instancer may show, its nested instancers' instances expanded (``levels``: the ``(instancer, instance)``
+        pairs that place the mesh, the innermost first). The mask at the earliest time is applied, unless
+        ``invisibleIds`` has time samples (then every instance, hidden frame by frame in :meth:`pose`). Registers
+        the instancer, and each nested one, in ``self._instancers``.
+
+        Args:
+            instancer: The PointInstancer to expand.
+            parent: For a nested instancer, the outer instancer's index and this one's transform to the outer
+                prototype root (row vectors); None at the top.
+            outer_paths: The instancers this one is nested in, to refuse a prototype that instances itself.
+
+        Raises:
+            InputError: Instancers nested in a cycle.
+        """
+        path = str(instancer.GetPath())
+        if path in outer_paths:
+            chain = " -> ".join((*outer_paths, path))
+            raise InputError(f"PointInstancer {path} is nested inside its own prototypes: {chain}")
+        index = len(self._instancers)
+        self._instancers.append(instancer)
+        self._instancer_parents.append(parent)
+        self._instance_counts.append(0)  # set below, after the nested instancers have registered
         time = Usd.TimeCode.EarliestTime()
         cache = UsdGeom.XformCache(time)
         prototypes = []
@@ -288,22 +318,31 @@ class StageReader:
             found = []
             walk = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies())) if root else iter(())
             for prim in walk:
-                if prim.IsA(UsdGeom.PointInstancer):
-                    walk.PruneChildren()  # nested instancers are not expanded
-                elif (prim.IsA(UsdGeom.Mesh) or implicit_type(prim)) and _is_taking_part(prim):
-                    to_root = _matrix(cache.GetLocalToWorldTransform(prim)) @ np.linalg.inv(
-                        _matrix(cache.GetLocalToWorldTransform(root))
+                is_instancer = prim.IsA(UsdGeom.PointInstancer)
+                if not is_instancer and not (prim.IsA(UsdGeom.Mesh) or implicit_type(prim)):
+                    continue
+                if is_instancer:
+                    walk.PruneChildren()  # its prototypes are drawn only where it places them
+                if not _is_taking_part(prim):
+                    continue
+                to_root = _matrix(cache.GetLocalToWorldTransform(prim)) @ np.linalg.inv(
+                    _matrix(cache.GetLocalToWorldTransform(root))
+                )
+                if is_instancer:
+                    found.extend(
+                        self._point_instances(UsdGeom.PointInstancer(prim), (index, to_root), (*outer_paths, path))
                     )
-                    found.append((prim, to_root))
+                else:
+                    found.append(((), to_root, prim))
             prototypes.append(found)
         proto_indices = np.asarray(instancer.GetProtoIndicesAttr().Get(time) or [], dtype=np.int64)
-        self._instance_counts.append(len(proto_indices))
+        self._instance_counts[index] = len(proto_indices)
         mask = [] if _mask_might_vary(instancer) else instancer.ComputeMaskAtTime(time)
         placed = []
         for instance, proto in enumerate(proto_indices):
             if (len(mask) and not mask[instance]) or not 0 <= proto < len(prototypes):
                 continue
-            placed.extend((instance, prim, to_root) for prim, to_root in prototypes[proto])
+            placed.extend(((*levels, (index, instance)), to_root, prim) for levels, to_root, prim in prototypes[proto])
         return placed
 
     @staticmethod
@@ -361,9 +400,12 @@ class StageReader:
 
     def _instance_placements(self, code, cache) -> list[np.ndarray]:
         """Per PointInstancer, each instance's prototype-root-to-world transform at ``code``, shape
-        [instance_count, 4, 4] (row vectors: the instance transform, then the instancer's own)."""
+        [instance_count, 4, 4] (row vectors: the instance transform, then the instancer's own); for a nested
+        instancer, to its outer instancer's prototype root instead of the world."""
         placements = []
-        for instancer, count in zip(self._instancers, self._instance_counts, strict=True):
+        for instancer, count, parent in zip(
+            self._instancers, self._instance_counts, self._instancer_parents, strict=True
+        ):
             transforms = instancer.ComputeInstanceTransformsAtTime(
                 code, code, UsdGeom.PointInstancer.IncludeProtoXform, UsdGeom.PointInstancer.IgnoreMask
             )
@@ -373,7 +415,8 @@ class StageReader:
                     f"PointInstancer {instancer.GetPath()} has {len(transforms)} instances at time "
                     f"{code.GetValue():g} and {count} at its earliest time; changing instance counts is not supported"
                 )
-            placements.append(transforms @ _matrix(cache.GetLocalToWorldTransform(instancer.GetPrim())))
+            to_outer = _matrix(cache.GetLocalToWorldTransform(instancer.GetPrim())) if parent is None else parent[1]
+            placements.append(transforms @ to_outer)
         return placements
 
     def frames(self, spec: str | None = None) -> list[float]:
@@ -417,10 +460,11 @@ class StageReader:
                 # Skinned points are in skeleton space, but a mesh bound for blend shapes only stays in mesh space.
                 matrix = _matrix(cache.GetLocalToWorldTransform(prim))
             else:
-                instancer, instance, to_root, prim = self._placed[k - len(self._prims)]
-                matrix = to_root @ placements[instancer][instance]
-                mask = masks[instancer]
-                masked = mask is not None and len(mask) > 0 and not mask[instance]
+                levels, matrix, prim = self._placed[k - len(self._prims)]
+                for instancer, instance in levels:  # the innermost placement first
+                    matrix = matrix @ placements[instancer][instance]
+                    mask = masks[instancer]
+                    masked = masked or (mask is not None and len(mask) > 0 and not mask[instance])
             if not np.isfinite(matrix).all():
                 raise InputError(f"mesh {mesh.path} has NaN or inf in its transform at time {time:g}")
             pose.mesh_to_world.append(matrix)

@@ -3,7 +3,8 @@
 Every visible ``UsdGeom.Mesh`` (purpose default or render) takes part: skinned through UsdSkel, animated by
 transforms or time-sampled points, or static. Meshes inside native instances take part too (baked only when
 de-instanced), as do each PointInstancer instance of a prototype mesh (instancers nested in prototypes expanded) and
-the implicit surfaces (:mod:`warp_ao.usd.implicit`), which only occlude. Everything that leaves this module is plain numpy.
+the implicit surfaces (:mod:`warp_ao.usd.implicit`), which only occlude. Everything that leaves this module is
+plain numpy.
 """
 
 from __future__ import annotations

@@ -238,12 +238,21 @@ def test_bad_input_is_one_line_and_leaves_no_file(tmp_path, capsys, case, extra,
     assert not [p for p in tmp_path.iterdir() if "tmp" in p.name], "no temporary file may remain"
 
 
-def test_unreadable_file(tmp_path, capsys):
+@pytest.mark.parametrize(
+    "text, cause",
+    [
+        ("this is not usd", "garbage.usda> is not a valid usda layer"),
+        ('#usda 1.0\ndef Xform "A" {\n  float x =\n}\n', "garbage.usda:3:3: Expected }"),  # the parser's line
+    ],
+)
+def test_unreadable_file(tmp_path, capsys, text, cause):
+    """A file USD cannot read is one line that gives USD's cause, not its C++ function and source file."""
     src = tmp_path / "garbage.usda"
-    src.write_text("this is not usd")
+    src.write_text(text)
     assert main(["bake", str(src), "-o", str(tmp_path / "o.usdc")]) == 1
     err = capsys.readouterr().err.strip()
-    assert err.startswith("warp-ao: error: cannot open") and "\n" not in err
+    assert err.startswith(f"warp-ao: error: cannot open {src} as USD: ") and "\n" not in err, err
+    assert cause in err and "stage.cpp" not in err and "pxrInternal" not in err, err
 
 
 def test_info_lists_meshes(demo, capsys):
@@ -406,3 +415,20 @@ def test_help_shows_each_default_once(capsys, command):
         assert option.count("(default:") <= 1, option
     if command == "bake":
         assert "(default: stage range)" in text and "(default: 24)" in text
+
+
+def test_frames_outside_the_stage_range_are_reported(tmp_path, capsys):
+    """A frame spec that runs past the stage's range still bakes (time samples hold there), and the summary says
+    how many frames lie outside it; a spec inside the range says nothing."""
+    src = write_demo(tmp_path / "demo.usda", frames=3, detail=0.3)
+    out = tmp_path / "ao.usdc"
+    assert main(["bake", str(src), "-o", str(out), "--frames", "2:5", "--workers", "1"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith("baked 4 frames") and line.endswith(
+        "; 2 of the frames lie outside the stage's time range 1..3, where its animation holds still"
+    ), line
+    ao = warp_ao.usd.reader.read_baked_primvar(out, "ao")
+    for samples in ao.values():
+        np.testing.assert_array_equal(samples[5.0], samples[3.0])  # held at the last pose
+    summary = warp_ao.bake(src, out, frames="1:3", workers=1)
+    assert summary.frames_outside == 0 and "time range" not in summary.line()

@@ -83,6 +83,9 @@ class BakeSummary:
         resumed_frames: Frames taken from the chunks of an earlier run (``resume``).
         worker_restarts: Times the local worker pool broke (a worker died) and was replaced.
         occluding_only: Meshes inside native instances that occluded but were not baked (no ``deinstance``).
+        frames_outside: Frames of an animated bake outside the stage's authored time range (``stage_range``), where
+            its animation holds the first or last pose: a frame spec that misses the shot.
+        stage_range: The stage's start and end time codes.
     """
 
     output_path: str
@@ -98,6 +101,8 @@ class BakeSummary:
     resumed_frames: int = 0
     worker_restarts: int = 0
     occluding_only: int = 0
+    frames_outside: int = 0
+    stage_range: tuple[float, float] = (0.0, 0.0)
 
     def line(self) -> str:
         """One-line summary for the CLI."""
@@ -107,6 +112,12 @@ class BakeSummary:
         )
         if self.occluding_only:
             text += f"; {self.occluding_only} meshes inside instances occluded only (--deinstance bakes them)"
+        if self.frames_outside:
+            start, end = self.stage_range
+            text += (
+                f"; {self.frames_outside} of the frames lie outside the stage's time range {start:g}..{end:g}, "
+                "where its animation holds still"
+            )
         return text
 
 
@@ -629,6 +640,8 @@ def bake(
         if pool is not None:
             pool.shutdown(terminate=True)
     summary.occluding_only = sum(1 for m in scene.meshes if m.instance is not None and not m.target)
+    summary.frames_outside = 0 if static else reader.frames_outside(times)
+    summary.stage_range = (scene.start_time_code, scene.end_time_code)
     summary.seconds = time.perf_counter() - started
     return summary
 

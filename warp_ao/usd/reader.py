@@ -37,8 +37,10 @@ def open_stage(path: str | os.PathLike) -> Usd.Stage:
     try:
         stage = Usd.Stage.Open(str(p), Usd.Stage.LoadAll)
     except Tf.ErrorException as error:
-        first = str(error).strip().splitlines()
-        raise InputError(f"cannot open {p} as USD: {first[-1].strip() if first else 'unknown error'}") from None
+        # The first error is the cause (a parse error with its line), the last only "Failed to open layer"; each
+        # one's commentary leaves out the C++ function and source file that str() shows.
+        causes = [" ".join(str(getattr(e, "commentary", e)).split()) for e in error.args]
+        raise InputError(f"cannot open {p} as USD: {causes[0] if causes else 'unknown error'}") from None
     if stage is None:
         raise InputError(f"cannot open {p} as USD")
     return stage
@@ -423,6 +425,14 @@ class StageReader:
     def frames(self, spec: str | None = None) -> list[float]:
         """Time codes to bake (see :func:`parse_frames`)."""
         return parse_frames(self.stage, spec)
+
+    def frames_outside(self, times: list[float]) -> int:
+        """How many of ``times`` lie outside the stage's authored start and end time codes (0 when it authors
+        none), where time samples hold their first or last value."""
+        if not self.stage.HasAuthoredTimeCodeRange():
+            return 0
+        start, end = self.stage.GetStartTimeCode(), self.stage.GetEndTimeCode()
+        return sum(1 for t in times if not start - 1e-9 <= t <= end + 1e-9)
 
     def pose(self, time: float, *, hide: bool = True) -> FramePose:
         """Everything that changes per frame at ``time``, as plain arrays.

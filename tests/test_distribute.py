@@ -6,6 +6,8 @@ Every address stays on loopback; every cluster is closed by the test that starts
 import json
 import os
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -239,3 +241,35 @@ def test_cli_local_cluster(demo, serial, tmp_path):
     out = tmp_path / "local.usdc"
     assert main(["bake", str(demo), "-o", str(out), "--scheduler", "local", "--workers", "2", "--quiet"]) == 0
     assert_identical(out, serial)
+
+
+UNGUARDED_SCRIPT = """
+import warp_ao
+warp_ao.bake({demo!r}, {out!r}, parallel="frames", workers=2, {extra})
+print("baked")
+"""
+
+
+@pytest.mark.parametrize(
+    "extra, alternative",
+    [("", 'parallel="threads"'), ("scheduler='local'", "scheduler=None (a local bake)")],
+    ids=["processes", "dask-local-cluster"],
+)
+def test_unguarded_script_is_one_clear_error(demo, tmp_path, extra, alternative):
+    """A script that calls bake() outside ``if __name__ == "__main__":`` runs again in every spawned worker. The
+    workers stop at that call, and the script gets one InputError that says how to fix it, instead of workers
+    that die over and over; no output is left behind."""
+    if extra:
+        pytest.importorskip("distributed")
+    out = tmp_path / "ao.usdc"
+    script = tmp_path / "unguarded.py"
+    script.write_text(UNGUARDED_SCRIPT.format(demo=str(demo), out=str(out), extra=extra))
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert run.returncode == 1, run.stderr[-2000:]
+    last = run.stderr.strip().splitlines()[-1]
+    assert last.startswith("warp_ao.scene.InputError: worker processes ran the script that calls warp_ao.bake again")
+    assert last.endswith(f'put the call under if __name__ == "__main__":, or pass {alternative}'), last
+    assert "baked" not in run.stdout
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name not in ("unguarded.py",)]
+    assert "An attempt has been made to start a new process" not in run.stderr
+    assert "Exception in thread" not in run.stderr, "no stray traceback of the broken pool"

@@ -491,9 +491,13 @@ def bake(
         A :class:`BakeSummary`.
 
     Raises:
-        InputError: Bad input (file, frames, mesh paths, influences, NaN/inf, scheduler, chunk folder); no output
-            is left behind.
+        InputError: Bad input (file, frames, mesh paths, influences, NaN/inf, scheduler, chunk folder), or worker
+            processes that re-ran a script calling this outside ``if __name__ == "__main__":``; no output is left
+            behind.
     """
+    from warp_ao.distribute import refuse_inside_worker
+
+    refuse_inside_worker()  # a spawned worker re-running an unguarded script: stop before it reads anything
     from warp_ao.usd.reader import StageReader
     from warp_ao.usd.writer import OutputLayer, check_output_path
 

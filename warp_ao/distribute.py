@@ -51,6 +51,59 @@ DASK_CONNECT_TIMEOUT = "10s"
 QUEUED_PER_WORKER = 2
 """Frames in flight per local worker process: one running and one waiting, so it never waits for the next."""
 
+SPAWN_MARKER_ENV = "WARP_AO_SPAWN_MARKER"
+"""Set while this process has spawned workers: its pid and the file a worker touches when its start ran a bake (see
+:func:`refuse_inside_worker`)."""
+
+
+def refuse_inside_worker() -> None:
+    """End a spawned worker process whose start is running a bake: it re-ran the script that called
+    :func:`warp_ao.bake` (spawn imports the main module in every worker, and the call was not under
+    ``if __name__ == "__main__":``). The worker leaves a marker for the main process, which then stops with
+    :func:`unguarded_script_error` instead of starting workers that die the same way."""
+    watched = os.environ.get(SPAWN_MARKER_ENV)
+    if not watched:
+        return
+    pid, _, marker = watched.partition(":")
+    # Spawn runs the main script as module __mp_main__ in a worker; the pid keeps a bake that the watching process
+    # itself runs (in another thread) from being taken for one.
+    if "__mp_main__" in sys.modules and pid != str(os.getpid()):
+        Path(marker).touch()
+        os._exit(3)  # during the worker's start: no traceback, the main process explains
+
+
+def unguarded_script_error(alternative: str) -> InputError:
+    return InputError(
+        "worker processes ran the script that calls warp_ao.bake again (every spawned worker imports the main "
+        f'module): put the call under if __name__ == "__main__":, or pass {alternative}'
+    )
+
+
+class SpawnWatch:
+    """While open, spawned workers (and theirs) inherit :data:`SPAWN_MARKER_ENV`, pointing at a fresh marker."""
+
+    def __init__(self):
+        import tempfile
+
+        handle, name = tempfile.mkstemp(prefix="warp-ao-spawn-")
+        os.close(handle)
+        self.marker = Path(name)
+        self.marker.unlink()  # a worker that re-runs the bake creates it
+        self._previous = os.environ.get(SPAWN_MARKER_ENV)
+        os.environ[SPAWN_MARKER_ENV] = f"{os.getpid()}:{self.marker}"
+
+    @property
+    def tripped(self) -> bool:
+        """True once a worker's start ran a bake."""
+        return self.marker.exists()
+
+    def close(self) -> None:
+        if self._previous is None:
+            os.environ.pop(SPAWN_MARKER_ENV, None)
+        else:
+            os.environ[SPAWN_MARKER_ENV] = self._previous
+        self.marker.unlink(missing_ok=True)
+
 
 @dataclass(frozen=True)
 class BakeJob:
@@ -339,6 +392,27 @@ def _quiet_warp() -> None:
     wp.config.log_level = wp.LOG_WARNING
 
 
+_quieted = False
+
+
+def _quiet_cancelled_future_race() -> None:
+    """Before CPython 3.12, a broken pool's manager thread dies on a future that was cancelled, with a traceback on
+    stderr; :meth:`LocalPool._settle` finishes its work, so the traceback says nothing to the user."""
+    global _quieted
+    if _quieted or sys.version_info >= (3, 12):
+        return
+    _quieted = True
+    from concurrent.futures import InvalidStateError
+
+    previous = threading.excepthook
+
+    def hook(args) -> None:
+        if not (args.exc_type is InvalidStateError and type(args.thread).__name__ == "_ExecutorManagerThread"):
+            previous(args)
+
+    threading.excepthook = hook
+
+
 class LocalPool:
     """Spawned worker processes that start at once (before any chunk is submitted).
 
@@ -358,10 +432,13 @@ class LocalPool:
         self.restarts = 0
         self.job = job
         self.scene = scene
+        self.watch = SpawnWatch()
         self._start()
 
     def _start(self) -> None:
         import multiprocessing
+
+        _quiet_cancelled_future_race()
 
         self.executor = ProcessPoolExecutor(
             max_workers=self.processes, mp_context=multiprocessing.get_context("spawn"), initializer=_quiet_warp
@@ -370,10 +447,37 @@ class LocalPool:
         self.warm = [self.executor.submit(_warm_up, self.job, self.scene) for _ in range(self.processes)]
 
     def restart(self) -> None:
-        """Replace a broken pool by a fresh one."""
-        self.executor.shutdown(wait=False, cancel_futures=True)
+        """Replace a broken pool by a fresh one.
+
+        Raises:
+            InputError: The workers died because each re-ran the calling script's bake.
+        """
+        self._settle()
+        self.executor.shutdown(wait=False)  # a broken pool's futures have all failed: nothing to cancel
+        if self.watch.tripped:
+            raise unguarded_script_error('parallel="threads"') from None
         self.restarts += 1
         self._start()
+
+    def _settle(self) -> None:
+        """Let a broken executor's manager thread finish, and finish what it left undone if it died.
+
+        The thread fails every pending future, then ends the workers and closes its queues. Before CPython 3.12 it
+        dies instead when one of those futures was cancelled (``take_back`` cancels them; a worker may die at that
+        moment), and the queue's feeder thread would then hold the interpreter's exit on a pipe no worker reads.
+        """
+        if not getattr(self.executor, "_broken", False):
+            return
+        thread = getattr(self.executor, "_executor_manager_thread", None)
+        if thread is not None:
+            thread.join(timeout=10)
+            if thread.is_alive():
+                return
+        for process in list((getattr(self.executor, "_processes", None) or {}).values()):
+            process.terminate()
+        call_queue = getattr(self.executor, "_call_queue", None)
+        if call_queue is not None:
+            call_queue.cancel_join_thread()  # what it had not sent is lost with the pool anyway
 
     def pids(self) -> list[int]:
         """Process ids of the current workers."""
@@ -383,13 +487,16 @@ class LocalPool:
         """Stop the (idle) workers and wait for them, or end them at once with ``terminate`` (after a failure)."""
         if not terminate:
             self.executor.shutdown(wait=True, cancel_futures=True)
+            self.watch.close()
             return
+        self._settle()
         processes = list((getattr(self.executor, "_processes", None) or {}).values())
-        self.executor.shutdown(wait=False, cancel_futures=True)
+        self.executor.shutdown(wait=False, cancel_futures=not getattr(self.executor, "_broken", False))
         for process in processes:
             process.terminate()
         for process in processes:
             process.join(timeout=5)
+        self.watch.close()
 
 
 def plan_chunks(times: list[float], chunk_size: int) -> list[list[float]]:
@@ -578,7 +685,7 @@ def _run_local(
             queue.appendleft(item)
         inflight.clear()
         if pool.restarts >= MAX_POOL_RESTARTS:
-            raise InputError(f"worker processes died {pool.restarts + 1} times; giving up")
+            raise InputError(f"worker processes died {pool.restarts + 1} times; giving up") from None
         pool.restart()
 
     def harvest(block: bool) -> None:
@@ -651,14 +758,23 @@ def _run_dask(job: BakeJob, chunks: list[list[float]], chunk_dir: str, *, schedu
     except ImportError:
         raise InputError("--scheduler needs Dask: pip install 'warp-ao[distributed]'") from None
     cluster = None
+    watch = None
     if scheduler == "local":
-        cluster = LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address=None,
-        )
+        watch = SpawnWatch()
+        try:
+            cluster = LocalCluster(
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address=None,
+            )
+        except Exception:
+            tripped = watch.tripped
+            watch.close()
+            if tripped:
+                raise unguarded_script_error("scheduler=None (a local bake)") from None
+            raise
         client = Client(cluster, set_as_default=False)
     else:
         try:
@@ -680,3 +796,5 @@ def _run_dask(job: BakeJob, chunks: list[list[float]], chunk_dir: str, *, schedu
         client.close()
         if cluster is not None:
             cluster.close()
+        if watch is not None:
+            watch.close()

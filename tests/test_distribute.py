@@ -144,9 +144,10 @@ def test_resume_skips_verified_chunks(demo, serial, tmp_path, capsys):
         if done >= 4:
             raise KeyboardInterrupt
 
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt) as stop:
         warp_ao.bake(demo, out, workers=1, chunk_size=2, resume=True, progress=interrupt)
     assert not out.exists(), "an interrupted bake leaves no output"
+    assert stop.value.resumable == (chunk_dir, 4, FRAMES), "where the kept chunks are, for the command line"
     manifests = sorted(chunk_dir.glob("chunk_*.json"))
     assert len(manifests) == 2, "two complete chunks stay for --resume"
     for path in manifests:
@@ -164,6 +165,34 @@ def test_resume_skips_verified_chunks(demo, serial, tmp_path, capsys):
     corrupt.write_bytes(corrupt.read_bytes()[:100])
     summary = warp_ao.bake(demo, out, workers=2, chunk_size=2, resume=True)
     assert summary.resumed_frames == 2
+    assert_identical(out, serial)
+    assert_one_clean_layer(out, demo)
+
+
+def test_interrupted_cli_bake_says_how_to_resume(demo, serial, tmp_path, capsys, monkeypatch):
+    """Ctrl-C in a chunked bake: exit status 130, no output, and one line that says which frames are kept and how
+    to go on; the rerun with --resume takes them and gives the serial values."""
+    module = sys.modules["warp_ao.bake"]
+    real = module.bake
+
+    def interrupt(done, total):
+        if done >= 4:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(module, "bake", lambda *args, **kwargs: real(*args, **{**kwargs, "progress": interrupt}))
+    out = tmp_path / "ao.usdc"
+    command = ["bake", str(demo), "-o", str(out), "--parallel", "frames", "--workers", "2", "--chunk-size", "2"]
+    command.append("--quiet")
+    assert main(command) == 130
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"warp-ao: interrupted; no output written; 4 of {FRAMES} frames are kept in {tmp_path / '.ao.usdc.chunks'}: "
+        "run the same command with --resume to go on"
+    ), err
+    assert not out.exists()
+    monkeypatch.setattr(module, "bake", real)
+    assert main([*command[:-1], "--resume"]) == 0
+    assert capsys.readouterr().out.strip().endswith(f"; 4 of the {FRAMES} frames from an earlier run's chunks")
     assert_identical(out, serial)
     assert_one_clean_layer(out, demo)
 

@@ -112,6 +112,8 @@ class BakeSummary:
         )
         if self.occluding_only:
             text += f"; {self.occluding_only} meshes inside instances occluded only (--deinstance bakes them)"
+        if self.resumed_frames:
+            text += f"; {self.resumed_frames} of the {self.frame_count} frames from an earlier run's chunks"
         if self.frames_outside:
             start, end = self.stage_range
             text += (

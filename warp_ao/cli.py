@@ -458,8 +458,13 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as error:
         print(f"warp-ao: error: {error}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("warp-ao: interrupted; no output written", file=sys.stderr)
+    except KeyboardInterrupt as interrupt:
+        kept = getattr(interrupt, "resumable", None)
+        note = ""
+        if kept is not None:
+            folder, done, total = kept
+            note = f"; {done} of {total} frames are kept in {folder}: run the same command with --resume to go on"
+        print(f"warp-ao: interrupted; no output written{note}", file=sys.stderr)
         return 130
     except Exception as error:  # an internal error: still one line unless asked for the traceback
         if os.environ.get("WARP_AO_TRACEBACK"):

@@ -617,6 +617,9 @@ def run_chunked(
             output.discard()
         if default_dir and created_dir and isinstance(error, InputError):
             shutil.rmtree(chunk_dir, ignore_errors=True)
+        elif isinstance(error, KeyboardInterrupt) and merged:
+            # The chunks finished so far stay for --resume; the command line says where they are.
+            error.resumable = (chunk_dir, counts["frames"], len(times))
         raise
     finally:
         if pool is not None:

@@ -351,3 +351,69 @@ def test_nested_point_instancers_follow_their_animation(pillars, tmp_path):
     np.testing.assert_array_equal(ground[1.0], flat["/World/Ground"][-1.0])
     means = [float(ground[t].mean()) for t in (1.0, 2.0, 3.0)]
     assert means[0] < means[1] < means[2] < 1.0, means
+
+
+ARMS = [(0.5, 0.0), (-0.375, 0.25)]  # exact in float32, as PointInstancer positions are
+
+
+def write_bending_arm(path):
+    """A skinned two-joint arm standing on the spot (skeleton space = its SkelRoot's space) that bends its elbow
+    90 degrees over 3 frames, so a bound-pose copy would stand straight where a posed one leans over."""
+    from warp_ao.scenes.demo import _rot3
+    from warp_ao.scenes.failures import Rig, blend_weights, capsule, write_skinned_stage
+
+    rig = Rig()
+    rig.add("shoulder", None, (0.0, 0.0, 0.0))
+    rig.add("elbow", "shoulder", (0.0, 0.6, 0.0))
+    arm, s = capsule((0.0, 0.05, 0.0), (0.0, 1.2, 0.0), 0.08, segments=12, spacing=0.06)
+    ji, jw = blend_weights(s, [0, 1], (0.6,), 0.05)
+    frame_locals = np.asarray([rig.locals({"elbow": _rot3((0, 0, 1), 45.0 * f)}) for f in range(3)])
+    return write_skinned_stage(path, rig, frame_locals, {"Arm": dict(mesh=arm, joint_indices=ji, joint_weights=jw)})
+
+
+def write_arms(path, arm, *, point_instancer: bool):
+    """A ground and two copies of the skinned arm: two references placed by hand, or a PointInstancer's two
+    instances of a prototype that references it."""
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(3)
+    UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(2.0, 16))
+    if point_instancer:
+        instancer = UsdGeom.PointInstancer.Define(stage, "/World/Arms")
+        UsdGeom.Xform.Define(stage, "/World/Arms/Prototypes")
+        prototype = stage.DefinePrim("/World/Arms/Prototypes/Arm")
+        prototype.GetReferences().AddReference(str(arm), "/World/Figure")
+        instancer.CreatePrototypesRel().SetTargets([prototype.GetPath()])
+        instancer.CreateProtoIndicesAttr([0] * len(ARMS))
+        instancer.CreatePositionsAttr([Gf.Vec3f(x, 0.0, z) for x, z in ARMS])
+    else:
+        for k, (x, z) in enumerate(ARMS):
+            placed = UsdGeom.Xform.Define(stage, f"/World/Arm{k}")
+            placed.AddTranslateOp().Set(Gf.Vec3d(x, 0.0, z))
+            stage.DefinePrim(f"/World/Arm{k}/Figure").GetReferences().AddReference(str(arm), "/World/Figure")
+    stage.GetRootLayer().Save()
+    return path
+
+
+def test_skinned_point_instancer_prototypes_are_posed(tmp_path, capsys):
+    """A skinned prototype is skinned every frame and each instance places the posed arm: the ground sees what the
+    same arms referenced by hand cast, to the bit, frame by frame as the elbows bend,
+    and not the bound pose."""
+    arm = write_bending_arm(tmp_path / "arm.usda")
+    results = {}
+    for instanced in (False, True):
+        src = write_arms(tmp_path / f"arms_{instanced}.usda", arm, point_instancer=instanced)
+        out = tmp_path / f"ao_{instanced}.usdc"
+        warp_ao.bake(src, out, workers=1, meshes=["/World/Ground"])
+        results[instanced] = baked(out)["/World/Ground"]
+    for t in (1.0, 2.0, 3.0):
+        np.testing.assert_array_equal(results[True][t], results[False][t], err_msg=f"frame {t}")
+    moved = np.abs(results[True][3.0] - results[True][1.0])
+    assert moved.max() > 0.05, "the bent arms shadow other ground than the straight ones"
+    assert main(["info", str(tmp_path / "arms_True.usda")]) == 0
+    assert (
+        "PointInstancer /World/Arms: 2 instances of 1 prototype meshes, 628 points, skinned" in capsys.readouterr().out
+    )

@@ -362,7 +362,10 @@ def _run_info(args) -> int:
         print(f"  mesh {mesh.path}: {mesh.point_count:,} points, {len(mesh.face_vertex_counts):,} faces, {kind}")
     for instancer, copies in placed.items():
         instances = len({m.point_instance[1] for m in copies})
-        kind = "animated" if any(m.animated_transform or m.animated_points for m in copies) else "static"
+        if any(m.skin is not None for m in copies):
+            kind = "skinned"
+        else:
+            kind = "animated" if any(m.animated_transform or m.animated_points for m in copies) else "static"
         print(
             f"  PointInstancer {instancer}: {instances:,} instances of {len({m.path for m in copies})} prototype "
             f"meshes, {sum(m.point_count for m in copies):,} points, {kind}, occlude only"

@@ -76,7 +76,7 @@ class SceneGeometry:
             InputError: The deformed points contain NaN or inf.
         """
         if self.origin is None:
-            self.origin = _scene_origin(pose)
+            self.origin = _scene_origin(self.scene, pose)
         # Accessibility is translation invariant: shift the world so that float32 keeps its precision far from
         # the origin (a character 10 km out), composing the shift into the float64 transforms.
         shift = np.eye(4)
@@ -89,7 +89,7 @@ class SceneGeometry:
             hidden = _hidden(pose, index)
             self._skinning[index].skin(
                 pose.skinning_transforms[skeleton],
-                _collapsed(pose.skeleton_to_world[skeleton] @ shift, hidden),
+                _collapsed(pose.mesh_skeleton_to_world(index, skeleton) @ shift, hidden),
                 blend_shape_weights=pose.blend_shape_weights[index],
                 mesh_to_world=_collapsed(pose.mesh_to_world[index] @ shift, hidden),
                 out=self.points[start : start + mesh.point_count],
@@ -166,9 +166,23 @@ def _collapsed(matrix: np.ndarray, hidden: bool) -> np.ndarray:
     return collapsed
 
 
-def _scene_origin(pose: FramePose) -> np.ndarray:
-    """A world point near the scene: the mean translation of the first frame's skeleton and mesh transforms."""
-    translations = [m[3, :3] for m in [*pose.skeleton_to_world, *pose.mesh_to_world]]
+def _scene_origin(scene: Scene, pose: FramePose) -> np.ndarray:
+    """A world point near the scene: the mean translation of the first frame's skeleton and mesh transforms.
+
+    A skeleton that only skinned PointInstancer copies use stands where its prototype is defined, often far from
+    the copies: the copies' own skeleton transforms stand in for it.
+    """
+    skeletons = list(pose.skeleton_to_world)
+    copies = pose.copy_skeleton_to_world
+    if copies:
+        copied = {m.skin.skeleton_index for m, c in zip(scene.meshes, copies, strict=True) if c is not None}
+        kept = {
+            m.skin.skeleton_index for m, c in zip(scene.meshes, copies, strict=True) if m.skin is not None and c is None
+        }
+        skeletons = [c for c in copies if c is not None] + [
+            m for s, m in enumerate(skeletons) if s not in copied or s in kept
+        ]
+    translations = [m[3, :3] for m in [*skeletons, *pose.mesh_to_world]]
     return np.mean(translations, axis=0) if translations else np.zeros(3)
 
 

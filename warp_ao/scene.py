@@ -146,6 +146,9 @@ class FramePose:
         lights: The stage's UsdLux lights at this time, in world space (:class:`warp_ao.lighting.Light`).
         hidden: Per mesh, True when it is invisible at this time (it then collapses to a point, which occludes
             nothing); empty when no mesh is.
+        copy_skeleton_to_world: Per mesh, for a skinned PointInstancer copy of a prototype mesh, where this copy
+            places its skeleton's points (float64 [4, 4]; the copies share the skeleton's pose); None for every
+            other mesh, which ``skeleton_to_world`` places. Empty when the scene has no such copy.
     """
 
     skinning_transforms: list[np.ndarray] = field(default_factory=list)
@@ -155,6 +158,13 @@ class FramePose:
     points: list[np.ndarray | None] = field(default_factory=list)
     lights: list = field(default_factory=list)
     hidden: list[bool] = field(default_factory=list)
+    copy_skeleton_to_world: list[np.ndarray | None] = field(default_factory=list)
+
+    def mesh_skeleton_to_world(self, mesh_index: int, skeleton_index: int) -> np.ndarray:
+        """The transform that places a skinned mesh's skeleton-space points in the world, shape [4, 4]."""
+        if self.copy_skeleton_to_world and self.copy_skeleton_to_world[mesh_index] is not None:
+            return self.copy_skeleton_to_world[mesh_index]
+        return self.skeleton_to_world[skeleton_index]
 
 
 @dataclass

@@ -185,7 +185,19 @@ class StageReader:
             outside = " outside PointInstancers (whose instances only occlude)" if instancers else ""
             raise InputError(f"no visible meshes{outside} in {self.path}")
         targets = self._targets(prims, mesh_paths, deinstance)
-        self._skel = SkelReader(stage, [p.GetPath() for p in prims])
+        # Each PointInstancer instance of a prototype mesh: (levels, mesh-to-prototype-root transform, prototype mesh
+        # prim, world-to-prototype-root transform), where levels are the (instancer, instance) pairs that place it, the
+        # innermost first: a mesh of a prototype that holds a PointInstancer of its own sits in an instance of that
+        # one, inside the outer one's.
+        self._instancers: list[UsdGeom.PointInstancer] = []
+        self._instancer_parents: list[tuple[int, np.ndarray] | None] = []  # nested: (outer, to its prototype root)
+        self._instance_counts: list[int] = []
+        self._placed: list[tuple[tuple[tuple[int, int], ...], np.ndarray, Usd.Prim, np.ndarray]] = []
+        for prim in instancers:
+            self._placed.extend(self._point_instances(UsdGeom.PointInstancer(prim)))
+        prototype_paths = list(dict.fromkeys(placed[2].GetPath() for placed in self._placed))
+        # A skinned prototype's joints are posed once a frame; each copy is skinned with them where it stands.
+        self._skel = SkelReader(stage, [p.GetPath() for p in prims] + prototype_paths)
         meshes = []
         for prim in prims:
             mesh = self._read_mesh(prim, str(prim.GetPath()) in targets)
@@ -197,25 +209,16 @@ class StageReader:
             meshes.append(self._read_implicit(prim))
             meshes[-1].animated_visibility = visibility_might_vary(prim)
         self._prims = prims + implicits
-        # Each PointInstancer instance of a prototype mesh: (levels, mesh-to-prototype-root transform, prototype mesh
-        # prim), where levels are the (instancer, instance) pairs that place it, the innermost first: a mesh of a
-        # prototype that holds a PointInstancer of its own sits in an instance of that one, inside the outer one's.
-        self._instancers: list[UsdGeom.PointInstancer] = []
-        self._instancer_parents: list[tuple[int, np.ndarray] | None] = []  # nested: (outer, to its prototype root)
-        self._instance_counts: list[int] = []
-        self._placed: list[tuple[tuple[tuple[int, int], ...], np.ndarray, Usd.Prim]] = []
-        for prim in instancers:
-            self._placed.extend(self._point_instances(UsdGeom.PointInstancer(prim)))
         moving = [_instances_might_vary(instancer) for instancer in self._instancers]
         masked = [_mask_might_vary(instancer) for instancer in self._instancers]
         prototype_meshes: dict[str, Mesh] = {}  # read once, shared by every instance
-        for levels, _, prim in self._placed:
+        for levels, _, prim, _ in self._placed:
             key = str(prim.GetPath())
             if key not in prototype_meshes:
                 if implicit_type(prim):
                     prototype_meshes[key] = self._read_implicit(prim)
                 else:
-                    prototype_meshes[key] = self._read_mesh(prim, False, skinned=False)
+                    prototype_meshes[key] = self._read_mesh(prim, False)
                 # (The prototype lies below the instancer: its visibility includes the instancer's.)
                 prototype_meshes[key].animated_visibility = visibility_might_vary(prim)
             outer, instance = levels[-1]
@@ -289,12 +292,12 @@ class StageReader:
         instancer: UsdGeom.PointInstancer,
         parent: tuple[int, np.ndarray] | None = None,
         outer_paths: tuple[str, ...] = (),
-    ) -> list[tuple[tuple[tuple[int, int], ...], np.ndarray, Usd.Prim]]:
-        """``(levels, mesh-to-prototype-root transform, prototype mesh prim)`` for every mesh of every instance that
-        the instancer may show, its nested instancers' instances expanded (``levels``: the ``(instancer, instance)``
-        pairs that place the mesh, the innermost first). The mask at the earliest time is applied, unless
-        ``invisibleIds`` has time samples (then every instance, hidden frame by frame in :meth:`pose`). Registers
-        the instancer, and each nested one, in ``self._instancers``.
+    ) -> list[tuple[tuple[tuple[int, int], ...], np.ndarray, Usd.Prim, np.ndarray]]:
+        """``(levels, mesh-to-prototype-root transform, prototype mesh prim, world-to-prototype-root transform)`` for
+        every mesh of every instance that the instancer may show, its nested instancers' instances expanded
+        (``levels``: the ``(instancer, instance)`` pairs that place the mesh, the innermost first). The mask at the
+        earliest time is applied, unless ``invisibleIds`` has time samples (then every instance, hidden frame by frame
+        in :meth:`pose`). Registers the instancer, and each nested one, in ``self._instancers``.
 
         Args:
             instancer: The PointInstancer to expand.
@@ -328,15 +331,14 @@ class StageReader:
                     walk.PruneChildren()  # its prototypes are drawn only where it places them
                 if not _is_taking_part(prim):
                     continue
-                to_root = _matrix(cache.GetLocalToWorldTransform(prim)) @ np.linalg.inv(
-                    _matrix(cache.GetLocalToWorldTransform(root))
-                )
+                from_world = np.linalg.inv(_matrix(cache.GetLocalToWorldTransform(root)))
+                to_root = _matrix(cache.GetLocalToWorldTransform(prim)) @ from_world
                 if is_instancer:
                     found.extend(
                         self._point_instances(UsdGeom.PointInstancer(prim), (index, to_root), (*outer_paths, path))
                     )
                 else:
-                    found.append(((), to_root, prim))
+                    found.append(((), to_root, prim, from_world))
             prototypes.append(found)
         proto_indices = np.asarray(instancer.GetProtoIndicesAttr().Get(time) or [], dtype=np.int64)
         self._instance_counts[index] = len(proto_indices)
@@ -345,7 +347,7 @@ class StageReader:
         for instance, proto in enumerate(proto_indices):
             if (len(mask) and not mask[instance]) or not 0 <= proto < len(prototypes):
                 continue
-            placed.extend(((*levels, (index, instance)), to_root, prim) for levels, to_root, prim in prototypes[proto])
+            placed.extend(((*levels, (index, instance)), *rest) for levels, *rest in prototypes[proto])
         return placed
 
     @staticmethod
@@ -471,11 +473,19 @@ class StageReader:
                 # Skinned points are in skeleton space, but a mesh bound for blend shapes only stays in mesh space.
                 matrix = _matrix(cache.GetLocalToWorldTransform(prim))
             else:
-                levels, matrix, prim = self._placed[k - len(self._prims)]
+                levels, matrix, prim, from_world = self._placed[k - len(self._prims)]
+                # A skinned copy: the prototype's skeleton where it is defined, taken to its prototype root.
+                skeleton = None if mesh.skin is None else skeleton_to_world[mesh.skin.skeleton_index] @ from_world
                 for instancer, instance in levels:  # the innermost placement first
                     matrix = matrix @ placements[instancer][instance]
+                    if skeleton is not None:
+                        skeleton = skeleton @ placements[instancer][instance]
                     mask = masks[instancer]
                     masked = masked or (mask is not None and len(mask) > 0 and not mask[instance])
+                if skeleton is not None:
+                    if not pose.copy_skeleton_to_world:
+                        pose.copy_skeleton_to_world = [None] * len(self.scene.meshes)
+                    pose.copy_skeleton_to_world[k] = skeleton
             if not np.isfinite(matrix).all():
                 raise InputError(f"mesh {mesh.path} has NaN or inf in its transform at time {time:g}")
             pose.mesh_to_world.append(matrix)

@@ -88,6 +88,19 @@ def enclosing_instances(prim: Usd.Prim) -> list[str]:
     return found
 
 
+def _mesh_hint(text: str, paths: list[str]) -> str:
+    """``did you mean ...?`` for a mistyped mesh path, else the first meshes of the stage."""
+    import difflib
+
+    # A mesh or any prim above one: --mesh takes either.
+    candidates = sorted({"/".join(p.split("/")[:k]) for p in paths for k in range(2, p.count("/") + 2)})
+    close = difflib.get_close_matches(text, candidates, n=1, cutoff=0.75)
+    if close:
+        return f"did you mean {close[0]}?"
+    named = ", ".join(paths[:3]) + (f" and {len(paths) - 3} more" if len(paths) > 3 else "")
+    return f"its meshes are {named} ('warp-ao info' lists them)"
+
+
 def _instances_might_vary(instancer: UsdGeom.PointInstancer) -> bool:
     """True when a PointInstancer's instances may move: its own transform or any attribute that places them."""
     attributes = (
@@ -281,7 +294,7 @@ class StageReader:
                     raise InputError(
                         f"{text} is inside PointInstancer {prim.GetPath()}, whose instances occlude but cannot be baked"
                     )
-                raise InputError(f"no visible mesh at or below {text}")
+                raise InputError(f"no visible mesh at or below {text}; {_mesh_hint(text, all_paths)}")
             if not bakeable.intersection(below):
                 raise inside_instances(below, f"at or below {text}")
             targets.update(bakeable.intersection(below))

@@ -18,16 +18,22 @@ from warp_ao.scenes.failures import write_near_contact
 PILLARS = [(0.5, 0.0), (-0.5, 0.0), (0.0, 0.5)]  # exact in float32, as PointInstancer positions are
 
 
-def write_pillars(path, *, instanceable: bool = False, point_instancer: bool = False):
-    """A ground plane and three pillars: copies of one class prim's box, native instances of it, or the instances of
-    a PointInstancer whose prototype is that box."""
+def ground_stage(path, *, end: int = 1, cells: int = 12):
+    """A new y-up stage (time codes 1..end) with /World, its default prim, and a 2 x 2 ground of cells x cells."""
     stage = Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     stage.SetStartTimeCode(1)
-    stage.SetEndTimeCode(1)
+    stage.SetEndTimeCode(end)
     UsdGeom.Xform.Define(stage, "/World")
     stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
-    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(2.0, 12))
+    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(2.0, cells))
+    return stage
+
+
+def write_pillars(path, *, instanceable: bool = False, point_instancer: bool = False):
+    """A ground plane and three pillars: copies of one class prim's box, native instances of it, or the instances of
+    a PointInstancer whose prototype is that box."""
+    stage = ground_stage(path)
     pillar = primitives.box((0.25, 1.5, 0.25), (0.0, 0.75, 0.0), subdivisions=2)
     if point_instancer:
         instancer = UsdGeom.PointInstancer.Define(stage, "/World/Pillars")
@@ -239,13 +245,7 @@ def write_nested_pillars(path, *, cycle: bool = False):
     """The three pillars of :func:`write_pillars` as instances of PointInstancers nested in the prototypes of an
     outer one: its instance 0 (at x = 0.5) holds an instancer of two pillars (at x = 0 and x = -1 in it), its instance
     1 one pillar (at z = 0.5). With ``cycle``, the pair's instancer also instances its own group."""
-    stage = Usd.Stage.CreateNew(str(path))
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    stage.SetStartTimeCode(1)
-    stage.SetEndTimeCode(1)
-    UsdGeom.Xform.Define(stage, "/World")
-    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
-    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(2.0, 12))
+    stage = ground_stage(path)
     pillar = primitives.box((0.25, 1.5, 0.25), (0.0, 0.75, 0.0), subdivisions=2)
     outer = UsdGeom.PointInstancer.Define(stage, "/World/Rows")
     groups = []
@@ -374,13 +374,7 @@ def write_bending_arm(path):
 def write_arms(path, arm, *, point_instancer: bool):
     """A ground and two copies of the skinned arm: two references placed by hand, or a PointInstancer's two
     instances of a prototype that references it."""
-    stage = Usd.Stage.CreateNew(str(path))
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    stage.SetStartTimeCode(1)
-    stage.SetEndTimeCode(3)
-    UsdGeom.Xform.Define(stage, "/World")
-    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
-    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(2.0, 16))
+    stage = ground_stage(path, end=3, cells=16)
     if point_instancer:
         instancer = UsdGeom.PointInstancer.Define(stage, "/World/Arms")
         UsdGeom.Xform.Define(stage, "/World/Arms/Prototypes")

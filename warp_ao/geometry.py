@@ -48,10 +48,15 @@ class SceneGeometry:
         self.vertex_count = int(self.mesh_vertex_start[-1])
         with wp.ScopedDevice(device):
             self.points = wp.zeros(self.vertex_count, dtype=wp.vec3)
-            skinning = skinning_kernels.SkinningData.from_binding
-            self._skinning = [
-                skinning(m.rest_points, m.skin, device=device) if m.skin is not None else None for m in scene.meshes
-            ]
+            # PointInstancer copies of a skinned prototype share its binding: one upload of its influences serves
+            # them all (each skin() call fills its own slice of the points).
+            shared: dict[tuple[int, int], skinning_kernels.SkinningData] = {}
+            self._skinning = []
+            for m in scene.meshes:
+                key = (id(m.skin), id(m.rest_points))
+                if m.skin is not None and key not in shared:
+                    shared[key] = skinning_kernels.SkinningData.from_binding(m.rest_points, m.skin, device=device)
+                self._skinning.append(shared[key] if m.skin is not None else None)
         # Rigid and time-sampled meshes (no skinning) move by one launch for all of them: a PointInstancer's
         # thousands of instances cost one launch, not one each. The first frame places them all; later frames only
         # those that move.

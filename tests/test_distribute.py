@@ -302,3 +302,36 @@ def test_unguarded_script_is_one_clear_error(demo, tmp_path, extra, alternative)
     assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name not in ("unguarded.py",)]
     assert "An attempt has been made to start a new process" not in run.stderr
     assert "Exception in thread" not in run.stderr, "no stray traceback of the broken pool"
+
+
+BESIDE_SCRIPT = """
+import multiprocessing, threading, time
+import warp_ao
+
+def child_bake(i):
+    return warp_ao.bake({demo!r}, f"child{{i}}.usdc", workers=1).frame_count
+
+if __name__ == "__main__":
+    done = {{}}
+    main = threading.Thread(
+        target=lambda: done.update(s=warp_ao.bake({demo!r}, "main.usdc", parallel="frames", workers=2))
+    )
+    main.start()
+    time.sleep(0.5)  # the bake's worker pool is up, its marker in the environment
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        print("children", pool.map(child_bake, [0, 1]))
+    main.join()
+    print("main", done["s"].frame_count)
+"""
+
+
+def test_bakes_in_processes_spawned_beside_a_pool_run(demo, serial, tmp_path):
+    """A guarded script may bake in processes of its own while a bake's worker pool runs: those processes inherit
+    the pool's marker but bake as tasks, not while they start, and are left alone."""
+    script = tmp_path / "beside.py"
+    script.write_text(BESIDE_SCRIPT.format(demo=str(demo)))
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.split("\n")[-3:] == [f"children [{FRAMES}, {FRAMES}]", f"main {FRAMES}", ""], run.stdout
+    for name in ("child0.usdc", "child1.usdc", "main.usdc"):
+        assert_identical(tmp_path / name, serial)

@@ -65,9 +65,13 @@ def refuse_inside_worker() -> None:
     if not watched:
         return
     pid, _, marker = watched.partition(":")
-    # Spawn runs the main script as module __mp_main__ in a worker; the pid keeps a bake that the watching process
-    # itself runs (in another thread) from being taken for one.
-    if "__mp_main__" in sys.modules and pid != str(os.getpid()):
+    # A spawned process runs the main script while it is "inheriting" (multiprocessing's own test before it refuses
+    # to start processes from there); later, a task that bakes in a process spawned beside our pool is no such
+    # start. The pid keeps a bake that the watching process itself runs (in another thread) from being taken for one.
+    import multiprocessing
+
+    starting = getattr(multiprocessing.current_process(), "_inheriting", False)
+    if starting and pid != str(os.getpid()):
         Path(marker).touch()
         os._exit(3)  # during the worker's start: no traceback, the main process explains
 

@@ -434,3 +434,36 @@ def test_frames_outside_the_stage_range_are_reported(tmp_path, capsys):
         np.testing.assert_array_equal(samples[5.0], samples[3.0])  # held at the last pose
     summary = warp_ao.bake(src, out, frames="1:3", workers=1)
     assert summary.frames_outside == 0 and "time range" not in summary.line()
+
+
+def test_compare_a_static_bake_with_an_animated_one(tmp_path, capsys):
+    """A static bake writes default values; compared with a time-sampled bake they stand for every frame, and the
+    table calls them 'default' when both sides are static."""
+    import json
+
+    from warp_ao.compare import compare_bakes
+
+    pillar = primitives.box((0.3, 1.0, 0.3), (0.0, 0.5, 0.0), subdivisions=2)
+    static = primitives.write_static_stage(
+        tmp_path / "static.usda", {"Ground": primitives.grid_plane(2.0, 8), "Pillar": pillar}
+    )
+    moving = tmp_path / "moving.usda"
+    stage = Usd.Stage.Open(str(static))
+    stage.GetRootLayer().Export(str(moving))
+    stage = Usd.Stage.Open(str(moving))
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(3)
+    lift = UsdGeom.Xformable(stage.GetPrimAtPath("/World/Pillar")).AddTranslateOp()
+    for t in (1, 2, 3):
+        lift.Set(Gf.Vec3d(0.0, 0.4 * (t - 1), 0.0), t)
+    stage.Save()
+    baked = {}
+    for name, src in (("static", static), ("moving", moving)):
+        baked[name] = tmp_path / f"{name}_ao.usdc"
+        warp_ao.bake(src, baked[name], workers=1)
+    result = compare_bakes(baked["static"], baked["moving"])
+    assert sorted(result.frames) == [1.0, 2.0, 3.0]
+    assert result.frames[1.0].max == 0.0, "the same pose on frame 1"
+    assert 0.0 < result.frames[2.0].mean_abs < result.frames[3.0].mean_abs, "the pillar lifts further away"
+    assert main(["compare", str(baked["static"]), str(baked["static"]), "--json"]) == 0
+    assert list(json.loads(capsys.readouterr().out)["frames"]) == ["default"]

@@ -81,7 +81,7 @@ class Comparison:
             )
 
         for t, stats in self.frames.items():
-            lines.append(row(f"{t:g}", stats))
+            lines.append(row(_frame_label(t), stats))
         lines.append(row("all", self.overall))
         return "\n".join(lines)
 
@@ -90,7 +90,7 @@ class Comparison:
         return json.dumps(
             {
                 "meshes": self.meshes,
-                "frames": {f"{t:g}": asdict(s) for t, s in self.frames.items()},
+                "frames": {_frame_label(t): asdict(s) for t, s in self.frames.items()},
                 "overall": asdict(self.overall),
             },
             indent=2,
@@ -131,6 +131,15 @@ def compare_arrays(baked: dict[float, np.ndarray], reference: dict[float, np.nda
     return result
 
 
+def _only_default(samples: dict[float, np.ndarray]) -> bool:
+    """True when a primvar has a default value and no time samples (its time code is ``nan``)."""
+    return len(samples) == 1 and math.isnan(next(iter(samples)))
+
+
+def _frame_label(t: float) -> str:
+    return "default" if math.isnan(t) else f"{t:g}"
+
+
 def compare_bakes(
     baked_path: str | os.PathLike,
     reference_path: str | os.PathLike,
@@ -158,6 +167,12 @@ def compare_bakes(
     meshes = sorted(set(baked) & set(reference))
     if not meshes:
         raise InputError(f"{baked_path} and {reference_path} share no mesh with primvars:{primvar}")
+    for m in meshes:
+        # A static bake's default value holds at every frame of a time-sampled one.
+        if _only_default(baked[m]) and not _only_default(reference[m]):
+            baked[m] = dict.fromkeys(reference[m], next(iter(baked[m].values())))
+        elif _only_default(reference[m]) and not _only_default(baked[m]):
+            reference[m] = dict.fromkeys(baked[m], next(iter(reference[m].values())))
     times = sorted(set.intersection(*(set(baked[m]) & set(reference[m]) for m in meshes)))
     for m in meshes:
         for t in times:

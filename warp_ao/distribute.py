@@ -77,6 +77,7 @@ def refuse_inside_worker() -> None:
 
 
 def unguarded_script_error(alternative: str) -> InputError:
+    """The one-line error for workers that re-ran the calling script; ``alternative``: the option that avoids them."""
     return InputError(
         "worker processes ran the script that calls warp_ao.bake again (every spawned worker imports the main "
         f'module): put the call under if __name__ == "__main__":, or pass {alternative}'

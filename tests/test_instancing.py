@@ -371,9 +371,10 @@ def write_bending_arm(path):
     return write_skinned_stage(path, rig, frame_locals, {"Arm": dict(mesh=arm, joint_indices=ji, joint_weights=jw)})
 
 
-def write_arms(path, arm, *, point_instancer: bool):
-    """A ground and two copies of the skinned arm: two references placed by hand, or a PointInstancer's two
-    instances of a prototype that references it."""
+def write_arms(path, arm, *, point_instancer: bool, slide: bool = False):
+    """A ground and two copies of the skinned arm: two references placed by hand under an Xform /World/Arms, or the
+    two instances of PointInstancer /World/Arms whose prototype references it. With ``slide``, /World/Arms moves
+    along x frame by frame."""
     stage = ground_stage(path, end=3, cells=16)
     if point_instancer:
         instancer = UsdGeom.PointInstancer.Define(stage, "/World/Arms")
@@ -384,22 +385,28 @@ def write_arms(path, arm, *, point_instancer: bool):
         instancer.CreateProtoIndicesAttr([0] * len(ARMS))
         instancer.CreatePositionsAttr([Gf.Vec3f(x, 0.0, z) for x, z in ARMS])
     else:
+        UsdGeom.Xform.Define(stage, "/World/Arms")
         for k, (x, z) in enumerate(ARMS):
-            placed = UsdGeom.Xform.Define(stage, f"/World/Arm{k}")
+            placed = UsdGeom.Xform.Define(stage, f"/World/Arms/Arm{k}")
             placed.AddTranslateOp().Set(Gf.Vec3d(x, 0.0, z))
-            stage.DefinePrim(f"/World/Arm{k}/Figure").GetReferences().AddReference(str(arm), "/World/Figure")
+            stage.DefinePrim(f"/World/Arms/Arm{k}/Figure").GetReferences().AddReference(str(arm), "/World/Figure")
+    if slide:
+        op = UsdGeom.Xformable(stage.GetPrimAtPath("/World/Arms")).AddTranslateOp()
+        for t in (1, 2, 3):
+            op.Set(Gf.Vec3d(0.25 * (t - 1), 0.0, 0.0), t)
     stage.GetRootLayer().Save()
     return path
 
 
-def test_skinned_point_instancer_prototypes_are_posed(tmp_path, capsys):
+@pytest.mark.parametrize("slide", [False, True], ids=["still", "sliding-instancer"])
+def test_skinned_point_instancer_prototypes_are_posed(tmp_path, capsys, slide):
     """A skinned prototype is skinned every frame and each instance places the posed arm: the ground sees what the
-    same arms referenced by hand cast, to the bit, frame by frame as the elbows bend,
+    same arms referenced by hand cast, to the bit, frame by frame as the elbows bend (and the instancer slides),
     and not the bound pose."""
     arm = write_bending_arm(tmp_path / "arm.usda")
     results = {}
     for instanced in (False, True):
-        src = write_arms(tmp_path / f"arms_{instanced}.usda", arm, point_instancer=instanced)
+        src = write_arms(tmp_path / f"arms_{instanced}.usda", arm, point_instancer=instanced, slide=slide)
         out = tmp_path / f"ao_{instanced}.usdc"
         warp_ao.bake(src, out, workers=1, meshes=["/World/Ground"])
         results[instanced] = baked(out)["/World/Ground"]
@@ -411,3 +418,45 @@ def test_skinned_point_instancer_prototypes_are_posed(tmp_path, capsys):
     assert (
         "PointInstancer /World/Arms: 2 instances of 1 prototype meshes, 628 points, skinned" in capsys.readouterr().out
     )
+
+
+def write_bobbing(path, *, point_instancer: bool):
+    """Three boxes that rise off the ground by a transform inside their prototype (a Lift Xform animated under it):
+    instances of a PointInstancer, or three hand-placed prims that inherit one class prim."""
+    stage = ground_stage(path, end=3)
+    box = primitives.box((0.25, 0.5, 0.25), (0.0, 0.25, 0.0), subdivisions=2)
+    root = "/World/Bobs/Prototypes/Bob" if point_instancer else "/_Bob"
+    if point_instancer:
+        instancer = UsdGeom.PointInstancer.Define(stage, "/World/Bobs")
+        instancer.CreatePrototypesRel().SetTargets([root])
+        instancer.CreateProtoIndicesAttr([0] * len(PILLARS))
+        instancer.CreatePositionsAttr([Gf.Vec3f(x, 0.0, z) for x, z in PILLARS])
+        UsdGeom.Xform.Define(stage, root)
+    else:
+        stage.CreateClassPrim(root)
+    lift = UsdGeom.Xform.Define(stage, f"{root}/Lift")
+    op = lift.AddTranslateOp()
+    for t in (1, 2, 3):
+        op.Set(Gf.Vec3d(0.0, 0.3 * (t - 1), 0.0), t)
+    primitives.define_mesh(stage, f"{root}/Lift/Geom", *box)
+    if not point_instancer:
+        for k, (x, z) in enumerate(PILLARS):
+            placed = UsdGeom.Xform.Define(stage, f"/World/Bob{k}")
+            placed.GetPrim().GetInherits().AddInherit(root)
+            placed.AddTranslateOp().Set(Gf.Vec3d(x, 0.0, z))
+    stage.GetRootLayer().Save()
+    return path
+
+
+def test_animation_inside_a_point_instancer_prototype_is_followed(tmp_path):
+    """A transform animated inside a prototype moves every instance's copy of what is below it, frame by frame, as
+    it moves the same prims placed by hand: the ground's values agree to the bit and open as the boxes rise."""
+    results = {}
+    for instanced in (False, True):
+        out = tmp_path / f"ao_{instanced}.usdc"
+        warp_ao.bake(write_bobbing(tmp_path / f"bobs_{instanced}.usda", point_instancer=instanced), out, workers=1)
+        results[instanced] = baked(out)["/World/Ground"]
+    for t in (1.0, 2.0, 3.0):
+        np.testing.assert_array_equal(results[True][t], results[False][t], err_msg=f"frame {t}")
+    means = [float(results[True][t].mean()) for t in (1.0, 2.0, 3.0)]
+    assert means[0] < means[1] < means[2], means

@@ -13,6 +13,7 @@ import dataclasses
 import math
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
@@ -101,6 +102,17 @@ def _mesh_hint(text: str, paths: list[str]) -> str:
     return f"its meshes are {named} ('warp-ao info' lists them)"
 
 
+def _moves_within(prim: Usd.Prim, root: Usd.Prim) -> bool:
+    """True when a transform between ``prim`` (included) and its prototype ``root`` (excluded) may change over time:
+    an animated part inside a PointInstancer prototype (the root's own transform comes with each instance's)."""
+    while prim and prim != root and not prim.IsPseudoRoot():
+        xformable = UsdGeom.Xformable(prim)
+        if xformable and xformable.TransformMightBeTimeVarying():
+            return True
+        prim = prim.GetParent()
+    return False
+
+
 def _instances_might_vary(instancer: UsdGeom.PointInstancer) -> bool:
     """True when a PointInstancer's instances may move: its own transform or any attribute that places them."""
     attributes = (
@@ -160,6 +172,24 @@ def parse_frames(stage: Usd.Stage, spec: str | None = None) -> list[float]:
     return frames
 
 
+class _Placed(NamedTuple):
+    """A prim inside a PointInstancer prototype, as one instance (or chain of nested instances) places it.
+
+    Attributes:
+        levels: The ``(instancer, instance)`` pairs that place it, the innermost first.
+        to_root: Its transform to its prototype's root at the earliest time, row vectors, float64 [4, 4].
+        prim: The prototype mesh (or nested instancer) prim.
+        root: Its prototype's root prim.
+        moves: True when a transform between it and the root may change over time (then read every frame).
+    """
+
+    levels: tuple
+    to_root: np.ndarray
+    prim: Usd.Prim
+    root: Usd.Prim
+    moves: bool
+
+
 class StageReader:
     """A stage read into a :class:`Scene`, with per-frame poses on demand.
 
@@ -198,17 +228,15 @@ class StageReader:
             outside = " outside PointInstancers (whose instances only occlude)" if instancers else ""
             raise InputError(f"no visible meshes{outside} in {self.path}")
         targets = self._targets(prims, mesh_paths, deinstance)
-        # Each PointInstancer instance of a prototype mesh: (levels, mesh-to-prototype-root transform, prototype mesh
-        # prim, world-to-prototype-root transform), where levels are the (instancer, instance) pairs that place it, the
-        # innermost first: a mesh of a prototype that holds a PointInstancer of its own sits in an instance of that
-        # one, inside the outer one's.
+        # Each PointInstancer instance of a prototype mesh (see _Placed); a mesh of a prototype that holds a
+        # PointInstancer of its own sits in an instance of that one, inside the outer one's.
         self._instancers: list[UsdGeom.PointInstancer] = []
-        self._instancer_parents: list[tuple[int, np.ndarray] | None] = []  # nested: (outer, to its prototype root)
+        self._instancer_parents: list[_Placed | None] = []  # a nested one: where it stands in the outer prototype
         self._instance_counts: list[int] = []
-        self._placed: list[tuple[tuple[tuple[int, int], ...], np.ndarray, Usd.Prim, np.ndarray]] = []
+        self._placed: list[_Placed] = []
         for prim in instancers:
             self._placed.extend(self._point_instances(UsdGeom.PointInstancer(prim)))
-        prototype_paths = list(dict.fromkeys(placed[2].GetPath() for placed in self._placed))
+        prototype_paths = list(dict.fromkeys(placed.prim.GetPath() for placed in self._placed))
         # A skinned prototype's joints are posed once a frame; each copy is skinned with them where it stands.
         self._skel = SkelReader(stage, [p.GetPath() for p in prims] + prototype_paths)
         meshes = []
@@ -225,7 +253,8 @@ class StageReader:
         moving = [_instances_might_vary(instancer) for instancer in self._instancers]
         masked = [_mask_might_vary(instancer) for instancer in self._instancers]
         prototype_meshes: dict[str, Mesh] = {}  # read once, shared by every instance
-        for levels, _, prim, _ in self._placed:
+        for placed in self._placed:
+            levels, prim = placed.levels, placed.prim
             key = str(prim.GetPath())
             if key not in prototype_meshes:
                 if implicit_type(prim):
@@ -303,19 +332,16 @@ class StageReader:
     def _point_instances(
         self,
         instancer: UsdGeom.PointInstancer,
-        parent: tuple[int, np.ndarray] | None = None,
+        parent: _Placed | None = None,
         outer_paths: tuple[str, ...] = (),
-    ) -> list[tuple[tuple[tuple[int, int], ...], np.ndarray, Usd.Prim, np.ndarray]]:
-        """``(levels, mesh-to-prototype-root transform, prototype mesh prim, world-to-prototype-root transform)`` for
-        every mesh of every instance that the instancer may show, its nested instancers' instances expanded
-        (``levels``: the ``(instancer, instance)`` pairs that place the mesh, the innermost first). The mask at the
-        earliest time is applied, unless ``invisibleIds`` has time samples (then every instance, hidden frame by frame
-        in :meth:`pose`). Registers the instancer, and each nested one, in ``self._instancers``.
+    ) -> list[_Placed]:
+        """Every mesh of every instance that the instancer may show, its nested instancers' instances expanded. The
+        mask at the earliest time is applied, unless ``invisibleIds`` has time samples (then every instance, hidden
+        frame by frame in :meth:`pose`). Registers the instancer, and each nested one, in ``self._instancers``.
 
         Args:
             instancer: The PointInstancer to expand.
-            parent: For a nested instancer, the outer instancer's index and this one's transform to the outer
-                prototype root (row vectors); None at the top.
+            parent: For a nested instancer, where it stands in the outer instancer's prototype; None at the top.
             outer_paths: The instancers this one is nested in, to refuse a prototype that instances itself.
 
         Raises:
@@ -344,14 +370,15 @@ class StageReader:
                     walk.PruneChildren()  # its prototypes are drawn only where it places them
                 if not _is_taking_part(prim):
                     continue
-                from_world = np.linalg.inv(_matrix(cache.GetLocalToWorldTransform(root)))
-                to_root = _matrix(cache.GetLocalToWorldTransform(prim)) @ from_world
+                to_root = _matrix(cache.GetLocalToWorldTransform(prim)) @ np.linalg.inv(
+                    _matrix(cache.GetLocalToWorldTransform(root))
+                )
+                where = _Placed((), to_root, prim, root, _moves_within(prim, root))
                 if is_instancer:
-                    found.extend(
-                        self._point_instances(UsdGeom.PointInstancer(prim), (index, to_root), (*outer_paths, path))
-                    )
+                    inner = UsdGeom.PointInstancer(prim)
+                    found.extend(self._point_instances(inner, where, (*outer_paths, path)))
                 else:
-                    found.append(((), to_root, prim, from_world))
+                    found.append(where)
             prototypes.append(found)
         proto_indices = np.asarray(instancer.GetProtoIndicesAttr().Get(time) or [], dtype=np.int64)
         self._instance_counts[index] = len(proto_indices)
@@ -360,7 +387,7 @@ class StageReader:
         for instance, proto in enumerate(proto_indices):
             if (len(mask) and not mask[instance]) or not 0 <= proto < len(prototypes):
                 continue
-            placed.extend(((*levels, (index, instance)), *rest) for levels, *rest in prototypes[proto])
+            placed.extend(p._replace(levels=(*p.levels, (index, instance))) for p in prototypes[proto])
         return placed
 
     @staticmethod
@@ -416,10 +443,11 @@ class StageReader:
             hole_indices=holes if len(holes) else None,
         )
 
-    def _instance_placements(self, code, cache) -> list[np.ndarray]:
+    def _instance_placements(self, code, cache, to_root) -> list[np.ndarray]:
         """Per PointInstancer, each instance's prototype-root-to-world transform at ``code``, shape
         [instance_count, 4, 4] (row vectors: the instance transform, then the instancer's own); for a nested
-        instancer, to its outer instancer's prototype root instead of the world."""
+        instancer, to its outer instancer's prototype root instead of the world (``to_root``: a :class:`_Placed`'s
+        transform to its prototype root at ``code``)."""
         placements = []
         for instancer, count, parent in zip(
             self._instancers, self._instance_counts, self._instancer_parents, strict=True
@@ -433,7 +461,9 @@ class StageReader:
                     f"PointInstancer {instancer.GetPath()} has {len(transforms)} instances at time "
                     f"{code.GetValue():g} and {count} at its earliest time; changing instance counts is not supported"
                 )
-            to_outer = _matrix(cache.GetLocalToWorldTransform(instancer.GetPrim())) if parent is None else parent[1]
+            to_outer = (
+                _matrix(cache.GetLocalToWorldTransform(instancer.GetPrim())) if parent is None else to_root(parent)
+            )
             placements.append(transforms @ to_outer)
         return placements
 
@@ -466,7 +496,21 @@ class StageReader:
         transforms, skeleton_to_world, weights = self._skel.pose(time)
         pose.skinning_transforms = transforms
         pose.skeleton_to_world = skeleton_to_world
-        placements = self._instance_placements(code, cache)
+        # A prototype root's world transform, inverted, once a frame for every copy below it.
+        from_world: dict[str, np.ndarray] = {}
+
+        def root_from_world(root: Usd.Prim) -> np.ndarray:
+            key = str(root.GetPath())
+            if key not in from_world:
+                from_world[key] = np.linalg.inv(_matrix(cache.GetLocalToWorldTransform(root)))
+            return from_world[key]
+
+        def to_root(placed: _Placed) -> np.ndarray:
+            if not placed.moves:
+                return placed.to_root  # nothing between it and its prototype root moves: as at the earliest time
+            return _matrix(cache.GetLocalToWorldTransform(placed.prim)) @ root_from_world(placed.root)
+
+        placements = self._instance_placements(code, cache, to_root)
         # Per instancer, this frame's mask where invisibleIds has time samples (the others were applied once).
         masks = [
             instancer.ComputeMaskAtTime(code) if _mask_might_vary(instancer) else None for instancer in self._instancers
@@ -486,10 +530,13 @@ class StageReader:
                 # Skinned points are in skeleton space, but a mesh bound for blend shapes only stays in mesh space.
                 matrix = _matrix(cache.GetLocalToWorldTransform(prim))
             else:
-                levels, matrix, prim, from_world = self._placed[k - len(self._prims)]
-                # A skinned copy: the prototype's skeleton where it is defined, taken to its prototype root.
-                skeleton = None if mesh.skin is None else skeleton_to_world[mesh.skin.skeleton_index] @ from_world
-                for instancer, instance in levels:  # the innermost placement first
+                placed = self._placed[k - len(self._prims)]
+                prim, matrix = placed.prim, to_root(placed)
+                # A skinned copy: the prototype's skeleton where it is defined this frame, taken to its prototype root.
+                skeleton = None
+                if mesh.skin is not None:
+                    skeleton = skeleton_to_world[mesh.skin.skeleton_index] @ root_from_world(placed.root)
+                for instancer, instance in placed.levels:  # the innermost placement first
                     matrix = matrix @ placements[instancer][instance]
                     if skeleton is not None:
                         skeleton = skeleton @ placements[instancer][instance]

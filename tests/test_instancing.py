@@ -328,29 +328,44 @@ def test_hidden_point_instances_occlude_nothing(pillars, tmp_path, hide, third_f
         assert ground[1.0].mean() < ground[3.0].mean() < ground[2.0].mean(), "one of three hidden: in between"
 
 
-def test_nested_point_instancers_follow_their_animation(pillars, tmp_path):
-    """A nested instancer's time-sampled positions and ``invisibleIds`` move and hide its instances frame by frame:
-    frame 1 is the boxes placed by hand, the pair lifted off the ground on frame 2 opens it, and the single pillar
-    hidden as well on frame 3 opens it further."""
-    _, flat = pillars
-    src = write_nested_pillars(tmp_path / "nested.usda")
+def bake_nested_lift(tmp_path, lift_by: str) -> dict:
+    """The nested pillars with the pair lifted 0.5 off the ground from frame 2 (by its instances' positions or by
+    its instancer's own transform inside the outer prototype) and the single pillar hidden by ``invisibleIds`` on
+    frame 3; the ground's baked values by frame."""
+    src = write_nested_pillars(tmp_path / f"nested_{lift_by}.usda")
     stage = Usd.Stage.Open(str(src))
     stage.SetEndTimeCode(3)
     pair = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Rows/Prototypes/Pair/Pillars"))
+    lift_op = pair.AddTranslateOp() if lift_by == "instancer-transform" else None
     for t, lift in [(1, 0.0), (2, 0.5), (3, 0.5)]:
-        pair.GetPositionsAttr().Set([Gf.Vec3f(0.0, lift, 0.0), Gf.Vec3f(-1.0, lift, 0.0)], t)
+        if lift_op is None:
+            pair.GetPositionsAttr().Set([Gf.Vec3f(0.0, lift, 0.0), Gf.Vec3f(-1.0, lift, 0.0)], t)
+        else:
+            lift_op.Set(Gf.Vec3d(0.0, lift, 0.0), t)
     single = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Rows/Prototypes/Single/Pillars"))
     single.CreateIdsAttr([7])
     for t, ids in [(1, []), (2, []), (3, [7])]:
         single.CreateInvisibleIdsAttr().Set(ids, t)
     stage.Save()
     stage = None
-    out = tmp_path / "ao.usdc"
+    out = tmp_path / f"ao_{lift_by}.usdc"
     warp_ao.bake(src, out, workers=1)
-    ground = baked(out)["/World/Ground"]
-    np.testing.assert_array_equal(ground[1.0], flat["/World/Ground"][-1.0])
-    means = [float(ground[t].mean()) for t in (1.0, 2.0, 3.0)]
-    assert means[0] < means[1] < means[2] < 1.0, means
+    return baked(out)["/World/Ground"]
+
+
+def test_nested_point_instancers_follow_their_animation(pillars, tmp_path):
+    """A nested instancer's time-sampled positions, its own transform inside the outer prototype, and
+    ``invisibleIds`` move and hide its instances frame by frame: frame 1 is the boxes placed by hand, the pair lifted
+    off the ground on frame 2 opens it, and the single pillar hidden as well on frame 3 opens it further. Lifting by
+    the positions or by the instancer's transform gives the same values to the bit."""
+    _, flat = pillars
+    grounds = {lift_by: bake_nested_lift(tmp_path, lift_by) for lift_by in ("positions", "instancer-transform")}
+    for ground in grounds.values():
+        np.testing.assert_array_equal(ground[1.0], flat["/World/Ground"][-1.0])
+        means = [float(ground[t].mean()) for t in (1.0, 2.0, 3.0)]
+        assert means[0] < means[1] < means[2] < 1.0, means
+    for t in (1.0, 2.0, 3.0):
+        np.testing.assert_array_equal(grounds["positions"][t], grounds["instancer-transform"][t], err_msg=f"{t}")
 
 
 ARMS = [(0.5, 0.0), (-0.375, 0.25)]  # exact in float32, as PointInstancer positions are

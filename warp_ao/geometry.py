@@ -178,14 +178,15 @@ def _scene_origin(scene: Scene, pose: FramePose) -> np.ndarray:
     the copies: the copies' own skeleton transforms stand in for it.
     """
     skeletons = list(pose.skeleton_to_world)
-    copies = pose.copy_skeleton_to_world
-    if copies:
-        copied = {m.skin.skeleton_index for m, c in zip(scene.meshes, copies, strict=True) if c is not None}
-        kept = {
-            m.skin.skeleton_index for m, c in zip(scene.meshes, copies, strict=True) if m.skin is not None and c is None
-        }
-        skeletons = [c for c in copies if c is not None] + [
-            m for s, m in enumerate(skeletons) if s not in copied or s in kept
+    if pose.copy_skeleton_to_world:
+        skinned = [
+            (m.skin.skeleton_index, c)
+            for m, c in zip(scene.meshes, pose.copy_skeleton_to_world, strict=True)
+            if m.skin is not None
+        ]
+        copies_only = {s for s, c in skinned if c is not None} - {s for s, c in skinned if c is None}
+        skeletons = [c for _, c in skinned if c is not None] + [
+            m for s, m in enumerate(skeletons) if s not in copies_only
         ]
     translations = [m[3, :3] for m in [*skeletons, *pose.mesh_to_world]]
     return np.mean(translations, axis=0) if translations else np.zeros(3)

@@ -239,12 +239,13 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
     times = sorted(layer.ListAllTimeSamples())
     # Before the hints: a SkelRoot inside an instance this layer de-instances gets one too.
     deinstanced = deinstance_baked(layer, stage)
+    opened = set(deinstanced)
     predicate = Usd.TraverseInstanceProxies()
     hinted = []
     for prim in Usd.PrimRange.Stage(stage, predicate):
         if not prim.IsA(UsdSkel.Root):
             continue
-        if prim.IsInstanceProxy() and not set(enclosing_instances(prim)) <= set(deinstanced):
+        if prim.IsInstanceProxy() and not set(enclosing_instances(prim)) <= opened:
             continue  # an opinion inside an instance would not count
         if UsdGeom.ModelAPI(prim).GetExtentsHintAttr().HasAuthoredValue():
             continue  # the asset's own hint is kept

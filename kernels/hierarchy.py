@@ -9,7 +9,7 @@ parent's own skip index. Refit runs level by level, deepest first, so children a
 
 import warp as wp
 
-from warp_ao.kernels.elements import normal_moment_t, packed_moment
+from warp_ao.kernels.elements import QUARTIC_ENTRIES, normal_moment_t, packed_moment
 
 wp.set_module_options({"enable_backward": False})
 
@@ -45,6 +45,7 @@ def refit_nodes_kernel(
     node_dipole: wp.array(dtype=wp.vec3),
     node_flux: wp.array(dtype=wp.vec3),
     node_moment: wp.array(dtype=normal_moment_t),
+    node_quartic: wp.array2d(dtype=wp.float32),
     node_reach: wp.array(dtype=wp.float32),
     node_spread: wp.array(dtype=normal_moment_t),
     node_near: wp.array(dtype=wp.vec2),
@@ -111,6 +112,13 @@ def refit_nodes_kernel(
     node_dipole[node] = dipole
     node_flux[node] = flux
     node_moment[node] = moment
+    for k in range(QUARTIC_ENTRIES):
+        quartic = float(0.0)
+        child = node + 1
+        while child < end:
+            quartic += node_quartic[child, k]
+            child = node_skip[child]
+        node_quartic[node, k] = quartic
     node_reach[node] = reach
     node_spread[node] = spread
     node_near[node] = near
@@ -153,6 +161,7 @@ def refit_nodes(
     node_dipole,
     node_flux,
     node_moment,
+    node_quartic,
     node_reach,
     node_centroid_offset,
     node_spread,
@@ -179,6 +188,9 @@ def refit_nodes(
             vec3, shape [node_count]; leaf entries (from the elements) are read, inner entries written.
         node_moment: Summed second moment of the normals (``sum(a n n^T)``), ``normal_moment_t``, shape
             [node_count]; leaf entries are read, inner entries written.
+        node_quartic: Summed fourth moment of the normals (see
+            :data:`warp_ao.kernels.elements.QUARTIC_ENTRIES`), float32, shape [node_count, 15]; leaf rows are read,
+            inner rows written.
         node_reach: Radius about the node's position that covers every triangle of its elements (world units),
             float32, shape [node_count]; leaf entries are read, inner entries written.
         node_centroid_offset: Offset from each leaf's vertex to its element's centroid (see
@@ -213,6 +225,7 @@ def refit_nodes(
                 node_dipole,
                 node_flux,
                 node_moment,
+                node_quartic,
                 node_reach,
                 node_spread,
                 node_near,
@@ -255,6 +268,7 @@ def bury_emitters_kernel(
     node_area: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
     node_moment: wp.array(dtype=normal_moment_t),
+    node_quartic: wp.array2d(dtype=wp.float32),
     node_spread: wp.array(dtype=normal_moment_t),
 ):
     v = wp.tid()
@@ -265,11 +279,22 @@ def bury_emitters_kernel(
     node_area[leaf] = node_area[leaf] * open_share
     node_flux[leaf] = node_flux[leaf] * open_share
     node_moment[leaf] = node_moment[leaf] * open_share
+    for k in range(QUARTIC_ENTRIES):
+        node_quartic[leaf, k] = node_quartic[leaf, k] * open_share
     node_spread[leaf] = node_spread[leaf] * open_share
 
 
 def bury_emitters(
-    vertex_node, winding, node_area, node_flux, node_moment, node_spread, *, buried: tuple[float, float], device="cpu"
+    vertex_node,
+    winding,
+    node_area,
+    node_flux,
+    node_moment,
+    node_quartic,
+    node_spread,
+    *,
+    buried: tuple[float, float],
+    device="cpu",
 ) -> None:
     """Fade the emitted area of elements buried inside other closed parts to 0 (before :func:`refit_nodes`).
 
@@ -285,6 +310,8 @@ def bury_emitters(
         node_flux: Element vector areas, vec3, shape [node_count]; leaf entries scaled in place.
         node_moment: Element second moments of the normals, ``normal_moment_t``, shape [node_count]; leaf entries
             scaled in place.
+        node_quartic: Element fourth moments of the normals, float32, shape [node_count, 15]; leaf rows scaled in
+            place.
         node_spread: Element second moments of the area, ``normal_moment_t``, shape [node_count]; leaf entries
             scaled in place.
         buried: Winding numbers ``(low, high)`` over which an element fades from emitting in full to not at all.
@@ -294,6 +321,6 @@ def bury_emitters(
         bury_emitters_kernel,
         dim=vertex_node.shape[0],
         inputs=[vertex_node, winding, float(buried[0]), float(buried[1])],
-        outputs=[node_area, node_flux, node_moment, node_spread],
+        outputs=[node_area, node_flux, node_moment, node_quartic, node_spread],
         device=device,
     )

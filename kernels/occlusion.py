@@ -11,7 +11,7 @@ import math
 import numpy as np
 import warp as wp
 
-from warp_ao.kernels.elements import moment_form, normal_moment_t, projected_moment
+from warp_ao.kernels.elements import moment_form, normal_moment_t, projected_moment, quartic_forms
 from warp_ao.kernels.hierarchy import near_field_squared, near_field_squares
 from warp_ao.kernels.raytrace import frame_tangent
 
@@ -377,28 +377,34 @@ def node_projected_area(
     node_area: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
     node_moment: wp.array(dtype=normal_moment_t),
+    node_quartic: wp.array2d(dtype=wp.float32),
     node: int,
     leaf: bool,
     side: wp.int32,
     v: wp.vec3,
     leaf_share: float,
-    moment_share: float,
 ):
     """Area of a node's ``side`` (a ``SIDE_*``) projected along the unit direction ``v`` from receiver to node."""
     area = node_area[node]
-    flux = node_flux[node]
-    flux_v = wp.dot(flux, v)
-    # Both sides together project sum(a |n.v|), at least |flux.v| (all that is left where normals agree). The
-    # surface curves, so what it shows depends on the direction: the sum lies between |flux.v| and its
-    # Cauchy-Schwarz bound sqrt(area * v.M.v), M the second moment of the normals (the bound is exact for a flat
-    # patch, along a cylinder's axis and along a crease, 2/sqrt(3) too big for a sphere): take a share of the gap,
-    # an element's (its triangles folding over a crease) or a group's.
+    flux_v = wp.dot(node_flux[node], v)
+    # Both sides together project sum(a |n.v|), which lies between |flux.v| (all that is left where normals agree)
+    # and its Cauchy-Schwarz bound sqrt(area * v.M.v), M the second moment of the normals (exact for a flat patch,
+    # along a cylinder's axis and along a crease).
     both_v = wp.abs(flux_v)
-    bound = wp.sqrt(wp.max(area * projected_moment(node_moment[node], v), 0.0))
-    share = moment_share
     if leaf:
-        share = leaf_share
-    both_v += share * wp.max(bound - both_v, 0.0)
+        # An element's few triangles fold over a crease at most: a share of the gap.
+        second = projected_moment(node_moment[node], v)
+        bound = wp.max(wp.sqrt(wp.max(area * second, 0.0)), both_v)
+        both_v += leaf_share * (bound - both_v)
+    else:
+        # A group: |t| = P0(t) / 2 + 5 P2(t) / 8 - 3 P4(t) / 16 + ... in Legendre polynomials, summed over its area,
+        # is (15 area + 210 v.M.v - 105 sum(a (n.v)^4)) / 128 to fourth order: exact for a sphere, 2% RMS over
+        # directions for a cylinder or a capsule, 3-4% for a box (a fixed share of the gap drew every closed group
+        # 24% small on average, whatever its shape).
+        forms = quartic_forms(node_quartic, node, v)
+        bound = wp.max(wp.sqrt(wp.max(area * forms[0], 0.0)), both_v)
+        estimate = (15.0 * area + 210.0 * forms[0] - 105.0 * forms[1]) / 128.0
+        both_v = wp.clamp(estimate, both_v, bound)
     # One side is half of both sides plus or minus the directed part: max(n.v, 0) = (|n.v| + n.v) / 2.
     if side == SIDE_BACK:
         return 0.5 * (both_v + flux_v)
@@ -449,6 +455,7 @@ def microbuffer_pass_kernel(
     node_radius: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
     node_moment: wp.array(dtype=normal_moment_t),
+    node_quartic: wp.array2d(dtype=wp.float32),
     node_reach: wp.array(dtype=wp.float32),
     node_near: wp.array(dtype=wp.vec2),
     node_centroid_offset: wp.array(dtype=wp.vec3),
@@ -476,7 +483,6 @@ def microbuffer_pass_kernel(
     near_other_squared: float,
     near_reach_squared: float,
     leaf_share: float,
-    moment_share: float,
     ray_offset: float,
     buried_low: float,
     buried_high: float,
@@ -776,7 +782,7 @@ def microbuffer_pass_kernel(
                 # surface that shows the receiver its back (its front surface hides the same directions); an open
                 # sheet shows either side.
                 projected = node_projected_area(
-                    node_area, node_flux, node_moment, node, leaf, node_side[node], v, leaf_share, moment_share
+                    node_area, node_flux, node_moment, node_quartic, node, leaf, node_side[node], v, leaf_share
                 )
                 # Footprint in the unit disk of the tangent plane (Nusselt's analogue): solid angle times cos_r, so
                 # equal areas of the disk are equal shares of the cosine-weighted hemisphere.
@@ -1248,6 +1254,7 @@ def microbuffer_pass(
     node_radius,
     node_flux,
     node_moment,
+    node_quartic,
     node_reach,
     node_near,
     node_centroid_offset,
@@ -1279,7 +1286,6 @@ def microbuffer_pass(
     near_reach: float = 1.0,
     max_solid_angle: float = 1.0e30,
     leaf_share: float = 0.5,
-    moment_share: float = 0.66,
     buried: tuple[float, float] | None = (0.3, 0.6),
     disk_cells: int,
     receiver_start: int = 0,
@@ -1318,8 +1324,11 @@ def microbuffer_pass(
         node_flux: Vector area of each element and group (see :func:`warp_ao.kernels.hierarchy.refit_nodes`), vec3,
             shape [node_count].
         node_moment: Second moment of each node's normals, ``sum(a n n^T)`` over its elements' triangle thirds
-            (world units squared), ``normal_moment_t``, shape [node_count]: with ``node_area`` it gives the area
-            that a group of curved surface projects in each direction, not only its net vector area (groups only).
+            (world units squared), ``normal_moment_t``, shape [node_count]: with ``node_area`` and ``node_flux`` it
+            bounds the area that a curved or folded node projects in each direction, not only its net vector area.
+        node_quartic: Fourth moment of each node's normals over the same area
+            (:data:`warp_ao.kernels.elements.QUARTIC_ENTRIES`), float32, shape [node_count, 15]: a group's projected
+            area between those bounds (see :func:`node_projected_area`).
         node_reach: Radius about each node's position that covers its elements' triangles (see
             :func:`warp_ao.kernels.hierarchy.refit_nodes`): a receiver within it opens the group, and rasterises a
             leaf's triangles exactly, however far its disk, float32, shape [node_count].
@@ -1359,8 +1368,6 @@ def microbuffer_pass(
         near_reach: Also rasterise them within this many times their ``node_reach``.
         leaf_share: Share of the gap between ``|flux . v|`` and ``sqrt(area * v . moment . v)`` that an element's
             two sides project beyond the first (its triangles folding over a crease).
-        moment_share: The same for a group (``sqrt(3) / 2`` makes a sphere exact; the default is fitted to the
-            ray-traced references of the failure scenes).
         buried: Winding numbers of other closed parts over which a receiver fades to buried (accessibility 0);
             None turns it off.
         disk_cells: Cells with weight > 0 in ``cell_weight``. A receiver whose every cell is covered in full stops
@@ -1399,6 +1406,7 @@ def microbuffer_pass(
             node_radius,
             node_flux,
             node_moment,
+            node_quartic,
             node_reach,
             node_near,
             node_centroid_offset,
@@ -1424,7 +1432,6 @@ def microbuffer_pass(
             float(max_solid_angle),
             *near_field_squares(near_field, near_field_other, near_reach),
             float(leaf_share),
-            float(moment_share),
             float(ray_offset),
             float(low),
             float(high),

@@ -380,6 +380,39 @@ def test_group_normal_moments_sum_their_triangles():
     np.testing.assert_allclose(moment[0][3:], 0.0, atol=1e-4 * total)
 
 
+QUARTIC_POWERS = [
+    # (p, q, r) of the entries nx^p ny^q nz^r of ``normal_quartic_t``, in its order
+    (4, 0, 0), (0, 4, 0), (0, 0, 4), (3, 1, 0), (3, 0, 1), (1, 3, 0), (0, 3, 1), (1, 0, 3), (0, 1, 3),
+    (2, 2, 0), (2, 0, 2), (0, 2, 2), (2, 1, 1), (1, 2, 1), (1, 1, 2),
+]  # fmt: skip
+
+
+def test_group_fourth_moments_sum_their_triangles():
+    """Every node's fourth moment of normals is sum(a nx^p ny^q nz^r) over its elements' thirds of their triangles
+    (brute force, float64); a sphere's root holds the isotropic moments (a fifth of the area in nx^4, a fifteenth in
+    nx^2 ny^2) and nothing odd."""
+    points, tris = sphere(0.5, segments=48, rings=24)
+    disk = DiskOcclusion(tris, points, workers=1)
+    disk.update(points)
+    area, normal = _triangle_normals(points, tris)
+    monomials = np.stack([normal[:, 0] ** p * normal[:, 1] ** q * normal[:, 2] ** r for p, q, r in QUARTIC_POWERS], 1)
+    per_vertex = np.zeros((len(points), len(QUARTIC_POWERS)))
+    for k in range(3):
+        np.add.at(per_vertex, tris[:, k], (area / 3.0)[:, None] * monomials)
+    h = disk.hierarchy
+    leaf_vertex = h.node_vertex
+    moment = disk.node_quartic.numpy()
+    for node in range(h.node_count):
+        inside = leaf_vertex[node : h.node_skip[node]]
+        expected = per_vertex[inside[inside >= 0]].sum(axis=0)
+        np.testing.assert_allclose(moment[node], expected, atol=2e-6, err_msg=f"node {node}")
+    total = area.sum()
+    np.testing.assert_allclose(moment[0][:3], total / 5.0, rtol=0.01, err_msg="a sphere's normals spread evenly")
+    np.testing.assert_allclose(moment[0][9:12], total / 15.0, rtol=0.01)
+    np.testing.assert_allclose(moment[0][3:9], 0.0, atol=1e-4 * total)
+    np.testing.assert_allclose(moment[0][12:], 0.0, atol=1e-4 * total)
+
+
 def _share_moments(points, tris):
     """Area, first and second moments about the origin of each vertex's share of its triangles (the quadrilateral
     vertex, edge midpoint, centroid, edge midpoint: two triangles of a sixth of the area each), float64."""
@@ -450,6 +483,7 @@ def projected_area_probe_kernel(
     node_area: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
     node_moment: wp.array(dtype=occlusion_kernels.normal_moment_t),
+    node_quartic: wp.array2d(dtype=float),
     node: int,
     leaf: bool,
     side: wp.int32,
@@ -458,13 +492,13 @@ def projected_area_probe_kernel(
     out: wp.array(dtype=float),
 ):
     i = wp.tid()
-    # ``share`` is the element's share for a leaf, the group's otherwise.
+    # ``share`` is the element's share (a group has none).
     out[i] = occlusion_kernels.node_projected_area(
-        node_area, node_flux, node_moment, node, leaf, side, directions[i], share, share
+        node_area, node_flux, node_moment, node_quartic, node, leaf, side, directions[i], share
     )
 
 
-def _projected_area(points, tris, directions, side, share, *, vertex=None):
+def _projected_area(points, tris, directions, side, share=0.0, *, vertex=None):
     """A node's projected area along each direction: the root (a group of every element), or ``vertex``'s element."""
     disk = DiskOcclusion(tris, points, workers=1)
     disk.update(points)
@@ -475,7 +509,17 @@ def _projected_area(points, tris, directions, side, share, *, vertex=None):
     wp.launch(
         projected_area_probe_kernel,
         dim=out.shape[0],
-        inputs=[disk.node_area, disk.node_flux, disk.node_moment, node, vertex is not None, side, directions, share],
+        inputs=[
+            disk.node_area,
+            disk.node_flux,
+            disk.node_moment,
+            disk.node_quartic,
+            node,
+            vertex is not None,
+            side,
+            directions,
+            share,
+        ],
         outputs=[out],
     )
     return out.numpy()
@@ -497,51 +541,76 @@ def _exact_projected_area(points, tris, directions, side):
     return (area[:, None] * shown).sum(axis=0)
 
 
-SQRT3_2 = math.sqrt(3.0) / 2.0
 PROJECTED_AREA_CASES = [
-    # shape, direction, side, share, closed form of the ideal shape, rtol against the mesh's exact sum
-    ("flat", (0.0, 1.0, 0.0), BOTH, 0.66, 4.0, 1e-5),  # a 2 x 2 sheet seen face on
-    ("flat", (0.6, 0.8, 0.0), BOTH, 0.66, 3.2, 1e-5),  # flat: every share gives |flux . v|
-    ("flat", (0.6, 0.8, 0.0), BACK, 0.66, 3.2, 1e-5),
-    ("flat", (0.6, -0.8, 0.0), BACK, 0.66, 0.0, 1e-5),
-    ("sphere", (0.0, 0.0, 1.0), BOTH, SQRT3_2, 2.0 * math.pi * 0.25, 0.02),  # both sides: twice the silhouette
-    ("sphere", (0.8, 0.0, 0.6), BACK, SQRT3_2, math.pi * 0.25, 0.02),
-    ("sphere", (0.0, 1.0, 0.0), FRONT, SQRT3_2, math.pi * 0.25, 0.02),
-    ("tube", (1.0, 0.0, 0.0), BOTH, SQRT3_2, 4.0 * 0.5 * 2.0, 0.05),  # an open tube from the side: 2 x 2 r L
-    ("tube", (0.0, 0.0, 1.0), BOTH, 0.66, 0.0, 1e-5),  # along its axis it shows nothing
+    # shape, direction, side, closed form of the ideal shape, rtol against the mesh's exact sum
+    ("flat", (0.0, 1.0, 0.0), BOTH, 4.0, 1e-5),  # a 2 x 2 sheet seen face on
+    ("flat", (0.6, 0.8, 0.0), BOTH, 3.2, 1e-5),  # flat: the bounds meet at |flux . v|
+    ("flat", (0.6, 0.8, 0.0), BACK, 3.2, 1e-5),
+    ("flat", (0.6, -0.8, 0.0), BACK, 0.0, 1e-5),
+    ("sphere", (0.0, 0.0, 1.0), BOTH, 2.0 * math.pi * 0.25, 0.005),  # both sides: twice the silhouette
+    ("sphere", (0.8, 0.0, 0.6), BACK, math.pi * 0.25, 0.005),
+    ("sphere", (0.0, 1.0, 0.0), FRONT, math.pi * 0.25, 0.005),
+    ("tube", (1.0, 0.0, 0.0), BOTH, 4.0 * 0.5 * 2.0, 0.03),  # an open tube from the side: 2 x 2 r L
+    ("tube", (0.0, 0.0, 1.0), BOTH, 0.0, 1e-5),  # along its axis it shows nothing
+    ("box", (1.0, 0.0, 0.0), BACK, 1.0, 0.2),  # a unit cube: a face along an axis (the expansion's worst)
+    ("box", (1.0, 1.0, 1.0), BACK, math.sqrt(3.0), 0.02),  # three faces along a diagonal
 ]
 
 
-@pytest.mark.parametrize(("shape", "direction", "side", "share", "closed_form", "rtol"), PROJECTED_AREA_CASES)
-def test_group_projected_area_against_closed_forms(shape, direction, side, share, closed_form, rtol):
-    """A group's projected area from its area, vector area and second moment of normals: exact for flat patches
-    and along a tube's axis, within 2% for a sphere and 5% for a tube from the side (with a sqrt(3)/2 share)."""
+def _unit_box():
+    from warp_ao.scenes.primitives import box
+
+    points, counts, indices = box((1.0, 1.0, 1.0), (0.0, 0.0, 0.0), subdivisions=(2, 2, 2))
+    return points, triangulate(counts, indices)
+
+
+@pytest.mark.parametrize(("shape", "direction", "side", "closed_form", "rtol"), PROJECTED_AREA_CASES)
+def test_group_projected_area_against_closed_forms(shape, direction, side, closed_form, rtol):
+    """A group's projected area from its area, vector area and fourth moment of normals (the Legendre expansion of
+    |n . v| to fourth order, clamped between |flux . v| and the Cauchy-Schwarz bound): exact for flat patches and
+    along a tube's axis, within 0.5% for a sphere (its mesh), 3% for a tube from the side, 2% for a box along its
+    diagonal and 20% along an axis (the fixed share of the bound before drew closed groups 24% small on average)."""
     if shape == "flat":
         points, counts, indices = grid(9, size=2.0)
         tris = triangulate(counts, indices)
     elif shape == "sphere":
         points, tris = sphere(0.5, segments=48, rings=24)
+    elif shape == "box":
+        points, tris = _unit_box()
     else:
         points, tris = tube()
-    got = _projected_area(points, tris, [direction], side, share)[0]
+    direction = np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
+    got = _projected_area(points, tris, [direction], side)[0]
     exact = _exact_projected_area(points, tris, [direction], side)[0]
     np.testing.assert_allclose(exact, closed_form, rtol=0.01, atol=1e-6, err_msg="the mesh is close to its shape")
     np.testing.assert_allclose(got, exact, rtol=rtol, atol=1e-5, err_msg=f"{shape} along {direction}")
 
 
-def test_group_projected_area_brackets_the_exact_sum():
-    """With share 0 the model is |flux . v| and with share 1 the Cauchy-Schwarz bound: the exact sum(a |n . v|) of
-    a lumpy closed surface lies between them in every direction."""
+@pytest.mark.parametrize("shape", ["sphere", "box", "tube", "lumpy"])
+def test_group_projected_area_is_unbiased_and_bounded(shape):
+    """Over 256 seeded directions a group's two-sided projected area lies between |flux . v| and the Cauchy-Schwarz
+    bound and its mean is within 1% of the exact sum(a |n . v|) (Cauchy: a closed surface shows half its area on
+    average), for a sphere, a box, an open tube and a lumpy closed surface."""
     rng = np.random.default_rng(5)
-    points, tris = sphere(0.5, segments=32, rings=16)
-    points = (points * (1.0 + 0.3 * rng.random((len(points), 1)))).astype(np.float32)
-    directions = rng.normal(size=(64, 3))
+    if shape == "box":
+        points, tris = _unit_box()
+    elif shape == "tube":
+        points, tris = tube()
+    else:
+        points, tris = sphere(0.5, segments=32, rings=16)
+        if shape == "lumpy":
+            points = (points * (1.0 + 0.3 * rng.random((len(points), 1)))).astype(np.float32)
+    directions = rng.normal(size=(256, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     exact = _exact_projected_area(points, tris, directions, BOTH)
-    low = _projected_area(points, tris, directions, BOTH, 0.0)
-    high = _projected_area(points, tris, directions, BOTH, 1.0)
-    assert np.all(low <= exact * (1 + 1e-4)) and np.all(exact <= high * (1 + 1e-4))
-    assert np.all(high - low > 0.1 * exact), "a closed surface's normals cancel: the bracket is wide"
+    got = _projected_area(points, tris, directions, BOTH)
+    area, normal = _triangle_normals(points, tris)
+    cos = normal @ directions.T
+    low = np.abs((area[:, None] * cos).sum(axis=0))
+    high = np.sqrt(area.sum() * (area[:, None] * cos**2).sum(axis=0))
+    assert np.all(low * (1 - 1e-4) - 1e-6 <= got) and np.all(got <= high * (1 + 1e-4) + 1e-6)
+    np.testing.assert_allclose(got.mean(), exact.mean(), rtol=0.01)
+    assert np.sqrt(np.mean((got / exact - 1.0) ** 2)) < 0.12, "close in every direction, not only on average"
 
 
 CREASE_DIRECTIONS = [

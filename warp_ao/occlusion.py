@@ -65,18 +65,15 @@ VISIBILITIES = ("microbuffer", "sum")
 
 LEAF_MOMENT_SHARE = 0.5
 """Far footprints of elements: the share of the gap between an element's net projected area ``|flux . v|`` and its
-bound ``sqrt(area * v . moment . v)`` that its two sides add, as :data:`MOMENT_SHARE` is for groups. Its triangles
-that fold over a crease show little along the crease and most across it, where the isotropic quarter of the folded
-area (before) drew them the same from every direction: a stack of boxes' crease vertices read 0.633 against 0.666 at
-the frame the boxes close in on each other. Measured at ``near_field_other`` 7 (mean error over every frame / own
-temporal RMS): pass oscillation 0.00609 / 0.00267 with the isotropic quarter, 0.00589 / 0.00253 at 0.5 and 0.00590 /
-0.00250 at 0.66; CesiumMan 0.00192, 0.00200 and 0.00213; near contact 0.00224, 0.00236 and 0.00244."""
-
-MOMENT_SHARE = 0.66
-"""Far footprints of groups: the share of the gap between a group's net projected area ``|flux . v|`` and its bound
-``sqrt(area * v . moment . v)`` that its two sides add (see :func:`warp_ao.kernels.occlusion.microbuffer_pass`).
-``sqrt(3) / 2`` would make a lone sphere exact; 0.66 is fitted to the failure scenes' ray-traced references (larger
-shares over-occlude: 0.8 raises the mean error on 6 of 9 scenes)."""
+bound ``sqrt(area * v . moment . v)`` that its two sides add. Its triangles that fold over a crease show little along
+the crease and most across it, where the isotropic quarter of the folded area (before) drew them the same from every
+direction: a stack of boxes' crease vertices read 0.633 against 0.666 at the frame the boxes close in on each other.
+Measured at ``near_field_other`` 7 (mean error over every frame / own temporal RMS): pass oscillation 0.00609 /
+0.00267 with the isotropic quarter, 0.00589 / 0.00253 at 0.5 and 0.00590 / 0.00250 at 0.66; CesiumMan 0.00192,
+0.00200 and 0.00213; near contact 0.00224, 0.00236 and 0.00244. (Groups take the fourth-order expansion of
+:func:`warp_ao.kernels.occlusion.node_projected_area` instead; on the elements as well it raised the worst frame's
+mean error of CesiumMan from 0.0022 to 0.0024 and of RiggedFigure from 0.0029 to 0.0030, the others within
+0.0003.)"""
 
 NEAR_REACH = 1.5
 """Microbuffer near field: an element also rasterises its exact triangles for receivers within this many times its
@@ -271,6 +268,7 @@ class DiskOcclusion:
             self.node_dipole = wp.zeros(node_count, dtype=wp.vec3)
             self.node_flux = wp.zeros(node_count, dtype=wp.vec3)
             self.node_moment = wp.zeros(node_count, dtype=elements_kernels.normal_moment_t)
+            self.node_quartic = wp.zeros((node_count, elements_kernels.QUARTIC_ENTRIES), dtype=wp.float32)
             cell_weight, cell_point = occlusion_kernels.cell_table(self.settings.resolution)
             self._cell_weight = wp.array(cell_weight, dtype=wp.float32)
             inverse = np.zeros_like(cell_weight, dtype=np.float32)
@@ -431,6 +429,7 @@ class DiskOcclusion:
             self.node_dipole,
             self.node_flux,
             self.node_moment,
+            self.node_quartic,
             self.node_reach,
             self.node_centroid_offset,
             self.node_spread,
@@ -468,6 +467,7 @@ class DiskOcclusion:
             self.node_dipole,
             self.node_flux,
             self.node_moment,
+            self.node_quartic,
             self.node_reach,
             self.node_centroid_offset,
             self.node_spread,
@@ -501,6 +501,7 @@ class DiskOcclusion:
             self.node_area,
             self.node_flux,
             self.node_moment,
+            self.node_quartic,
             self.node_spread,
             buried=BURIED_WINDING,
             device=self.device,
@@ -519,6 +520,7 @@ class DiskOcclusion:
                 self.node_radius,
                 self.node_flux,
                 self.node_moment,
+                self.node_quartic,
                 self.node_reach,
                 self.node_near,
                 self.node_centroid_offset,
@@ -549,7 +551,6 @@ class DiskOcclusion:
                 ray_offset=self.ray_offset,
                 near_reach=NEAR_REACH,
                 leaf_share=LEAF_MOMENT_SHARE,
-                moment_share=MOMENT_SHARE,
                 buried=BURIED_WINDING if self.settings.buried else None,
                 disk_cells=self._disk_cells,
                 receiver_start=first,

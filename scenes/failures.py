@@ -645,6 +645,15 @@ def _write_shells(path: str | Path, *, frames: int | None = None, detail: float 
     return write_shells(path, frames=frames, detail=detail)
 
 
+def write_crowd_scene(path: str | Path, *, frames: int | None = None, detail: float = 1.0) -> Path:
+    """Sixteen skinned figures on one ground (:func:`warp_ao.scenes.crowd.write_crowd`, figures at 0.4 of the demo's
+    tessellation), 24 frames unless told: most of what a receiver sees are other figures' closed limbs far enough
+    away to be drawn as groups, so their projected areas carry the error."""
+    from warp_ao.scenes.crowd import write_crowd
+
+    return write_crowd(path, characters=16, frames=frames or 24, detail=0.4 * detail)
+
+
 Generator = Callable[..., Path]
 
 FAILURE_SCENES: dict[str, Generator] = {
@@ -656,7 +665,12 @@ FAILURE_SCENES: dict[str, Generator] = {
 }
 """Failure mode scenes of issue 4 (modes 1 to 5), by name."""
 
-SCENES: dict[str, Generator] = {**FAILURE_SCENES, "shells": _write_shells, "demo": write_demo_scene}
+SCENES: dict[str, Generator] = {
+    **FAILURE_SCENES,
+    "shells": _write_shells,
+    "demo": write_demo_scene,
+    "crowd": write_crowd_scene,
+}
 """Every generated scene, by name: ``generator(path, *, frames=None, detail=1.0) -> Path``."""
 
 

@@ -114,6 +114,8 @@ BOUNDS = {
     "temporal_stability": (0.014, 0.036, 0.012, 0.002),  # 0.0109, 0.0283, 0.0092
     "shells": (0.017, 0.058, 0.011, 0.002),  # 0.0133, 0.0462, 0.0082
     "demo": (0.014, 0.038, 0.011, 0.002),  # 0.0109, 0.0298, 0.0088
+    # 2026-12-18, groups' projected area to fourth order (a fixed share of its bound measured 0.0180, 0.0476):
+    "crowd": (0.0155, 0.040, 0.012, 0.002),  # 0.0126, 0.0323, 0.0097
 }
 
 
@@ -156,6 +158,19 @@ def test_passes_do_not_raise_the_error_of_pass_1(measured, name):
         )
 
 
+def test_crowd_ground_is_not_under_occluded(measured):
+    """Other figures' closed limbs seen as groups project their true area: the ground among sixteen figures is
+    within 0.006 of the rays on average, every frame (mean signed error, which the reference's noise averages out
+    of; a fixed share of the Cauchy-Schwarz bound drew every closed group 24% small and left it 0.021 too light)."""
+    m = measured("crowd")
+    where = m.meshes["/World/Ground"]
+    for t in sorted(m.reference):
+        bias = float(np.mean(m.disk[t][where] - m.reference[t][where]))
+        assert abs(bias) <= 0.006, f"frame {t:g}: the ground's mean signed error is {bias:+.4f}"
+    figures = [np.mean(m.disk[t] - m.reference[t]) for t in sorted(m.reference)]
+    np.testing.assert_allclose(figures, 0.0, atol=0.006, err_msg="every mesh together")
+
+
 def test_shells_buried_parts_are_dark(measured):
     """Issue 8: parts nested inside closed shells are as dark as every ray from there finds them."""
     from warp_ao.scenes.shells import NESTED_MESHES
@@ -178,7 +193,8 @@ def test_scenes_are_small_skinned_and_animated(tmp_path):
         reader = StageReader(generate(tmp_path / f"{name}.usda"))
         scene = reader.scene
         frames = reader.frames()
-        assert 1500 <= scene.vertex_count <= 6000, f"{name}: {scene.vertex_count} vertices"
+        most = 20000 if name == "crowd" else 6000
+        assert 1500 <= scene.vertex_count <= most, f"{name}: {scene.vertex_count} vertices"
         assert 12 <= len(frames) <= 48 and any(mesh.skin is not None for mesh in scene.meshes), name
         if name == "open_surfaces":
             reports = {r.path.rsplit("/", 1)[-1]: r for r in mesh_hygiene(scene)}
@@ -205,13 +221,14 @@ FULL_BOUNDS = {
     "temporal_stability": (0.02, 0.08),  # 0.0065, 0.0184
     "shells": (0.02, 0.08),  # 0.0134, 0.0431
     "demo": (0.02, 0.08),  # 0.0067, 0.0174
+    "crowd": (0.02, 0.08),  # 2026-12-18: tools/failures.py below
 }
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(SCENES))
 def test_full_size_against_1024_rays(tmp_path, name):
-    spec = "1:24x7" if name in ("temporal_stability", "shells", "demo") else "1:16x5"
+    spec = "1:24x7" if name in ("temporal_stability", "shells", "demo", "crowd") else "1:16x5"
     m = measure(name, tmp_path, detail=1.0, frames=None, spec=spec, samples=1024)
     mae_bound, p95_bound = FULL_BOUNDS[name]
     for t, mae, p95 in zip(sorted(m.reference), m.mae(), m.p95(), strict=True):

@@ -718,6 +718,18 @@ def test_near_field_settings_are_checked():
     assert DiskSettings().updated(near_field_other=2.0).near_field_other == 2.0
 
 
+@pytest.mark.parametrize("name", ["resolution", "passes", "leaf_size", "branching"])
+def test_whole_number_settings_are_checked(name):
+    """A float where a count belongs is a one-line InputError, not a TypeError from deep inside a kernel's setup."""
+    from warp_ao.scene import InputError
+
+    with pytest.raises(InputError, match=f"{name} must be a whole number, got 8.0"):
+        DiskSettings().updated(**{name: 8.0})
+    assert getattr(DiskSettings().updated(**{name: np.int64(4)}), name) == 4
+    with pytest.raises(InputError, match=name):
+        DiskSettings().updated(**{name: 0})
+
+
 def test_left_handed_flips_normals():
     points, counts, indices = grid(5)
     right = DiskOcclusion(triangulate(counts, indices), points, workers=1)

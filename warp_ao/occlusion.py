@@ -168,8 +168,16 @@ class DiskSettings:
         """Raise :class:`InputError` for out-of-range settings."""
         if self.visibility not in VISIBILITIES:
             raise InputError(f"unknown visibility {self.visibility!r}; choose from {', '.join(VISIBILITIES)}")
+        for name in ("resolution", "passes", "leaf_size", "branching"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise InputError(f"{name} must be a whole number, got {value!r}")
         if not 2 <= self.resolution <= MAX_RESOLUTION:
             raise InputError(f"resolution must be 2 to {MAX_RESOLUTION} cells, got {self.resolution}")
+        if self.leaf_size < 1:
+            raise InputError(f"leaf_size must be at least 1 element, got {self.leaf_size}")
+        if self.branching < 2:
+            raise InputError(f"branching must be at least 2 children, got {self.branching}")
         if self.passes < 1:
             raise InputError(f"passes must be at least 1, got {self.passes}")
         if self.shadow_term not in SHADOW_TERMS:

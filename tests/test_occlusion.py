@@ -357,6 +357,16 @@ def _triangle_normals(points, tris):
     return length / 2.0, cross / length[:, None]
 
 
+def _per_node_sums(disk, per_vertex):
+    """Brute force: for every node, the sum of ``per_vertex`` over the vertices of the elements below it."""
+    h = disk.hierarchy
+    rows = []
+    for node in range(h.node_count):
+        inside = h.node_vertex[node : h.node_skip[node]]
+        rows.append(per_vertex[inside[inside >= 0]].sum(axis=0))
+    return np.stack(rows)
+
+
 def test_group_normal_moments_sum_their_triangles():
     """Every node's second moment of normals is sum(a n n^T) over its elements' thirds of their triangles (brute
     force); a sphere's root holds a third of the area on each axis and nothing off it."""
@@ -367,14 +377,10 @@ def test_group_normal_moments_sum_their_triangles():
     per_vertex = np.zeros((len(points), 3, 3))
     for k in range(3):
         np.add.at(per_vertex, tris[:, k], (area / 3.0)[:, None, None] * normal[:, :, None] * normal[:, None, :])
-    h = disk.hierarchy
-    leaf_vertex = h.node_vertex
+    m = _per_node_sums(disk, per_vertex)
+    expected = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], m[:, 0, 1], m[:, 0, 2], m[:, 1, 2]], axis=1)  # packed
     moment = disk.node_moment.numpy()
-    for node in range(h.node_count):
-        inside = leaf_vertex[node : h.node_skip[node]]
-        m = per_vertex[inside[inside >= 0]].sum(axis=0)
-        expected = [m[0, 0], m[1, 1], m[2, 2], m[0, 1], m[0, 2], m[1, 2]]  # the packed (xx, yy, zz, xy, xz, yz)
-        np.testing.assert_allclose(moment[node], expected, atol=2e-6, err_msg=f"node {node}")
+    np.testing.assert_allclose(moment, expected, atol=2e-6)
     total = area.sum()
     np.testing.assert_allclose(moment[0][:3], total / 3.0, rtol=0.01, err_msg="a sphere's normals spread evenly")
     np.testing.assert_allclose(moment[0][3:], 0.0, atol=1e-4 * total)
@@ -399,13 +405,8 @@ def test_group_fourth_moments_sum_their_triangles():
     per_vertex = np.zeros((len(points), len(QUARTIC_POWERS)))
     for k in range(3):
         np.add.at(per_vertex, tris[:, k], (area / 3.0)[:, None] * monomials)
-    h = disk.hierarchy
-    leaf_vertex = h.node_vertex
     moment = disk.node_quartic.numpy()
-    for node in range(h.node_count):
-        inside = leaf_vertex[node : h.node_skip[node]]
-        expected = per_vertex[inside[inside >= 0]].sum(axis=0)
-        np.testing.assert_allclose(moment[node], expected, atol=2e-6, err_msg=f"node {node}")
+    np.testing.assert_allclose(moment, _per_node_sums(disk, per_vertex), atol=2e-6)
     total = area.sum()
     np.testing.assert_allclose(moment[0][:3], total / 5.0, rtol=0.01, err_msg="a sphere's normals spread evenly")
     np.testing.assert_allclose(moment[0][9:12], total / 15.0, rtol=0.01)

@@ -26,86 +26,58 @@ normal_moment_t = wp.types.vector(length=6, dtype=wp.float32)
 QUARTIC_ENTRIES = 15
 """Distinct entries of a fourth moment of normals, ``sum(a n_i n_j n_k n_l)`` over an area: the sums of
 ``a nx^p ny^q nz^r`` (p + q + r = 4) in the order xxxx, yyyy, zzzz, xxxy, xxxz, xyyy, yyyz, xzzz, yzzz, xxyy, xxzz,
-yyzz, xxyz, xyyz, xyzz. Nodes keep them in a [node_count, 15] float32 array (a row of scalars: the walk reads them
-only for groups, and a 15-wide vector costs its copies); with the vector area and the second moment they give the
-area a surface projects in every direction (:func:`warp_ao.kernels.occlusion.node_projected_area`)."""
+yyzz, xxyz, xyyz, xyzz. Nodes keep them in a [node_count, 15] float32 array beside their second moments (the walk
+reads them only for groups; a 15-wide vector in place of the second moment measured no faster); with the vector area
+and the second moment they give the area a surface projects in every direction
+(:func:`warp_ao.kernels.occlusion.node_projected_area`)."""
 
 normal_quartic_t = wp.types.vector(length=QUARTIC_ENTRIES, dtype=wp.float32)
 """A fourth moment's entries (:data:`QUARTIC_ENTRIES`) as one vector, for sums within a kernel."""
 
 
 @wp.func
-def quartic_of(c: wp.vec3, area: float):
-    """The fourth moment of one flat facet: ``area`` times the monomials of its unit normal ``c / |c|``."""
-    length = wp.length(c)
-    q = normal_quartic_t()
-    if length > 0.0:
-        n = c / length
-        x = n[0]
-        y = n[1]
-        z = n[2]
-        q = area * normal_quartic_t(
-            x * x * x * x,
-            y * y * y * y,
-            z * z * z * z,
-            x * x * x * y,
-            x * x * x * z,
-            x * y * y * y,
-            y * y * y * z,
-            x * z * z * z,
-            y * z * z * z,
-            x * x * y * y,
-            x * x * z * z,
-            y * y * z * z,
-            x * x * y * z,
-            x * y * y * z,
-            x * y * z * z,
-        )
-    return q
+def quartic_of(n: wp.vec3, area: float):
+    """The fourth moment of one flat facet: ``area`` times the monomials of its unit normal ``n``."""
+    x = n[0]
+    y = n[1]
+    z = n[2]
+    return area * normal_quartic_t(
+        x * x * x * x,
+        y * y * y * y,
+        z * z * z * z,
+        x * x * x * y,
+        x * x * x * z,
+        x * y * y * y,
+        y * y * y * z,
+        x * z * z * z,
+        y * z * z * z,
+        x * x * y * y,
+        x * x * z * z,
+        y * y * z * z,
+        x * x * y * z,
+        x * y * y * z,
+        x * y * z * z,
+    )
 
 
 @wp.func
-def quartic_forms(quartic: wp.array2d(dtype=wp.float32), node: int, v: wp.vec3):
-    """``(sum(a (n . v)^2), sum(a (n . v)^4))`` of a node's fourth moment (a row of ``quartic``): as ``|n| = 1`` the
-    row holds the second moment too, so a group's footprint reads one row of one array."""
+def quartic_form(quartic: wp.array2d(dtype=wp.float32), node: int, v: wp.vec3):
+    """``sum(a (n . v)^4)`` of a node's fourth moment (a row of ``quartic``)."""
     x = v[0]
     y = v[1]
     z = v[2]
     xx = x * x
     yy = y * y
     zz = z * z
-    q0 = quartic[node, 0]
-    q1 = quartic[node, 1]
-    q2 = quartic[node, 2]
-    q3 = quartic[node, 3]
-    q4 = quartic[node, 4]
-    q5 = quartic[node, 5]
-    q6 = quartic[node, 6]
-    q7 = quartic[node, 7]
-    q8 = quartic[node, 8]
-    q9 = quartic[node, 9]
-    q10 = quartic[node, 10]
-    q11 = quartic[node, 11]
-    q12 = quartic[node, 12]
-    q13 = quartic[node, 13]
-    q14 = quartic[node, 14]
-    # sum(a n_i n_j) = sum over k of sum(a n_i n_j n_k n_k).
-    second = (
-        (q0 + q9 + q10) * xx
-        + (q1 + q9 + q11) * yy
-        + (q2 + q10 + q11) * zz
-        + 2.0 * ((q3 + q5 + q14) * x * y + (q4 + q7 + q13) * x * z + (q6 + q8 + q12) * y * z)
+    return (
+        quartic[node, 0] * xx * xx
+        + quartic[node, 1] * yy * yy
+        + quartic[node, 2] * zz * zz
+        + 4.0 * (quartic[node, 3] * xx * x * y + quartic[node, 4] * xx * x * z + quartic[node, 5] * x * yy * y)
+        + 4.0 * (quartic[node, 6] * yy * y * z + quartic[node, 7] * x * zz * z + quartic[node, 8] * y * zz * z)
+        + 6.0 * (quartic[node, 9] * xx * yy + quartic[node, 10] * xx * zz + quartic[node, 11] * yy * zz)
+        + 12.0 * (quartic[node, 12] * xx * y * z + quartic[node, 13] * x * yy * z + quartic[node, 14] * x * y * zz)
     )
-    fourth = (
-        q0 * xx * xx
-        + q1 * yy * yy
-        + q2 * zz * zz
-        + 4.0 * (q3 * xx * x * y + q4 * xx * x * z + q5 * x * yy * y)
-        + 4.0 * (q6 * yy * y * z + q7 * x * zz * z + q8 * y * zz * z)
-        + 6.0 * (q9 * xx * yy + q10 * xx * zz + q11 * yy * zz)
-        + 12.0 * (q12 * xx * y * z + q13 * x * yy * z + q14 * x * y * zz)
-    )
-    return wp.vec2(second, fourth)
 
 
 @wp.func
@@ -197,8 +169,8 @@ def compute_elements_kernel(
             normal_moment += normal_moment_t(
                 s * c[0] * c[0], s * c[1] * c[1], s * c[2] * c[2], s * c[0] * c[1], s * c[0] * c[2], s * c[1] * c[2]
             )
-        # And times the monomials of n of degree 4.
-        normal_quartic += quartic_of(c, twice_area / 6.0)
+            # And times the monomials of n of degree 4.
+            normal_quartic += quartic_of(c / twice_area, twice_area / 6.0)
         # The vertex's third of a triangle has its centroid 7/36 of the way along both edges from the vertex.
         moment += twice_area * (7.0 / 36.0) * (p0 + p1 + p2 - 3.0 * here)
         centroid = (qb + qc) / 3.0

@@ -9,7 +9,7 @@ parent's own skip index. Refit runs level by level, deepest first, so children a
 
 import warp as wp
 
-from warp_ao.kernels.elements import QUARTIC_ENTRIES, normal_moment_t, packed_moment
+from warp_ao.kernels.elements import QUARTIC_ENTRIES, normal_moment_t, normal_quartic_t, packed_moment
 
 wp.set_module_options({"enable_backward": False})
 
@@ -56,6 +56,7 @@ def refit_nodes_kernel(
     dipole = wp.vec3(0.0)
     flux = wp.vec3(0.0)
     moment = normal_moment_t()
+    quartic = normal_quartic_t()
     weighted_position = wp.vec3(0.0)
     mean_position = wp.vec3(0.0)
     normal_sum = wp.vec3(0.0)
@@ -71,6 +72,8 @@ def refit_nodes_kernel(
         dipole += node_dipole[child]
         flux += node_flux[child]
         moment += node_moment[child]
+        for k in range(QUARTIC_ENTRIES):
+            quartic[k] += node_quartic[child, k]
         count += 1.0
         child = node_skip[child]
     position = mean_position / count
@@ -113,12 +116,7 @@ def refit_nodes_kernel(
     node_flux[node] = flux
     node_moment[node] = moment
     for k in range(QUARTIC_ENTRIES):
-        quartic = float(0.0)
-        child = node + 1
-        while child < end:
-            quartic += node_quartic[child, k]
-            child = node_skip[child]
-        node_quartic[node, k] = quartic
+        node_quartic[node, k] = quartic[k]
     node_reach[node] = reach
     node_spread[node] = spread
     node_near[node] = near

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import warp as wp
 
-from warp_ao.kernels.elements import moment_form, normal_moment_t, projected_moment, quartic_forms
+from warp_ao.kernels.elements import moment_form, normal_moment_t, projected_moment, quartic_form
 from warp_ao.kernels.hierarchy import near_field_squared, near_field_squares
 from warp_ao.kernels.raytrace import frame_tangent
 
@@ -391,19 +391,17 @@ def node_projected_area(
     # and its Cauchy-Schwarz bound sqrt(area * v.M.v), M the second moment of the normals (exact for a flat patch,
     # along a cylinder's axis and along a crease).
     both_v = wp.abs(flux_v)
+    second = projected_moment(node_moment[node], v)
+    bound = wp.max(wp.sqrt(wp.max(area * second, 0.0)), both_v)
     if leaf:
         # An element's few triangles fold over a crease at most: a share of the gap.
-        second = projected_moment(node_moment[node], v)
-        bound = wp.max(wp.sqrt(wp.max(area * second, 0.0)), both_v)
         both_v += leaf_share * (bound - both_v)
     else:
         # A group: |t| = P0(t) / 2 + 5 P2(t) / 8 - 3 P4(t) / 16 + ... in Legendre polynomials, summed over its area,
         # is (15 area + 210 v.M.v - 105 sum(a (n.v)^4)) / 128 to fourth order: exact for a sphere, 2% RMS over
         # directions for a cylinder or a capsule, 3-4% for a box (a fixed share of the gap drew every closed group
         # 24% small on average, whatever its shape).
-        forms = quartic_forms(node_quartic, node, v)
-        bound = wp.max(wp.sqrt(wp.max(area * forms[0], 0.0)), both_v)
-        estimate = (15.0 * area + 210.0 * forms[0] - 105.0 * forms[1]) / 128.0
+        estimate = (15.0 * area + 210.0 * second - 105.0 * quartic_form(node_quartic, node, v)) / 128.0
         both_v = wp.clamp(estimate, both_v, bound)
     # One side is half of both sides plus or minus the directed part: max(n.v, 0) = (|n.v| + n.v) / 2.
     if side == SIDE_BACK:

@@ -40,7 +40,7 @@ def test_room_bake_authors_lighting_like_the_solver(room, tmp_path):
     # The same frame through the solver directly.
     reader = StageReader(room)
     # Grouped by the stage's first frame, as the baker does.
-    baker = FrameBaker(reader.scene, workers=1, grouping_pose=reader.pose(reader.frames()[0]))
+    baker = FrameBaker(reader.scene, workers=1, grouping_pose=reader.grouping_pose())
     pose = reader.pose(2.0)
     baker.frame(pose)
     host_points, accessibility, bent = baker._last

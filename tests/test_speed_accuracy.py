@@ -393,3 +393,40 @@ def test_cli_rejects_a_bad_grid(tool, capsys):
     with pytest.raises(SystemExit) as exc:
         tool.main(["--demo", "--resolutions", "40", "--out", "/nonexistent"])
     assert exc.value.code == 2 and "resolution" in capsys.readouterr().err
+
+
+def test_sweep_runners_compute_what_a_bake_writes(tool, tmp_path):
+    """The sweep's disk and ray runners group elements as a bake does (the stage's first frame), so its figures are
+    a bake's: on a crowd, whose skinned copies of one figure all rest in one place, rest-point grouping stacks them
+    into one hierarchy (3.3x the nodes a receiver visits here; the 16-figure crowd scene's frames took 10x the time)."""
+    from pxr import Usd, UsdGeom
+
+    import warp_ao
+    from warp_ao.occlusion import DiskSettings
+    from warp_ao.scenes.crowd import write_crowd
+    from warp_ao.usd.reader import StageReader
+
+    path = write_crowd(tmp_path / "crowd.usda", characters=3, frames=2, detail=0.2)
+    out = tmp_path / "baked.usda"
+    warp_ao.bake(path, out, workers=1, bent_normals=False)
+    stage = Usd.Stage.Open(str(out))
+    reader = StageReader(path)
+    meshes = [reader.scene.meshes[i] for i, m in enumerate(reader.scene.meshes) if m.target]
+    pose = reader.pose(2.0)
+    row = tool.Row("disk", "default", math.nan, math.nan, math.nan, settings=DiskSettings(), default=True)
+    runner = tool._Runner(reader.scene, row, 0, 1, "frame", reader.grouping_pose())
+    try:
+        swept = runner.computes[0](pose)
+        visited = runner.bakers[0].disk.walk_counts()[:, 0].mean()
+    finally:
+        runner.close()
+    baked = np.concatenate(
+        [np.asarray(UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(m.path)).GetPrimvar("ao").Get(2.0)) for m in meshes]
+    )
+    np.testing.assert_allclose(swept, baked, rtol=0, atol=0, err_msg="the sweep's default is the bake's, bit for bit")
+    stacked = tool._Runner(reader.scene, row, 0, 1, "frame")  # rest points: the copies overlap
+    try:
+        stacked.computes[0](pose)
+        assert stacked.bakers[0].disk.walk_counts()[:, 0].mean() > 2.0 * visited, "the test tells the groupings apart"
+    finally:
+        stacked.close()

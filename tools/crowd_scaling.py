@@ -80,7 +80,7 @@ def run_sampled(path: str, frames: int, sample: int) -> None:
     reader = StageReader(path)
     times = reader.frames()
     geometry = SceneGeometry(reader.scene)
-    geometry.update(reader.pose(times[0]))  # grouped by the first frame, as a bake groups
+    geometry.update(reader.grouping_pose())  # grouped by the first frame, as a bake groups
     grouping = geometry.check_finite()
     count = geometry.vertex_count
     receivers = np.sort(np.random.default_rng(7).choice(count, size=min(sample, count), replace=False))

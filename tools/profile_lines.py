@@ -56,7 +56,7 @@ def run_child(args) -> None:
     reader = StageReader(args.input)
     times = reader.frames()
     pose = reader.pose(times[len(times) // 2])
-    baker = FrameBaker(reader.scene, workers=1)
+    baker = FrameBaker(reader.scene, workers=1, grouping_pose=reader.grouping_pose())
     list(baker.frame(pose))
     disk = baker.disk
     points = baker.geometry.update(pose)

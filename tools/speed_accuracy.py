@@ -611,7 +611,7 @@ class _Runner:
     values do not depend on its thread count).
     """
 
-    def __init__(self, scene, row: Row, seed: int, workers: int, timing: str = "bake"):
+    def __init__(self, scene, row: Row, seed: int, workers: int, timing: str = "bake", grouping_pose=None):
         bake = _timing_used(timing, workers) == "bake"
         threads = workers if bake else 1
         each = 1 if bake else workers
@@ -619,7 +619,7 @@ class _Runner:
         self.computes: list[Callable] = []
         try:
             for _ in range(threads):
-                compute, baker = _make_compute(scene, row, seed, each)
+                compute, baker = _make_compute(scene, row, seed, each, grouping_pose)
                 self.bakers.append(baker)
                 self.computes.append(compute)
         except BaseException:
@@ -685,17 +685,20 @@ class _Runner:
             baker.close()
 
 
-def _make_compute(scene, row: Row, seed: int, workers: int) -> tuple[Callable, object]:
-    """``(compute, baker)`` for the configuration of ``row``; close the baker when done."""
+def _make_compute(scene, row: Row, seed: int, workers: int, grouping_pose=None) -> tuple[Callable, object]:
+    """``(compute, baker)`` for the configuration of ``row``, grouped by ``grouping_pose`` as a bake groups (the
+    stage's first frame); close the baker when done."""
     from warp_ao.bake import FrameBaker
 
     if row.family == "disk":
-        baker = FrameBaker(scene, method="disk", settings=row.settings, workers=workers)
+        baker = FrameBaker(scene, method="disk", settings=row.settings, workers=workers, grouping_pose=grouping_pose)
         return _baker_compute(baker), baker
     if row.family == "warp":
-        baker = FrameBaker(scene, method="raytrace", samples=row.samples, seed=seed, workers=workers)
+        baker = FrameBaker(
+            scene, method="raytrace", samples=row.samples, seed=seed, workers=workers, grouping_pose=grouping_pose
+        )
         return _baker_compute(baker), baker
-    baker = FrameBaker(scene, method="disk", workers=workers)
+    baker = FrameBaker(scene, method="disk", workers=workers, grouping_pose=grouping_pose)
     return _embree_compute(baker, row.samples, seed, workers), baker
 
 
@@ -819,9 +822,16 @@ def sweep(
     scene = reader.scene
     times = frame_times(reader, frames)
     poses = [reader.pose(t) for t in times]  # read once: USD reading is not part of the per-frame compute
+    # Grouped as a bake groups, by the stage's first frame: rest points stack the skinned copies of one character.
+    grouping = reader.grouping_pose()
 
     reference_baker = FrameBaker(
-        scene, method="raytrace", samples=reference_samples, seed=reference_seed, workers=workers
+        scene,
+        method="raytrace",
+        samples=reference_samples,
+        seed=reference_seed,
+        workers=workers,
+        grouping_pose=grouping,
     )
     started = time.perf_counter()
     reference = [_baker_compute(reference_baker)(pose) for pose in poses]
@@ -837,7 +847,7 @@ def sweep(
     for family in ["warp"] + (["embree"] if embree else []):
         configs += [Row(family, f"{n} rays", math.nan, math.nan, math.nan, samples=n) for n in samples]
     for config in configs:
-        runner = _Runner(scene, config, seed, workers, timing)
+        runner = _Runner(scene, config, seed, workers, timing, grouping)
         try:
             seconds, results, _ = _timed(runner, poses, repeats)
         finally:
@@ -864,7 +874,7 @@ def sweep(
             runners = {}
             try:
                 for key, row in needed.items():
-                    runners[key] = _Runner(scene, row, seed, workers, how)
+                    runners[key] = _Runner(scene, row, seed, workers, how, grouping)
                 seconds = _interleaved_seconds(runners, poses, rounds)
             finally:
                 for runner in runners.values():
@@ -875,7 +885,7 @@ def sweep(
                 say(f"{how} timing: {s.line()}")
         speedups = by_timing[timings[0]]
 
-    baker = FrameBaker(scene, method="disk", workers=workers)
+    baker = FrameBaker(scene, method="disk", workers=workers, grouping_pose=grouping)
     receiver_count = len(baker.disk.receivers)
     triangle_count = len(baker.geometry.triangles)
     throughput = []

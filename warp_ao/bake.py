@@ -565,7 +565,7 @@ def bake(
         job = dataclasses.replace(
             job,
             lighting=lighting_settings if lit else None,
-            grouping_pose=reader.pose(reader.frames()[0], hide=False),
+            grouping_pose=reader.grouping_pose(),
             repair=repair,
         )
         recorded = {

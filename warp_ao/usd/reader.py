@@ -479,6 +479,12 @@ class StageReader:
         start, end = self.stage.GetStartTimeCode(), self.stage.GetEndTimeCode()
         return sum(1 for t in times if not start - 1e-9 <= t <= end + 1e-9)
 
+    def grouping_pose(self) -> FramePose:
+        """The pose whose points a baker groups elements by (``FrameBaker(grouping_pose=...)``): the stage's first
+        frame with every mesh where it is, whatever frames a bake covers, so that every chunk of one shot groups
+        alike. Rest points would stack skinned copies of one character, which all rest in one place."""
+        return self.pose(self.frames()[0], hide=False)
+
     def pose(self, time: float, *, hide: bool = True) -> FramePose:
         """Everything that changes per frame at ``time``, as plain arrays.
 

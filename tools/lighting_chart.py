@@ -67,6 +67,9 @@ def main(argv=None) -> int:
         reader = StageReader(path)
         scene = reader.scene
         geometry = SceneGeometry(scene)
+        # Elements grouped as a bake groups them, by the stage's first frame.
+        geometry.update(reader.grouping_pose())
+        grouping = geometry.check_finite()
         points = geometry.update(reader.pose(args.frame))
         host = geometry.check_finite()
         lights = LightReader(reader.stage).lights(args.frame, geometry.origin)
@@ -81,7 +84,7 @@ def main(argv=None) -> int:
     b1, b2 = truth_solver.bounces
     print(f"truth: {args.truth} paths in {time.perf_counter() - start:.1f} s")
 
-    disk = DiskOcclusion(geometry.triangles, geometry.rest_points, geometry.mesh_vertex_start)
+    disk = DiskOcclusion(geometry.triangles, grouping, geometry.mesh_vertex_start)
     records = {"vertices": scene.vertex_count, "truth_samples": args.truth, "disk": {}, "pathtrace": []}
     for bounces, reference in ((1, b1), (2, b1 + b2)):
         solver = LightingSolver(geometry.triangles, disk, albedo, settings=LightingSettings(bounces=bounces))

@@ -123,3 +123,21 @@ def test_farm_chunks_of_a_visibility_change_match_the_serial_bake(tmp_path):
     assert sorted(got) == sorted(expected) == [1.0, 2.0, 3.0]
     for t in expected:
         np.testing.assert_array_equal(got[t], expected[t], err_msg=f"frame {t}")
+
+
+def test_info_reports_a_mesh_hidden_on_the_first_frame_as_it_is(tmp_path, capsys):
+    """``warp-ao info`` finds shells where a bake finds them, with every mesh shown: a ball hidden on frame 1 is still
+    one closed, outward shell of 266 vertices (hidden, it is collapsed to one point, which read as an empty mesh)."""
+    from warp_ao.cli import main
+
+    lines = {}
+    for name, visibility in [("shown", None), ("hidden", {1: "invisible", 2: "inherited", 3: "inherited"})]:
+        src = write_ball_over_ground(tmp_path / f"{name}.usda", visibility=visibility)
+        assert main(["info", str(src)]) == 0
+        out = capsys.readouterr().out.splitlines()
+        lines[name] = [line.strip() for line in out if line.strip().startswith(("/World/Group/Ball:", "hygiene:"))]
+    assert lines["hidden"] == lines["shown"]
+    assert lines["shown"][0] == (
+        "/World/Group/Ball: 266 vertices (266 welded), 1 shell closed (1 closed, 0 open), orientation outward, "
+        "buried 0.0%"
+    )

@@ -376,7 +376,8 @@ def _run_info(args) -> int:
     from warp_ao.hygiene import report_lines, scene_hygiene
 
     print("  mesh hygiene (first frame, world space):")
-    for line in report_lines(scene_hygiene(scene, reader.pose(frames[0]))):
+    # The pose a bake finds welded parts in: every mesh where it is, hidden on the first frame or not.
+    for line in report_lines(scene_hygiene(scene, reader.grouping_pose())):
         print(f"    {line}")
     from warp_ao.usd.baked import describe_bake
 

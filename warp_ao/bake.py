@@ -135,8 +135,9 @@ class FrameBaker:
         lighting: Lighting settings; None bakes no lighting. Lighting needs lights in the scene
             (:attr:`Scene.light_paths`): the disk transfer for ``method="disk"``, the path tracer otherwise.
         grouping_pose: The :class:`warp_ao.scene.FramePose` whose world points the hierarchy groups and the
-            welded parts are found in (the stage's first frame); None for the meshes' rest points. Posed points
-            keep skinned copies of one character, which all rest in one place, apart.
+            welded parts are found in (the stage's first frame: :meth:`warp_ao.usd.reader.StageReader.grouping_pose`);
+            None for the meshes' rest points. Posed points keep skinned copies of one character, which all rest in
+            one place, apart.
         workers: Threads each launch is sharded across; default every core.
         device: Warp device.
         template: A baker of the same scene, method, settings and grouping pose whose host-side grouping this one

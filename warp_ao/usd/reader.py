@@ -105,12 +105,31 @@ def _mesh_hint(text: str, paths: list[str]) -> str:
 def _moves_within(prim: Usd.Prim, root: Usd.Prim) -> bool:
     """True when a transform between ``prim`` (included) and its prototype ``root`` (excluded) may change over time:
     an animated part inside a PointInstancer prototype (the root's own transform comes with each instance's)."""
-    while prim and prim != root and not prim.IsPseudoRoot():
-        xformable = UsdGeom.Xformable(prim)
-        if xformable and xformable.TransformMightBeTimeVarying():
-            return True
-        prim = prim.GetParent()
-    return False
+    return transform_might_vary(prim, below=root)
+
+
+class _RootTransforms:
+    """Transforms of prims inside PointInstancer prototypes to their prototype roots at one time, each root's
+    inverse world transform computed once for every prim below it.
+
+    Args:
+        cache: The time's transform cache.
+    """
+
+    def __init__(self, cache: UsdGeom.XformCache):
+        self.cache = cache
+        self._from_world: dict[str, np.ndarray] = {}
+
+    def from_world(self, root: Usd.Prim) -> np.ndarray:
+        """World-to-``root`` transform, row vectors, float64 [4, 4]."""
+        key = str(root.GetPath())
+        if key not in self._from_world:
+            self._from_world[key] = np.linalg.inv(_matrix(self.cache.GetLocalToWorldTransform(root)))
+        return self._from_world[key]
+
+    def to_root(self, prim: Usd.Prim, root: Usd.Prim) -> np.ndarray:
+        """``prim``-to-``root`` transform, row vectors, float64 [4, 4]."""
+        return _matrix(self.cache.GetLocalToWorldTransform(prim)) @ self.from_world(root)
 
 
 def _instances_might_vary(instancer: UsdGeom.PointInstancer) -> bool:
@@ -133,9 +152,10 @@ def _mask_might_vary(instancer: UsdGeom.PointInstancer) -> bool:
     return instancer.GetInvisibleIdsAttr().ValueMightBeTimeVarying()
 
 
-def transform_might_vary(prim: Usd.Prim) -> bool:
-    """True when the local-to-world transform of ``prim`` (its own or an ancestor's) may change over time."""
-    while prim and not prim.IsPseudoRoot():
+def transform_might_vary(prim: Usd.Prim, *, below: Usd.Prim | None = None) -> bool:
+    """True when the local-to-world transform of ``prim`` (its own or an ancestor's) may change over time; with
+    ``below``, only the transforms of ``prim`` and its ancestors below that one count."""
+    while prim and prim != below and not prim.IsPseudoRoot():
         xformable = UsdGeom.Xformable(prim)
         if xformable and xformable.TransformMightBeTimeVarying():
             return True
@@ -356,7 +376,7 @@ class StageReader:
         self._instancer_parents.append(parent)
         self._instance_counts.append(0)  # set below, after the nested instancers have registered
         time = Usd.TimeCode.EarliestTime()
-        cache = UsdGeom.XformCache(time)
+        roots = _RootTransforms(UsdGeom.XformCache(time))
         prototypes = []
         for target in instancer.GetPrototypesRel().GetForwardedTargets():
             root = self.stage.GetPrimAtPath(target)
@@ -370,10 +390,7 @@ class StageReader:
                     walk.PruneChildren()  # its prototypes are drawn only where it places them
                 if not _is_taking_part(prim):
                     continue
-                to_root = _matrix(cache.GetLocalToWorldTransform(prim)) @ np.linalg.inv(
-                    _matrix(cache.GetLocalToWorldTransform(root))
-                )
-                where = _Placed((), to_root, prim, root, _moves_within(prim, root))
+                where = _Placed((), roots.to_root(prim, root), prim, root, _moves_within(prim, root))
                 if is_instancer:
                     inner = UsdGeom.PointInstancer(prim)
                     found.extend(self._point_instances(inner, where, (*outer_paths, path)))
@@ -502,19 +519,12 @@ class StageReader:
         transforms, skeleton_to_world, weights = self._skel.pose(time)
         pose.skinning_transforms = transforms
         pose.skeleton_to_world = skeleton_to_world
-        # A prototype root's world transform, inverted, once a frame for every copy below it.
-        from_world: dict[str, np.ndarray] = {}
-
-        def root_from_world(root: Usd.Prim) -> np.ndarray:
-            key = str(root.GetPath())
-            if key not in from_world:
-                from_world[key] = np.linalg.inv(_matrix(cache.GetLocalToWorldTransform(root)))
-            return from_world[key]
+        roots = _RootTransforms(cache)
 
         def to_root(placed: _Placed) -> np.ndarray:
             if not placed.moves:
                 return placed.to_root  # nothing between it and its prototype root moves: as at the earliest time
-            return _matrix(cache.GetLocalToWorldTransform(placed.prim)) @ root_from_world(placed.root)
+            return roots.to_root(placed.prim, placed.root)
 
         placements = self._instance_placements(code, cache, to_root)
         # Per instancer, this frame's mask where invisibleIds has time samples (the others were applied once).
@@ -541,7 +551,7 @@ class StageReader:
                 # A skinned copy: the prototype's skeleton where it is defined this frame, taken to its prototype root.
                 skeleton = None
                 if mesh.skin is not None:
-                    skeleton = skeleton_to_world[mesh.skin.skeleton_index] @ root_from_world(placed.root)
+                    skeleton = skeleton_to_world[mesh.skin.skeleton_index] @ roots.from_world(placed.root)
                 for instancer, instance in placed.levels:  # the innermost placement first
                     matrix = matrix @ placements[instancer][instance]
                     if skeleton is not None:

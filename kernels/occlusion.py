@@ -40,6 +40,14 @@ the cap at 1 per cell would otherwise leave: with the splats of :data:`SPLAT_SIZ
 every frame of the open surfaces scene (sheets seen through their far footprints) is 0.0054, 0.0052 and 0.0050 at
 0.11, 0.115 and 0.12, and the shells' 0.0034, 0.0034 and 0.0035 (open surfaces 0.0062 at 0.1)."""
 
+FAR_SPREAD = wp.constant(0.05)
+"""Least spread, in cell widths, of where a cell's far footprints lie (see the final sum of
+:func:`microbuffer_pass_kernel`). In a cell that exact triangles block in part, the footprints' share on the blocked
+rays is read from rays weighted by a Gaussian about the footprints' centroid, of their variance plus this squared.
+Measured on every scene of ``tools/failures.py``: 0.05 lowers the worst-frame mean error by 2-12% against the
+independent rule (pass oscillation 0.0065 -> 0.0057, near contact 0.0024 -> 0.0022), 0.1 and 0.2 by less (0.0060,
+0.0059), as does adding each footprint's own extent to the variance (0.0060)."""
+
 SHADOW_LISTING_14_1 = wp.constant(0)
 """GPU Gems 2 listing 14-1: ``(1 - 1/sqrt(1 + A/(pi r^2))) * sat(dot(n_e, v)) * sat(4 dot(n_r, v))``."""
 SHADOW_FORM_FACTOR = wp.constant(1)
@@ -545,6 +553,12 @@ def microbuffer_pass_kernel(
     # directions they block), so a cell's parts combine as 1 - prod(1 - cover).
     cover = _microbuffer_t()
     union = _microbuffer_t()
+    # Where in each cell the far footprints lie: the sum of what they added to the cell's cover, and its first and
+    # second moments over their positions in the disk (for the final sum's cells that exact triangles block in part).
+    far_weight = _microbuffer_t()
+    far_x = _microbuffer_t()
+    far_y = _microbuffer_t()
+    far_squares = _microbuffer_t()
     # 0: no footprint yet; part + 1 for a node of one part; -(node + 1) for a group of several.
     layer = _cell_mask_t()
     # Near-field rays of each cell that some exact triangle blocks, one bit per ray: a union, so triangles that
@@ -825,8 +839,13 @@ def microbuffer_pass_kernel(
                                     cover[cell] = 0.0
                                     layer[cell] = layer_key
                                 before = cover[cell]
-                                after = before + shares[corner] * scale * inverse[corner]
+                                deposit = shares[corner] * scale * inverse[corner]
+                                after = before + deposit
                                 cover[cell] = after
+                                far_weight[cell] = far_weight[cell] + deposit
+                                far_x[cell] = far_x[cell] + deposit * cx_f
+                                far_y[cell] = far_y[cell] + deposit * cy_f
+                                far_squares[cell] = far_squares[cell] + deposit * (cx_f * cx_f + cy_f * cy_f)
                                 if before < 1.0 and after >= 1.0 and union[cell] < 1.0:
                                     full += 1
                 else:
@@ -929,6 +948,21 @@ def microbuffer_pass_kernel(
                                 layer[cell] = layer_key
                             before = cover[cell]
                             cover[cell] = before + coverage
+                            if coverage > 0.0:
+                                # The covered part of a cell lies towards the ellipse's centre, by up to half a cell
+                                # when only its soft edge reaches in.
+                                lx = cx_f - cp[0]
+                                ly = cy_f - cp[1]
+                                ll = wp.sqrt(lx * lx + ly * ly)
+                                shift = float(0.0)
+                                if ll > 1.0e-9:
+                                    shift = wp.min(ll, 0.5 * h) * (1.0 - wp.min(coverage, 1.0)) / ll
+                                px = cp[0] + lx * shift
+                                py = cp[1] + ly * shift
+                                far_weight[cell] = far_weight[cell] + coverage
+                                far_x[cell] = far_x[cell] + coverage * px
+                                far_y[cell] = far_y[cell] + coverage * py
+                                far_squares[cell] = far_squares[cell] + coverage * (px * px + py * py)
                             if before < 1.0 and cover[cell] >= 1.0 and union[cell] < 1.0:
                                 full += 1
         node = skip
@@ -953,8 +987,38 @@ def microbuffer_pass_kernel(
                         front_hit += 1
             exact_hit = hit - front_hit
             rest = float(count - exact_hit)
+            far_share = wp.min(cover[cell], 1.0)
+            if rest > 0.0 and exact_hit > 0 and far_weight[cell] > 0.0:
+                # Far footprints lie behind the exact triangles (farther off), so the share of them that falls on
+                # rays those block shadows nothing more. That share is read from where in the cell they lie: rays
+                # near their centroid, within their spread (FAR_SPREAD at least), weigh more. Spread evenly it is
+                # the blocked rays' share, and their cover of the other rays is the cell's: independent occluders,
+                # the rule before, which over-darkened parts whose neighbours stand in front of more distant ones
+                # (a field of 400 cubes: 0.0200 -> 0.0161 mean error).
+                mx = far_x[cell] / far_weight[cell]
+                my = far_y[cell] / far_weight[cell]
+                variance = wp.max(far_squares[cell] / far_weight[cell] - mx * mx - my * my, 0.0)
+                sigma2 = 0.5 * variance + (FAR_SPREAD * h) * (FAR_SPREAD * h)
+                first_sample = cell_sample_start[cell]
+                # Weights relative to the nearest ray's, so that none underflows to leave the cell's rule.
+                nearest = float(1.0e9)
+                for k in range(count):
+                    sp = cell_sample[first_sample + k]
+                    nearest = wp.min(nearest, (sp[0] - mx) * (sp[0] - mx) + (sp[1] - my) * (sp[1] - my))
+                on_exact = float(0.0)
+                on_all = float(0.0)
+                for k in range(count):
+                    sp = cell_sample[first_sample + k]
+                    gx = sp[0] - mx
+                    gy = sp[1] - my
+                    g = wp.exp(-(gx * gx + gy * gy - nearest) / (2.0 * sigma2))
+                    on_all += g
+                    if (mask & (1 << k)) != 0 and (fmask & (1 << k)) == 0:
+                        on_exact += g
+                if on_all > 0.0:
+                    far_share = wp.min(far_share * (1.0 - on_exact / on_all) * float(count) / rest, 1.0)
             if rest > 0.0:
-                share = wp.max(wp.min(cover[cell], 1.0), float(front_hit) / rest)
+                share = wp.max(far_share, float(front_hit) / rest)
                 open_share = cell_weight[cell] * (rest / float(count)) * (1.0 - share)
             else:
                 open_share = 0.0

@@ -1237,6 +1237,29 @@ def test_microbuffer_default_close_to_exact():
     np.testing.assert_allclose(again, got, atol=2e-3, err_msg="a rigid motion changed the microbuffer result")
 
 
+def test_far_footprints_hidden_behind_exact_triangles_shadow_little():
+    """A far wall hidden behind a near one (both as high as they are far from the receivers, so their top edges meet
+    in every direction) darkens a patch of ground by what rays find: in the cells along the edge its footprints lie
+    on the near wall's exact rays, not spread over the cell's open ones as independent occluders.
+
+    Measured against 65,536 rays on the patch's 9 vertices: -0.0004 without the far wall; with it -0.0026 (-0.0051
+    when the far footprints covered a cell's open rays as they cover the cell).
+    """
+    from warp_ao import ambient_occlusion
+    from warp_ao.raytrace import raytrace_accessibility
+    from warp_ao.scenes.failures import merge
+    from warp_ao.scenes.primitives import box, grid_plane
+
+    patch = grid_plane(0.1, 2, 0.0)
+    near_wall = box((0.05, 0.3, 2.0), (0.325, 0.15, 0.0), (1, 1, 4))  # coarse: its elements are exact here
+    far_wall = box((0.2, 3.0, 6.0), (3.1, 1.5, 0.0), (2, 40, 40))  # fine: its elements are far footprints
+    points, counts, indices = merge(patch, near_wall, far_wall)
+    disk = ambient_occlusion(points, counts, indices)[:9]
+    up = np.tile([0.0, 1.0, 0.0], (9, 1))
+    reference, _ = raytrace_accessibility(points, triangulate(counts, indices), points[:9], up, samples=65536, seed=5)
+    assert abs(disk.mean() - reference.mean()) < 0.0038, (disk.mean(), reference.mean())
+
+
 @pytest.mark.parametrize(("gap", "expected"), [(0.02, 1.0), (-0.02, 0.0), (0.05, 1.0), (-0.05, 0.0)])
 def test_patch_just_outside_a_closed_box_is_not_buried(gap, expected):
     """A small patch facing up a hair above (gap > 0) or below (gap < 0) a closed box's top face.

@@ -19,9 +19,11 @@ reference takes seconds; ``detail`` scales the tessellation (vertex count about 
 * :func:`write_temporal_stability` (mode 5): poses far from the rest pose: two straight tentacles (rest) coil into
   spirals, one around a static post, so groups built from the rest pose spread; the motion is smooth so any pop
   between frames shows in the temporal error.
+* :func:`write_props`: many small separate parts, a field of 144 crates with six small ones moving among them,
+  where far footprints of crates stand behind the exact triangles of nearer ones.
 
 :data:`SCENES` maps a scene name to its generator, covering these, the shells figure of issue 8
-(:func:`warp_ao.scenes.shells.write_shells`) and the demo, with one signature:
+(:func:`warp_ao.scenes.shells.write_shells`), the demo, the crowd and the props, with one signature:
 ``generator(path, *, frames=None, detail=1.0) -> Path``.
 """
 
@@ -631,6 +633,65 @@ def write_temporal_stability(path: str | Path, *, frames: int | None = None, det
     return write_skinned_stage(path, rig, np.asarray(frame_locals), skinned, static=static)
 
 
+# --- Many separate parts: a field of crates ------------------------------------------------------------------
+
+
+def write_props(path: str | Path, *, frames: int | None = None, detail: float = 1.0) -> Path:
+    """Many small separate closed parts: a field of 144 crates on a ground, six small ones moving among them.
+
+    A set dressed with props: crates of random sizes and yaw on a 12 x 12 grid, 0.6 apart (seeded); four small
+    crates slide along the lanes between the rows and two lift and tip over where lanes cross. A crate's top edges
+    see the nearest crates as exact triangles and those behind them, beyond the near field, as far footprints in the
+    same cells of their hemisphere, so how nested footprints combine decides their occlusion.
+    """
+    frames = frames or 16
+    _check(frames, detail)
+    rng = np.random.default_rng(20261224)
+    rows = 12
+    spacing = 0.6
+    sub = _n(2, detail, 1)
+    rig = Rig()
+    rig.add("root", None, (0.0, 0.0, 0.0))
+    crates = []
+    for i in range(rows):
+        for k in range(rows):
+            width = rng.uniform(0.3, 0.42, 2)
+            height = rng.uniform(0.2, 0.6)
+            centre = ((i - (rows - 1) / 2) * spacing, 0.0, (k - (rows - 1) / 2) * spacing)
+            crate = box((width[0], height, width[1]), (0.0, height / 2, 0.0), subdivisions=sub)
+            crates.append(placed(crate, _rot3((0, 1, 0), rng.uniform(-8.0, 8.0)), centre))
+    # Lanes run between the rows, at multiples of the spacing: sliders along z = -3, -1, 1, 3 spacings, lifters
+    # where the lane z = 0 crosses x = -2 and 2 spacings.
+    pivots = [(-(rows / 2) * spacing, 0.0, z * spacing) for z in (-3, -1, 1, 3)]
+    pivots += [(x * spacing, 0.0, 0.0) for x in (-2, 2)]
+    movers = []
+    for m, pivot in enumerate(pivots):
+        rig.add(f"crate{m}", "root", pivot)
+        crate = box((0.1, 0.15, 0.1), (pivot[0], 0.075, pivot[2]), subdivisions=sub)
+        movers.append(rigid(crate, m + 1))
+    skinned = {
+        "Movers": dict(
+            mesh=merge(*(c["mesh"] for c in movers)),
+            joint_indices=np.concatenate([c["joint_indices"] for c in movers]),
+            joint_weights=np.concatenate([c["joint_weights"] for c in movers]),
+        )
+    }
+    static = {"Crates": merge(*crates), "Ground": grid_plane(rows * spacing + 1.0, _n(16, detail, 2), 0.0)}
+    frame_locals = []
+    for f in range(frames):
+        u = f / (frames - 1)
+        lift = bump(u, 0.1, 0.5, 0.6, 0.9)
+        tips = {f"crate{m}": _rot3((1, 0, 0), 60.0 * lift * (1.0 if m == 4 else -1.0)) for m in (4, 5)}
+        locals_ = rig.locals(tips)
+        for m in range(4):
+            # Across the field along its lane, neighbouring lanes in opposite directions.
+            locals_[m + 1, 3, 0] += rows * spacing * (u if m % 2 == 0 else 1.0 - u)
+        for m in (4, 5):
+            locals_[m + 1, 3, 1] += 0.4 * lift
+        frame_locals.append(locals_)
+    return write_skinned_stage(path, rig, np.asarray(frame_locals), skinned, static=static)
+
+
 # --- Registry --------------------------------------------------------------------------------------------------
 
 
@@ -670,6 +731,7 @@ SCENES: dict[str, Generator] = {
     "shells": _write_shells,
     "demo": write_demo_scene,
     "crowd": write_crowd_scene,
+    "props": write_props,
 }
 """Every generated scene, by name: ``generator(path, *, frames=None, detail=1.0) -> Path``."""
 

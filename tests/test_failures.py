@@ -116,6 +116,8 @@ BOUNDS = {
     "demo": (0.014, 0.038, 0.011, 0.002),  # 0.0109, 0.0298, 0.0088
     # 2026-12-18, groups' projected area to fourth order (a fixed share of its bound measured 0.0180, 0.0476):
     "crowd": (0.0155, 0.040, 0.012, 0.002),  # 0.0126, 0.0323, 0.0097
+    # 2026-12-24, far footprints read where they lie behind exact triangles: the worst scene for its size.
+    "props": (0.0145, 0.036, 0.002, 0.002),  # 0.0114, 0.0291, 0.0005
 }
 
 
@@ -222,6 +224,7 @@ FULL_BOUNDS = {
     "shells": (0.02, 0.08),  # 0.0134, 0.0431
     "demo": (0.02, 0.08),  # 0.0067, 0.0174
     "crowd": (0.02, 0.08),  # 2026-12-18: tools/failures.py below
+    "props": (0.02, 0.08),  # 2026-12-24: 0.0070, 0.0230
 }
 
 

@@ -1260,6 +1260,31 @@ def test_far_footprints_hidden_behind_exact_triangles_shadow_little():
     assert abs(disk.mean() - reference.mean()) < 0.0038, (disk.mean(), reference.mean())
 
 
+def test_far_parts_hidden_behind_a_nearer_part_shadow_less_than_independent_ones():
+    """Five separate boxes in a row on the ground, each 1.5x as far and as large as the one before, so each hides
+    exactly behind the nearest from a patch of ground: their far footprints fall in the same cells, where the parts
+    combine with NEST_SHARE of nesting rather than as independent occluders.
+
+    Measured against 65,536 rays on the patch's 9 vertices: +0.0003 with the nearest box alone; with all five -0.0060
+    (-0.0070 as independent occluders: most of what remains is the cells along the boxes' edges, where each part
+    covers part of a cell).
+    """
+    from warp_ao import ambient_occlusion
+    from warp_ao.raytrace import raytrace_accessibility
+    from warp_ao.scenes.failures import merge
+    from warp_ao.scenes.primitives import box, grid_plane
+
+    parts = [grid_plane(0.1, 2, 0.0)]
+    for k in range(5):
+        d = 1.5**k
+        parts.append(box((0.1 * d, 0.3 * d, 0.6 * d), (d, 0.15 * d, 0.0), (3, 6, 10)))
+    points, counts, indices = merge(*parts)
+    disk = ambient_occlusion(points, counts, indices)[:9]
+    up = np.tile([0.0, 1.0, 0.0], (9, 1))
+    reference, _ = raytrace_accessibility(points, triangulate(counts, indices), points[:9], up, samples=65536, seed=5)
+    assert abs(disk.mean() - reference.mean()) < 0.0065, (disk.mean(), reference.mean())
+
+
 @pytest.mark.parametrize(("gap", "expected"), [(0.02, 1.0), (-0.02, 0.0), (0.05, 1.0), (-0.05, 0.0)])
 def test_patch_just_outside_a_closed_box_is_not_buried(gap, expected):
     """A small patch facing up a hair above (gap > 0) or below (gap < 0) a closed box's top face.

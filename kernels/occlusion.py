@@ -52,11 +52,11 @@ NEST_SHARE = wp.constant(0.25)
 """Share of nesting in how different parts' far footprints combine in a cell (:func:`fold_layer`): the cover is
 ``(1 - NEST_SHARE)`` times that of independent occluders plus ``NEST_SHARE`` times the larger of the two. Parts that
 stand on one ground all rise from the horizon, so near it the far ones hide behind the near ones, which independence
-counts again. Measured on every scene of ``tools/failures.py`` (worst-frame mean error, 0 / 0.25 / 0.5): props
-0.0070 / 0.0064 / 0.0057, the crowd 0.0063 / 0.0063 / 0.0085, open surfaces 0.0046 / 0.0047 / 0.0048, pass
-oscillation 0.0057 / 0.0057 / 0.0058, the others within 0.0001 (P95: props 0.0230 / 0.0211, the crowd 0.0167 /
-0.0165). Every part nested (1, the larger alone) left the scenes light when it was tried at earlier settings (open
-surfaces 0.0057 against 0.0052)."""
+counts again. Measured on every scene of ``tools/failures.py`` (worst-frame mean error, 0 / 0.25 / 0.35 / 0.5):
+props 0.0070 / 0.0064 / 0.0061 / 0.0057, the crowd 0.0063 / 0.0063 / 0.0069 / 0.0085, open surfaces 0.0046 /
+0.0047 / 0.0047 / 0.0048, pass oscillation 0.0057 / 0.0057 / 0.0057 / 0.0058, the others within 0.0001 (P95 at 0 /
+0.25: props 0.0230 / 0.0211, the crowd 0.0167 / 0.0165). Every part nested (1, the larger alone) left the scenes
+light when it was tried at earlier settings (open surfaces 0.0057 against 0.0052)."""
 
 SHADOW_LISTING_14_1 = wp.constant(0)
 """GPU Gems 2 listing 14-1: ``(1 - 1/sqrt(1 + A/(pi r^2))) * sat(dot(n_e, v)) * sat(4 dot(n_r, v))``."""

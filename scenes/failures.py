@@ -227,6 +227,16 @@ def rigid(mesh: MeshArrays, joint: int) -> dict:
     return dict(mesh=mesh, joint_indices=np.full((n, 1), joint, np.int32), joint_weights=np.ones((n, 1), np.float32))
 
 
+def merge_skinned(*parts: dict) -> dict:
+    """One skinned mesh of several (each ``dict(mesh=..., joint_indices=..., joint_weights=...)``, as :func:`rigid`
+    makes), their points and influences concatenated in order."""
+    return dict(
+        mesh=merge(*(p["mesh"] for p in parts)),
+        joint_indices=np.concatenate([p["joint_indices"] for p in parts]),
+        joint_weights=np.concatenate([p["joint_weights"] for p in parts]),
+    )
+
+
 # --- Rig and stage ---------------------------------------------------------------------------------------------
 
 
@@ -558,11 +568,7 @@ def write_pass_oscillation(path: str | Path, *, frames: int | None = None, detai
     plates = []
     for k in range(plate_count):
         plates.append(rigid(box((0.6, 0.03, 0.6), (-0.5, 0.1 + 0.12 * k, 0.0), subdivisions=(n, 1, n)), k + 1))
-    skinned["Plates"] = dict(
-        mesh=merge(*(p["mesh"] for p in plates)),
-        joint_indices=np.concatenate([p["joint_indices"] for p in plates]),
-        joint_weights=np.concatenate([p["joint_weights"] for p in plates]),
-    )
+    skinned["Plates"] = merge_skinned(*plates)
     ball = uv_sphere(0.14, (0.55, 0.55, 0.0), _n(24, detail, 6), _n(12, detail, 4))
     skinned["Ball"] = rigid(ball, rig.index("ball"))
     # An open bowl: a dome turned upside down, its normals flipped to face the inside (up, into the cavity).
@@ -669,13 +675,7 @@ def write_props(path: str | Path, *, frames: int | None = None, detail: float = 
         rig.add(f"crate{m}", "root", pivot)
         crate = box((0.1, 0.15, 0.1), (pivot[0], 0.075, pivot[2]), subdivisions=sub)
         movers.append(rigid(crate, m + 1))
-    skinned = {
-        "Movers": dict(
-            mesh=merge(*(c["mesh"] for c in movers)),
-            joint_indices=np.concatenate([c["joint_indices"] for c in movers]),
-            joint_weights=np.concatenate([c["joint_weights"] for c in movers]),
-        )
-    }
+    skinned = {"Movers": merge_skinned(*movers)}
     static = {"Crates": merge(*crates), "Ground": grid_plane(rows * spacing + 1.0, _n(16, detail, 2), 0.0)}
     frame_locals = []
     for f in range(frames):

@@ -1237,6 +1237,21 @@ def test_microbuffer_default_close_to_exact():
     np.testing.assert_allclose(again, got, atol=2e-3, err_msg="a rigid motion changed the microbuffer result")
 
 
+def _patch_mean_error(*occluders) -> float:
+    """Mean accessibility error of a 9-vertex ground patch (0.1 wide, facing up) among ``occluders`` (mesh arrays):
+    the default disk method against 65,536 rays a vertex."""
+    from warp_ao import ambient_occlusion
+    from warp_ao.raytrace import raytrace_accessibility
+    from warp_ao.scenes.failures import merge
+    from warp_ao.scenes.primitives import grid_plane
+
+    points, counts, indices = merge(grid_plane(0.1, 2, 0.0), *occluders)
+    disk = ambient_occlusion(points, counts, indices)[:9]
+    up = np.tile([0.0, 1.0, 0.0], (9, 1))
+    reference, _ = raytrace_accessibility(points, triangulate(counts, indices), points[:9], up, samples=65536, seed=5)
+    return float(disk.mean() - reference.mean())
+
+
 def test_far_footprints_hidden_behind_exact_triangles_shadow_little():
     """A far wall hidden behind a near one (both as high as they are far from the receivers, so their top edges meet
     in every direction) darkens a patch of ground by what rays find: in the cells along the edge its footprints lie
@@ -1245,19 +1260,12 @@ def test_far_footprints_hidden_behind_exact_triangles_shadow_little():
     Measured against 65,536 rays on the patch's 9 vertices: -0.0004 without the far wall; with it -0.0026 (-0.0051
     when the far footprints covered a cell's open rays as they cover the cell).
     """
-    from warp_ao import ambient_occlusion
-    from warp_ao.raytrace import raytrace_accessibility
-    from warp_ao.scenes.failures import merge
-    from warp_ao.scenes.primitives import box, grid_plane
+    from warp_ao.scenes.primitives import box
 
-    patch = grid_plane(0.1, 2, 0.0)
     near_wall = box((0.05, 0.3, 2.0), (0.325, 0.15, 0.0), (1, 1, 4))  # coarse: its elements are exact here
     far_wall = box((0.2, 3.0, 6.0), (3.1, 1.5, 0.0), (2, 40, 40))  # fine: its elements are far footprints
-    points, counts, indices = merge(patch, near_wall, far_wall)
-    disk = ambient_occlusion(points, counts, indices)[:9]
-    up = np.tile([0.0, 1.0, 0.0], (9, 1))
-    reference, _ = raytrace_accessibility(points, triangulate(counts, indices), points[:9], up, samples=65536, seed=5)
-    assert abs(disk.mean() - reference.mean()) < 0.0038, (disk.mean(), reference.mean())
+    error = _patch_mean_error(near_wall, far_wall)
+    assert abs(error) < 0.0038, error
 
 
 def test_far_parts_hidden_behind_a_nearer_part_shadow_less_than_independent_ones():
@@ -1269,20 +1277,11 @@ def test_far_parts_hidden_behind_a_nearer_part_shadow_less_than_independent_ones
     (-0.0070 as independent occluders: most of what remains is the cells along the boxes' edges, where each part
     covers part of a cell).
     """
-    from warp_ao import ambient_occlusion
-    from warp_ao.raytrace import raytrace_accessibility
-    from warp_ao.scenes.failures import merge
-    from warp_ao.scenes.primitives import box, grid_plane
+    from warp_ao.scenes.primitives import box
 
-    parts = [grid_plane(0.1, 2, 0.0)]
-    for k in range(5):
-        d = 1.5**k
-        parts.append(box((0.1 * d, 0.3 * d, 0.6 * d), (d, 0.15 * d, 0.0), (3, 6, 10)))
-    points, counts, indices = merge(*parts)
-    disk = ambient_occlusion(points, counts, indices)[:9]
-    up = np.tile([0.0, 1.0, 0.0], (9, 1))
-    reference, _ = raytrace_accessibility(points, triangulate(counts, indices), points[:9], up, samples=65536, seed=5)
-    assert abs(disk.mean() - reference.mean()) < 0.0065, (disk.mean(), reference.mean())
+    boxes = [box((0.1 * d, 0.3 * d, 0.6 * d), (d, 0.15 * d, 0.0), (3, 6, 10)) for d in 1.5 ** np.arange(5)]
+    error = _patch_mean_error(*boxes)
+    assert abs(error) < 0.0065, error
 
 
 @pytest.mark.parametrize(("gap", "expected"), [(0.02, 1.0), (-0.02, 0.0), (0.05, 1.0), (-0.05, 0.0)])

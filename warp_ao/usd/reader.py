@@ -102,12 +102,6 @@ def _mesh_hint(text: str, paths: list[str]) -> str:
     return f"its meshes are {named} ('warp-ao info' lists them)"
 
 
-def _moves_within(prim: Usd.Prim, root: Usd.Prim) -> bool:
-    """True when a transform between ``prim`` (included) and its prototype ``root`` (excluded) may change over time:
-    an animated part inside a PointInstancer prototype (the root's own transform comes with each instance's)."""
-    return transform_might_vary(prim, below=root)
-
-
 class _RootTransforms:
     """Transforms of prims inside PointInstancer prototypes to their prototype roots at one time, each root's
     inverse world transform computed once for every prim below it.
@@ -390,7 +384,9 @@ class StageReader:
                     walk.PruneChildren()  # its prototypes are drawn only where it places them
                 if not _is_taking_part(prim):
                     continue
-                where = _Placed((), roots.to_root(prim, root), prim, root, _moves_within(prim, root))
+                # An animated part inside the prototype (the root's own transform comes with each instance's).
+                moves = transform_might_vary(prim, below=root)
+                where = _Placed((), roots.to_root(prim, root), prim, root, moves)
                 if is_instancer:
                     inner = UsdGeom.PointInstancer(prim)
                     found.extend(self._point_instances(inner, where, (*outer_paths, path)))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shlex
 from pathlib import Path
 
 import pytest
@@ -37,7 +38,7 @@ def test_readme_table_is_generated_from_results(tool):
         (None, "{:.4f}", "–"),
         (0.00456, "{:.4f}", "0.0046"),
         (15904, "{:,}", "15,904"),
-        ({"at_least": 9.62}, "{:.1f}x", "≥9.6x"),
+        ({"at_least": 9.62}, "{:.3g}x", "≥9.62x"),
         ("CesiumMan", None, "CesiumMan"),
     ],
 )
@@ -83,3 +84,37 @@ def test_update_from_failures_takes_the_default_rows(tool):
     assert row["mae_worst"] == 0.004 and row["vertices"] == 5133 and row["seconds_per_frame"] == 0.19
     assert row["speedup_warp"] == 9.0  # columns a failures run does not measure are kept
     assert row["temporal_ratio"] == pytest.approx(0.0019 / 0.0029, rel=1e-12)
+
+
+def _bash_commands() -> list[str]:
+    """Every command of the README's bash blocks, split at ``&&``, comments dropped."""
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    blocks = [block.split("\n", 1)[1] for block in readme.split("```")[1::2] if block.startswith("bash\n")]
+    return [part.strip() for block in blocks for line in block.splitlines() for part in line.split("&&")]
+
+
+def test_readme_cli_lines_parse():
+    # Every warp-ao line the README shows names a subcommand and flags the CLI has (parsed, not run).
+    from warp_ao.cli import build_parser
+
+    lines = [shlex.split(c, comments=True) for c in _bash_commands() if "warp-ao" in c.split(" ", 1)[0]]
+    assert len(lines) >= 15
+    for tokens in lines:
+        if "--help" not in tokens:
+            build_parser().parse_args(tokens[1:])
+
+
+def test_ci_runs_the_readme_test_command():
+    commands = _bash_commands()
+    tests = [c for c in commands if "pytest" in c]
+    assert len(tests) == 1
+    install = commands[commands.index(tests[0]) - 1]
+    assert f"{install} && {tests[0]}" in (REPO / ".ci" / "run").read_text(encoding="utf-8")
+
+
+def test_readme_names_the_public_api():
+    import warp_ao
+
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    listed = readme.split("`warp_ao.__all__`:", 1)[1].split(")", 1)[0]
+    assert sorted(name.strip(" `\n") for name in listed.split(",")) == sorted(set(warp_ao.__all__) - {"__version__"})

@@ -7,7 +7,11 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+
+import warp_ao
+from warp_ao.scenes import primitives
 
 # A tetrahedron, the smallest closed mesh: its accessibility (printed on stderr) is 1 everywhere.
 _TINY_BAKE = """
@@ -44,3 +48,86 @@ def test_the_library_prints_nothing_on_stdout(verbose, before, after, expected):
         assert run.stdout == "", run.stdout
     else:
         assert expected in run.stdout, run.stdout
+
+
+_TRIANGLE = np.eye(3)
+
+
+@pytest.mark.parametrize(
+    ("points", "counts", "indices", "message"),
+    [
+        (_TRIANGLE, [3], [0, 0.5, 2], "face_vertex_indices must be whole numbers, got 0.5 at entry 1"),
+        (_TRIANGLE, [3], [0, 1, np.nan], "face_vertex_indices must be whole numbers, got nan at entry 2"),
+        (_TRIANGLE, [3], [0, 1, np.inf], "face_vertex_indices must be whole numbers, got inf at entry 2"),
+        (_TRIANGLE, [3], [True, False, True], "face_vertex_indices must be whole numbers, got booleans"),
+        (_TRIANGLE, [3], ["a", "b", "c"], "face_vertex_indices must be an array of numbers"),
+        (_TRIANGLE, [3], [0, 1, 1e300], r"face_vertex_indices must lie in \[0, 3\), got 4611686018427387904"),
+        (_TRIANGLE, [2.5], [0, 1, 2], "face_vertex_counts must be whole numbers, got 2.5 at entry 0"),
+        (_TRIANGLE, [-1, 4], [0, 1, 2], "face_vertex_counts must not be negative; face 0 has -1"),
+        (_TRIANGLE, [3], [0, 1, 7], r"face_vertex_indices must lie in \[0, 3\), got 7"),
+        (np.zeros((0, 3)), [], [], "points is empty: a mesh needs at least one point"),
+        (np.zeros((3, 2)), [3], [0, 1, 2], r"points must have shape \[point_count, 3\], got \(3, 2\)"),
+        ([["a", "b", "c"]], [3], [0, 0, 0], "points must be an array of numbers"),
+        (None, [3], [0, 0, 0], "points must be an array of numbers"),
+    ],
+)
+def test_ambient_occlusion_rejects_inexact_arrays(points, counts, indices, message):
+    """Arrays that would be truncated or misread are an InputError that says what is wrong."""
+    with pytest.raises(warp_ao.InputError, match=f"^{message}"):
+        warp_ao.ambient_occlusion(points, counts, indices, workers=1)
+
+
+def test_whole_float_indices_bake_like_integers():
+    """Float index arrays whose values are whole (np.loadtxt, JSON) are accepted and give the integers' result."""
+    points, counts, indices = primitives.uv_sphere(0.5, segments=8, rings=6)
+    points = np.concatenate([points, points + np.float32([0.8, 0.0, 0.0])])  # two overlapping balls occlude
+    counts = np.concatenate([counts, counts])
+    indices = np.concatenate([indices, indices + len(points) // 2])
+    exact = warp_ao.ambient_occlusion(points, counts, indices, workers=1)
+    floats = warp_ao.ambient_occlusion(points, counts.astype(float), indices.astype(np.float32), workers=1)
+    assert exact.min() < 0.9, "the balls must occlude each other for the comparison to mean something"
+    np.testing.assert_allclose(floats, exact, rtol=0, atol=0)
+
+
+def _skinned_arguments(**change):
+    points, counts, indices = primitives.grid_plane(1.0, 3)
+    n = len(points)
+    arguments = dict(
+        rest_points=points,
+        face_vertex_counts=counts,
+        face_vertex_indices=indices,
+        joint_indices=np.zeros((n, 1)),
+        joint_weights=np.ones((n, 1)),
+    )
+    options = {k: change.pop(k) for k in list(change) if k in ("joint_count",)}
+    arguments.update(change)
+    return arguments, options
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"rest_points": np.zeros((0, 3))}, "rest_points is empty: a mesh needs at least one point"),
+        ({"face_vertex_indices": np.full(64, 0.5)}, "face_vertex_indices must be whole numbers, got 0.5 at entry 0"),
+        ({"joint_indices": np.full((16, 1), 0.5)}, "joint_indices must be whole numbers, got 0.5 at entry 0"),
+        ({"joint_indices": np.zeros((16, 0))}, r"joint_indices must have shape \[16, influence_count\]"),
+        ({"joint_weights": np.full((16, 1), "x")}, "joint_weights must be an array of numbers"),
+        ({"joint_count": 1.5}, "joint_count must be whole numbers, got 1.5 at entry 0"),
+        ({"joint_count": 0}, r"joint_count must be one whole number of at least 1, got 0"),
+    ],
+)
+def test_skinned_mesh_rejects_inexact_arrays(change, message):
+    arguments, options = _skinned_arguments(**change)
+    with pytest.raises(warp_ao.InputError, match=f"^{message}"):
+        warp_ao.SkinnedMesh(*arguments.values(), **options, workers=1)
+
+
+def test_skinned_mesh_rejects_inexact_joint_transforms():
+    arguments, options = _skinned_arguments()
+    mesh = warp_ao.SkinnedMesh(*arguments.values(), **options, workers=1)
+    try:
+        with pytest.raises(warp_ao.InputError, match="^joint_transforms must be an array of numbers"):
+            mesh.ambient_occlusion([[["a"] * 4] * 4])
+        np.testing.assert_allclose(mesh.ambient_occlusion(np.eye(4)[None]), 1.0, atol=1e-6)  # a lone plane
+    finally:
+        mesh.close()

@@ -13,9 +13,40 @@ from warp_ao.occlusion import DiskSettings
 from warp_ao.scene import FramePose, InputError, Mesh, Scene, Skeleton, SkinBinding
 
 
+def _numbers(array, name: str, dtype) -> np.ndarray:
+    """``array`` as a numpy array of ``dtype``; strings, None entries and ragged lists are an InputError."""
+    try:
+        values = np.asarray(array)
+        if values.dtype.kind not in "biuf":
+            raise TypeError(f"dtype {values.dtype}")
+        return values if dtype is None else values.astype(dtype)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"{name} must be an array of numbers ({error})") from None
+
+
+def _whole_numbers(array, name: str) -> np.ndarray:
+    """``array`` as int64 (its shape kept).
+
+    Integer arrays pass; so do float arrays whose values are all whole (``1.0``, as ``np.loadtxt`` or JSON give
+    them). A float that is not whole (``0.5``), NaN or inf, and booleans, are an InputError rather than truncated.
+    """
+    values = _numbers(array, name, None)
+    if values.dtype.kind == "b":
+        raise InputError(f"{name} must be whole numbers, got booleans")
+    if values.dtype.kind == "f":
+        bad = ~np.isfinite(values) | (values != np.round(values))
+        if bad.any():
+            first = int(np.flatnonzero(bad.reshape(-1))[0])
+            raise InputError(f"{name} must be whole numbers, got {float(values.reshape(-1)[first])!r} at entry {first}")
+        values = np.clip(values, -(2.0**62), 2.0**62)  # still out of any index range, and castable
+    return values.astype(np.int64)
+
+
 def _points(array, name: str) -> np.ndarray:
-    points = np.asarray(array, dtype=np.float32)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+    points = _numbers(array, name, np.float32)
+    if points.ndim == 2 and points.shape[1] == 3 and len(points) == 0:
+        raise InputError(f"{name} is empty: a mesh needs at least one point")
+    if points.ndim != 2 or points.shape[1] != 3:
         raise InputError(f"{name} must have shape [point_count, 3], got {points.shape}")
     if not np.isfinite(points).all():
         raise InputError(f"{name} contain NaN or inf")
@@ -23,17 +54,20 @@ def _points(array, name: str) -> np.ndarray:
 
 
 def _topology(face_vertex_counts, face_vertex_indices, point_count: int) -> tuple[np.ndarray, np.ndarray]:
-    counts = np.asarray(face_vertex_counts, dtype=np.int64).reshape(-1)
-    indices = np.asarray(face_vertex_indices, dtype=np.int64).reshape(-1)
+    counts = _whole_numbers(face_vertex_counts, "face_vertex_counts").reshape(-1)
+    indices = _whole_numbers(face_vertex_indices, "face_vertex_indices").reshape(-1)
+    if len(counts) and counts.min() < 0:
+        raise InputError(f"face_vertex_counts must not be negative; face {int(np.argmin(counts))} has {counts.min()}")
     if counts.sum() != len(indices):
         raise InputError(f"face_vertex_counts sum to {counts.sum()} but face_vertex_indices has {len(indices)} entries")
     if len(indices) and (indices.min() < 0 or indices.max() >= point_count):
-        raise InputError(f"face_vertex_indices must lie in [0, {point_count})")
+        bad = indices.min() if indices.min() < 0 else indices.max()
+        raise InputError(f"face_vertex_indices must lie in [0, {point_count}), got {bad}")
     return counts.astype(np.int32), indices.astype(np.int32)
 
 
 def _matrix(array, name: str) -> np.ndarray:
-    matrix = np.asarray(array, dtype=np.float64)
+    matrix = _numbers(array, name, np.float64)
     if matrix.shape != (4, 4):
         raise InputError(f"{name} must have shape [4, 4], got {matrix.shape}")
     if not np.isfinite(matrix).all():
@@ -66,7 +100,9 @@ def ambient_occlusion(
     Args:
         points: Vertex positions, shape [point_count, 3].
         face_vertex_counts: Vertices per face (polygons of any size), shape [face_count].
-        face_vertex_indices: Flattened face vertex indices, shape [sum(face_vertex_counts)].
+        face_vertex_indices: Flattened face vertex indices, shape [sum(face_vertex_counts)]. Counts and indices
+            are whole numbers: integer arrays, or float arrays whose values are all whole (``1.0``); ``0.5`` is an
+            :class:`InputError`, never truncated.
         left_handed: The faces wind clockwise (USD ``orientation = "leftHanded"``).
         method: ``"disk"`` or ``"raytrace"``.
         settings: Every setting of the disk method (default :class:`DiskSettings()`); the options below, when
@@ -85,6 +121,10 @@ def ambient_occlusion(
 
     Returns:
         Per-vertex accessibility in [0, 1] (1 open, 0 fully occluded), float32, shape [point_count].
+
+    Raises:
+        InputError: An array of the wrong shape, with NaN or inf, non-whole indices, indices out of range, or no
+            points.
     """
     points = _points(points, "points")
     counts, indices = _topology(face_vertex_counts, face_vertex_indices, len(points))
@@ -121,7 +161,8 @@ class SkinnedMesh:
         rest_points: Rest (bind) pose points in mesh space, shape [point_count, 3].
         face_vertex_counts: Vertices per face, shape [face_count].
         face_vertex_indices: Flattened face vertex indices, shape [sum(face_vertex_counts)].
-        joint_indices: Influencing joint per point and slot, shape [point_count, influence_count].
+        joint_indices: Influencing joint per point and slot, shape [point_count, influence_count]; whole numbers,
+            like the face indices.
         joint_weights: Weight per point and slot (normalised here), shape [point_count, influence_count].
         joint_count: Number of joints; default ``joint_indices.max() + 1``.
         geom_bind_transform: Mesh space to bind space, shape [4, 4], row-vector convention; default identity.
@@ -155,9 +196,9 @@ class SkinnedMesh:
     ):
         points = _points(rest_points, "rest_points")
         counts, indices = _topology(face_vertex_counts, face_vertex_indices, len(points))
-        joint_indices = np.asarray(joint_indices, dtype=np.int64)
-        joint_weights = np.asarray(joint_weights, dtype=np.float64)
-        if joint_indices.ndim != 2 or joint_indices.shape[0] != len(points):
+        joint_indices = _whole_numbers(joint_indices, "joint_indices")
+        joint_weights = _numbers(joint_weights, "joint_weights", np.float64)
+        if joint_indices.ndim != 2 or joint_indices.shape[0] != len(points) or joint_indices.shape[1] == 0:
             shape = joint_indices.shape
             raise InputError(f"joint_indices must have shape [{len(points)}, influence_count], got {shape}")
         if joint_weights.shape != joint_indices.shape:
@@ -166,6 +207,10 @@ class SkinnedMesh:
             raise InputError("joint_weights contain NaN or inf")
         if skinning_method not in ("classicLinear", "dualQuaternion"):
             raise InputError(f"unknown skinning method {skinning_method!r}; use classicLinear or dualQuaternion")
+        if joint_count is not None:
+            joint_count = _whole_numbers(joint_count, "joint_count")
+            if joint_count.ndim != 0 or joint_count < 1:
+                raise InputError(f"joint_count must be one whole number of at least 1, got {joint_count.tolist()}")
         self.joint_count = int(joint_count if joint_count is not None else joint_indices.max() + 1)
         if joint_indices.min() < 0 or joint_indices.max() >= self.joint_count:
             raise InputError(f"joint_indices must lie in [0, {self.joint_count})")
@@ -192,7 +237,7 @@ class SkinnedMesh:
         )
 
     def _pose(self, joint_transforms) -> FramePose:
-        transforms = np.asarray(joint_transforms, dtype=np.float64)
+        transforms = _numbers(joint_transforms, "joint_transforms", np.float64)
         if transforms.shape != (self.joint_count, 4, 4):
             raise InputError(f"joint_transforms must have shape [{self.joint_count}, 4, 4], got {transforms.shape}")
         if not np.isfinite(transforms).all():

@@ -131,3 +131,55 @@ def test_skinned_mesh_rejects_inexact_joint_transforms():
         np.testing.assert_allclose(mesh.ambient_occlusion(np.eye(4)[None]), 1.0, atol=1e-6)  # a lone plane
     finally:
         mesh.close()
+
+
+def _write_negative_shot(path):
+    """A ball that moves over a plane on time codes -6 to -1 (a pre-roll before frame 0)."""
+    from pxr import Gf, Usd, UsdGeom
+
+    stage = Usd.Stage.CreateInMemory()
+    stage.SetStartTimeCode(-6)
+    stage.SetEndTimeCode(-1)
+    UsdGeom.Xform.Define(stage, "/World")
+    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(2.0, 4))
+    mover = UsdGeom.Xform.Define(stage, "/World/Mover")
+    primitives.define_mesh(stage, "/World/Mover/Ball", *primitives.uv_sphere(0.3, segments=8, rings=4))
+    op = mover.AddTranslateOp()
+    for t in range(-6, 0):
+        op.Set(Gf.Vec3d(0.1 * t, 0.5, 0.0), t)
+    return primitives.export_stage(stage, path)
+
+
+@pytest.mark.parametrize(
+    ("frames", "expected"),
+    [
+        (["--frames", "-5:-1"], [-5, -4, -3, -2, -1]),
+        (["--frames", "-3"], [-3]),
+        (["--frames", "-5:-1x2"], [-5, -3, -1]),
+        (["--frames", "-1:-5x-2"], [-5, -3, -1]),
+        (["--frames", "-2.5"], [-2.5]),
+        (["--frames", "-6:0x3"], [-6, -3, 0]),
+        (["--frames=-2:-1"], [-2, -1]),
+        (["--frames", "-2:-1", "--mesh", "/World/Ground"], [-2, -1]),  # the flags after it still parse
+    ],
+)
+def test_negative_frame_specs_as_users_type_them(tmp_path, capsys, frames, expected):
+    from warp_ao.cli import main
+    from warp_ao.usd.reader import read_baked_primvar
+
+    src = _write_negative_shot(tmp_path / "shot.usda")
+    out = tmp_path / "ao.usda"
+    assert main(["bake", str(src), "-o", str(out), *frames, "--workers", "1", "--quiet"]) == 0, capsys.readouterr()
+    baked = read_baked_primvar(out, "ao")
+    assert sorted(baked["/World/Ground"]) == expected
+    if "--mesh" in frames:
+        assert list(baked) == ["/World/Ground"]
+
+
+def test_a_missing_frame_spec_is_still_an_argparse_error(tmp_path, capsys):
+    from warp_ao.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["bake", str(tmp_path / "in.usda"), "-o", str(tmp_path / "out.usda"), "--frames", "--quiet"])
+    assert exit_.value.code == 2
+    assert "--frames: expected one argument" in capsys.readouterr().err

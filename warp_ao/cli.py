@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import sys
 
 from warp_ao.scene import InputError
@@ -95,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
         "-o", "--output", metavar="OUTPUT", help="output layer (.usdc, .usda, .usd); optional with --chunk-output"
     )
     bake.add_argument(
-        "--frames", metavar="SPEC", help="USD frame spec such as 1:48 or 101:109x2 (default: stage range)"
+        "--frames", metavar="SPEC", help="USD frame spec such as 1:48, 101:109x2 or -5:-1 (default: stage range)"
     )
     bake.add_argument("--method", choices=METHODS, default="disk", help="disk hierarchy or ray tracing")
     disk = DiskSettings()
@@ -437,10 +438,34 @@ def _run_demo(args) -> int:
     return 0
 
 
+def _attach_negative_frame_specs(argv: list[str]) -> list[str]:
+    """``--frames -5:-1`` as ``--frames=-5:-1``.
+
+    argparse takes a value after an option for an option of its own when it starts with "-" and is not a plain
+    negative number (``-3`` passes, ``-5:-1`` and ``-5:-1x2`` do not). No option starts with "-" and a digit or a
+    dot, so such a token after ``--frames`` can only be its frame spec.
+    """
+    out = []
+    rest = iter(argv)
+    for token in rest:
+        if token == "--":
+            out += [token, *rest]
+            break
+        if token == "--frames":
+            value = next(rest, None)
+            if value is not None and re.match(r"-[\d.]", value):
+                out.append(f"--frames={value}")
+                continue
+            out += [token] if value is None else [token, value]
+            continue
+        out.append(token)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_attach_negative_frame_specs(sys.argv[1:] if argv is None else list(argv)))
     import warp as wp
 
     # Warp's start-up banner and compile notes would interleave with the progress bar and summary.

@@ -183,3 +183,113 @@ def test_a_missing_frame_spec_is_still_an_argparse_error(tmp_path, capsys):
         main(["bake", str(tmp_path / "in.usda"), "-o", str(tmp_path / "out.usda"), "--frames", "--quiet"])
     assert exit_.value.code == 2
     assert "--frames: expected one argument" in capsys.readouterr().err
+
+
+def _srgb_to_linear(encoded):
+    """The sRGB transfer function, inverted (IEC 61966-2-1)."""
+    c = np.asarray(encoded, dtype=np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+@pytest.fixture
+def base_install(monkeypatch):
+    """Only the base dependencies' image library: imageio and OpenImageIO cannot be imported."""
+    for name in ("imageio", "imageio.v3", "OpenImageIO"):
+        monkeypatch.setitem(sys.modules, name, None)
+
+
+def test_dome_images_read_with_the_base_install(tmp_path, base_install):
+    """8-bit RGB and 16-bit grey PNGs and a JPEG read through Pillow alone, linearised from sRGB."""
+    from PIL import Image
+
+    from warp_ao.lights import load_latlong
+
+    rgb = np.random.default_rng(38).integers(0, 256, size=(8, 16, 3), dtype=np.uint8)
+    Image.fromarray(rgb).save(tmp_path / "dome.png")
+    np.testing.assert_allclose(load_latlong(str(tmp_path / "dome.png")), _srgb_to_linear(rgb / 255.0), rtol=1e-6)
+    grey = np.linspace(0, 65535, 8 * 16).astype(np.uint16).reshape(8, 16)
+    Image.fromarray(grey).save(tmp_path / "grey16.png")
+    expected = np.repeat(_srgb_to_linear(grey / 65535.0)[:, :, None], 3, axis=2)
+    np.testing.assert_allclose(load_latlong(str(tmp_path / "grey16.png")), expected, rtol=1e-6, atol=1e-9)
+    Image.fromarray(np.full((8, 16, 3), 200, np.uint8)).save(tmp_path / "dome.jpg")
+    np.testing.assert_allclose(load_latlong(str(tmp_path / "dome.jpg")), _srgb_to_linear(200 / 255.0), atol=0.01)
+
+
+@pytest.mark.parametrize(
+    ("name", "content", "message"),
+    [
+        ("sky.hdr", b"#?RADIANCE\n", r"sky.hdr: .hdr images need OpenImageIO \(pip install 'warp-ao\[hdr\]'\)$"),
+        ("sky.exr", b"v/1\x01", r"sky.exr: .exr images need OpenImageIO \(pip install 'warp-ao\[hdr\]'\)$"),
+        ("sky.png", b"not a png", r"cannot read dome texture .*sky.png \(.+\)$"),
+        ("missing.png", None, r"dome texture .*missing.png not found$"),
+    ],
+)
+def test_unreadable_dome_images_say_why(tmp_path, base_install, name, content, message):
+    from warp_ao.lights import load_latlong
+
+    if content is not None:
+        (tmp_path / name).write_bytes(content)
+    with pytest.raises(warp_ao.InputError, match=message):
+        load_latlong(str(tmp_path / name))
+
+
+def _write_dome_set(folder, texture: str):
+    """A plane under a DomeLight whose texture is ``texture`` (a file name beside the stage)."""
+    from pxr import Sdf, Usd, UsdGeom, UsdLux
+
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.Xform.Define(stage, "/World")
+    primitives.define_mesh(stage, "/World/Ground", *primitives.grid_plane(2.0, 4))
+    dome = UsdLux.DomeLight.Define(stage, "/World/Dome")
+    dome.CreateTextureFileAttr(Sdf.AssetPath(texture))
+    dome.CreateTextureFormatAttr(UsdLux.Tokens.latlong)
+    return primitives.export_stage(stage, folder / "set.usda")
+
+
+def test_a_textured_dome_bakes_on_the_base_install(tmp_path, capsys, base_install):
+    """A uniform lat-long PNG of sRGB value 200 lights an open, upward plane with pi times its linear radiance (to
+    the lat-long quadrature's error over 64 rows)."""
+    from PIL import Image
+
+    from warp_ao.cli import main
+    from warp_ao.usd.reader import read_baked_primvar
+
+    Image.fromarray(np.full((64, 128, 3), 200, np.uint8)).save(tmp_path / "_domelight.png")
+    src = _write_dome_set(tmp_path, "_domelight.png")
+    assert main(["info", str(src)]) == 0
+    assert capsys.readouterr().err == ""
+    out = tmp_path / "lit.usda"
+    assert main(["bake", str(src), "-o", str(out), "--workers", "1", "--quiet"]) == 0, capsys.readouterr().err
+    [environment] = read_baked_primvar(out, "environmentIrradiance")["/World/Ground"].values()
+    np.testing.assert_allclose(environment, np.pi * _srgb_to_linear(200 / 255.0), rtol=1e-3)  # 2.3e-4 measured
+
+
+@pytest.mark.parametrize(
+    ("texture", "content", "cause"),
+    [
+        ("_domelight.png", b"not a png", "cannot read dome texture"),
+        ("_domelight.exr", b"v/1\x01", "pip install 'warp-ao[hdr]'"),
+    ],
+)
+def test_an_unreadable_dome_stops_only_lighting(tmp_path, capsys, base_install, texture, content, cause):
+    """``info`` and an ambient-occlusion bake go on (info with one warning line); a lighting bake is a one-line
+    error that says why and how to bake without it, and leaves no file."""
+    from warp_ao.cli import main
+
+    (tmp_path / texture).write_bytes(content)
+    src = _write_dome_set(tmp_path, texture)
+    assert main(["info", str(src)]) == 0
+    err = capsys.readouterr().err
+    assert err.startswith("warp-ao: warning: light /World/Dome: ") and err.count("\n") == 1, err
+    assert cause in err and "ambient occlusion does not need it" in err, err
+    ao = tmp_path / "ao.usda"
+    assert main(["bake", str(src), "-o", str(ao), "--lighting", "off", "--workers", "1", "--quiet"]) == 0
+    assert capsys.readouterr().err == ""
+    assert ao.exists()
+    lit = tmp_path / "lit.usda"
+    assert main(["bake", str(src), "-o", str(lit), "--workers", "1", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("warp-ao: error: light /World/Dome: ") and err.count("\n") == 1, err
+    assert cause in err and "--lighting off" in err, err
+    assert not lit.exists() and not [p for p in tmp_path.iterdir() if "tmp" in p.name]

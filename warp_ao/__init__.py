@@ -7,6 +7,7 @@ The public API:
 - :class:`SkinnedMesh`: a skinned mesh from numpy arrays, evaluated per pose of joint transforms.
 - :class:`DiskOcclusion` / :class:`DiskSettings`: the disk method on concatenated triangle meshes.
 - :class:`InputError`: raised for bad input; its message is one line.
+- :class:`InputWarning`: warned (``warnings.warn``) for input a run goes on without; its message is one line.
 
 Importing the package does not import ``pxr``; only the USD I/O in :mod:`warp_ao.usd` does.
 
@@ -24,7 +25,7 @@ from warp_ao._version import __version__
 from warp_ao.api import SkinnedMesh, ambient_occlusion
 from warp_ao.bake import BakeSummary, bake
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
-from warp_ao.scene import InputError
+from warp_ao.scene import InputError, InputWarning
 
 
 def _quiet_warp() -> None:
@@ -46,6 +47,7 @@ __all__ = [
     "DiskOcclusion",
     "DiskSettings",
     "InputError",
+    "InputWarning",
     "SkinnedMesh",
     "__version__",
     "ambient_occlusion",

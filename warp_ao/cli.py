@@ -11,8 +11,9 @@ import math
 import os
 import re
 import sys
+import warnings
 
-from warp_ao.scene import InputError
+from warp_ao.scene import InputError, InputWarning
 
 
 def _positive_int(text: str) -> int:
@@ -376,9 +377,14 @@ def _run_info(args) -> int:
         print(f"  light {path}{' (animated)' if scene.lights_animated else ''}")
     from warp_ao.hygiene import report_lines, scene_hygiene
 
-    print("  mesh hygiene (first frame, world space):")
     # The pose a bake finds welded parts in: every mesh where it is, hidden on the first frame or not.
-    for line in report_lines(scene_hygiene(scene, reader.grouping_pose())):
+    pose = reader.grouping_pose()
+    for light in pose.lights:
+        if light.texture_error is not None:
+            note = "ambient occlusion does not need it, lighting does"
+            warnings.warn(f"light {light.path}: {light.texture_error}; {note}", InputWarning, stacklevel=1)
+    print("  mesh hygiene (first frame, world space):")
+    for line in report_lines(scene_hygiene(scene, pose)):
         print(f"    {line}")
     from warp_ao.usd.baked import describe_bake
 
@@ -470,6 +476,22 @@ def main(argv: list[str] | None = None) -> int:
 
     # Warp's start-up banner and compile notes would interleave with the progress bar and summary.
     wp.config.log_level = wp.LOG_WARNING
+    with warnings.catch_warnings():
+        show = warnings.showwarning
+
+        def one_line(message, category, filename, lineno, file=None, line=None):
+            if issubclass(category, InputWarning):
+                print(f"warp-ao: warning: {message}", file=sys.stderr)
+            else:
+                show(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = one_line
+        if not sys.warnoptions:
+            warnings.simplefilter("default", InputWarning)  # each distinct one once
+        return _run(args)
+
+
+def _run(args) -> int:
     try:
         if args.command == "bake":
             return _run_bake(args)

@@ -103,6 +103,12 @@ def _ray_offset(settings: LightingSettings, points: np.ndarray) -> float:
 
 def _dome(lights: list[Light]) -> Light | None:
     domes = [light for light in lights if light.kind == "dome"]
+    for dome in domes:
+        if dome.texture_error is not None:
+            raise InputError(
+                f"light {dome.path}: {dome.texture_error}; lighting needs it (--lighting off bakes ambient occlusion "
+                "alone)"
+            )
     if len(domes) > 1:
         # Several domes add up; a constant-colour sum is exact, textured ones are summed in SH.
         total = dataclasses.replace(domes[0])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,6 +39,8 @@ class Light:
         angle: DistantLight angular diameter, degrees.
         rotation: Dome orientation (rows: the dome's X, Y, Z axes in world space), float64, shape [3, 3].
         texture: Dome lat-long radiance multipliers, float32, shape [height, width, 3], or None for constant.
+        texture_error: Why the dome's ``inputs:texture:file`` could not be read (``texture`` is then None); lighting
+            with this dome raises it as an InputError, ambient occlusion does not need it.
     """
 
     kind: str
@@ -51,39 +54,75 @@ class Light:
     angle: float = 0.0
     rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     texture: np.ndarray | None = None
+    texture_error: str | None = None
+
+
+HDR_EXTRA = "pip install 'warp-ao[hdr]'"
+"""What installs OpenImageIO, which reads the dome images Pillow does not (Radiance .hdr, OpenEXR .exr, .tx)."""
+
+_PILLOW_CANNOT = (".hdr", ".rgbe", ".pic", ".exr", ".tx", ".dpx", ".cin")
+"""Image formats (by extension) that Pillow does not read; their error names :data:`HDR_EXTRA`."""
+
+
+def _srgb_to_linear(values: np.ndarray) -> np.ndarray:
+    return np.where(values <= 0.04045, values / 12.92, ((values + 0.055) / 1.055) ** 2.4)
+
+
+def _read_with_pillow(path: str) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as image:
+        if image.mode == "F":  # 32-bit float (a float TIFF): linear already
+            return np.asarray(image, dtype=np.float32)
+        if image.mode == "I" or image.mode.startswith("I;16"):  # 16-bit (Pillow's modes for 16-bit PNGs)
+            return _srgb_to_linear(np.asarray(image, dtype=np.float64) / 65535.0).astype(np.float32)
+        rgb = np.asarray(image.convert("RGB"), dtype=np.float64) / 255.0
+    return _srgb_to_linear(rgb).astype(np.float32)
+
+
+def _read_with_openimageio(path: str) -> np.ndarray:
+    import OpenImageIO as oiio  # noqa: N813
+
+    image = oiio.ImageInput.open(path)
+    if image is None:
+        raise InputError(f"cannot read dome texture {path} ({' '.join(oiio.geterror().split())})")
+    try:
+        integer = image.spec().format.basetype in (oiio.UINT8, oiio.UINT16)
+        pixels = np.asarray(image.read_image(format="float"), dtype=np.float32)
+    finally:
+        image.close()
+    # As from Pillow: integer images are sRGB-encoded, float ones (HDR, EXR) linear.
+    return _srgb_to_linear(pixels).astype(np.float32) if integer else pixels
 
 
 def load_latlong(path: str) -> np.ndarray:
     """Read a lat-long environment image as linear float RGB.
 
-    OpenImageIO (``pip install OpenImageIO``) reads every format, HDR and EXR included; without it imageio reads what
-    its installed plugins can (8-bit images are taken as sRGB and linearised).
+    Pillow (a base dependency) reads PNG, JPEG, TIFF, TGA, BMP and the other formats it knows; 8- and 16-bit images
+    are taken as sRGB and linearised, 32-bit float ones as linear. OpenImageIO, when installed (``pip install
+    'warp-ao[hdr]'``), reads the rest: Radiance ``.hdr``, OpenEXR ``.exr``, ``.tx``.
 
     Returns:
         Float32, shape [height, width, 3].
 
     Raises:
-        InputError: No library could read the file.
+        InputError: The file is missing, or no installed library reads it (the message names what to install when
+            a library would).
     """
+    if not os.path.isfile(path):
+        raise InputError(f"dome texture {path} not found")
     try:
-        import OpenImageIO as oiio  # noqa: N813
-
-        image = oiio.ImageInput.open(path)
-        if image is None:
-            raise InputError(f"cannot read dome texture {path}: {oiio.geterror()}")
-        pixels = np.asarray(image.read_image(format="float"), dtype=np.float32)
-        image.close()
-    except ImportError:
+        pixels = _read_with_pillow(path)
+    except Exception as pillow_error:  # Pillow raises OSError, SyntaxError, ValueError... for what it cannot read
         try:
-            import imageio.v3 as iio
-
-            raw = iio.imread(path)
-        except Exception as error:  # imageio raises many kinds
-            raise InputError(f"cannot read dome texture {path} ({error}); pip install OpenImageIO") from None
-        pixels = np.asarray(raw, dtype=np.float32)
-        if np.issubdtype(raw.dtype, np.integer):
-            pixels = pixels / float(np.iinfo(raw.dtype).max)
-            pixels = np.where(pixels <= 0.04045, pixels / 12.92, ((pixels + 0.055) / 1.055) ** 2.4)
+            pixels = _read_with_openimageio(path)
+        except ImportError:
+            if os.path.splitext(path)[1].lower() in _PILLOW_CANNOT:
+                raise InputError(
+                    f"cannot read dome texture {path}: {os.path.splitext(path)[1]} images need OpenImageIO "
+                    f"({HDR_EXTRA})"
+                ) from None
+            raise InputError(f"cannot read dome texture {path} ({' '.join(str(pillow_error).split())})") from None
     if pixels.ndim == 2:
         pixels = pixels[:, :, None]
     if pixels.shape[2] == 1:

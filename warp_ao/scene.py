@@ -16,6 +16,11 @@ class InputError(ValueError):
     """Invalid user input (file, frame spec, mesh path, arrays). The CLI prints its message as one line."""
 
 
+class InputWarning(UserWarning):
+    """Input a run goes on with, less what could not be read (a dome texture ambient occlusion does not need,
+    references that could not be opened). The CLI prints its message as one line on stderr."""
+
+
 @dataclass
 class BlendShapes:
     """Sparse blend-shape sub-shapes of one mesh, as ``UsdSkel.BlendShapeQuery`` describes them.

@@ -77,7 +77,7 @@ class LightReader:
         self.unsupported: list[str] = []
         root = stage.GetRootLayer().realPath
         self._base = Path(base_path) if base_path else (Path(root).parent if root else Path.cwd())
-        self._textures: dict[str, np.ndarray] = {}
+        self._textures: dict[str, tuple[np.ndarray | None, str | None]] = {}
         for prim in stage.Traverse():
             if not prim.HasAPI(UsdLux.LightAPI):
                 continue
@@ -113,7 +113,8 @@ class LightReader:
             The lights, in stage traversal order.
 
         Raises:
-            InputError: A light with non-finite values, a negative size or an unreadable dome texture.
+            InputError: A light with non-finite values or a negative size (an unreadable dome texture is
+                :attr:`Light.texture_error`).
         """
         code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
         shift = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
@@ -182,16 +183,20 @@ class LightReader:
             )
         # DomeLight: the texture's frame is the dome's rotation (scale removed).
         rotation = m[:3, :3] / np.linalg.norm(m[:3, :3], axis=1, keepdims=True)
-        texture = self._texture(prim, code)
-        return Light("dome", path, value, position=position, rotation=rotation, texture=texture)
+        texture, error = self._texture(prim, code)
+        return Light("dome", path, value, position=position, rotation=rotation, texture=texture, texture_error=error)
 
-    def _texture(self, prim: Usd.Prim, code: Usd.TimeCode) -> np.ndarray | None:
+    def _texture(self, prim: Usd.Prim, code: Usd.TimeCode) -> tuple[np.ndarray | None, str | None]:
+        """The dome's lat-long texture, or (None, why not): only lighting needs it, and raises then."""
         asset = _get(UsdLux.DomeLight(prim).GetTextureFileAttr(), code, None)
         if asset is None or not asset.path:
-            return None
+            return None, None
         resolved = asset.resolvedPath or str(self._base / asset.path)
         if resolved not in self._textures:
-            self._textures[resolved] = load_latlong(resolved)
+            try:
+                self._textures[resolved] = (load_latlong(resolved), None)
+            except InputError as error:
+                self._textures[resolved] = (None, str(error))
         return self._textures[resolved]
 
 

@@ -4,6 +4,7 @@ array inputs, negative frame specs, dome textures read by the base install, and 
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 
@@ -293,3 +294,103 @@ def test_an_unreadable_dome_stops_only_lighting(tmp_path, capsys, base_install, 
     assert err.startswith("warp-ao: error: light /World/Dome: ") and err.count("\n") == 1, err
     assert cause in err and "--lighting off" in err, err
     assert not lit.exists() and not [p for p in tmp_path.iterdir() if "tmp" in p.name]
+
+
+def _ours(stderr: str) -> str:
+    """stderr without Warp's own start-up warning (no CUDA driver on a CPU-only machine)."""
+    return "".join(line for line in stderr.splitlines(keepends=True) if not line.startswith("Warp CUDA warning"))
+
+
+def _write_layout(folder, arcs: list[tuple[str, str]], *, sublayer: str | None = None):
+    """A layout of teapots, each ``(kind, asset)``: a reference or payload to ``asset`` (a file beside it, written
+    when its name starts with "teapot", garbage when with "garbage", absent otherwise); and maybe a sublayer."""
+    from pxr import Usd, UsdGeom
+
+    asset = Usd.Stage.CreateInMemory()
+    UsdGeom.Xform.Define(asset, "/Teapot")
+    primitives.define_mesh(asset, "/Teapot/Body", *primitives.uv_sphere(0.3, segments=8, rings=4))
+    asset.SetDefaultPrim(asset.GetPrimAtPath("/Teapot"))
+    for _, name in arcs:
+        if name.startswith("teapot"):
+            primitives.export_stage(asset, folder / name)
+        elif name.startswith("garbage"):
+            (folder / name).write_text("this is not usd")
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.Xform.Define(stage, "/World")
+    for k, (kind, name) in enumerate(arcs):
+        prim = UsdGeom.Xform.Define(stage, f"/World/Teapot{k}")
+        prim.AddTranslateOp().Set((float(k), 0.0, 0.0))
+        arc = prim.GetPrim().GetPayloads() if kind == "payload" else prim.GetPrim().GetReferences()
+        arc.AddPayload(name) if kind == "payload" else arc.AddReference(name)
+    if sublayer is not None:
+        stage.GetRootLayer().subLayerPaths.append(sublayer)
+    return primitives.export_stage(stage, folder / "layout.usda")
+
+
+def test_a_layout_whose_references_are_all_missing_says_so(tmp_path, capfd):
+    """Nothing left to bake: the one-line error counts the references that could not be opened and names the
+    first, and USD's own warnings (a line each, with its C++ source) do not reach stderr."""
+    from warp_ao.cli import main
+
+    src = _write_layout(tmp_path, [("reference", "missing_teapot.usd")] * 3)
+    capfd.readouterr()  # USD's warnings while the layout was written
+    out = tmp_path / "ao.usdc"
+    assert main(["bake", str(src), "-o", str(out), "--workers", "1", "--quiet"]) == 1
+    err = _ours(capfd.readouterr().err)
+    assert err == (
+        f"warp-ao: error: no visible meshes in {src}; 3 references could not be opened, the first missing_teapot.usd "
+        "(reference at /World/Teapot0)\n"
+    ), err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("arcs", "sublayer", "expected", "baked"),
+    [
+        (
+            [("reference", "teapot.usda"), ("reference", "teapot.usda"), ("reference", "gone.usda")],
+            None,
+            "1 reference could not be opened, the first gone.usda (reference at /World/Teapot2)",
+            ["/World/Teapot0/Body", "/World/Teapot1/Body"],
+        ),
+        (
+            [("reference", "teapot.usda"), ("payload", "gone.usda"), ("reference", "gone2.usda")],
+            None,
+            "1 reference and 1 payload could not be opened (2 files), the first",
+            ["/World/Teapot0/Body"],
+        ),
+        (
+            [("reference", "teapot.usda")],
+            "gone_sublayer.usda",
+            "1 sublayer could not be opened, the first gone_sublayer.usda (sublayer of ",
+            ["/World/Teapot0/Body"],
+        ),
+        (
+            [("reference", "teapot.usda"), ("reference", "garbage.usda")],
+            None,
+            "garbage.usda (reference at /World/Teapot1: ",
+            ["/World/Teapot0/Body"],
+        ),
+    ],
+)
+def test_references_that_cannot_be_opened_are_one_warning(tmp_path, capfd, arcs, sublayer, expected, baked):
+    """What resolves is baked; what could not be opened is one warning line on stderr, from bake and from info."""
+    from warp_ao.cli import main
+    from warp_ao.usd.reader import read_baked_primvar
+
+    src = _write_layout(tmp_path, arcs, sublayer=sublayer)
+    capfd.readouterr()  # USD's warnings while the layout was written
+    out = tmp_path / "ao.usda"
+    for command in (["bake", str(src), "-o", str(out), "--workers", "1", "--quiet"], ["info", str(src)]):
+        assert main(command) == 0
+        err = _ours(capfd.readouterr().err)
+        assert err.startswith(f"warp-ao: warning: {src}: ") and err.count("\n") == 1, err
+        assert expected in err and err.endswith("; what they hold is left out\n"), err
+    with pytest.warns(warp_ao.InputWarning, match=re.escape(expected)):
+        assert sorted(read_baked_primvar(out, "ao")) == baked  # the output sublayers the layout
+
+
+def test_the_api_warns_of_references_that_cannot_be_opened(tmp_path):
+    src = _write_layout(tmp_path, [("reference", "teapot.usda"), ("reference", "gone.usda")])
+    with pytest.warns(warp_ao.InputWarning, match="1 reference could not be opened, the first gone.usda"):
+        warp_ao.bake(src, tmp_path / "ao.usda", workers=1)

@@ -12,22 +12,81 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
 
-from warp_ao.scene import FramePose, InputError, Mesh, Scene
+from warp_ao.scene import FramePose, InputError, InputWarning, Mesh, Scene
 from warp_ao.usd.implicit import implicit_type, shape_might_vary, tessellate
+
+_UNOPENED = (
+    re.compile(
+        r"Could not open asset @(?P<asset>[^@]*)@ for (?P<kind>reference|payload) introduced by @[^@]*@<(?P<at>[^>]*)>"
+    ),
+    re.compile(r"Could not load (?P<kind>sublayer) @(?P<asset>[^@]*)@ of layer @(?P<at>[^@]*)@"),
+)
+
+
+def unopened_layers(messages: list[str]) -> list[tuple[str, str, str, str]]:
+    """The references, payloads and sublayers whose layers could not be opened (missing, unreadable), from the
+    composition warnings USD reports when it opens a stage.
+
+    Returns:
+        ``(kind, asset path as authored, prim path or layer that names it, USD's reason or "")`` for each, sorted
+        by where it is named; kind is ``"reference"``, ``"payload"`` or ``"sublayer"``.
+    """
+    found = []
+    for message in messages:
+        for pattern in _UNOPENED:
+            match = pattern.search(message)
+            if match:
+                reason = message[match.end() :].partition(" -- ")[2].strip().splitlines()
+                reason = re.sub(r"\s*\((instantiating|recomposing) stage on stage .*$", "", reason[0] if reason else "")
+                found.append((match["kind"], match["asset"], match["at"], reason[:200] + "..." * (len(reason) > 200)))
+                break
+    return sorted(found, key=lambda u: u[2])
+
+
+def describe_unopened(unopened: list[tuple[str, str, str, str]]) -> str | None:
+    """One line for :func:`unopened_layers`: how many of each kind, and the first; None when there are none."""
+    if not unopened:
+        return None
+    counts = {kind: sum(u[0] == kind for u in unopened) for kind in ("reference", "payload", "sublayer")}
+    parts = [f"{n} {kind}{'' if n == 1 else 's'}" for kind, n in counts.items() if n]
+    kind, asset, at, reason = unopened[0]
+    files = len({u[1] for u in unopened})
+    first = f"{asset} ({kind} {'of' if kind == 'sublayer' else 'at'} {at}{': ' + reason if reason else ''})"
+    listed = ", ".join(parts[:-1]) + " and " + parts[-1] if len(parts) > 1 else parts[0]
+    return f"{listed} could not be opened{f' ({files} files)' if files > 1 else ''}, the first {first}"
 
 
 def open_stage(path: str | os.PathLike) -> Usd.Stage:
     """Open a stage read-only in spirit (nothing is ever saved to it).
 
+    USD's own warnings while composing (a line each, with its C++ source) are held back: the references, payloads
+    and sublayers that could not be opened are summed up in one :class:`~warp_ao.scene.InputWarning`
+    (:func:`describe_unopened`); any other warning is passed on as one.
+
     Raises:
         InputError: The file is missing, unreadable or not a USD layer.
     """
+    stage, unopened = _open_stage(path)
+    _warn_unopened(path, unopened)
+    return stage
+
+
+def _warn_unopened(path: str | os.PathLike, unopened: str | None) -> None:
+    # One call site: Python's "default" filter then shows it once however often the stage is opened.
+    if unopened:
+        warnings.warn(f"{Path(path)}: {unopened}; what they hold is left out", InputWarning, stacklevel=1)
+
+
+def _open_stage(path: str | os.PathLike) -> tuple[Usd.Stage, str | None]:
+    """:func:`open_stage`, with the warning about layers that could not be opened returned, not warned."""
     p = Path(path)
     if not p.exists():
         raise InputError(f"input file not found: {p}")
@@ -35,6 +94,7 @@ def open_stage(path: str | os.PathLike) -> Usd.Stage:
         raise InputError(f"input is not a file: {p}")
     if not os.access(p, os.R_OK):
         raise InputError(f"input file is not readable: {p}")
+    held = UsdUtils.CoalescingDiagnosticDelegate()
     try:
         stage = Usd.Stage.Open(str(p), Usd.Stage.LoadAll)
     except Tf.ErrorException as error:
@@ -42,9 +102,17 @@ def open_stage(path: str | os.PathLike) -> Usd.Stage:
         # one's commentary leaves out the C++ function and source file that str() shows.
         causes = [" ".join(str(getattr(e, "commentary", e)).split()) for e in error.args]
         raise InputError(f"cannot open {p} as USD: {causes[0] if causes else 'unknown error'}") from None
+    finally:
+        diagnostics = held.TakeUncoalescedDiagnostics()
+        del held  # from here on USD prints its diagnostics again
     if stage is None:
         raise InputError(f"cannot open {p} as USD")
-    return stage
+    composing = [d.commentary for d in diagnostics if d.sourceFunction.endswith("_ReportErrors")]
+    for diagnostic in diagnostics:
+        warning = diagnostic.diagnosticCodeString == "TF_DIAGNOSTIC_WARNING_TYPE"
+        if warning and not diagnostic.sourceFunction.endswith("_ReportErrors"):
+            warnings.warn(f"USD: {' '.join(diagnostic.commentary.split())}", InputWarning, stacklevel=3)
+    return stage, describe_unopened(unopened_layers(composing))
 
 
 def _matrix(m) -> np.ndarray:
@@ -222,7 +290,7 @@ class StageReader:
         from warp_ao.usd.skel import SkelReader
 
         self.path = Path(path)
-        self.stage = open_stage(self.path)
+        self.stage, unopened = _open_stage(self.path)
         stage = self.stage
         # Meshes inside native instances (instance proxies) occlude like the rest: a wall of instanced bricks
         # shadows the character beside it. A PointInstancer's prototypes are drawn only where it places them.
@@ -240,7 +308,8 @@ class StageReader:
                 implicits.append(prim)
         if not prims:
             outside = " outside PointInstancers (whose instances only occlude)" if instancers else ""
-            raise InputError(f"no visible meshes{outside} in {self.path}")
+            raise InputError(f"no visible meshes{outside} in {self.path}" + (f"; {unopened}" if unopened else ""))
+        _warn_unopened(self.path, unopened)
         targets = self._targets(prims, mesh_paths, deinstance)
         # Each PointInstancer instance of a prototype mesh (see _Placed); a mesh of a prototype that holds a
         # PointInstancer of its own sits in an instance of that one, inside the outer one's.

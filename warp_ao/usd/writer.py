@@ -232,10 +232,10 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
     """
     from pxr import Usd, UsdGeom, UsdSkel
 
-    from warp_ao.usd.reader import enclosing_instances
+    from warp_ao.usd.reader import enclosing_instances, open_stage
     from warp_ao.usd.validate import repair_known_issues
 
-    stage = Usd.Stage.Open(str(input_path))
+    stage = open_stage(input_path)  # (a warning the reader gave is not repeated)
     times = sorted(layer.ListAllTimeSamples())
     # Before the hints: a SkelRoot inside an instance this layer de-instances gets one too.
     deinstanced = deinstance_baked(layer, stage)

@@ -112,11 +112,12 @@ def test_bake_without_lights_does_not_import_the_lighting_kernels(demo, tmp_path
     code = (
         "import sys, warp_ao; "
         f"warp_ao.bake({str(demo)!r}, {str(out)!r}, frames='1:2', workers=1); "
-        "print(sorted(m for m in sys.modules if m.startswith('warp_ao') and ('light' in m or 'pathtrace' in m)))"
+        "keys = ('light', 'lux', 'irradiance', 'pathtrace'); "
+        "print(sorted(m for m in sys.modules if m.startswith('warp_ao') and any(k in m for k in keys)))"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
-    assert result.stdout.strip().splitlines()[-1] == "['warp_ao.lights', 'warp_ao.usd.lights']"
+    assert result.stdout.strip().splitlines()[-1] == "['warp_ao.lights', 'warp_ao.usd.lux']"
 
 
 def write_moving_stage(path: Path, *, time_codes_per_second=30.0, end=5.5, mode="transform"):

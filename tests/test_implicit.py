@@ -173,7 +173,7 @@ def test_an_implicit_floor_bounces_its_own_colour(tmp_path):
     distant light it bounces red light onto the underside of a white ball above it."""
     from pxr import UsdLux
 
-    from warp_ao.usd.lights import read_albedo
+    from warp_ao.usd.materials import read_albedo
     from warp_ao.usd.reader import read_baked_primvar
 
     stage = Usd.Stage.CreateNew(str(tmp_path / "lit.usda"))

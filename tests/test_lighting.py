@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_ao.lighting import (
+from warp_ao.irradiance import (
     Light,
     LightingSettings,
     LightingSolver,
@@ -275,7 +275,8 @@ def test_reading_lights_and_albedo(tmp_path):
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
     from warp_ao.scenes.primitives import define_mesh
-    from warp_ao.usd.lights import LightReader, read_albedo
+    from warp_ao.usd.lux import LightReader
+    from warp_ao.usd.materials import read_albedo
 
     stage = Usd.Stage.CreateInMemory()
     points, counts, indices = grid_plane(1.0, 2, 0.0)

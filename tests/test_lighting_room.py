@@ -1,7 +1,7 @@
 """The disk-method lighting against the path-traced reference on the generated room (fixed seed, low vertex counts).
 
 Errors are mean relative errors ``sum |disk - reference| / sum |reference|`` over every vertex and channel
-(:func:`warp_ao.lighting.relative_error`).
+(:func:`warp_ao.irradiance.relative_error`).
 """
 
 from __future__ import annotations
@@ -11,10 +11,11 @@ import pytest
 import warp as wp
 
 from warp_ao.geometry import SceneGeometry
-from warp_ao.lighting import LightingSettings, LightingSolver, PathTracedLighting, relative_error
+from warp_ao.irradiance import LightingSettings, LightingSolver, PathTracedLighting, relative_error
 from warp_ao.occlusion import DiskOcclusion
 from warp_ao.scenes.room import write_room
-from warp_ao.usd.lights import LightReader, read_albedo
+from warp_ao.usd.lux import LightReader
+from warp_ao.usd.materials import read_albedo
 from warp_ao.usd.reader import StageReader
 
 wp.config.log_level = wp.LOG_WARNING

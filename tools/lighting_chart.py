@@ -24,10 +24,11 @@ import numpy as np
 import warp as wp
 
 from warp_ao.geometry import SceneGeometry
-from warp_ao.lighting import LightingSettings, LightingSolver, PathTracedLighting, relative_error
+from warp_ao.irradiance import LightingSettings, LightingSolver, PathTracedLighting, relative_error
 from warp_ao.occlusion import DiskOcclusion
 from warp_ao.scenes.room import write_room
-from warp_ao.usd.lights import LightReader, read_albedo
+from warp_ao.usd.lux import LightReader
+from warp_ao.usd.materials import read_albedo
 from warp_ao.usd.reader import StageReader
 
 

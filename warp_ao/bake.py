@@ -196,7 +196,7 @@ class FrameBaker:
         self.lighting = None
         self._last = None
         if lighting is not None and scene.light_paths:
-            from warp_ao.lighting import LightingSolver, PathTracedLighting
+            from warp_ao.irradiance import LightingSolver, PathTracedLighting
 
             albedo = [m.albedo if m.albedo is not None else np.full((m.point_count, 3), 0.5) for m in scene.meshes]
             if method == "disk":
@@ -471,7 +471,7 @@ def bake(
             meshes whose input has no displayColor of its own, which is never replaced); ``"lighting"`` as the baked
             lighting (albedo times irradiance over pi, clamped; needs lights); ``"none"`` does not.
         lighting: ``"auto"`` also bakes direct, indirect and environment irradiance when the stage has UsdLux lights
-            (:mod:`warp_ao.lighting`: the disk transfer, or the path tracer with ``method="raytrace"``); ``"off"``.
+            (:mod:`warp_ao.irradiance`: the disk transfer, or the path tracer with ``method="raytrace"``); ``"off"``.
         bounces: Indirect bounces, 0, 1 or 2 (default 1).
         direct: Author ``primvars:directIrradiance``.
         albedo: Override every mesh's albedo with this grey level.

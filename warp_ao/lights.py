@@ -1,7 +1,7 @@
 """Lights and lighting settings as plain data: what reading a stage and parsing options need, without the lighting
 kernels (importing those parses their source: about 0.05 s that a bake without lights need not pay).
 
-:mod:`warp_ao.lighting` re-exports all of it.
+:mod:`warp_ao.irradiance` (the lighting solvers) re-exports all of it.
 """
 
 from __future__ import annotations

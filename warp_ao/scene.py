@@ -143,7 +143,7 @@ class FramePose:
         blend_shape_weights: Per mesh, sub-shape weights float32 shape [subshape_count], or None.
         points: Per mesh, time-sampled points in mesh space float32 shape [point_count, 3], or None to use
             ``rest_points``.
-        lights: The stage's UsdLux lights at this time, in world space (:class:`warp_ao.lighting.Light`).
+        lights: The stage's UsdLux lights at this time, in world space (:class:`warp_ao.lights.Light`).
         hidden: Per mesh, True when it is invisible at this time (it then collapses to a point, which occludes
             nothing); empty when no mesh is.
         copy_skeleton_to_world: Per mesh, for a skinned PointInstancer copy of a prototype mesh, where this copy

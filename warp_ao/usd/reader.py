@@ -284,7 +284,8 @@ class StageReader:
             mesh.animated_transform = mesh.animated_transform or any(moving[k] for k, _ in levels)
             mesh.animated_visibility = mesh.animated_visibility or any(masked[k] for k, _ in levels)
             meshes.append(mesh)
-        from warp_ao.usd.lights import LightReader, read_albedo
+        from warp_ao.usd.lux import LightReader
+        from warp_ao.usd.materials import read_albedo
 
         albedos = read_albedo(stage, [m.path for m in meshes], point_counts=[m.point_count for m in meshes])
         for mesh, albedo in zip(meshes, albedos, strict=True):

@@ -124,7 +124,7 @@ class LightingSolver:
             (``SceneGeometry.triangles``).
         disk: The scene's :class:`warp_ao.occlusion.DiskOcclusion` (its hierarchy, elements and receivers).
         albedo: Per-vertex albedo, float32 [vertex_count, 3], or a list of per-mesh [point_count, 3] arrays (from
-            :func:`warp_ao.usd.lights.read_albedo`); None for 0.5.
+            :func:`warp_ao.usd.materials.read_albedo`); None for 0.5.
         settings: Lighting settings.
         tracer: A :class:`warp_ao.raytrace.RayTracer` over the same triangles to reuse for shadow rays; default
             one of its own, kept up to date by :meth:`solve`.
@@ -255,7 +255,7 @@ class LightingSolver:
                 vec3 ``wp.array``; the disk must already be updated to them.
             accessibility: Per-receiver accessibility in [0, 1], shape [receiver_count] (for the dome).
             bent_normal: Per-receiver unit bent normals, shape [receiver_count, 3] (for a textured dome).
-            lights: This frame's lights (:meth:`warp_ao.usd.lights.LightReader.lights`, same origin as the points).
+            lights: This frame's lights (:meth:`warp_ao.usd.lux.LightReader.lights`, same origin as the points).
 
         Returns:
             ``{"directIrradiance", "indirectIrradiance"}`` and, with a DomeLight, ``"environmentIrradiance"``: per

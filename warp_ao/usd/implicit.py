@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from pxr import Usd, UsdGeom
 
-from warp_ao.scenes.primitives import MeshArrays, box, grid_plane, revolve, uv_sphere
+from warp_ao.tessellation import MeshArrays, box, grid_plane, revolve, uv_sphere
 
 IMPLICIT_TYPES = ("Sphere", "Cube", "Cylinder", "Cone", "Capsule", "Plane")
 """Schema type names read as occluders."""

@@ -125,3 +125,34 @@ def test_a_box_on_a_floor_does_not_bury_the_floor():
     block = primitives.box(2.0, (0.0, 1.0, 0.0), subdivisions=2)
     reports = mesh_hygiene(scene_of(Floor=floor, Block=block))
     assert [r.buried_share for r in reports] == [0.0, 0.0]
+
+
+def flip_face(mesh, face):
+    """The mesh with one face's winding reversed."""
+    points, counts, indices = mesh
+    start = int(np.sum(counts[:face]))
+    indices = indices.copy()
+    indices[start : start + counts[face]] = indices[start : start + counts[face]][::-1]
+    return points, counts, indices
+
+
+@pytest.mark.parametrize(
+    ("mesh", "consistent"),
+    [
+        (SPHERE, True),
+        (flipped(SPHERE), True),
+        (flip_face(SPHERE, 40), False),
+        (primitives.grid_plane(2.0, 4), True),
+        (flip_face(primitives.grid_plane(2.0, 4), 5), False),
+        (primitives.box(2.0, subdivisions=3, inward=True), True),
+    ],
+    ids=["sphere", "inverted-sphere", "one-face-flipped", "grid", "grid-one-flipped", "inward-box"],
+)
+def test_winding_consistency_matches_trimesh(mesh, consistent):
+    """A shell whose triangles share an edge running the same way is reported, as trimesh's own test finds it."""
+    import trimesh
+
+    [report] = mesh_hygiene(scene_of(M=mesh))
+    reference = trimesh.Trimesh(mesh[0], triangulate(mesh[1], mesh[2]), process=False).is_winding_consistent
+    assert report.shells[0].winding_consistent == reference == consistent
+    assert ("winding inconsistent in 1" in report.line()) == (not consistent), report.line()

@@ -5,7 +5,8 @@ wound inward, some hidden inside others. Before disk elements are built this mod
 
 * the vertex count before and after welding coincident positions (UV and normal seams split vertices);
 * its shells (welded connected parts) and, per shell, open (some edge used by one triangle) or closed;
-* the orientation of its closed shells by signed volume: outward, inverted or mixed;
+* the orientation of its closed shells by signed volume: outward, inverted or mixed, and which shells have
+  triangles wound against their neighbours;
 * the share of its vertices buried inside another closed shell (of any mesh), by the generalized winding number
   (Jacobson et al. 2013): |w| > 0.5 over that shell's triangles, so nearly closed shells count too.
 
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from warp_ao.scene import FramePose, Scene
-from warp_ao.topology import connected_components, weld_vertices
+from warp_ao.topology import welded_surface
 
 BURIED_WINDING = 0.5 + 1e-3
 """|Winding number| of another closed shell above which a vertex counts as buried. A vertex on that shell's surface
@@ -40,6 +41,8 @@ class ShellReport:
         signed_volume: Enclosed volume by the divergence theorem (scene units cubed), > 0 when the normals point
             outward; meaningful for closed shells only.
         buried_share: Share of the shell's vertices inside another closed shell.
+        winding_consistent: False when two of its triangles share an edge running the same way in both (some faces
+            flipped against their neighbours), so that no one orientation holds over the shell.
     """
 
     vertex_count: int
@@ -47,6 +50,7 @@ class ShellReport:
     closed: bool
     signed_volume: float
     buried_share: float = 0.0
+    winding_consistent: bool = True
 
     @property
     def orientation(self) -> str:
@@ -79,6 +83,11 @@ class MeshHygiene:
         return sum(not s.closed for s in self.shells)
 
     @property
+    def inconsistent_shell_count(self) -> int:
+        """Shells with some triangles wound against their neighbours."""
+        return sum(not s.winding_consistent for s in self.shells)
+
+    @property
     def closure(self) -> str:
         """``"closed"`` (every shell closed), ``"open"`` (every shell open), ``"partly open"`` or ``"empty"``."""
         if not self.shells:
@@ -106,7 +115,8 @@ class MeshHygiene:
             f"{self.path}: {self.vertex_count:,} vertices ({self.welded_vertex_count:,} welded), "
             f"{len(self.shells)} shell{'s' if len(self.shells) != 1 else ''} {self.closure} "
             f"({closed} closed, {self.open_shell_count} open), orientation {orientation}, "
-            f"buried {100.0 * self.buried_share:.1f}%"
+            + (f"winding inconsistent in {self.inconsistent_shell_count}, " if self.inconsistent_shell_count else "")
+            + f"buried {100.0 * self.buried_share:.1f}%"
         )
 
 
@@ -155,41 +165,31 @@ class _Part:
     vertices: np.ndarray  # global vertex ids (unwelded) on the part
     triangles: np.ndarray  # global, welded-valid triangles
     closed: bool
+    winding_consistent: bool
     volume: float
 
 
 def _mesh_parts(points: np.ndarray, tris: np.ndarray, offset: int, mesh: int) -> tuple[list[_Part], int]:
     """Welded shells of one mesh (local points and triangles); vertex ids shifted by ``offset``."""
-    count = len(points)
-    welded = weld_vertices(points)
-    wt = welded[tris] if len(tris) else np.zeros((0, 3), dtype=np.int64)
-    keep = (wt[:, 0] != wt[:, 1]) & (wt[:, 1] != wt[:, 2]) & (wt[:, 0] != wt[:, 2])
-    wt = wt[keep]
-    component = connected_components(wt, count)
-    label = component[welded]
-    p = np.asarray(points, dtype=np.float64)
-    edges = np.sort(np.concatenate([wt[:, [0, 1]], wt[:, [1, 2]], wt[:, [2, 0]]]), axis=1)
-    key = edges[:, 0] * count + edges[:, 1]
-    unique, uses = np.unique(key, return_counts=True)
-    open_label = set(component[unique[uses == 1] // count].tolist())
-    tri_label = component[wt[:, 0]] if len(wt) else np.zeros(0, dtype=np.int64)
-    volume = np.einsum("ij,ij->i", p[wt[:, 0]], np.cross(p[wt[:, 1]], p[wt[:, 2]])) / 6.0 if len(wt) else np.zeros(0)
-    used = np.zeros(count, dtype=bool)
-    used[wt.reshape(-1)] = True
+    surface = welded_surface(points, tris)
+    label = surface.component[surface.welded]
+    tri_label = surface.triangle_part
+    used = surface.used()
     parts = []
-    for lab in np.unique(label[used[welded]]):
+    for lab in np.unique(label[used[surface.welded]]):
         on = np.flatnonzero(label == lab)
         mine = tri_label == lab
         parts.append(
             _Part(
                 mesh=mesh,
                 vertices=on + offset,
-                triangles=wt[mine] + offset,
-                closed=int(lab) not in open_label,
-                volume=float(volume[mine].sum()),
+                triangles=surface.triangles[mine] + offset,
+                closed=not surface.open[lab],
+                winding_consistent=not surface.inconsistent[lab],
+                volume=float(surface.volume[mine].sum()),
             )
         )
-    return parts, int(len(np.unique(welded)))
+    return parts, int(len(np.unique(surface.welded)))
 
 
 def mesh_hygiene(scene: Scene, points: np.ndarray | None = None) -> list[MeshHygiene]:
@@ -257,6 +257,7 @@ def mesh_hygiene(scene: Scene, points: np.ndarray | None = None) -> list[MeshHyg
                 closed=p.closed,
                 signed_volume=p.volume,
                 buried_share=float(buried[p.vertices].mean()) if len(p.vertices) else 0.0,
+                winding_consistent=p.winding_consistent,
             )
             for p in by_mesh[index]
         ]

@@ -1,10 +1,16 @@
-"""Mesh hygiene on the host: welding, connected parts, and which parts are open.
+"""Mesh hygiene on the host: welding, connected parts, which parts are open and how closed ones are oriented.
 
 Meshes converted from glTF split vertices at UV and normal seams, so a closed body looks open edge-wise.
 Welding coincident positions first gives the true surface; a connected part with no boundary edge is closed.
+
+trimesh groups the rows (welded positions, shared edges); what it cannot do is written here, each with the reason
+beside it. trimesh is imported inside the functions: importing it adds about a fifth to ``import warp_ao``, which
+the API and a CLI ``--help`` need without it.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -19,6 +25,8 @@ def weld_vertices(points: np.ndarray, *, tolerance: float | None = None) -> np.n
     Returns:
         Representative vertex per vertex (the lowest index of its cluster), int64, shape [vertex_count].
     """
+    from trimesh.grouping import unique_rows
+
     p = np.asarray(points, dtype=np.float64)
     if len(p) == 0:
         return np.zeros(0, dtype=np.int64)
@@ -27,17 +35,22 @@ def weld_vertices(points: np.ndarray, *, tolerance: float | None = None) -> np.n
     diagonal = float(np.linalg.norm(p[finite].max(axis=0) - lo)) if finite.any() else 0.0
     if tolerance is None:
         tolerance = 1e-6 * diagonal if diagonal > 0 else 1e-12
-    # Quantise to cells of the tolerance; neighbours across a cell border stay separate, which only leaves a seam
-    # open in a rare near-tie and never merges distinct points.
+    # Quantised here, not by trimesh's merge_vertices: that rounds to absolute decimal digits (1e-8 by default),
+    # and a weld must follow the mesh's size (a scene in centimetres or kilometres) and leave non-finite points
+    # apart. Neighbours across a cell border stay separate, which only leaves a seam open in a rare near-tie and
+    # never merges distinct points.
     cells = np.zeros((len(p), 3), dtype=np.int64)
     cells[finite] = np.floor((p[finite] - lo) / tolerance).astype(np.int64)
     cells[~finite] = -1 - np.arange(np.count_nonzero(~finite))[:, None]
-    _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+    first, inverse = unique_rows(cells)  # the first (lowest) index of each cell
     return first[inverse.reshape(-1)].astype(np.int64)
 
 
 def connected_components(triangles: np.ndarray, vertex_count: int) -> np.ndarray:
     """Label of the connected part of each vertex (vertices joined by triangle edges).
+
+    Written here: ``trimesh.graph.connected_components`` needs scipy or networkx, neither of which warp-ao depends
+    on, and the grouping wants the smallest vertex index of each part as its label.
 
     Args:
         triangles: Triangle vertex indices, shape [triangle_count, 3].
@@ -68,6 +81,84 @@ def connected_components(triangles: np.ndarray, vertex_count: int) -> np.ndarray
     return parent
 
 
+@dataclass
+class WeldedSurface:
+    """A triangle mesh after welding, split into connected parts.
+
+    Part labels are vertex indices (the smallest of the part), so every per-part array has one entry per vertex and
+    is read at a label.
+
+    Attributes:
+        welded: Representative vertex per vertex (:func:`weld_vertices`), int64, shape [vertex_count].
+        triangles: The triangles in representative indices, those that welding collapsed dropped, int64, shape
+            [kept_count, 3].
+        component: Part label per representative vertex, int64, shape [vertex_count]; ``component[welded]`` is
+            each vertex's part.
+        open: Per label, True when the part has an edge used by exactly one triangle, bool, shape [vertex_count].
+        inconsistent: Per label, True when two of the part's triangles share an edge running the same way (trimesh's
+            winding test, edge by edge), bool, shape [vertex_count].
+        volume: Signed volume of each kept triangle's tetrahedron with the origin (divergence theorem; a closed
+            part's sum is > 0 with outward normals), float64, shape [kept_count].
+    """
+
+    welded: np.ndarray
+    triangles: np.ndarray
+    component: np.ndarray
+    open: np.ndarray
+    inconsistent: np.ndarray
+    volume: np.ndarray
+
+    @property
+    def triangle_part(self) -> np.ndarray:
+        """Part label of each kept triangle, int64, shape [kept_count]."""
+        return self.component[self.triangles[:, 0]] if len(self.triangles) else np.zeros(0, dtype=np.int64)
+
+    def used(self) -> np.ndarray:
+        """Which representative vertices lie on a kept triangle, bool, shape [vertex_count]."""
+        used = np.zeros(len(self.welded), dtype=bool)
+        used[self.triangles.reshape(-1)] = True
+        return used
+
+
+def welded_surface(points: np.ndarray, triangles: np.ndarray) -> WeldedSurface:
+    """Weld a triangle mesh, label its connected parts, and find which parts are open or inconsistently wound.
+
+    Args:
+        points: Vertex positions, shape [vertex_count, 3].
+        triangles: Triangle vertex indices, shape [triangle_count, 3].
+
+    Returns:
+        The :class:`WeldedSurface`.
+    """
+    from trimesh.geometry import faces_to_edges
+    from trimesh.grouping import group_rows
+
+    vertex_count = len(points)
+    p = np.asarray(points, dtype=np.float64)
+    tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    welded = weld_vertices(p)
+    wt = welded[tris] if len(tris) else np.zeros((0, 3), dtype=np.int64)
+    wt = wt[(wt[:, 0] != wt[:, 1]) & (wt[:, 1] != wt[:, 2]) & (wt[:, 0] != wt[:, 2])]
+    component = connected_components(wt, vertex_count)
+    open_part = np.zeros(vertex_count, dtype=bool)
+    inconsistent = np.zeros(vertex_count, dtype=bool)
+    if len(wt) == 0:
+        return WeldedSurface(welded, wt, component, open_part, inconsistent, np.zeros(0))
+    edges = faces_to_edges(wt)
+    edges_sorted = np.sort(edges, axis=1)
+    # Open: an edge of one triangle. trimesh's is_watertight asks for every edge in exactly two triangles, which
+    # would call a part with a fin (an edge in three) open; here only a boundary edge opens a part.
+    open_part[component[edges_sorted[group_rows(edges_sorted, require_count=1), 0]]] = True
+    # trimesh's is_winding_consistent, per part: an edge in two triangles runs opposite ways in them.
+    pairs = group_rows(edges_sorted, require_count=2).reshape(-1, 2)
+    same_way = edges[pairs[:, 0], 1] != edges[pairs[:, 1], 0]
+    inconsistent[component[edges[pairs[same_way, 0], 0]]] = True
+    # Signed volume per triangle, summed per part by the callers: trimesh's Trimesh.volume is one total per mesh,
+    # and a Trimesh per part costs 1-2 ms (20,000 instanced rocks: half a minute).
+    volume = np.einsum("ij,ij->i", p[wt[:, 0]], np.cross(p[wt[:, 1]], p[wt[:, 2]])) / 6.0
+    return WeldedSurface(welded, wt, component, open_part, inconsistent, volume)
+
+
 def surface_parts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Connected parts of a triangle mesh after welding, and how each part bounds space.
 
@@ -82,30 +173,14 @@ def surface_parts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray
         part (one with an edge used by exactly one triangle) or a vertex on no triangle.
     """
     vertex_count = len(points)
-    p = np.asarray(points, dtype=np.float64)
-    tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-    welded = weld_vertices(p)
-    wt = welded[tris]
-    keep = (wt[:, 0] != wt[:, 1]) & (wt[:, 1] != wt[:, 2]) & (wt[:, 0] != wt[:, 2])
-    wt = wt[keep]
-    component = connected_components(wt, vertex_count)
-    part = component[welded]
-    if len(wt) == 0:
+    surface = welded_surface(points, triangles)
+    part = surface.component[surface.welded]
+    if len(surface.triangles) == 0:
         return part, np.zeros(vertex_count, dtype=np.int8)
-    edges = np.concatenate([wt[:, [0, 1]], wt[:, [1, 2]], wt[:, [2, 0]]])
-    edges.sort(axis=1)
-    key = edges[:, 0] * vertex_count + edges[:, 1]
-    unique, counts = np.unique(key, return_counts=True)
-    open_part = np.zeros(vertex_count, dtype=bool)
-    open_part[component[unique[counts == 1] // vertex_count]] = True
-    # Signed volume per part (divergence theorem): negative means the normals point inward.
-    volume = np.einsum("ij,ij->i", p[wt[:, 0]], np.cross(p[wt[:, 1]], p[wt[:, 2]])) / 6.0
     part_volume = np.zeros(vertex_count)
-    np.add.at(part_volume, component[wt[:, 0]], volume)
-    used = np.zeros(vertex_count, dtype=bool)
-    used[wt.reshape(-1)] = True
+    np.add.at(part_volume, surface.triangle_part, surface.volume)
     orientation = np.where(part_volume[part] < 0.0, -1, 1).astype(np.int8)
-    orientation[open_part[part] | ~used[welded]] = 0
+    orientation[surface.open[part] | ~surface.used()[surface.welded]] = 0
     return part, orientation
 
 

@@ -93,6 +93,30 @@ def test_ambient_occlusion_rejects_bad_arrays(points, counts, indices, message):
         warp_ao.ambient_occlusion(points, counts, indices)
 
 
+@pytest.mark.parametrize("height", [1.0, 2.0])
+def test_ambient_occlusion_takes_a_trimesh(height):
+    """A trimesh.Trimesh is the same operand as its arrays, and under a sphere of radius R whose centre is h overhead
+    a ground point's accessibility is the closed form 1 - (R/h)^2 (within the tessellations' 0.01)."""
+    import trimesh
+
+    from warp_ao.scene import triangulate
+
+    ground_points, ground_counts, ground_indices = primitives.grid_plane(8.0, 16)
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    points = np.concatenate([ground_points, ball.vertices + [0.0, height, 0.0]])
+    faces = np.concatenate([triangulate(ground_counts, ground_indices), ball.faces + len(ground_points)])
+    operand = trimesh.Trimesh(points, faces, process=False)
+    got = warp_ao.ambient_occlusion(operand)
+    expected = warp_ao.ambient_occlusion(points, np.full(len(faces), 3), faces.reshape(-1))
+    np.testing.assert_array_equal(got, expected)
+    centre = 8 * 17 + 8
+    np.testing.assert_allclose(got[centre], 1.0 - (0.5 / height) ** 2, atol=0.01)
+    with pytest.raises(warp_ao.InputError, match="carries its own faces"):
+        warp_ao.ambient_occlusion(operand, np.full(len(faces), 3), faces.reshape(-1))
+    with pytest.raises(warp_ao.InputError, match="pass face_vertex_counts"):
+        warp_ao.ambient_occlusion(points)
+
+
 def test_a_missing_device_is_an_input_error():
     """A device this process lacks (CI has no GPU) is named in a clear error, not Warp's internal one."""
     points, counts, indices = primitives.grid_plane(1.0, 3)

@@ -3,7 +3,7 @@
 The public API:
 
 - :func:`bake`: an animated USD file to a layer of baked ``primvars:ao`` / ``primvars:bentNormal``.
-- :func:`ambient_occlusion`: accessibility of one mesh given as numpy arrays.
+- :func:`ambient_occlusion`: accessibility of one mesh given as numpy arrays or a ``trimesh.Trimesh``.
 - :class:`SkinnedMesh`: a skinned mesh from numpy arrays, evaluated per pose of joint transforms.
 - :class:`DiskOcclusion` / :class:`DiskSettings`: the disk method on concatenated triangle meshes.
 - :class:`InputError`: raised for bad input; its message is one line.

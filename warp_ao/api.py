@@ -6,6 +6,8 @@ USD file.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from warp_ao.bake import FrameBaker
@@ -32,6 +34,20 @@ def _topology(face_vertex_counts, face_vertex_indices, point_count: int) -> tupl
     return counts.astype(np.int32), indices.astype(np.int32)
 
 
+def _mesh_operand(points, face_vertex_counts, face_vertex_indices) -> tuple:
+    """``(points, face_vertex_counts, face_vertex_indices)`` from arrays, or from a ``trimesh.Trimesh`` alone."""
+    # A Trimesh can only come from a process that imported trimesh: no import here for array callers.
+    trimesh = sys.modules.get("trimesh")
+    if trimesh is not None and isinstance(points, trimesh.Trimesh):
+        if face_vertex_counts is not None or face_vertex_indices is not None:
+            raise InputError("a trimesh.Trimesh carries its own faces: pass no face_vertex_counts or indices with it")
+        faces = np.asarray(points.faces, dtype=np.int64).reshape(-1, 3)
+        return points.vertices, np.full(len(faces), 3), faces.reshape(-1)
+    if face_vertex_counts is None or face_vertex_indices is None:
+        raise InputError("pass face_vertex_counts and face_vertex_indices with points (or one trimesh.Trimesh)")
+    return points, face_vertex_counts, face_vertex_indices
+
+
 def _matrix(array, name: str) -> np.ndarray:
     matrix = np.asarray(array, dtype=np.float64)
     if matrix.shape != (4, 4):
@@ -43,8 +59,8 @@ def _matrix(array, name: str) -> np.ndarray:
 
 def ambient_occlusion(
     points,
-    face_vertex_counts,
-    face_vertex_indices,
+    face_vertex_counts=None,
+    face_vertex_indices=None,
     *,
     left_handed: bool = False,
     method: str = "disk",
@@ -64,9 +80,10 @@ def ambient_occlusion(
     """Accessibility of every vertex of one mesh (which occludes itself).
 
     Args:
-        points: Vertex positions, shape [point_count, 3].
-        face_vertex_counts: Vertices per face (polygons of any size), shape [face_count].
-        face_vertex_indices: Flattened face vertex indices, shape [sum(face_vertex_counts)].
+        points: Vertex positions, shape [point_count, 3]; or a ``trimesh.Trimesh``, whose vertices and
+            (counter-clockwise) triangles are the mesh, given alone.
+        face_vertex_counts: Vertices per face (polygons of any size), shape [face_count]; None with a Trimesh.
+        face_vertex_indices: Flattened face vertex indices, shape [sum(face_vertex_counts)]; None with a Trimesh.
         left_handed: The faces wind clockwise (USD ``orientation = "leftHanded"``).
         method: ``"disk"`` or ``"raytrace"``.
         settings: Every setting of the disk method (default :class:`DiskSettings()`); the options below, when
@@ -86,6 +103,7 @@ def ambient_occlusion(
     Returns:
         Per-vertex accessibility in [0, 1] (1 open, 0 fully occluded), float32, shape [point_count].
     """
+    points, face_vertex_counts, face_vertex_indices = _mesh_operand(points, face_vertex_counts, face_vertex_indices)
     points = _points(points, "points")
     counts, indices = _topology(face_vertex_counts, face_vertex_indices, len(points))
     mesh = Mesh("/Mesh", points, counts, indices, left_handed=left_handed)

@@ -16,7 +16,7 @@ have oriented rest frames. Frame 1 is the bind pose (A-pose). The arms swing dow
 wrists bend, until the forearms and hands lie against the waist (hands on hips), hold, and swing back out by the
 last frame; meanwhile first the left, then the right knee comes up until the thigh lies against the lower belly,
 with the spine leaning forward and the head nodding. Each limb comes within a few millimetres of the torso
-without passing into it; :data:`CONTACT_PAIRS` names those contacts.
+without passing into it.
 """
 
 from __future__ import annotations
@@ -40,8 +40,6 @@ LIMB_PATHS = {
     "LegL": "/World/Figure/Body/LegL",
     "LegR": "/World/Figure/Body/LegR",
 }
-#: (limb mesh path, torso mesh path) pairs that come into contact during the animation.
-CONTACT_PAIRS = tuple((path, TORSO_PATH) for path in LIMB_PATHS.values())
 
 # --- Figure layout (bind pose, skeleton space; the figure faces +Z, its left is +X) -------------------------
 

@@ -188,7 +188,7 @@ def test_shells_buried_parts_are_dark(measured):
 def test_scenes_are_small_skinned_and_animated(tmp_path):
     """Every generated scene at full detail: ~1.5k-5k vertices, skinned, 12-24 frames; seams weld closed in mode 1."""
     from warp_ao.hygiene import mesh_hygiene
-    from warp_ao.scenes.shells import SHELL_COUNT
+    from warp_ao.scenes.shells import FLIPPED_MESHES, SHELL_COUNT
     from warp_ao.usd.reader import StageReader
 
     for name, generate in SCENES.items():
@@ -208,7 +208,8 @@ def test_scenes_are_small_skinned_and_animated(tmp_path):
             figure = [r for r in reports if r.path.startswith("/World/Figure/")]
             assert sum(len(r.shells) for r in figure) == SHELL_COUNT >= 20
             kinds = {r.path.rsplit("/", 1)[-1]: r for r in figure}
-            assert kinds["BackPlate"].orientation == "inverted" and kinds["UpperArmL"].orientation == "mixed"
+            assert all(kinds[mesh].orientation == "inverted" for mesh in FLIPPED_MESHES), FLIPPED_MESHES
+            assert kinds["UpperArmL"].orientation == "mixed"
             assert kinds["ChestPlate"].closure == "open" and kinds["Reactor"].buried_share == 1.0
             assert len(frames) >= 24
 

@@ -28,7 +28,6 @@ from warp_ao.kernels import lighting as lighting_kernels
 from warp_ao.kernels import pathtrace as pathtrace_kernels
 from warp_ao.lights import (  # noqa: F401 (re-exported: the lighting API in one module)
     DEFAULT_ALBEDO,
-    PRIMVARS,
     Light,
     LightingSettings,
     dome_sh,

@@ -17,9 +17,6 @@ from warp_ao.scene import InputError
 DEFAULT_ALBEDO = 0.5
 """Albedo of a mesh with neither a displayColor nor a UsdPreviewSurface diffuseColor."""
 
-PRIMVARS = ("directIrradiance", "indirectIrradiance", "environmentIrradiance")
-"""Primvar names (without ``primvars:``) of the outputs, color3f per vertex."""
-
 
 @dataclass
 class Light:

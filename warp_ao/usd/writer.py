@@ -123,41 +123,6 @@ class OutputLayer:
             values = vt_class.FromNumpy(np.ascontiguousarray(values, dtype=dtype))
         self._set(spec, time, values)
 
-    def set_ao(self, prim_path: str, time: float | None, accessibility: np.ndarray) -> None:
-        """Author ``primvars:ao`` (float[], vertex) at ``time`` (None: the default value).
-
-        Args:
-            prim_path: Mesh prim path.
-            time: USD time code.
-            accessibility: Per-vertex accessibility in [0, 1], shape [point_count].
-        """
-        spec = self._attribute(prim_path, "primvars:ao", Sdf.ValueTypeNames.FloatArray, "vertex")
-        self._set(spec, time, Vt.FloatArray.FromNumpy(np.ascontiguousarray(accessibility, dtype=np.float32)))
-
-    def set_bent_normal(self, prim_path: str, time: float | None, bent_normal: np.ndarray) -> None:
-        """Author ``primvars:bentNormal`` (normal3f[], vertex, world space) at ``time``.
-
-        Args:
-            prim_path: Mesh prim path.
-            time: USD time code.
-            bent_normal: Per-vertex unit bent normals in world space, shape [point_count, 3].
-        """
-        spec = self._attribute(prim_path, "primvars:bentNormal", Sdf.ValueTypeNames.Normal3fArray, "vertex")
-        self._set(spec, time, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(bent_normal, dtype=np.float32)))
-
-    def set_display_color(self, prim_path: str, time: float | None, accessibility: np.ndarray) -> None:
-        """Author ``primvars:displayColor`` (color3f[], vertex) as grey levels of the accessibility, so that a
-        viewer shows the bake on meshes with no bound material.
-
-        Args:
-            prim_path: Mesh prim path.
-            time: USD time code.
-            accessibility: Per-vertex accessibility in [0, 1], shape [point_count].
-        """
-        spec = self._attribute(prim_path, "primvars:displayColor", Sdf.ValueTypeNames.Color3fArray, "vertex")
-        grey = np.repeat(np.asarray(accessibility, dtype=np.float32)[:, None], 3, axis=1)
-        self._set(spec, time, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(grey)))
-
     def _set(self, spec: Sdf.AttributeSpec, time: float | None, value) -> None:
         if time is None:
             spec.default = value

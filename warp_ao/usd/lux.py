@@ -32,6 +32,7 @@ from pxr import Usd, UsdGeom, UsdLux
 
 from warp_ao.lights import Light, load_latlong
 from warp_ao.scene import InputError
+from warp_ao.usd.xform import transform_might_vary
 
 _SUPPORTED = ("DistantLight", "SphereLight", "RectLight", "DiskLight", "DomeLight")
 
@@ -94,8 +95,6 @@ class LightReader:
     def might_vary(self) -> bool:
         """True when any supported light's attributes or transform (its own or an ancestor's) may change over
         time."""
-        from warp_ao.usd.reader import transform_might_vary
-
         return any(
             transform_might_vary(prim) or any(attr.ValueMightBeTimeVarying() for attr in prim.GetAttributes())
             for prim in self._prims

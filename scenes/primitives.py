@@ -28,7 +28,7 @@ __all__ = [
 
 
 def signed_volume(points: np.ndarray, face_vertex_counts: np.ndarray, face_vertex_indices: np.ndarray) -> float:
-    """Signed enclosed volume (divergence theorem over fan triangles); > 0 for closed meshes with outward normals.
+    """Signed enclosed volume (trimesh's, over fan triangles); > 0 for closed meshes with outward normals.
 
     Args:
         points: Vertex positions, shape [P, 3].
@@ -38,11 +38,12 @@ def signed_volume(points: np.ndarray, face_vertex_counts: np.ndarray, face_verte
     Returns:
         Volume in cubic scene units (meaningful only for closed meshes).
     """
+    import trimesh
+
     from warp_ao.scene import triangulate
 
     tris = triangulate(face_vertex_counts, face_vertex_indices)
-    p = np.asarray(points, dtype=np.float64)[tris]
-    return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
+    return float(trimesh.Trimesh(np.asarray(points, dtype=np.float64), tris, process=False).volume)
 
 
 def write_static_stage(

@@ -156,3 +156,21 @@ def test_winding_consistency_matches_trimesh(mesh, consistent):
     reference = trimesh.Trimesh(mesh[0], triangulate(mesh[1], mesh[2]), process=False).is_winding_consistent
     assert report.shells[0].winding_consistent == reference == consistent
     assert ("winding inconsistent in 1" in report.line()) == (not consistent), report.line()
+
+
+def test_meshes_weld_apart_each_at_its_own_scale():
+    """Coincident vertices of two meshes stay apart; each mesh's tolerance follows its own box (1e-6 of its
+    diagonal), so a small mesh beside a large one welds no more coarsely than alone."""
+    from warp_ao.topology import weld_vertices
+
+    small = primitives.uv_sphere(0.01, segments=8, rings=4)[0].astype(np.float64)
+    large = primitives.box(1.0e5, subdivisions=2)[0].astype(np.float64)
+    n, m = len(small), len(large)
+    points = np.concatenate([small, small, large])
+    both = weld_vertices(points[: 2 * n])
+    apart = weld_vertices(points, mesh_start=[0, n, 2 * n, 2 * n + m])
+    np.testing.assert_array_equal(both[n : 2 * n], np.arange(n), err_msg="one mesh: the copy welds onto the first")
+    np.testing.assert_array_equal(apart[n : 2 * n], np.arange(n, 2 * n), err_msg="two meshes: apart")
+    np.testing.assert_array_equal(apart[:n], weld_vertices(small), err_msg="the small mesh as alone")
+    # Welded as one mesh with the large box, the small sphere falls within 1e-6 of the box's diagonal: one cell.
+    assert len(np.unique(weld_vertices(np.concatenate([small, large]))[:n])) == 1

@@ -169,27 +169,39 @@ class _Part:
     volume: float
 
 
-def _mesh_parts(points: np.ndarray, tris: np.ndarray, offset: int, mesh: int) -> tuple[list[_Part], int]:
-    """Welded shells of one mesh (local points and triangles); vertex ids shifted by ``offset``."""
-    surface = welded_surface(points, tris)
+def _scene_parts(points: np.ndarray, triangles: np.ndarray, mesh_start: np.ndarray) -> tuple[list[_Part], np.ndarray]:
+    """Welded shells of every mesh (each welded on its own, in one pass over the scene), in mesh order, and the
+    welded vertex count of each mesh."""
+    surface = welded_surface(points, triangles, mesh_start=mesh_start)
     label = surface.component[surface.welded]
     tri_label = surface.triangle_part
+    mesh_of = np.repeat(np.arange(len(mesh_start) - 1), np.diff(mesh_start))
+    welded_counts = np.bincount(mesh_of[np.unique(surface.welded)], minlength=len(mesh_start) - 1)
+    # Vertices and triangles grouped by part label, each group in its original order.
+    by_vertex = np.argsort(label, kind="stable")
+    by_triangle = np.argsort(tri_label, kind="stable")
+    vertex_labels, vertex_first = np.unique(label[by_vertex], return_index=True)
+    vertex_end = np.append(vertex_first[1:], len(label))
+    triangle_labels, triangle_first = np.unique(tri_label[by_triangle], return_index=True)
+    triangle_end = np.append(triangle_first[1:], len(tri_label))
     used = surface.used()
     parts = []
-    for lab in np.unique(label[used[surface.welded]]):
-        on = np.flatnonzero(label == lab)
-        mine = tri_label == lab
+    for k, lab in enumerate(vertex_labels):
+        if not used[lab]:
+            continue  # vertices on no triangle
+        t = np.searchsorted(triangle_labels, lab)
+        mine = by_triangle[triangle_first[t] : triangle_end[t]]
         parts.append(
             _Part(
-                mesh=mesh,
-                vertices=on + offset,
-                triangles=surface.triangles[mine] + offset,
+                mesh=int(mesh_of[lab]),
+                vertices=by_vertex[vertex_first[k] : vertex_end[k]],
+                triangles=surface.triangles[mine],
                 closed=not surface.open[lab],
                 winding_consistent=not surface.inconsistent[lab],
                 volume=float(surface.volume[mine].sum()),
             )
         )
-    return parts, int(len(np.unique(surface.welded)))
+    return parts, welded_counts
 
 
 def mesh_hygiene(scene: Scene, points: np.ndarray | None = None) -> list[MeshHygiene]:
@@ -214,15 +226,11 @@ def mesh_hygiene(scene: Scene, points: np.ndarray | None = None) -> list[MeshHyg
         all_points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if len(all_points) != scene.vertex_count:
             raise ValueError(f"points has {len(all_points)} rows, the scene {scene.vertex_count} vertices")
-    parts: list[_Part] = []
-    welded_counts, offset = [], 0
-    for index, mesh in enumerate(scene.meshes):
-        n = mesh.point_count
-        tris = mesh.triangles()
-        mesh_parts, welded = _mesh_parts(all_points[offset : offset + n], tris.astype(np.int64), offset, index)
-        parts += mesh_parts
-        welded_counts.append(welded)
-        offset += n
+    mesh_start = np.concatenate([[0], np.cumsum([m.point_count for m in scene.meshes], dtype=np.int64)])
+    triangles = [m.triangles().astype(np.int64) + mesh_start[k] for k, m in enumerate(scene.meshes)]
+    parts, welded_counts = _scene_parts(
+        all_points, np.concatenate(triangles) if triangles else np.zeros((0, 3), dtype=np.int64), mesh_start
+    )
 
     buried = np.zeros(len(all_points), dtype=bool)
     # Points sorted along x: each closed shell's box takes its candidates from one slice, not from every point
@@ -266,7 +274,7 @@ def mesh_hygiene(scene: Scene, points: np.ndarray | None = None) -> list[MeshHyg
             MeshHygiene(
                 path=mesh.path,
                 vertex_count=n,
-                welded_vertex_count=welded_counts[index],
+                welded_vertex_count=int(welded_counts[index]),
                 shells=shells,
                 buried_share=float(buried[offset : offset + n].mean()) if n else 0.0,
             )

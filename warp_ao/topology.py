@@ -15,12 +15,16 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def weld_vertices(points: np.ndarray, *, tolerance: float | None = None) -> np.ndarray:
+def weld_vertices(
+    points: np.ndarray, *, tolerance: float | None = None, mesh_start: np.ndarray | None = None
+) -> np.ndarray:
     """Canonical index per vertex after merging vertices closer than ``tolerance``.
 
     Args:
         points: Vertex positions, shape [vertex_count, 3].
-        tolerance: Merge distance (world units); default 1e-6 of the bounding-box diagonal.
+        tolerance: Merge distance (world units); default 1e-6 of the bounding-box diagonal (of each mesh's box).
+        mesh_start: First vertex of each mesh and the vertex count, int, shape [mesh_count + 1]: vertices of
+            different meshes never merge. None: all points are one mesh.
 
     Returns:
         Representative vertex per vertex (the lowest index of its cluster), int64, shape [vertex_count].
@@ -30,18 +34,31 @@ def weld_vertices(points: np.ndarray, *, tolerance: float | None = None) -> np.n
     p = np.asarray(points, dtype=np.float64)
     if len(p) == 0:
         return np.zeros(0, dtype=np.int64)
+    start = np.array([0, len(p)] if mesh_start is None else mesh_start, dtype=np.int64)
+    sizes = np.diff(start)
+    mesh = np.repeat(np.arange(len(sizes)), sizes)
     finite = np.isfinite(p).all(axis=1)
-    lo = p[finite].min(axis=0) if finite.any() else np.zeros(3)
-    diagonal = float(np.linalg.norm(p[finite].max(axis=0) - lo)) if finite.any() else 0.0
-    if tolerance is None:
-        tolerance = 1e-6 * diagonal if diagonal > 0 else 1e-12
+    filled = sizes > 0
+    # Each mesh's box over its finite points (0 and 0 for a mesh with none).
+    lo = np.zeros((len(sizes), 3))
+    hi = np.zeros((len(sizes), 3))
+    lo[filled] = np.minimum.reduceat(np.where(finite[:, None], p, np.inf), start[:-1][filled], axis=0)
+    hi[filled] = np.maximum.reduceat(np.where(finite[:, None], p, -np.inf), start[:-1][filled], axis=0)
+    has_finite = np.zeros(len(sizes), dtype=bool)
+    has_finite[filled] = np.add.reduceat(finite.astype(np.int64), start[:-1][filled]) > 0
+    lo[~has_finite] = 0.0
+    step = np.empty(len(sizes))
+    for k in range(len(sizes)):
+        diagonal = float(np.linalg.norm(hi[k] - lo[k])) if has_finite[k] else 0.0
+        step[k] = tolerance if tolerance is not None else (1e-6 * diagonal if diagonal > 0 else 1e-12)
     # Quantised here, not by trimesh's merge_vertices: that rounds to absolute decimal digits (1e-8 by default),
     # and a weld must follow the mesh's size (a scene in centimetres or kilometres) and leave non-finite points
     # apart. Neighbours across a cell border stay separate, which only leaves a seam open in a rare near-tie and
     # never merges distinct points.
-    cells = np.zeros((len(p), 3), dtype=np.int64)
-    cells[finite] = np.floor((p[finite] - lo) / tolerance).astype(np.int64)
-    cells[~finite] = -1 - np.arange(np.count_nonzero(~finite))[:, None]
+    cells = np.zeros((len(p), 4), dtype=np.int64)
+    cells[finite, :3] = np.floor((p[finite] - lo[mesh[finite]]) / step[mesh[finite], None]).astype(np.int64)
+    cells[~finite, :3] = -1 - np.arange(np.count_nonzero(~finite))[:, None]
+    cells[:, 3] = mesh
     first, inverse = unique_rows(cells)  # the first (lowest) index of each cell
     return first[inverse.reshape(-1)].astype(np.int64)
 
@@ -120,12 +137,16 @@ class WeldedSurface:
         return used
 
 
-def welded_surface(points: np.ndarray, triangles: np.ndarray) -> WeldedSurface:
+def welded_surface(
+    points: np.ndarray, triangles: np.ndarray, *, winding: bool = True, mesh_start: np.ndarray | None = None
+) -> WeldedSurface:
     """Weld a triangle mesh, label its connected parts, and find which parts are open or inconsistently wound.
 
     Args:
         points: Vertex positions, shape [vertex_count, 3].
         triangles: Triangle vertex indices, shape [triangle_count, 3].
+        winding: Test the winding (a second grouping of the edges); False leaves ``inconsistent`` all False.
+        mesh_start: As for :func:`weld_vertices`: meshes welded apart, each with its own tolerance.
 
     Returns:
         The :class:`WeldedSurface`.
@@ -136,7 +157,7 @@ def welded_surface(points: np.ndarray, triangles: np.ndarray) -> WeldedSurface:
     vertex_count = len(points)
     p = np.asarray(points, dtype=np.float64)
     tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-    welded = weld_vertices(p)
+    welded = weld_vertices(p, mesh_start=mesh_start)
     wt = welded[tris] if len(tris) else np.zeros((0, 3), dtype=np.int64)
     wt = wt[(wt[:, 0] != wt[:, 1]) & (wt[:, 1] != wt[:, 2]) & (wt[:, 0] != wt[:, 2])]
     component = connected_components(wt, vertex_count)
@@ -149,10 +170,11 @@ def welded_surface(points: np.ndarray, triangles: np.ndarray) -> WeldedSurface:
     # Open: an edge of one triangle. trimesh's is_watertight asks for every edge in exactly two triangles, which
     # would call a part with a fin (an edge in three) open; here only a boundary edge opens a part.
     open_part[component[edges_sorted[group_rows(edges_sorted, require_count=1), 0]]] = True
-    # trimesh's is_winding_consistent, per part: an edge in two triangles runs opposite ways in them.
-    pairs = group_rows(edges_sorted, require_count=2).reshape(-1, 2)
-    same_way = edges[pairs[:, 0], 1] != edges[pairs[:, 1], 0]
-    inconsistent[component[edges[pairs[same_way, 0], 0]]] = True
+    if winding:
+        # trimesh's is_winding_consistent, per part: an edge in two triangles runs opposite ways in them.
+        pairs = group_rows(edges_sorted, require_count=2).reshape(-1, 2)
+        same_way = edges[pairs[:, 0], 1] != edges[pairs[:, 1], 0]
+        inconsistent[component[edges[pairs[same_way, 0], 0]]] = True
     # Signed volume per triangle, summed per part by the callers: trimesh's Trimesh.volume is one total per mesh,
     # and a Trimesh per part costs 1-2 ms (20,000 instanced rocks: half a minute).
     volume = np.einsum("ij,ij->i", p[wt[:, 0]], np.cross(p[wt[:, 1]], p[wt[:, 2]])) / 6.0
@@ -173,7 +195,7 @@ def surface_parts(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray
         part (one with an edge used by exactly one triangle) or a vertex on no triangle.
     """
     vertex_count = len(points)
-    surface = welded_surface(points, triangles)
+    surface = welded_surface(points, triangles, winding=False)
     part = surface.component[surface.welded]
     if len(surface.triangles) == 0:
         return part, np.zeros(vertex_count, dtype=np.int8)

@@ -125,3 +125,52 @@ def test_a_box_on_a_floor_does_not_bury_the_floor():
     block = primitives.box(2.0, (0.0, 1.0, 0.0), subdivisions=2)
     reports = mesh_hygiene(scene_of(Floor=floor, Block=block))
     assert [r.buried_share for r in reports] == [0.0, 0.0]
+
+
+def flip_face(mesh, face):
+    """The mesh with one face's winding reversed."""
+    points, counts, indices = mesh
+    start = int(np.sum(counts[:face]))
+    indices = indices.copy()
+    indices[start : start + counts[face]] = indices[start : start + counts[face]][::-1]
+    return points, counts, indices
+
+
+@pytest.mark.parametrize(
+    ("mesh", "consistent"),
+    [
+        (SPHERE, True),
+        (flipped(SPHERE), True),
+        (flip_face(SPHERE, 40), False),
+        (primitives.grid_plane(2.0, 4), True),
+        (flip_face(primitives.grid_plane(2.0, 4), 5), False),
+        (primitives.box(2.0, subdivisions=3, inward=True), True),
+    ],
+    ids=["sphere", "inverted-sphere", "one-face-flipped", "grid", "grid-one-flipped", "inward-box"],
+)
+def test_winding_consistency_matches_trimesh(mesh, consistent):
+    """A shell whose triangles share an edge running the same way is reported, as trimesh's own test finds it."""
+    import trimesh
+
+    [report] = mesh_hygiene(scene_of(M=mesh))
+    reference = trimesh.Trimesh(mesh[0], triangulate(mesh[1], mesh[2]), process=False).is_winding_consistent
+    assert report.shells[0].winding_consistent == reference == consistent
+    assert ("winding inconsistent in 1" in report.line()) == (not consistent), report.line()
+
+
+def test_meshes_weld_apart_each_at_its_own_scale():
+    """Coincident vertices of two meshes stay apart; each mesh's tolerance follows its own box (1e-6 of its
+    diagonal), so a small mesh beside a large one welds no more coarsely than alone."""
+    from warp_ao.topology import weld_vertices
+
+    small = primitives.uv_sphere(0.01, segments=8, rings=4)[0].astype(np.float64)
+    large = primitives.box(1.0e5, subdivisions=2)[0].astype(np.float64)
+    n, m = len(small), len(large)
+    points = np.concatenate([small, small, large])
+    both = weld_vertices(points[: 2 * n])
+    apart = weld_vertices(points, mesh_start=[0, n, 2 * n, 2 * n + m])
+    np.testing.assert_array_equal(both[n : 2 * n], np.arange(n), err_msg="one mesh: the copy welds onto the first")
+    np.testing.assert_array_equal(apart[n : 2 * n], np.arange(n, 2 * n), err_msg="two meshes: apart")
+    np.testing.assert_array_equal(apart[:n], weld_vertices(small), err_msg="the small mesh as alone")
+    # Welded as one mesh with the large box, the small sphere falls within 1e-6 of the box's diagonal: one cell.
+    assert len(np.unique(weld_vertices(np.concatenate([small, large]))[:n])) == 1

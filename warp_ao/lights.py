@@ -1,7 +1,7 @@
 """Lights and lighting settings as plain data: what reading a stage and parsing options need, without the lighting
 kernels (importing those parses their source: about 0.05 s that a bake without lights need not pay).
 
-:mod:`warp_ao.lighting` re-exports all of it.
+:mod:`warp_ao.irradiance` (the lighting solvers) re-exports all of it.
 """
 
 from __future__ import annotations
@@ -17,9 +17,6 @@ from warp_ao.scene import InputError
 
 DEFAULT_ALBEDO = 0.5
 """Albedo of a mesh with neither a displayColor nor a UsdPreviewSurface diffuseColor."""
-
-PRIMVARS = ("directIrradiance", "indirectIrradiance", "environmentIrradiance")
-"""Primvar names (without ``primvars:``) of the outputs, color3f per vertex."""
 
 
 @dataclass

@@ -22,6 +22,7 @@ from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
 
 from warp_ao.scene import FramePose, InputError, InputWarning, Mesh, Scene
 from warp_ao.usd.implicit import implicit_type, shape_might_vary, tessellate
+from warp_ao.usd.xform import transform_might_vary
 
 _UNOPENED = (
     re.compile(
@@ -214,17 +215,6 @@ def _mask_might_vary(instancer: UsdGeom.PointInstancer) -> bool:
     return instancer.GetInvisibleIdsAttr().ValueMightBeTimeVarying()
 
 
-def transform_might_vary(prim: Usd.Prim, *, below: Usd.Prim | None = None) -> bool:
-    """True when the local-to-world transform of ``prim`` (its own or an ancestor's) may change over time; with
-    ``below``, only the transforms of ``prim`` and its ancestors below that one count."""
-    while prim and prim != below and not prim.IsPseudoRoot():
-        xformable = UsdGeom.Xformable(prim)
-        if xformable and xformable.TransformMightBeTimeVarying():
-            return True
-        prim = prim.GetParent()
-    return False
-
-
 def parse_frames(stage: Usd.Stage, spec: str | None = None) -> list[float]:
     """Time codes to bake.
 
@@ -353,7 +343,8 @@ class StageReader:
             mesh.animated_transform = mesh.animated_transform or any(moving[k] for k, _ in levels)
             mesh.animated_visibility = mesh.animated_visibility or any(masked[k] for k, _ in levels)
             meshes.append(mesh)
-        from warp_ao.usd.lights import LightReader, read_albedo
+        from warp_ao.usd.lux import LightReader
+        from warp_ao.usd.materials import read_albedo
 
         albedos = read_albedo(stage, [m.path for m in meshes], point_counts=[m.point_count for m in meshes])
         for mesh, albedo in zip(meshes, albedos, strict=True):

@@ -41,6 +41,14 @@ GATHER_BLOCKED = wp.constant(1)
 
 DISK_POLYGON_SIDES = 32
 
+GATHER_STEP = wp.constant(1.0e-3)
+"""How far a receiver on another surface moves into its own triangles for the gather, in its element's radii.
+
+A floor vertex under a wall (and the wall's bottom vertex on the floor) would otherwise sit on a corner of the
+other surface's nearest triangles, which the near field must skip (their form factor from a corner is undefined),
+and it would lose the half of its hemisphere that the other surface fills. A thousandth of a radius gives the limit
+from inside the vertex's own triangles to well under a percent and keeps those corners clear of ``same_point``."""
+
 
 @wp.func
 def stratum(i: int, samples: int, rows: int, ju: float, jv: float, shift_u: float, shift_v: float) -> wp.vec2:
@@ -121,9 +129,8 @@ def direct_light(
     is ``wp.rand_init(seed, offset)`` (Warp functions take the generator state by value, so each call owns one).
     """
     state = wp.rand_init(seed, offset)
-    # Rays also start a little along themselves, so that a point on the seam of another surface (a floor vertex
-    # at the foot of a wall) does not hit that surface edge-on at t = 0.
-    nudge = wp.length(origin - p)
+    # Rays start at ``origin`` itself, not further along themselves: that would carry a floor vertex's rays
+    # through the foot of a wall standing on it. ``origin`` steps into the vertex's own triangles instead.
     shift_u = wp.randf(state)
     shift_v = wp.randf(state)
     if kind == LIGHT_DISTANT or kind == LIGHT_POINT:
@@ -141,7 +148,7 @@ def direct_light(
         if cos_r <= 0.0:
             return wp.vec3(0.0)
         if kind == LIGHT_POINT or cos_half >= 1.0:
-            if wp.mesh_query_ray_anyhit(mesh, origin + to_light * nudge, to_light, distance):
+            if wp.mesh_query_ray_anyhit(mesh, origin, to_light, distance):
                 return wp.vec3(0.0)
             return color * (cos_r * falloff)
         # A sun of finite size: the shadowed fraction of its cone, weighted by the cosine.
@@ -154,7 +161,7 @@ def direct_light(
             c = wp.max(wp.dot(n, w), 0.0)
             if c > 0.0:
                 total += c
-                if not wp.mesh_query_ray_anyhit(mesh, origin + w * nudge, w, 1.0e30):
+                if not wp.mesh_query_ray_anyhit(mesh, origin, w, 1.0e30):
                     seen += c
         if total <= 0.0:
             return wp.vec3(0.0)
@@ -212,7 +219,7 @@ def direct_light(
                 weight = wp.max(wp.dot(n, w), 0.0) * wp.max(-wp.dot(direction, w), 0.0) / (length * length)
         if weight > 0.0:
             total += weight
-            if not wp.mesh_query_ray_anyhit(mesh, origin + w * nudge, w, length - nudge):
+            if not wp.mesh_query_ray_anyhit(mesh, origin, w, length):
                 seen += weight
     if total <= 0.0:
         return wp.vec3(0.0)
@@ -284,6 +291,7 @@ def direct_kernel(
     positions: wp.array(dtype=wp.vec3),
     normals: wp.array(dtype=wp.vec3),
     lights: Lights,
+    steps: wp.array(dtype=wp.vec3),
     samples: int,
     rows: int,
     seed: int,
@@ -299,11 +307,13 @@ def direct_kernel(
         return
     n = n / length
     p = positions[i]
+    # Shadow rays start off the surface and along it into the vertex's own triangles (``surface_step``), so a
+    # vertex lying on another surface (a floor's edge under a wall) takes the limit from inside its triangles.
     irradiance[i] = all_lights(
         mesh,
         p,
         n,
-        p + n * ray_offset,
+        p + (n + steps[i]) * ray_offset,
         lights,
         samples,
         rows,
@@ -367,6 +377,7 @@ def gather_kernel(
     triangles: wp.array(dtype=wp.int32),
     vertex_triangle_start: wp.array(dtype=wp.int32),
     vertex_triangles: wp.array(dtype=wp.int32),
+    vertex_step: wp.array(dtype=wp.vec3),
     mode: int,
     refine_squared: float,
     near_squared: float,
@@ -375,11 +386,12 @@ def gather_kernel(
 ):
     i = first + wp.tid()
     me = vertex_node[i]
-    p = node_position[me]
     n = node_normal[me]
     if wp.length(n) <= 0.0:
         out[i] = wp.vec3(0.0)
         return
+    # The limit from inside the vertex's own triangles (0 step for an inner vertex: the vertex itself).
+    p = node_position[me] + vertex_step[i] * (GATHER_STEP * node_radius[me])
     same_point = 1.0e-8 * node_radius[me] * node_radius[me]
     node_count = node_skip.shape[0]
     total = wp.vec3(0.0)
@@ -490,6 +502,7 @@ def direct(
     rows: int,
     seed: int,
     ray_offset: float,
+    steps=None,
     first: int = 0,
     count: int | None = None,
     device: str = "cpu",
@@ -506,11 +519,15 @@ def direct(
         rows: Stratification rows for ``samples``.
         seed: Random seed; a receiver's rays depend only on it and the receiver's index.
         ray_offset: Shadow-ray origins are moved this far along the normal (stage units).
+        steps: Unit steps along the surface into each receiver's own triangles (``surface_step``), vec3, shape
+            [receiver_count]: origins also move ``ray_offset`` along them; None for none.
         first: First receiver of this launch.
         count: Receivers in this launch; default all from ``first``.
         device: Warp device.
     """
     count = positions.shape[0] - first if count is None else count
+    if steps is None:
+        steps = wp.zeros(positions.shape[0], dtype=wp.vec3, device=device)
     wp.launch(
         direct_kernel,
         dim=count,
@@ -519,6 +536,7 @@ def direct(
             positions,
             normals,
             lights,
+            steps,
             int(samples),
             int(rows),
             int(seed),
@@ -589,6 +607,7 @@ def gather(
     mode: int,
     refine: float,
     near_field: float,
+    vertex_step=None,
     first: int = 0,
     count: int | None = None,
     device: str = "cpu",
@@ -616,6 +635,8 @@ def gather(
         mode: ``GATHER_EMITTED`` or ``GATHER_BLOCKED``.
         refine: Descend into a group closer than this many bounding radii.
         near_field: Elements closer than this many disk radii use exact triangle form factors.
+        vertex_step: Unit steps along the surface into each vertex's own triangles (``surface_step``), vec3, shape
+            [vertex_count]: receivers move :data:`GATHER_STEP` element radii along them; None for none.
         first: First receiver of this launch.
         count: Receivers in this launch; default all from ``first``.
         device: Warp device.
@@ -623,6 +644,8 @@ def gather(
     count = vertex_node.shape[0] - first if count is None else count
     if count <= 0:
         return
+    if vertex_step is None:
+        vertex_step = wp.zeros(vertex_node.shape[0], dtype=wp.vec3, device=device)
     wp.launch(
         gather_kernel,
         dim=count,
@@ -640,6 +663,7 @@ def gather(
             triangles,
             vertex_triangle_start,
             vertex_triangles,
+            vertex_step,
             int(mode),
             float(min(refine * refine, 3.0e38)),
             float(near_field * near_field),

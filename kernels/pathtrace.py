@@ -116,6 +116,7 @@ def pathtrace_kernel(
     vertex_normal: wp.array(dtype=wp.vec3),
     vertex_albedo: wp.array(dtype=wp.vec3),
     receivers: wp.array(dtype=wp.int32),
+    vertex_step: wp.array(dtype=wp.vec3),
     lights: Lights,
     dome: int,
     dome_color: wp.vec3,
@@ -140,7 +141,8 @@ def pathtrace_kernel(
     env = wp.vec3(0.0)
     if wp.length(n) > 0.0:
         p = points[v]
-        origin = p + n * ray_offset
+        # Off the surface and into the vertex's own triangles, as the disk method's rays start.
+        origin = p + (n + vertex_step[v]) * ray_offset
         state = wp.rand_init(seed, r)
         shift_u = wp.randf(state)
         shift_v = wp.randf(state)
@@ -205,6 +207,7 @@ def pathtrace(
     rows: int,
     seed: int,
     ray_offset: float,
+    vertex_step=None,
     first: int = 0,
     count: int | None = None,
     device: str = "cpu",
@@ -228,6 +231,8 @@ def pathtrace(
         rows: Stratification rows for ``samples``.
         seed: Random seed; a receiver's paths depend only on it and the receiver's index.
         ray_offset: Ray origins move this far off the surface (stage units).
+        vertex_step: Unit steps along the surface into each vertex's own triangles (``surface_step``), vec3,
+            shape [vertex_count]: receivers' origins also move ``ray_offset`` along them; None for none.
         first: First receiver of this launch.
         count: Receivers in this launch; default all from ``first``.
         device: Warp device.
@@ -235,6 +240,8 @@ def pathtrace(
     count = receivers.shape[0] - first if count is None else count
     if count <= 0:
         return
+    if vertex_step is None:
+        vertex_step = wp.zeros(points.shape[0], dtype=wp.vec3, device=device)
     wp.launch(
         pathtrace_kernel,
         dim=count,
@@ -245,6 +252,7 @@ def pathtrace(
             vertex_normal,
             vertex_albedo,
             receivers,
+            vertex_step,
             lights,
             *dome,
             int(bounces),

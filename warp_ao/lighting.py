@@ -25,6 +25,7 @@ import warp as wp
 
 from warp_ao.kernels import elements as elements_kernels
 from warp_ao.kernels import lighting as lighting_kernels
+from warp_ao.kernels import occlusion as occlusion_kernels
 from warp_ao.kernels import pathtrace as pathtrace_kernels
 from warp_ao.lights import (  # noqa: F401 (re-exported: the lighting API in one module)
     DEFAULT_ALBEDO,
@@ -229,6 +230,7 @@ class LightingSolver:
                     mode=mode,
                     refine=s.refine,
                     near_field=s.near_field,
+                    vertex_step=self._steps,
                     first=first,
                     count=count,
                     device=self.device,
@@ -279,6 +281,7 @@ class LightingSolver:
         self._normals.assign(d.node_normal.numpy()[d.hierarchy.vertex_node])
         del leaf
         offset = _ray_offset(s, host)
+        self._steps = steps = wp.array(d.surface_steps(), dtype=wp.vec3, device=self.device)
         packed = pack_lights(lights, self.device)
         rows = stratification_rows(s.light_samples)
         if packed.kind.shape[0] == 0 or self.tracer.mesh is None:
@@ -297,6 +300,7 @@ class LightingSolver:
                     rows=rows,
                     seed=s.seed,
                     ray_offset=offset,
+                    steps=steps,
                     first=first,
                     count=count,
                     device=self.device,
@@ -346,6 +350,34 @@ def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         np.add.at(n, t[:, k], c)
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0).astype(np.float32)
+
+
+def surface_steps(points: np.ndarray, normals: np.ndarray, triangles: np.ndarray, device: str = "cpu") -> wp.array:
+    """Every vertex's unit step along the surface into its own triangles, where ray origins also move
+    (:func:`warp_ao.kernels.occlusion.surface_step`, as :meth:`warp_ao.occlusion.DiskOcclusion.surface_steps`),
+    vec3 ``wp.array`` of shape [vertex_count].
+
+    Args:
+        points: Vertex positions, float32 [vertex_count, 3].
+        normals: Unit vertex normals, float32 [vertex_count, 3].
+        triangles: Triangles, int32 [triangle_count, 3].
+        device: Warp device.
+    """
+    count = len(points)
+    start, ids = elements_kernels.vertex_triangle_table(triangles, count)
+    with wp.ScopedDevice(device):
+        step = wp.zeros(count, dtype=wp.vec3)
+        occlusion_kernels.surface_steps(
+            wp.array(np.arange(count, dtype=np.int32), dtype=wp.int32),
+            wp.array(points, dtype=wp.vec3),
+            wp.array(normals, dtype=wp.vec3),
+            wp.array(np.ascontiguousarray(triangles, dtype=np.int32).reshape(-1), dtype=wp.int32),
+            wp.array(start, dtype=wp.int32),
+            wp.array(ids, dtype=wp.int32),
+            step,
+            device=device,
+        )
+    return step
 
 
 class PathTracedLighting:
@@ -412,6 +444,7 @@ class PathTracedLighting:
             self.tracer.update(host)
         device = self.device
         normals = vertex_normals(host, self.triangles)
+        steps = surface_steps(host, normals, self.triangles, device)
         offset = _ray_offset(s, host)
         packed = pack_lights(list(lights), device)
         count = len(self.receivers)
@@ -420,6 +453,7 @@ class PathTracedLighting:
             normals_wp = wp.array(normals, dtype=wp.vec3)
             positions = wp.array(host[self.receivers], dtype=wp.vec3)
             receiver_normals = wp.array(normals[self.receivers], dtype=wp.vec3)
+            receiver_steps = wp.array(steps.numpy()[self.receivers], dtype=wp.vec3)
             direct = wp.zeros(count, dtype=wp.vec3)
             bounce1 = wp.zeros(count, dtype=wp.vec3)
             bounce2 = wp.zeros(count, dtype=wp.vec3)
@@ -442,6 +476,7 @@ class PathTracedLighting:
                     rows=rows,
                     seed=s.seed,
                     ray_offset=offset,
+                    steps=receiver_steps,
                     first=first,
                     count=n,
                     device=device,
@@ -473,6 +508,7 @@ class PathTracedLighting:
                     rows=path_rows,
                     seed=s.seed,
                     ray_offset=offset,
+                    vertex_step=steps,
                     first=first,
                     count=n,
                     device=device,

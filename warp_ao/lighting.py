@@ -57,6 +57,7 @@ def pack_lights(lights: list[Light], device: str = "cpu") -> lighting_kernels.Li
     for light in lights:
         if light.kind not in LIGHT_KINDS:
             raise InputError(f"light {light.path}: unknown kind {light.kind!r}")
+        light.validate()
 
     def vec(name):
         values = [np.asarray(getattr(light, name), dtype=np.float32).reshape(3) for light in lights]
@@ -87,8 +88,13 @@ def _albedo_array(albedo, vertex_count: int, settings: LightingSettings) -> np.n
     if albedo is None:
         return np.full((vertex_count, 3), DEFAULT_ALBEDO, dtype=np.float32)
     if isinstance(albedo, (list, tuple)):
+        for k, a in enumerate(albedo):
+            if not np.isfinite(a).all():
+                raise InputError(f"the albedo of mesh {k} is not finite (a NaN displayColor or diffuseColor)")
         albedo = np.concatenate([np.asarray(a, dtype=np.float32).reshape(-1, 3) for a in albedo])
     albedo = np.asarray(albedo, dtype=np.float32).reshape(-1, 3)
+    if not np.isfinite(albedo).all():
+        raise InputError("albedo is not finite (a NaN displayColor or diffuseColor)")
     if len(albedo) != vertex_count:
         raise InputError(f"albedo has {len(albedo)} rows for {vertex_count} vertices")
     return np.ascontiguousarray(albedo)

@@ -52,6 +52,21 @@ class Light:
     rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     texture: np.ndarray | None = None
 
+    def validate(self) -> None:
+        """Raise :class:`InputError` for a light the solvers cannot use: a non-finite or negative colour, a
+        non-finite position or direction, or an area light without an area (a sphere of radius 0 is a point)."""
+        color = np.asarray(self.color, dtype=np.float64)
+        if not np.isfinite(color).all() or (color < 0.0).any():
+            raise InputError(f"light {self.path}: color must be finite and >= 0, got {tuple(color.ravel())}")
+        if not (np.isfinite(self.position).all() and np.isfinite(self.direction).all()):
+            raise InputError(f"light {self.path}: position and direction must be finite")
+        if self.kind == "sphere" and not self.radius > 0.0:
+            raise InputError(f"light {self.path}: a sphere light needs a radius > 0, got {self.radius}")
+        if self.kind in ("rect", "disk"):
+            area = np.linalg.norm(np.cross(np.asarray(self.axis_u, float), np.asarray(self.axis_v, float)))
+            if not area > 0.0:
+                raise InputError(f"light {self.path}: a {self.kind} light needs an area > 0")
+
 
 def load_latlong(path: str) -> np.ndarray:
     """Read a lat-long environment image as linear float RGB.

@@ -55,6 +55,11 @@ def _emission(prim: Usd.Prim, time: Usd.TimeCode) -> np.ndarray:
         value = value * np.array(UsdLux.BlackbodyTemperatureAsRgb(kelvin), dtype=np.float64)
     if not np.isfinite(value).all():
         raise InputError(f"light {prim.GetPath()} has a non-finite intensity, exposure or color at {time}")
+    # Negative light would subtract: no renderer means that, and the bounces would turn it into negative radiosity.
+    if intensity < 0.0:
+        raise InputError(f"light {prim.GetPath()}: intensity must be >= 0, got {intensity} at {time}")
+    if (color < 0.0).any():
+        raise InputError(f"light {prim.GetPath()}: color must be >= 0 in every channel, got {tuple(color)} at {time}")
     return value
 
 
@@ -113,7 +118,8 @@ class LightReader:
             The lights, in stage traversal order.
 
         Raises:
-            InputError: A light with non-finite values, a negative size or an unreadable dome texture.
+            InputError: A light with non-finite values, a negative intensity or color, a negative size, a RectLight
+                or DiskLight of zero area, or an unreadable dome texture.
         """
         code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
         shift = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
@@ -157,17 +163,19 @@ class LightReader:
             rect = UsdLux.RectLight(prim)
             width = float(_get(rect.GetWidthAttr(), code, 1.0))
             height = float(_get(rect.GetHeightAttr(), code, 1.0))
-            if width < 0.0 or height < 0.0:
-                raise InputError(f"light {path}: width and height must be >= 0, got {width} x {height}")
             axis_u, axis_v = 0.5 * width * x_axis, 0.5 * height * y_axis
+            if not (width > 0.0 and height > 0.0 and np.linalg.norm(np.cross(axis_u, axis_v)) > 0.0):
+                raise InputError(
+                    f"light {path}: a RectLight needs width and height > 0 (after its transform): {width} x {height}"
+                )
             if _normalize(prim, code):
                 value = value / max(4.0 * np.linalg.norm(np.cross(axis_u, axis_v)), 1e-30)
             return Light("rect", path, value, position=position, direction=direction, axis_u=axis_u, axis_v=axis_v)
         if kind == "DiskLight":
             radius = float(_get(UsdLux.DiskLight(prim).GetRadiusAttr(), code, 0.5))
-            if radius < 0.0:
-                raise InputError(f"light {path}: radius must be >= 0, got {radius}")
             axis_u, axis_v = radius * x_axis, radius * y_axis
+            if not (radius > 0.0 and np.linalg.norm(np.cross(axis_u, axis_v)) > 0.0):
+                raise InputError(f"light {path}: a DiskLight needs a radius > 0 (after its transform), got {radius}")
             if _normalize(prim, code):
                 value = value / max(math.pi * np.linalg.norm(np.cross(axis_u, axis_v)), 1e-30)
             return Light(

@@ -1,7 +1,7 @@
 """Speed and accuracy of the disk-method lighting against the path tracer on the generated room.
 
 Usage: ``python tools/lighting_chart.py [--detail 0.4] [--room-detail 1.6] [--truth 2048] [--frame 12]
-[--out docs/figures/lighting]``.
+[--out docs/figures/lighting] [--scene room|junctions|standing-wall]``.
 
 A path-traced run with ``--truth`` paths per vertex (seed 1) is the reference. The disk method (bounces 1 and 2) and
 the path tracer at several path counts (seed 0, 16 shadow rays per area light like the disk method) are timed per
@@ -26,6 +26,7 @@ import warp as wp
 from warp_ao.geometry import SceneGeometry
 from warp_ao.lighting import LightingSettings, LightingSolver, PathTracedLighting, relative_error
 from warp_ao.occlusion import DiskOcclusion
+from warp_ao.scenes.junctions import write_junction_room
 from warp_ao.scenes.room import write_room
 from warp_ao.usd.lights import LightReader, read_albedo
 from warp_ao.usd.reader import StageReader
@@ -59,11 +60,26 @@ def main(argv=None) -> int:
     parser.add_argument("--samples", type=int, nargs="+", default=[16, 32, 64, 128, 256, 512])
     parser.add_argument("--frame", type=float, default=12.0)
     parser.add_argument("--out", type=Path, default=Path("docs/figures/lighting"))
+    parser.add_argument(
+        "--scene",
+        choices=("room", "junctions", "standing-wall"),
+        default="room",
+        help="the figure's room (scenes/room.py), or a junction room of scenes/junctions.py at 5 x --room-detail "
+        "quads per unit (static: --frame is ignored)",
+    )
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
 
     with tempfile.TemporaryDirectory() as folder:
-        path = write_room(Path(folder) / "room.usda", frames=24, detail=args.detail, room_detail=args.room_detail)
+        if args.scene == "room":
+            path = write_room(Path(folder) / "room.usda", frames=24, detail=args.detail, room_detail=args.room_detail)
+        else:
+            path = write_junction_room(
+                Path(folder) / "room.usda",
+                cells_per_unit=5.0 * args.room_detail,
+                standing_wall=args.scene == "standing-wall",
+            )
+            args.frame = 1.0
         reader = StageReader(path)
         scene = reader.scene
         geometry = SceneGeometry(scene)
@@ -167,7 +183,7 @@ def main(argv=None) -> int:
         )
     ax.set_xlabel("seconds per frame")
     ax.set_ylabel(f"mean relative error vs {args.truth}-path reference")
-    ax.set_title(f"Indirect irradiance, room ({scene.vertex_count} vertices)")
+    ax.set_title(f"Indirect irradiance, {args.scene} ({scene.vertex_count} vertices)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -166,3 +166,14 @@ def test_tubes_face_outward_and_clear_the_floor():
         a, b, c = (points[quads[:, k]].astype(np.float64) for k in range(3))
         outward = np.einsum("ij,ij->i", np.cross(b - a, c - a), a - centres[quads[:, 0] // segments])
         assert (outward > 0).all(), f"{name} faces away from its axis"
+
+
+def test_cli_writes_the_standing_wall_room(tmp_path):
+    from pxr import Usd, UsdLux
+
+    out = tmp_path / "standing.usda"
+    assert junctions.main([str(out), "--cells-per-unit", "3", "--standing-wall"]) == 0
+    stage = Usd.Stage.Open(str(out))
+    assert stage.GetPrimAtPath(f"{junctions.ROOM_PATH}/StandingWall").IsValid()
+    assert UsdLux.DistantLight(stage.GetPrimAtPath(junctions.SUN_PATH)).GetAngleAttr().Get() == junctions.SUN_ANGLE
+    assert UsdLux.SphereLight(stage.GetPrimAtPath(junctions.BULB_PATH)).GetTreatAsPointAttr().Get()

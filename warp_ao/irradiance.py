@@ -25,6 +25,7 @@ import warp as wp
 
 from warp_ao.kernels import elements as elements_kernels
 from warp_ao.kernels import lighting as lighting_kernels
+from warp_ao.kernels import occlusion as occlusion_kernels
 from warp_ao.kernels import pathtrace as pathtrace_kernels
 from warp_ao.lights import (  # noqa: F401 (re-exported: the lighting API in one module)
     DEFAULT_ALBEDO,
@@ -55,6 +56,7 @@ def pack_lights(lights: list[Light], device: str = "cpu") -> lighting_kernels.Li
     for light in lights:
         if light.kind not in LIGHT_KINDS:
             raise InputError(f"light {light.path}: unknown kind {light.kind!r}")
+        light.validate()
 
     def vec(name):
         values = [np.asarray(getattr(light, name), dtype=np.float32).reshape(3) for light in lights]
@@ -85,8 +87,13 @@ def _albedo_array(albedo, vertex_count: int, settings: LightingSettings) -> np.n
     if albedo is None:
         return np.full((vertex_count, 3), DEFAULT_ALBEDO, dtype=np.float32)
     if isinstance(albedo, (list, tuple)):
+        for k, a in enumerate(albedo):
+            if not np.isfinite(a).all():
+                raise InputError(f"the albedo of mesh {k} is not finite (a NaN displayColor or diffuseColor)")
         albedo = np.concatenate([np.asarray(a, dtype=np.float32).reshape(-1, 3) for a in albedo])
     albedo = np.asarray(albedo, dtype=np.float32).reshape(-1, 3)
+    if not np.isfinite(albedo).all():
+        raise InputError("albedo is not finite (a NaN displayColor or diffuseColor)")
     if len(albedo) != vertex_count:
         raise InputError(f"albedo has {len(albedo)} rows for {vertex_count} vertices")
     return np.ascontiguousarray(albedo)
@@ -234,6 +241,7 @@ class LightingSolver:
                     mode=mode,
                     refine=s.refine,
                     near_field=s.near_field,
+                    vertex_step=self._steps,
                     first=first,
                     count=count,
                     device=self.device,
@@ -284,6 +292,7 @@ class LightingSolver:
         self._normals.assign(d.node_normal.numpy()[d.hierarchy.vertex_node])
         del leaf
         offset = _ray_offset(s, host)
+        self._steps = steps = wp.array(d.surface_steps(), dtype=wp.vec3, device=self.device)
         packed = pack_lights(lights, self.device)
         rows = stratification_rows(s.light_samples)
         if packed.kind.shape[0] == 0 or self.tracer.mesh is None:
@@ -302,6 +311,7 @@ class LightingSolver:
                     rows=rows,
                     seed=s.seed,
                     ray_offset=offset,
+                    steps=steps,
                     first=first,
                     count=count,
                     device=self.device,
@@ -351,6 +361,34 @@ def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         np.add.at(n, t[:, k], c)
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0).astype(np.float32)
+
+
+def surface_steps(points: np.ndarray, normals: np.ndarray, triangles: np.ndarray, device: str = "cpu") -> wp.array:
+    """Every vertex's unit step along the surface into its own triangles, where ray origins also move
+    (:func:`warp_ao.kernels.occlusion.surface_step`, as :meth:`warp_ao.occlusion.DiskOcclusion.surface_steps`),
+    vec3 ``wp.array`` of shape [vertex_count].
+
+    Args:
+        points: Vertex positions, float32 [vertex_count, 3].
+        normals: Unit vertex normals, float32 [vertex_count, 3].
+        triangles: Triangles, int32 [triangle_count, 3].
+        device: Warp device.
+    """
+    count = len(points)
+    start, ids = elements_kernels.vertex_triangle_table(triangles, count)
+    with wp.ScopedDevice(device):
+        step = wp.zeros(count, dtype=wp.vec3)
+        occlusion_kernels.surface_steps(
+            wp.array(np.arange(count, dtype=np.int32), dtype=wp.int32),
+            wp.array(points, dtype=wp.vec3),
+            wp.array(normals, dtype=wp.vec3),
+            wp.array(np.ascontiguousarray(triangles, dtype=np.int32).reshape(-1), dtype=wp.int32),
+            wp.array(start, dtype=wp.int32),
+            wp.array(ids, dtype=wp.int32),
+            step,
+            device=device,
+        )
+    return step
 
 
 class PathTracedLighting:
@@ -417,6 +455,7 @@ class PathTracedLighting:
             self.tracer.update(host)
         device = self.device
         normals = vertex_normals(host, self.triangles)
+        steps = surface_steps(host, normals, self.triangles, device)
         offset = _ray_offset(s, host)
         packed = pack_lights(list(lights), device)
         count = len(self.receivers)
@@ -425,6 +464,7 @@ class PathTracedLighting:
             normals_wp = wp.array(normals, dtype=wp.vec3)
             positions = wp.array(host[self.receivers], dtype=wp.vec3)
             receiver_normals = wp.array(normals[self.receivers], dtype=wp.vec3)
+            receiver_steps = wp.array(steps.numpy()[self.receivers], dtype=wp.vec3)
             direct = wp.zeros(count, dtype=wp.vec3)
             bounce1 = wp.zeros(count, dtype=wp.vec3)
             bounce2 = wp.zeros(count, dtype=wp.vec3)
@@ -447,6 +487,7 @@ class PathTracedLighting:
                     rows=rows,
                     seed=s.seed,
                     ray_offset=offset,
+                    steps=receiver_steps,
                     first=first,
                     count=n,
                     device=device,
@@ -478,6 +519,7 @@ class PathTracedLighting:
                     rows=path_rows,
                     seed=s.seed,
                     ray_offset=offset,
+                    vertex_step=steps,
                     first=first,
                     count=n,
                     device=device,

@@ -34,6 +34,16 @@ and the second moment they give the area a surface projects in every direction
 normal_quartic_t = wp.types.vector(length=QUARTIC_ENTRIES, dtype=wp.float32)
 """A fourth moment's entries (:data:`QUARTIC_ENTRIES`) as one vector, for sums within a kernel."""
 
+SIDE_BACK = wp.constant(0)
+"""The emitter shadows receivers that see its back (Bunnell; right for closed surfaces)."""
+SIDE_FRONT = wp.constant(1)
+"""The emitter shadows receivers that see its front (Hoberock & Jia)."""
+SIDE_BOTH = wp.constant(2)
+"""The emitter shadows from either side (right for open sheets: a ground plane, cloth)."""
+SIDE_INVERTED = wp.constant(3)
+"""A closed part whose normals point inward: it shadows from its front, and the light it blocks comes from its
+back side."""
+
 
 @wp.func
 def quartic_of(n: wp.vec3, area: float):

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 import warp as wp
 
+from warp_ao.kernels import elements as elements_kernels
+from warp_ao.kernels import microbuffer as microbuffer_kernels
 from warp_ao.kernels import occlusion as occlusion_kernels
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
 from warp_ao.scene import triangulate
@@ -39,7 +41,7 @@ def triangle_form_factor_probe_kernel(corners: wp.array(dtype=wp.vec3), normal: 
 @wp.kernel
 def arc_bounds_probe_kernel(start: wp.array(dtype=wp.vec3), end: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec4)):
     t = wp.tid()
-    out[t] = occlusion_kernels.arc_bounds(
+    out[t] = microbuffer_kernels.arc_bounds(
         start[t], end[t], wp.vec3(1.0, 0.0, 0.0), wp.vec3(0.0, 1.0, 0.0), wp.vec4(1.0e9, -1.0e9, 1.0e9, -1.0e9)
     )
 
@@ -483,7 +485,7 @@ def test_far_footprints_of_long_groups_tile():
 def projected_area_probe_kernel(
     node_area: wp.array(dtype=wp.float32),
     node_flux: wp.array(dtype=wp.vec3),
-    node_moment: wp.array(dtype=occlusion_kernels.normal_moment_t),
+    node_moment: wp.array(dtype=elements_kernels.normal_moment_t),
     node_quartic: wp.array2d(dtype=float),
     node: int,
     leaf: bool,
@@ -494,7 +496,7 @@ def projected_area_probe_kernel(
 ):
     i = wp.tid()
     # ``share`` is the element's share (a group has none).
-    out[i] = occlusion_kernels.node_projected_area(
+    out[i] = microbuffer_kernels.node_projected_area(
         node_area, node_flux, node_moment, node_quartic, node, leaf, side, directions[i], share
     )
 
@@ -528,9 +530,9 @@ def _projected_area(points, tris, directions, side, share=0.0, *, vertex=None):
 
 # The sides a node shows (SIDE_* of the kernels).
 BACK, FRONT, BOTH = (
-    int(occlusion_kernels.SIDE_BACK),
-    int(occlusion_kernels.SIDE_FRONT),
-    int(occlusion_kernels.SIDE_BOTH),
+    int(elements_kernels.SIDE_BACK),
+    int(elements_kernels.SIDE_FRONT),
+    int(elements_kernels.SIDE_BOTH),
 )
 
 

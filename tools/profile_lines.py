@@ -1,11 +1,12 @@
-"""Where the occlusion kernels spend their time, line by line: perf samples of JIT code on ``kernels/occlusion.py``.
+"""Where a stage's kernels spend their time, line by line: perf samples of JIT code on one module of ``kernels/``.
 
 Warp compiles CPU kernels in process, so ``perf`` sees only anonymous JIT addresses. This tool runs one stage of a
-frame in a loop under ``perf record``, with ``warp_ao.kernels.occlusion`` compiled with line tables (module options
+frame in a loop under ``perf record``, with one kernel module (``--kernels``, default ``warp_ao.kernels.microbuffer``,
+the walk) compiled with line tables (module options
 ``cpu_compiler_flags`` ``-debug-info-kind=line-tables-only`` and ``lineinfo``; the code is otherwise the same
 optimised build). It then finds where the module's object file (from Warp's kernel cache) was loaded, by the offset
 that puts the most samples on its instruction boundaries, and maps each sample through ``addr2line`` to the innermost
-line of ``kernels/occlusion.py`` in its chain of inlined calls (a ``@wp.func``'s signature lines stand for the
+line of that module's source in its chain of inlined calls (a ``@wp.func``'s signature lines stand for the
 argument handling of its inlined calls). Samples outside the module (Python, other kernel modules) are counted but
 not mapped.
 
@@ -16,7 +17,7 @@ Needs Linux ``perf``, ``objdump`` and ``addr2line`` (binutils).
 
     python tools/profile_lines.py                                   # the demo, occlusion, 10 s
     python tools/profile_lines.py --input ../shared/assets/characters/CesiumMan.usdz --top 30
-    python tools/profile_lines.py --stage update --seconds 20
+    python tools/profile_lines.py --stage update --kernels occlusion --seconds 20
 """
 
 from __future__ import annotations
@@ -36,7 +37,6 @@ from pathlib import Path
 from warp_ao.cli import HelpFormatter
 
 REPO = Path(__file__).resolve().parents[1]
-SOURCE = REPO / "kernels" / "occlusion.py"
 LINE_TABLES = {"cpu_compiler_flags": "-debug-info-kind=line-tables-only -dwarf-version=4", "lineinfo": True}
 TOOLS = ("perf", "objdump", "addr2line")
 
@@ -46,10 +46,11 @@ def run_child(args) -> None:
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
-    import warp_ao.kernels.occlusion as occlusion_kernels
+    import importlib
 
+    kernels = importlib.import_module(f"warp_ao.kernels.{args.kernels}")
     # Before the first launch, so that the module compiles (or loads from the cache) with line tables.
-    wp.set_module_options(LINE_TABLES, module=occlusion_kernels)
+    wp.set_module_options(LINE_TABLES, module=kernels)
     from warp_ao.bake import FrameBaker
     from warp_ao.usd.reader import StageReader
 
@@ -66,7 +67,7 @@ def run_child(args) -> None:
     while time.perf_counter() - started < args.seconds:
         stage()
         count += 1
-    module = wp.get_module(occlusion_kernels.__name__)
+    module = wp.get_module(kernels.__name__)
     # The cache folder's hash depends on the block size the module was loaded with (the keys of its options).
     objects = [
         path
@@ -107,8 +108,8 @@ def _load_offset(samples: collections.Counter, instructions: dict[int, str]) -> 
     return best
 
 
-def _source_lines(obj: str, offsets: list[int]) -> dict[int, int | None]:
-    """Innermost ``kernels/occlusion.py`` line of each offset's inline chain (None where there is none)."""
+def _source_lines(obj: str, offsets: list[int], name: str) -> dict[int, int | None]:
+    """Innermost line of ``kernels/<name>.py`` in each offset's inline chain (None where there is none)."""
     out: dict[int, int | None] = {}
     for chunk in range(0, len(offsets), 2000):
         part = offsets[chunk : chunk + 2000]
@@ -124,18 +125,19 @@ def _source_lines(obj: str, offsets: list[int]) -> dict[int, int | None]:
                 current = int(line, 16)
                 out[current] = None
                 continue
-            match = re.search(r"occlusion\.py:(\d+)", line)
+            match = re.search(rf"\b{re.escape(name)}\.py:(\d+)", line)
             if match and current is not None and out[current] is None:
                 out[current] = int(match.group(1))
     return out
 
 
-def report(samples: collections.Counter, obj: str, top: int) -> None:
+def report(samples: collections.Counter, obj: str, top: int, name: str) -> None:
+    source_path = REPO / "kernels" / f"{name}.py"
     instructions, functions = _instructions(obj)
     base = _load_offset(samples, instructions)
     total = sum(samples.values())
     inside = {address - base: count for address, count in samples.items() if (address - base) in instructions}
-    lines = _source_lines(obj, sorted(inside))
+    lines = _source_lines(obj, sorted(inside), name)
     starts = [start for start, _ in functions]
     by_function = collections.Counter()
     by_line = collections.Counter()
@@ -146,14 +148,14 @@ def report(samples: collections.Counter, obj: str, top: int) -> None:
         by_function[function] += count
         by_line[lines.get(offset)] += count
         line_function[lines.get(offset)][function] += count
-    source = SOURCE.read_text().splitlines()
+    source = source_path.read_text().splitlines()
     mapped = sum(inside.values())
-    print(f"{total} samples, {mapped} ({mapped / total:.0%}) in warp_ao.kernels.occlusion\n")
+    print(f"{total} samples, {mapped} ({mapped / total:.0%}) in warp_ao.kernels.{name}\n")
     print("share  function")
     for k, (name, count) in enumerate(by_function.most_common(8)):
         print(f"{count / total:5.1%}  f{k}  {name}")
     names = {name: f"f{k}" for k, (name, _) in enumerate(by_function.most_common())}
-    print(f"\nshare  line  fn  ({SOURCE.relative_to(REPO)}; fn: the function most of the line's samples fell in)")
+    print(f"\nshare  line  fn  ({source_path.relative_to(REPO)}; fn: the function most of the line's samples fell in)")
     for line, count in by_line.most_common(top):
         text = source[line - 1].strip() if line and 0 < line <= len(source) else "(no source line)"
         function = names[line_function[line].most_common(1)[0][0]]
@@ -164,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--input", type=Path, help="USD file to profile (default: the generated demo)")
     parser.add_argument("--stage", choices=("occlusion", "update"), default="occlusion", help="what to loop over")
+    parser.add_argument(
+        "--kernels", default="microbuffer", help="module of kernels/ whose lines to map (microbuffer, occlusion, ...)"
+    )
     parser.add_argument("--seconds", type=float, default=10.0, help="how long to loop under perf")
     parser.add_argument("--top", type=int, default=25, help="source lines to list")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -187,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
             source = write_demo(folder / "demo.usdc")
         data = folder / "perf.data"
         command = [sys.executable, __file__, "--child", "--input", str(source), "--stage", args.stage]
+        command += ["--kernels", args.kernels]
         # A first run without perf compiles the line-table build into Warp's cache, so that compiling does not
         # crowd the samples (and the hottest addresses, which locate the module, are the kernels').
         child = subprocess.run([*command, "--seconds", "0"], capture_output=True, text=True)
@@ -199,12 +205,12 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         result = json.loads(child.stdout.strip().splitlines()[-1])
         if not result["object"]:
-            print("error: no object file of warp_ao.kernels.occlusion in Warp's kernel cache", file=sys.stderr)
+            print(f"error: no object file of warp_ao.kernels.{args.kernels} in Warp's kernel cache", file=sys.stderr)
             return 1
         script = subprocess.run(["perf", "script", "-i", str(data), "-F", "ip"], capture_output=True, text=True)
         samples = collections.Counter(int(line, 16) for line in script.stdout.split() if line)
         print(f"{args.stage} of {source}: {result['runs']} runs, {result['receivers']} receivers, one thread")
-        report(samples, result["object"], args.top)
+        report(samples, result["object"], args.top, args.kernels)
     return 0
 
 

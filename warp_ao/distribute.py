@@ -242,9 +242,9 @@ def load_kernels(method: str, *, device: str = "cpu", lighting: bool = False) ->
     processes find them in the kernel cache."""
     import warp as wp
 
-    from warp_ao.kernels import elements, hierarchy, occlusion, skinning
+    from warp_ao.kernels import elements, hierarchy, microbuffer, occlusion, skinning
 
-    modules = [skinning, elements, hierarchy, occlusion]
+    modules = [skinning, elements, hierarchy, microbuffer, occlusion]
     if method == "raytrace" or lighting:
         from warp_ao.kernels import raytrace
 

@@ -30,6 +30,7 @@ import warp as wp
 from warp_ao.hierarchy import build_hierarchy
 from warp_ao.kernels import elements as elements_kernels
 from warp_ao.kernels import hierarchy as hierarchy_kernels
+from warp_ao.kernels import microbuffer as microbuffer_kernels
 from warp_ao.kernels import occlusion as occlusion_kernels
 from warp_ao.parallel import BalancedRanges, checked_device, default_workers, run_sharded
 from warp_ao.scene import InputError
@@ -82,7 +83,7 @@ the two agree (its reach is about 2.6 disk radii); an irregular one (a coarse me
 radii and more) is a poor disk well beyond 4 of its radii. Measured: RiggedFigure's mean error 0.0052 -> 0.0044,
 coarse tessellation 0.0035 -> 0.0031, the other scenes within 0.0001."""
 
-MAX_RESOLUTION = math.isqrt(occlusion_kernels.MAX_CELLS)
+MAX_RESOLUTION = math.isqrt(microbuffer_kernels.MAX_CELLS)
 """Largest microbuffer, cells per side: the kernels' fixed buffer of ``MAX_CELLS`` (24 x 24 cells over the unit
 disk, 484 inside it)."""
 
@@ -305,7 +306,7 @@ class DiskOcclusion:
             self._node_weight = wp.ones(node_count, dtype=wp.float32)
             self._node_weight_back = wp.ones(node_count, dtype=wp.float32)
             # Elements whose shadow can block light from their back side need that side's accessibility too.
-            back_sides = [int(occlusion_kernels.SIDE_BOTH), int(occlusion_kernels.SIDE_INVERTED)]
+            back_sides = [int(elements_kernels.SIDE_BOTH), int(elements_kernels.SIDE_INVERTED)]
             two_sided = np.nonzero(np.isin(side[h.vertex_node], back_sides))[0]
             self._two_sided_node = wp.array(h.vertex_node[two_sided], dtype=wp.int32)
             self._back_accessibility = wp.zeros(len(two_sided), dtype=wp.float32)
@@ -355,8 +356,21 @@ class DiskOcclusion:
             self._bent = wp.zeros(len(self.receivers), dtype=wp.vec3)
             self._winding = wp.zeros(len(self.receivers), dtype=wp.float32)
             self._walk_count = wp.zeros(len(self.receivers), dtype=wp.vec3i)
+        self._microbuffer_arrays = self._bundle_microbuffer_arrays()
+        self._microbuffer_settings = microbuffer_kernels.microbuffer_settings(
+            resolution=self.settings.resolution,
+            refine=self.settings.refine,
+            max_solid_angle=min(self.settings.max_solid_angle, 1.0e30),
+            near_field=self.settings.near_field,
+            near_field_other=self.settings.near_field_other,
+            near_reach=NEAR_REACH,
+            leaf_share=LEAF_MOMENT_SHARE,
+            ray_offset=self.ray_offset,
+            buried=BURIED_WINDING if self.settings.buried else None,
+            disk_cells=self._disk_cells,
+        )
         # Load (compile or fetch from the kernel cache) before threads race to do it.
-        for module in (elements_kernels, hierarchy_kernels, occlusion_kernels):
+        for module in (elements_kernels, hierarchy_kernels, microbuffer_kernels, occlusion_kernels):
             wp.load_module(module, device=device)
         self._pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
         # The microbuffer's receivers, one contiguous range per thread, re-cut every frame to equal measured times;
@@ -367,10 +381,54 @@ class DiskOcclusion:
         self._recorded_update: tuple[wp.array, list[wp.Launch]] | None = None  # (points, launches)
         self._recorded_refit: list[wp.Launch] | None = None
 
+    def _bundle_microbuffer_arrays(self) -> tuple:
+        """The microbuffer walk's arrays in its structs, bundled once: they hold the arrays themselves, which every
+        frame refills in place. Returns ``(nodes, surface, cells, outputs)``."""
+        k = microbuffer_kernels
+        nodes = k.fill_struct(
+            k.HierarchyArrays,
+            skip=self._node_skip,
+            position=self.node_position,
+            normal=self.node_normal,
+            area=self.node_area,
+            radius=self.node_radius,
+            flux=self.node_flux,
+            moment=self.node_moment,
+            quartic=self.node_quartic,
+            reach=self.node_reach,
+            near=self.node_near,
+            centroid_offset=self.node_centroid_offset,
+            spread=self.node_spread,
+            side=self._node_side,
+            part=self._node_part,
+            vertex=self._node_vertex,
+        )
+        surface = k.fill_struct(
+            k.SurfaceArrays,
+            vertex_node=self._vertex_node,
+            vertex_orientation=self._vertex_orientation,
+            vertex_winding=self._vertex_winding,
+            vertex_step=self._surface_step,
+            triangles=self._triangles,
+            vertex_triangle_start=self._tri_start,
+            vertex_triangles=self._tri_ids,
+        )
+        cells = k.fill_struct(
+            k.CellArrays,
+            weight=self._cell_weight,
+            inverse_weight=self._cell_inverse_weight,
+            point=self._cell_point,
+            sample_start=self._cell_sample_start,
+            sample=self._cell_sample,
+            cone=self._cell_cone,
+        )
+        outputs = k.receiver_outputs(self._accessibility, self._bent, self._walk_count, device=self.device)
+        return nodes, surface, cells, outputs
+
     def _node_sides(self) -> np.ndarray:
         """Shadow-casting side of every node (``SIDE_*``), decided per welded connected part."""
         h = self.hierarchy
-        k = occlusion_kernels
+        k = elements_kernels
         mode = self.settings.emitter_side
         if mode != "auto":
             value = {"back": k.SIDE_BACK, "front": k.SIDE_FRONT, "both": k.SIDE_BOTH}[mode]
@@ -519,51 +577,12 @@ class DiskOcclusion:
 
     def _microbuffer(self) -> None:
         def record(first: int, n: int):
-            return occlusion_kernels.microbuffer_pass(
+            return microbuffer_kernels.microbuffer_pass(
                 self._receiver_node,
-                self._node_skip,
-                self.node_position,
-                self.node_normal,
-                self.node_area,
-                self.node_radius,
-                self.node_flux,
-                self.node_moment,
-                self.node_quartic,
-                self.node_reach,
-                self.node_near,
-                self.node_centroid_offset,
-                self.node_spread,
-                self._node_side,
-                self._node_part,
-                self._node_vertex,
-                self._vertex_node,
-                self._vertex_orientation,
-                self._vertex_winding,
-                self._surface_step,
-                self._triangles,
-                self._tri_start,
-                self._tri_ids,
-                self._cell_weight,
-                self._cell_inverse_weight,
-                self._cell_point,
-                self._cell_sample_start,
-                self._cell_sample,
-                self._cell_cone,
-                self._accessibility,
-                self._bent,
-                resolution=self.settings.resolution,
-                refine=self.settings.refine,
-                max_solid_angle=min(self.settings.max_solid_angle, 1.0e30),
-                near_field=self.settings.near_field,
-                near_field_other=self.settings.near_field_other,
-                ray_offset=self.ray_offset,
-                near_reach=NEAR_REACH,
-                leaf_share=LEAF_MOMENT_SHARE,
-                buried=BURIED_WINDING if self.settings.buried else None,
-                disk_cells=self._disk_cells,
+                *self._microbuffer_arrays,
+                settings=self._microbuffer_settings,
                 receiver_start=first,
                 receiver_count=n,
-                walk_count=self._walk_count,
                 device=self.device,
                 record_cmd=True,
             )
@@ -588,7 +607,7 @@ class DiskOcclusion:
         def launch(first: int, n: int) -> None:
             # Every other argument stays the same from frame to frame (the arrays are refilled in place), so each
             # range's launches are packed on the first frame and replayed with the range's first receiver and count:
-            # packing 40 arguments costs about 60 us of Python.
+            # packing the arguments again would cost Python time every frame.
             slot = first_to_slot[first]
             aimed = self._recorded_microbuffer.get(slot)
             if aimed is None:

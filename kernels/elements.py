@@ -29,7 +29,7 @@ QUARTIC_ENTRIES = 15
 yyzz, xxyz, xyyz, xyzz. Nodes keep them in a [node_count, 15] float32 array beside their second moments (the walk
 reads them only for groups; a 15-wide vector in place of the second moment measured no faster); with the vector area
 and the second moment they give the area a surface projects in every direction
-(:func:`warp_ao.kernels.occlusion.node_projected_area`)."""
+(:func:`warp_ao.kernels.microbuffer.node_projected_area`)."""
 
 normal_quartic_t = wp.types.vector(length=QUARTIC_ENTRIES, dtype=wp.float32)
 """A fourth moment's entries (:data:`QUARTIC_ENTRIES`) as one vector, for sums within a kernel."""

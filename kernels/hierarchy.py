@@ -201,7 +201,7 @@ def refit_nodes(
             them an element below the group may be in the receiver's near field (``near_field`` disk radii,
             ``near_field_other`` for another part, or ``near_reach`` times the element's reach; the microbuffer walk
             opens a group so close), vec2, shape [node_count]; inner entries written.
-        near_field, near_field_other, near_reach: As in :func:`warp_ao.kernels.occlusion.microbuffer_pass`.
+        near_field, near_field_other, near_reach: As in :func:`warp_ao.kernels.microbuffer.microbuffer_pass`.
         device: Warp device.
         record_cmd: Pack the launches (one per level) without running them and return them, to be run in order.
 
@@ -303,7 +303,7 @@ def bury_emitters(
     Args:
         vertex_node: Leaf node of each vertex, int32, shape [vertex_count].
         winding: Winding number of the other closed parts at each vertex
-            (:func:`warp_ao.kernels.occlusion.burial_pass`), float32, shape [vertex_count].
+            (:func:`warp_ao.kernels.burial.burial_pass`), float32, shape [vertex_count].
         node_area: Element areas, float32, shape [node_count]; leaf entries scaled in place.
         node_flux: Element vector areas, vec3, shape [node_count]; leaf entries scaled in place.
         node_moment: Element second moments of the normals, ``normal_moment_t``, shape [node_count]; leaf entries

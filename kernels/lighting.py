@@ -18,7 +18,7 @@ projected area from their summed area vectors.
 
 import warp as wp
 
-from warp_ao.kernels.occlusion import clipped_triangle_form_factor
+from warp_ao.kernels.form_factors import clipped_triangle_form_factor
 from warp_ao.kernels.raytrace import concentric_disk, frame_tangent, wrap_unit
 
 wp.set_module_options({"enable_backward": False})

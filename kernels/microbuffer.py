@@ -129,8 +129,8 @@ class SurfaceArrays:
         vertex_orientation: +1 on closed outward parts, -1 on closed inward parts, 0 on open parts, float32,
             shape [vertex_count].
         vertex_winding: Winding number of the other closed parts at each vertex
-            (:func:`warp_ao.kernels.occlusion.burial_pass`), float32, shape [vertex_count].
-        vertex_step: Each vertex's step along the surface (:func:`warp_ao.kernels.occlusion.surface_steps`):
+            (:func:`warp_ao.kernels.burial.burial_pass`), float32, shape [vertex_count].
+        vertex_step: Each vertex's step along the surface (:func:`warp_ao.kernels.surface_steps.surface_steps`):
             near-field rays start at ``p + ray_offset * (n + step)``, vec3, shape [vertex_count].
         triangles: Vertex indices, three per triangle, int32, shape [3 * triangle_count].
         vertex_triangle_start: CSR row starts of each vertex's triangles, int32, shape [vertex_count + 1].
@@ -989,12 +989,12 @@ def microbuffer_pass(
 ):
     """Accessibility by rasterising occluders into a per-receiver hemisphere buffer (Christensen's microbuffer).
 
-    Each receiver walks the hierarchy as in :func:`warp_ao.kernels.occlusion.occlusion_pass`, but instead of summing
+    Each receiver walks the hierarchy as in :func:`warp_ao.kernels.shadow_sum.occlusion_pass`, but instead of summing
     shadow terms it marks the cells of a ``resolution x resolution`` grid over the unit disk of its tangent plane
     (Nusselt's analogue: equal areas there are equal shares of the cosine-weighted hemisphere) that each occluder
     covers. Overlapping occluders then shadow once, which is what removes Bunnell's double shadowing without extra
     passes. Near elements are rasterised as their exact triangles, through each cell's rays (one, or more in the
-    cells by the rim that span a wide range of elevations: :func:`warp_ao.kernels.occlusion.cell_samples`); a cell's
+    cells by the rim that span a wide range of elevations: :func:`warp_ao.microbuffer_cells.cell_samples`); a cell's
     rays that a triangle blocks stay blocked (a union), and far footprints cover the rest of the cell as they cover
     it, except the rays that only front faces of closed parts block: such a ray goes on to a back face, which far
     footprints may already stand for, so those rays and the footprints count as nested shares of the cell (the

@@ -7,9 +7,12 @@ import numpy as np
 import pytest
 import warp as wp
 
+from warp_ao import microbuffer_cells
+from warp_ao.hierarchy import burial_flags
+from warp_ao.kernels import burial as burial_kernels
 from warp_ao.kernels import elements as elements_kernels
+from warp_ao.kernels import form_factors as form_factor_kernels
 from warp_ao.kernels import microbuffer as microbuffer_kernels
-from warp_ao.kernels import occlusion as occlusion_kernels
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
 from warp_ao.scene import triangulate
 from warp_ao.scenes.failures import open_tube
@@ -24,7 +27,7 @@ def shadow_term_probe_kernel(
     out: wp.array(dtype=float),
 ):
     i = wp.tid()
-    out[i] = occlusion_kernels.shadow_term(shadow, r2[i], 1.0, 1.0, area[i])
+    out[i] = form_factor_kernels.shadow_term(shadow, r2[i], 1.0, 1.0, area[i])
 
 
 COAXIAL = [(0.1, 1.0), (0.5, 1.0), (1.0, 1.0), (2.0, 0.5), (3.0, 0.1), (0.01, 10.0)]
@@ -33,7 +36,7 @@ COAXIAL = [(0.1, 1.0), (0.5, 1.0), (1.0, 1.0), (2.0, 0.5), (3.0, 0.1), (0.01, 10
 @wp.kernel
 def triangle_form_factor_probe_kernel(corners: wp.array(dtype=wp.vec3), normal: wp.vec3, out: wp.array(dtype=float)):
     t = wp.tid()
-    out[t] = occlusion_kernels.clipped_triangle_form_factor(
+    out[t] = form_factor_kernels.clipped_triangle_form_factor(
         normal, corners[3 * t], corners[3 * t + 1], corners[3 * t + 2]
     )
 
@@ -132,7 +135,7 @@ def _probe(shadow, radius, height):
 @pytest.mark.parametrize(("radius", "height"), COAXIAL)
 def test_form_factor_matches_coaxial_disk(radius, height):
     """The cosine form factor of a facing coaxial disk is R^2 / (R^2 + h^2)."""
-    got = _probe(occlusion_kernels.SHADOW_FORM_FACTOR, np.array([radius]), np.array([height]))[0]
+    got = _probe(form_factor_kernels.SHADOW_FORM_FACTOR, np.array([radius]), np.array([height]))[0]
     expected = radius**2 / (radius**2 + height**2)
     np.testing.assert_allclose(got, expected, rtol=1e-5, err_msg=f"R={radius}, h={height}")
 
@@ -140,7 +143,7 @@ def test_form_factor_matches_coaxial_disk(radius, height):
 @pytest.mark.parametrize(("radius", "height"), COAXIAL)
 def test_listing_14_1_is_solid_angle_fraction(radius, height):
     """Listing 14-1's first factor on axis is 1 - cos(alpha), the disk's solid angle over 2 pi."""
-    got = _probe(occlusion_kernels.SHADOW_LISTING_14_1, np.array([radius]), np.array([height]))[0]
+    got = _probe(form_factor_kernels.SHADOW_LISTING_14_1, np.array([radius]), np.array([height]))[0]
     expected = 1.0 - height / math.hypot(radius, height)
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-7, err_msg=f"R={radius}, h={height}")
 
@@ -932,9 +935,9 @@ def microbuffer_reference(points, triangles, *, resolution, ray_offset, elevatio
     for k in range(3):
         np.add.at(normal_sum, tri[:, k], cross)
     normal = normal_sum / np.linalg.norm(normal_sum, axis=1, keepdims=True)
-    weight, _ = occlusion_kernels.cell_table(resolution)
+    weight, _ = microbuffer_cells.cell_table(resolution)
     weight = weight.astype(np.float64)
-    start, point = occlusion_kernels.cell_samples(resolution, elevation_step)
+    start, point = microbuffer_cells.cell_samples(resolution, elevation_step)
     ray_cell = np.repeat(np.arange(len(weight)), np.diff(start))
     ray_weight = weight[ray_cell] / np.diff(start)[ray_cell]
     a, e1, e2 = p[tri[:, 0]], p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]
@@ -1032,11 +1035,11 @@ def test_cell_samples_cover_their_cells():
     """Near-field rays: unit directions inside their own cell's part of the disk; split by elevation alone
     (``min_rays=1``), more of them only by the rim."""
     resolution = 16
-    weight, point = occlusion_kernels.cell_table(resolution)
-    start, rays = occlusion_kernels.cell_samples(resolution, math.inf)
+    weight, point = microbuffer_cells.cell_table(resolution)
+    start, rays = microbuffer_cells.cell_samples(resolution, math.inf)
     np.testing.assert_array_equal(np.diff(start), (weight > 0).astype(int))
     np.testing.assert_allclose(rays, point[weight > 0], atol=1e-7)
-    start, rays = occlusion_kernels.cell_samples(resolution, 0.2, min_rays=1)
+    start, rays = microbuffer_cells.cell_samples(resolution, 0.2, min_rays=1)
     counts = np.diff(start)
     h = 2.0 / resolution
     np.testing.assert_allclose(np.linalg.norm(rays, axis=1), 1.0, atol=1e-6)
@@ -1057,9 +1060,9 @@ def test_cells_hold_their_fewest_rays_in_rook_order():
     than the last), each band's at its own strip across the cell: in every cell wholly inside the disk they spread
     over at least 0.45 of its width across the radius, where rays split by elevation alone lie within 0.25 of it."""
     resolution = 16
-    weight, point = occlusion_kernels.cell_table(resolution)
+    weight, point = microbuffer_cells.cell_table(resolution)
     h = 2.0 / resolution
-    fewest = occlusion_kernels.MIN_CELL_RAYS
+    fewest = microbuffer_cells.MIN_CELL_RAYS
     whole = np.flatnonzero(weight >= 0.999 * weight.max())
 
     def spans(start, rays):
@@ -1071,14 +1074,14 @@ def test_cells_hold_their_fewest_rays_in_rook_order():
             out.append(np.ptp(mine[:, :2] @ across) / h)
         return np.array(out)
 
-    start, rays = occlusion_kernels.cell_samples(resolution, 0.1)
+    start, rays = microbuffer_cells.cell_samples(resolution, 0.1)
     counts = np.diff(start)
     assert counts[weight > 0].min() == fewest and counts.max() == fewest, "at 0.1 every cell has the fewest"
     for cell in np.flatnonzero(weight > 0):
         assert np.all(np.diff(rays[start[cell] : start[cell + 1], 2]) < 0), f"cell {cell}: one ray per band"
     assert spans(start, rays).min() > 0.45
-    assert spans(*occlusion_kernels.cell_samples(resolution, 0.05, min_rays=1)).max() < 0.25
-    start_fine, _ = occlusion_kernels.cell_samples(resolution, 0.05)
+    assert spans(*microbuffer_cells.cell_samples(resolution, 0.05, min_rays=1)).max() < 0.25
+    start_fine, _ = microbuffer_cells.cell_samples(resolution, 0.05)
     assert np.diff(start_fine).max() > fewest, "finer steps still split the rim cells further"
 
 
@@ -1092,7 +1095,7 @@ def test_rook_columns_spread_their_points_most():
     """Each table entry is a permutation whose least distance between two of its points (row, column) is the
     largest any permutation of that size reaches (every permutation tried)."""
     least = _least_rook_distance
-    for n, columns in occlusion_kernels.ROOK_COLUMNS.items():
+    for n, columns in microbuffer_cells.ROOK_COLUMNS.items():
         assert sorted(columns) == list(range(n))
         assert least(columns) >= max(least(p) for p in itertools.permutations(range(n))) - 1e-12, n
 
@@ -1102,18 +1105,18 @@ def test_rook_columns_beyond_the_table_stride_coprime():
     n: a rook placement whose nearest two points are at least a knight's move apart (sqrt 5), and at least 0.79 of the
     best any permutation reaches where trying them all is cheap (n = 7: 2.24 against 2.83; 8: the best, 2.83)."""
     least = _least_rook_distance
-    for n in range(max(occlusion_kernels.ROOK_COLUMNS) + 1, occlusion_kernels.MAX_CELL_SAMPLES + 1):
-        columns = occlusion_kernels._rook_columns(n)
+    for n in range(max(microbuffer_cells.ROOK_COLUMNS) + 1, microbuffer_kernels.MAX_CELL_SAMPLES + 1):
+        columns = microbuffer_cells._rook_columns(n)
         assert sorted(columns) == list(range(n)), n
         assert least(columns) >= math.sqrt(5.0) - 1e-12, n
     for n in (7, 8):
         best = max(least(p) for p in itertools.permutations(range(n)))
-        assert least(occlusion_kernels._rook_columns(n)) >= 0.79 * best, n
+        assert least(microbuffer_cells._rook_columns(n)) >= 0.79 * best, n
     # A floor of 8 rays takes them: every cell of the buffer then holds 8, one per band.
-    start, rays = occlusion_kernels.cell_samples(16, 0.1, min_rays=8)
-    weight, _ = occlusion_kernels.cell_table(16)
+    start, rays = microbuffer_cells.cell_samples(16, 0.1, min_rays=8)
+    weight, _ = microbuffer_cells.cell_table(16)
     counts = np.diff(start)
-    assert counts[weight > 0].min() == 8 and counts.max() <= occlusion_kernels.MAX_CELL_SAMPLES
+    assert counts[weight > 0].min() == 8 and counts.max() <= microbuffer_kernels.MAX_CELL_SAMPLES
 
 
 def _sheet_over_receiver(edge, height=1.0):
@@ -1151,11 +1154,11 @@ def test_fine_elevation_steps_give_finite_rays(resolution, elevation_step):
     """Rim cells with only a few supersamples inside the disk get at most that many rays: every ray a finite unit
     direction above the horizon inside its cell, every cone finite (empty shares once gave 48 NaN rays at 16 x 16
     and steps of 0.01 or less, rays no triangle could block)."""
-    start, rays = occlusion_kernels.cell_samples(resolution, elevation_step)
-    cones = occlusion_kernels.cell_cones(resolution, elevation_step)
+    start, rays = microbuffer_cells.cell_samples(resolution, elevation_step)
+    cones = microbuffer_cells.cell_cones(resolution, elevation_step)
     assert np.isfinite(rays).all() and np.isfinite(cones[np.diff(start) > 0]).all()
     np.testing.assert_allclose(np.linalg.norm(rays, axis=1), 1.0, atol=1e-6)
-    assert (rays[:, 2] >= 0.0).all() and np.diff(start).max() <= occlusion_kernels.MAX_CELL_SAMPLES
+    assert (rays[:, 2] >= 0.0).all() and np.diff(start).max() <= microbuffer_kernels.MAX_CELL_SAMPLES
     h = 2.0 / resolution
     cell = np.repeat(np.arange(resolution * resolution), np.diff(start))
     cy, cx = np.divmod(cell, resolution)
@@ -1168,8 +1171,8 @@ def test_cell_cones_classify_planes_as_their_rays_do(elevation_step):
     """A cell's cone holds all its rays, so a plane that leaves the cone on one side leaves every ray there: the
     kernel's shortcut agrees with the per-ray test for 2,000 random planes through the origin."""
     resolution = 16
-    start, rays = occlusion_kernels.cell_samples(resolution, elevation_step)
-    cones = occlusion_kernels.cell_cones(resolution, elevation_step)
+    start, rays = microbuffer_cells.cell_samples(resolution, elevation_step)
+    cones = microbuffer_cells.cell_cones(resolution, elevation_step)
     rng = np.random.default_rng(11)
     planes = rng.normal(size=(2000, 3))
     planes /= np.linalg.norm(planes, axis=1, keepdims=True)
@@ -1426,9 +1429,9 @@ def test_burial_flags_mark_whole_closed_parts():
     points, triangles, start = nested_spheres_over_plane()
     disk = DiskOcclusion(triangles, points, start)
     h = disk.hierarchy
-    flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, disk.vertex_orientation)
-    closed = (flags & int(occlusion_kernels.BURIAL_CLOSED)) != 0
-    whole = (flags & int(occlusion_kernels.BURIAL_WHOLE)) != 0
+    flags = burial_flags(h.node_skip, h.node_vertex, h.node_part, disk.vertex_orientation)
+    closed = (flags & int(burial_kernels.BURIAL_CLOSED)) != 0
+    whole = (flags & int(burial_kernels.BURIAL_WHOLE)) != 0
     leaves = h.node_vertex >= 0
     np.testing.assert_array_equal(closed[leaves], disk.vertex_orientation[h.node_vertex[leaves]] != 0)
     assert whole[0] and closed[0], "the root holds every part"

@@ -17,7 +17,7 @@ Needs Linux ``perf``, ``objdump`` and ``addr2line`` (binutils).
 
     python tools/profile_lines.py                                   # the demo, occlusion, 10 s
     python tools/profile_lines.py --input ../shared/assets/characters/CesiumMan.usdz --top 30
-    python tools/profile_lines.py --stage update --kernels occlusion --seconds 20
+    python tools/profile_lines.py --stage update --kernels burial --seconds 20
 """
 
 from __future__ import annotations
@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--input", type=Path, help="USD file to profile (default: the generated demo)")
     parser.add_argument("--stage", choices=("occlusion", "update"), default="occlusion", help="what to loop over")
     parser.add_argument(
-        "--kernels", default="microbuffer", help="module of kernels/ whose lines to map (microbuffer, occlusion, ...)"
+        "--kernels", default="microbuffer", help="module of kernels/ whose lines to map (microbuffer, burial, ...)"
     )
     parser.add_argument("--seconds", type=float, default=10.0, help="how long to loop under perf")
     parser.add_argument("--top", type=int, default=25, help="source lines to list")

@@ -242,9 +242,9 @@ def load_kernels(method: str, *, device: str = "cpu", lighting: bool = False) ->
     processes find them in the kernel cache."""
     import warp as wp
 
-    from warp_ao.kernels import elements, hierarchy, microbuffer, occlusion, skinning
+    from warp_ao.kernels import burial, elements, hierarchy, microbuffer, shadow_sum, skinning, surface_steps
 
-    modules = [skinning, elements, hierarchy, microbuffer, occlusion]
+    modules = [skinning, elements, surface_steps, hierarchy, burial, microbuffer, shadow_sum]
     if method == "raytrace" or lighting:
         from warp_ao.kernels import raytrace
 

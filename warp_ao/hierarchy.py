@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from warp_ao.kernels import burial as burial_kernels
+
 
 @dataclass
 class Hierarchy:
@@ -162,3 +164,34 @@ def build_hierarchy(
         last = leaf_part[prev_leaf[node_skip[inner] - 1]]
         node_part[inner] = np.where(first == last, first, -1)
     return Hierarchy(node_skip, vertex_node, node_vertex_arr, levels, node_part)
+
+
+def burial_flags(
+    node_skip: np.ndarray, node_vertex: np.ndarray, node_part: np.ndarray, vertex_orientation
+) -> np.ndarray:
+    """``BURIAL_CLOSED | BURIAL_WHOLE`` flags of every node of a threaded hierarchy (see
+    :func:`warp_ao.kernels.burial.burial_pass`).
+
+    Args:
+        node_skip: Preorder skip index per node, shape [node_count].
+        node_vertex: Vertex of each leaf, -1 for groups, shape [node_count].
+        node_part: Part of every element below each node, -1 for several parts, shape [node_count].
+        vertex_orientation: +1 / -1 on closed parts, 0 on open ones, shape [vertex_count].
+
+    Returns:
+        Int32 flags, shape [node_count].
+    """
+    node_skip = np.asarray(node_skip, dtype=np.int64)
+    node_vertex = np.asarray(node_vertex, dtype=np.int64)
+    node_part = np.asarray(node_part, dtype=np.int64)
+    nodes = np.arange(len(node_skip))
+    leaf = node_vertex >= 0
+    closed_leaf = leaf & (np.asarray(vertex_orientation)[np.maximum(node_vertex, 0)] != 0)
+    leaves_below = np.concatenate([[0], np.cumsum(leaf)])
+    closed_below = np.concatenate([[0], np.cumsum(closed_leaf)])
+    part_leaves = np.bincount(node_part[leaf], minlength=int(node_part.max(initial=0)) + 1)
+    count = leaves_below[node_skip] - leaves_below[nodes]
+    whole = (node_part < 0) | (count == part_leaves[np.maximum(node_part, 0)])
+    flags = np.where(closed_below[node_skip] > closed_below[nodes], int(burial_kernels.BURIAL_CLOSED), 0)
+    flags |= np.where(whole, int(burial_kernels.BURIAL_WHOLE), 0)
+    return flags.astype(np.int32)

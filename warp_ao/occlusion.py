@@ -27,20 +27,24 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from warp_ao.hierarchy import build_hierarchy
+from warp_ao.hierarchy import build_hierarchy, burial_flags
+from warp_ao.kernels import burial as burial_kernels
 from warp_ao.kernels import elements as elements_kernels
+from warp_ao.kernels import form_factors as form_factor_kernels
 from warp_ao.kernels import hierarchy as hierarchy_kernels
 from warp_ao.kernels import microbuffer as microbuffer_kernels
-from warp_ao.kernels import occlusion as occlusion_kernels
+from warp_ao.kernels import shadow_sum as shadow_sum_kernels
+from warp_ao.kernels import surface_steps as surface_steps_kernels
+from warp_ao.microbuffer_cells import cell_cones, cell_samples, cell_table
 from warp_ao.parallel import BalancedRanges, checked_device, default_workers, run_sharded
 from warp_ao.scene import InputError
 from warp_ao.topology import surface_parts
 
 SHADOW_TERMS = {
-    "form-factor": occlusion_kernels.SHADOW_FORM_FACTOR,
-    "listing-14-1": occlusion_kernels.SHADOW_LISTING_14_1,
+    "form-factor": form_factor_kernels.SHADOW_FORM_FACTOR,
+    "listing-14-1": form_factor_kernels.SHADOW_LISTING_14_1,
 }
-"""Selectable shadow terms (see :mod:`warp_ao.kernels.occlusion`)."""
+"""Selectable shadow terms (see :mod:`warp_ao.kernels.form_factors`)."""
 
 BURIED_WINDING = (0.3, 0.6)
 """Winding numbers of other closed parts over which a receiver fades from open to buried."""
@@ -55,7 +59,7 @@ to 1e-4 against (3, 4), and the shells' burial pass takes half the time (12 agai
 
 SELF_BURIAL_GATE = 0.5
 """Receivers whose walk finds less open than this are tested for lying inside their own part (see
-:func:`warp_ao.kernels.occlusion.self_burial_pass`): inside a fold the walk leaves at most 0.19 open on the scenes
+:func:`warp_ao.kernels.burial.self_burial_pass`): inside a fold the walk leaves at most 0.19 open on the scenes
 measured (0.40 once). From 4 (CesiumMan) to 30 (the demo) per cent of receivers take the walk."""
 
 COMBINES = ("last", "blend", "weighted-min")
@@ -72,7 +76,7 @@ direction: a stack of boxes' crease vertices read 0.633 against 0.666 at the fra
 Measured at ``near_field_other`` 7 (mean error over every frame / own temporal RMS): pass oscillation 0.00609 /
 0.00267 with the isotropic quarter, 0.00589 / 0.00253 at 0.5 and 0.00590 / 0.00250 at 0.66; CesiumMan 0.00192,
 0.00200 and 0.00213; near contact 0.00224, 0.00236 and 0.00244. (Groups take the fourth-order expansion of
-:func:`warp_ao.kernels.occlusion.node_projected_area` instead; on the elements as well it raised the worst frame's
+:func:`warp_ao.kernels.microbuffer.node_projected_area` instead; on the elements as well it raised the worst frame's
 mean error of CesiumMan from 0.0022 to 0.0024 and of RiggedFigure from 0.0029 to 0.0030, the others within
 0.0003.)"""
 
@@ -137,7 +141,7 @@ class DiskSettings:
             frame on those scenes and the shells, and about 1.0x on a character of one part.
         elevation_step: Microbuffer near field: a cell whose directions span more than this in sine of elevation
             (towards the rim; the outermost reach from the horizon to 0.44 at 24 x 24) gets one ray per step of its
-            span, and every cell at least :data:`warp_ao.kernels.occlusion.MIN_CELL_RAYS` (6) at distinct heights and
+            span, and every cell at least :data:`warp_ao.microbuffer_cells.MIN_CELL_RAYS` (6) at distinct heights and
             azimuths, instead of one ray through its centroid, which misses occluders near the horizon and flips
             the whole cell when an edge crosses it; ``math.inf`` gives every cell one ray.
         combine: ``visibility="sum"``: how the last two passes make the result: ``"last"`` (the last pass), ``"blend"``
@@ -278,20 +282,18 @@ class DiskOcclusion:
             self.node_flux = wp.zeros(node_count, dtype=wp.vec3)
             self.node_moment = wp.zeros(node_count, dtype=elements_kernels.normal_moment_t)
             self.node_quartic = wp.zeros((node_count, elements_kernels.QUARTIC_ENTRIES), dtype=wp.float32)
-            cell_weight, cell_point = occlusion_kernels.cell_table(self.settings.resolution)
+            cell_weight, cell_point = cell_table(self.settings.resolution)
             self._cell_weight = wp.array(cell_weight, dtype=wp.float32)
             inverse = np.zeros_like(cell_weight, dtype=np.float32)
             inside = cell_weight > 0.0
             inverse[inside] = 1.0 / (np.pi * cell_weight[inside].astype(np.float32))
             self._cell_inverse_weight = wp.array(inverse, dtype=wp.float32)
             self._cell_point = wp.array(cell_point, dtype=wp.vec3)
-            sample_start, sample_point = occlusion_kernels.cell_samples(
-                self.settings.resolution, self.settings.elevation_step
-            )
+            sample_start, sample_point = cell_samples(self.settings.resolution, self.settings.elevation_step)
             self._cell_sample_start = wp.array(sample_start, dtype=wp.int32)
             self._cell_sample = wp.array(sample_point, dtype=wp.vec3)
             self._cell_cone = wp.array(
-                occlusion_kernels.cell_cones(self.settings.resolution, self.settings.elevation_step), dtype=wp.vec4
+                cell_cones(self.settings.resolution, self.settings.elevation_step), dtype=wp.vec4
             )
             self._disk_cells = int(np.count_nonzero(cell_weight > 0.0))
             self.node_position = wp.zeros(node_count, dtype=wp.vec3)
@@ -325,10 +327,10 @@ class DiskOcclusion:
             self._vertex_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
             self._surface_step = wp.zeros(self.vertex_count, dtype=wp.vec3)
             if closed:
-                flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
+                flags = burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
                 self._node_burial_flags = wp.array(flags, dtype=wp.int32)
                 # The burial walks' arrays, bundled once: the struct holds the arrays, so each frame's refit shows.
-                self._burial_tree = occlusion_kernels.burial_tree(
+                self._burial_tree = burial_kernels.burial_tree(
                     node_skip=self._node_skip,
                     node_position=self.node_position,
                     node_normal=self.node_normal,
@@ -370,7 +372,14 @@ class DiskOcclusion:
             disk_cells=self._disk_cells,
         )
         # Load (compile or fetch from the kernel cache) before threads race to do it.
-        for module in (elements_kernels, hierarchy_kernels, microbuffer_kernels, occlusion_kernels):
+        for module in (
+            elements_kernels,
+            surface_steps_kernels,
+            hierarchy_kernels,
+            burial_kernels,
+            microbuffer_kernels,
+            shadow_sum_kernels,
+        ):
             wp.load_module(module, device=device)
         self._pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
         # The microbuffer's receivers, one contiguous range per thread, re-cut every frame to equal measured times;
@@ -502,7 +511,7 @@ class DiskOcclusion:
             device=self.device,
             record_cmd=True,
         )
-        steps = occlusion_kernels.surface_steps(
+        steps = surface_steps_kernels.surface_steps(
             self._vertex_node,
             self.node_position,
             self.node_normal,
@@ -549,7 +558,7 @@ class DiskOcclusion:
         """Winding numbers of the other closed parts at every vertex; buried elements stop emitting."""
 
         def launch(first: int, n: int) -> None:
-            occlusion_kernels.burial_pass(
+            burial_kernels.burial_pass(
                 self._burial_tree,
                 self._vertex_winding,
                 refine=BURIAL_REFINE,
@@ -588,7 +597,7 @@ class DiskOcclusion:
             )
 
         def record_self_burial(first: int, n: int):
-            return occlusion_kernels.self_burial_pass(
+            return burial_kernels.self_burial_pass(
                 self._receiver_node,
                 self._burial_tree,
                 self._vertex_winding,
@@ -634,7 +643,7 @@ class DiskOcclusion:
         shadow = int(SHADOW_TERMS[self.settings.shadow_term])
 
         def launch(first: int, n: int) -> None:
-            occlusion_kernels.occlusion_pass(
+            shadow_sum_kernels.occlusion_pass(
                 receiver_node,
                 self._node_skip,
                 self.node_position,
@@ -707,7 +716,7 @@ class DiskOcclusion:
             ):
                 if receivers.shape[0] == 0:
                     continue
-                occlusion_kernels.scatter_weights(receivers, values, target, device=self.device)
+                shadow_sum_kernels.scatter_weights(receivers, values, target, device=self.device)
                 hierarchy_kernels.refit_weights(
                     self._levels, self._node_skip, self.node_area, target, device=self.device
                 )
@@ -727,7 +736,7 @@ class DiskOcclusion:
     def surface_steps(self) -> np.ndarray:
         """This frame's step along the surface of every vertex, which ray origins take as well as ``ray_offset``
         along the normal (the near field's and a ray tracer's alike; see
-        :func:`warp_ao.kernels.occlusion.surface_steps`).
+        :func:`warp_ao.kernels.surface_steps.surface_steps`).
 
         Returns:
             Unit directions perpendicular to the element normals (0 where a vertex has no triangle), float32,

@@ -14,7 +14,6 @@ The vertex-to-triangle adjacency is a CSR table built once from the topology, so
 gather over its own triangles: no atomics, and the same sum order on every device.
 """
 
-import numpy as np
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -222,27 +221,6 @@ def compute_elements_kernel(
         node_quartic[node, k] = normal_quartic[k]
 
 
-def vertex_triangle_table(triangles: np.ndarray, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
-    """CSR table of the triangles adjacent to each vertex.
-
-    Args:
-        triangles: Triangle vertex indices, shape [triangle_count, 3].
-        vertex_count: Number of vertices (unreferenced vertices get empty rows).
-
-    Returns:
-        ``(start, triangle_ids)``: int32 arrays of shape [vertex_count + 1] and [3 * triangle_count]; the triangles
-        of vertex ``v`` are ``triangle_ids[start[v]:start[v + 1]]``. A triangle that names a vertex twice is listed
-        once per corner, which is harmless: degenerate triangles have zero area.
-    """
-    flat = np.asarray(triangles, dtype=np.int64).reshape(-1)
-    tri_ids = np.repeat(np.arange(len(flat) // 3, dtype=np.int64), 3)
-    order = np.argsort(flat, kind="stable")
-    counts = np.bincount(flat, minlength=vertex_count)
-    start = np.zeros(vertex_count + 1, dtype=np.int32)
-    np.cumsum(counts, out=start[1:])
-    return start, tri_ids[order].astype(np.int32)
-
-
 def compute_elements(
     points: wp.array,
     triangles: wp.array,
@@ -270,7 +248,8 @@ def compute_elements(
     Args:
         points: World-space vertex positions, vec3, shape [vertex_count].
         triangles: Flattened triangle vertex indices, int32, shape [3 * triangle_count].
-        vertex_triangle_start: CSR row starts from :func:`vertex_triangle_table`, shape [vertex_count + 1].
+        vertex_triangle_start: CSR row starts from :func:`warp_ao.adjacency.vertex_triangle_table`,
+            shape [vertex_count + 1].
         vertex_triangles: CSR triangle ids, shape [3 * triangle_count].
         vertex_node: Leaf node index of each vertex, int32, shape [vertex_count].
         vertex_orientation: +1 on closed outward parts, -1 on closed inward parts, 0 on open parts, float32,

@@ -14,7 +14,8 @@ import pytest
 import warp as wp
 from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
 
-from warp_ao.kernels import skinning
+from warp_ao import skinning
+from warp_ao.kernels import skinning as skinning_kernels
 from warp_ao.scene import BlendShapes, InputError
 from warp_ao.usd.skel import SkelReader, read_joint_influences, read_skin_bindings
 
@@ -245,7 +246,7 @@ def test_transform_points_and_reused_output():
     m[:3, :3] = _random_rotation(rng) * 1.5
     m[3, :3] = [4.0, 5.0, -6.0]
     out = wp.empty(100, dtype=wp.vec3)
-    result = skinning.transform_points(wp.array(points, dtype=wp.vec3), m, out=out)
+    result = skinning_kernels.transform_points(wp.array(points, dtype=wp.vec3), m, out=out)
     assert result is out
     _assert_world_close(out.numpy(), _apply(points, m), _size(points), "transform_points")
 
@@ -262,7 +263,7 @@ def test_transform_mesh_points_gives_each_mesh_its_own_matrix():
     mesh = np.repeat(np.arange(3), counts).astype(np.int32)
     target = np.arange(len(points))[::-1].astype(np.int32)
     out = wp.zeros(len(points), dtype=wp.vec3)
-    skinning.transform_mesh_points(
+    skinning_kernels.transform_mesh_points(
         wp.array(points, dtype=wp.vec3), wp.array(mesh, dtype=wp.int32), wp.array(target, dtype=wp.int32), matrices,
         out=out,
     )  # fmt: skip

@@ -12,6 +12,7 @@ import warp as wp
 from warp_ao.kernels import skinning as skinning_kernels
 from warp_ao.parallel import checked_device
 from warp_ao.scene import FramePose, InputError, Scene
+from warp_ao.skinning import SkinningData
 
 
 class SceneGeometry:
@@ -50,12 +51,12 @@ class SceneGeometry:
             self.points = wp.zeros(self.vertex_count, dtype=wp.vec3)
             # PointInstancer copies of a skinned prototype share its binding: one upload of its influences serves
             # them all (each skin() call fills its own slice of the points).
-            shared: dict[tuple[int, int], skinning_kernels.SkinningData] = {}
+            shared: dict[tuple[int, int], SkinningData] = {}
             self._skinning = []
             for m in scene.meshes:
                 key = (id(m.skin), id(m.rest_points))
                 if m.skin is not None and key not in shared:
-                    shared[key] = skinning_kernels.SkinningData.from_binding(m.rest_points, m.skin, device=device)
+                    shared[key] = SkinningData.from_binding(m.rest_points, m.skin, device=device)
                 self._skinning.append(shared[key] if m.skin is not None else None)
         # Rigid and time-sampled meshes (no skinning) move by one launch for all of them: a PointInstancer's
         # thousands of instances cost one launch, not one each. The first frame places them all; later frames only

@@ -23,7 +23,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import warp as wp
 
-from warp_ao.kernels import elements as elements_kernels
+from warp_ao.adjacency import vertex_triangle_table
 from warp_ao.kernels import lighting as lighting_kernels
 from warp_ao.kernels import pathtrace as pathtrace_kernels
 from warp_ao.lights import (  # noqa: F401 (re-exported: the lighting API in one module)
@@ -155,7 +155,7 @@ class LightingSolver:
         self.receivers = np.asarray(disk.receivers, dtype=np.int64)
         self._own_tracer = tracer is None
         self.tracer = tracer
-        tri_start, tri_ids = elements_kernels.vertex_triangle_table(self.triangles, n)
+        tri_start, tri_ids = vertex_triangle_table(self.triangles, n)
         with wp.ScopedDevice(device):
             self._albedo = wp.array(_albedo_array(albedo, n, self.settings), dtype=wp.vec3)
             self._ones = wp.array(np.ones((n, 3), dtype=np.float32), dtype=wp.vec3)

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from warp_ao.adjacency import vertex_triangle_table
 from warp_ao.hierarchy import build_hierarchy, burial_flags
 from warp_ao.kernels import burial as burial_kernels
 from warp_ao.kernels import elements as elements_kernels
@@ -257,7 +258,7 @@ class DiskOcclusion:
                 leaf_size=self.settings.leaf_size,
                 branching=self.settings.branching,
             )
-            tri_start, tri_ids = elements_kernels.vertex_triangle_table(tris, self.vertex_count)
+            tri_start, tri_ids = vertex_triangle_table(tris, self.vertex_count)
             # Near-field rays start this far above the surface (the ray tracer's default for the same scene); the
             # baker's ray-traced methods take it too, so that both start from the same points every frame.
             extent = np.ptp(rest, axis=0) if len(rest) else np.zeros(3)

@@ -24,7 +24,7 @@ def near_field_squared(radius: float, reach: float, near_squared: float, near_re
 
 def near_field_squares(near_field: float, near_field_other: float | None, near_reach: float) -> list[float]:
     """The squared near fields the kernels compare squared distances with: the receiver's own part's and other
-    parts' (never less than its own; default the same) in disk radii, and the one in reaches. The walk and the near
+    parts' (never less than its own; None is the same) in disk radii, and the one in reaches. The walk and the near
     radii that guarantee it must use the same three."""
     near_other = near_field if near_field_other is None else max(near_field, near_field_other)
     return [float(min(x * x, 3.0e38)) for x in (near_field, near_other, near_reach)]
@@ -166,8 +166,8 @@ def refit_nodes(
     node_near,
     *,
     near_field: float,
-    near_field_other: float | None = None,
-    near_reach: float = 1.0,
+    near_field_other: float | None,
+    near_reach: float,
     device="cpu",
     record_cmd: bool = False,
 ):
@@ -201,7 +201,7 @@ def refit_nodes(
             them an element below the group may be in the receiver's near field (``near_field`` disk radii,
             ``near_field_other`` for another part, or ``near_reach`` times the element's reach; the microbuffer walk
             opens a group so close), vec2, shape [node_count]; inner entries written.
-        near_field, near_field_other, near_reach: As in :func:`warp_ao.kernels.microbuffer.microbuffer_pass`.
+        near_field, near_field_other, near_reach: As in :func:`warp_ao.kernels.microbuffer.microbuffer_settings`.
         device: Warp device.
         record_cmd: Pack the launches (one per level) without running them and return them, to be run in order.
 

@@ -28,6 +28,7 @@ from warp_ao.kernels.elements import (
 )
 from warp_ao.kernels.hierarchy import near_field_squared, near_field_squares
 from warp_ao.kernels.raytrace import frame_tangent
+from warp_ao.kernels.tuning import FAR_SPREAD, FOOTPRINT_EDGE, NEST_SHARE, SPLAT_SIZE
 
 wp.set_module_options({"enable_backward": False})
 
@@ -37,40 +38,6 @@ _microbuffer_t = wp.types.vector(length=MAX_CELLS, dtype=wp.float32)
 _cell_mask_t = wp.types.vector(length=MAX_CELLS, dtype=wp.int32)
 MAX_CELL_SAMPLES = 16
 """Near-field rays per cell at most: one bit each of the cell's int32 mask of blocked rays."""
-
-SPLAT_SIZE = wp.constant(0.1)
-"""Footprints narrower than this (a disk of this diameter, in units of the buffer disk's radius; a cell's width up
-to 20 x 20 cells, the cell's width on coarser grids) are shared bilinearly among the four nearest cells instead of
-drawn as ellipses. A splat keeps its area exactly, and on a finer grid it is also the cheaper of the two: at 24 x 24
-splats only below one cell's width (0.083, with a soft edge of 0.1) took 5-10% more time a frame on one thread, for
-a mean error over every frame from 8% lower to 5% higher on the failure scenes (open surfaces 0.0048 against 0.0052,
-the demo 0.0044 against 0.0042, the shells 0.0036 against 0.0034)."""
-
-FOOTPRINT_EDGE = wp.constant(0.115)
-"""Narrowest soft edge of a far footprint (an ellipse's coverage ramps from 1 to 0 across it), in units of the
-buffer disk's radius; the cell's width on grids of 17 x 17 and coarser, where it is the anti-aliasing filter.
-Neighbouring elements' ellipses do not tile their surface, and the ramps, overlapping across the seams, fill the gaps
-the cap at 1 per cell would otherwise leave: with the splats of :data:`SPLAT_SIZE` at 24 x 24, the mean error over
-every frame of the open surfaces scene (sheets seen through their far footprints) is 0.0054, 0.0052 and 0.0050 at
-0.11, 0.115 and 0.12, and the shells' 0.0034, 0.0034 and 0.0035 (open surfaces 0.0062 at 0.1)."""
-
-FAR_SPREAD = wp.constant(0.05)
-"""Least spread, in cell widths, of where a cell's far footprints lie (see the final sum of
-:func:`microbuffer_pass_kernel`). In a cell that exact triangles block in part, the footprints' share on the blocked
-rays is read from rays weighted by a Gaussian about the footprints' centroid, of their variance plus this squared.
-Measured on every scene of ``tools/failures.py``: 0.05 lowers the worst-frame mean error by 2-12% against the
-independent rule (pass oscillation 0.0065 -> 0.0057, near contact 0.0024 -> 0.0022), 0.1 and 0.2 by less (0.0060,
-0.0059), as does adding each footprint's own extent to the variance (0.0060)."""
-
-NEST_SHARE = wp.constant(0.25)
-"""Share of nesting in how different parts' far footprints combine in a cell (:func:`fold_layer`): the cover is
-``(1 - NEST_SHARE)`` times that of independent occluders plus ``NEST_SHARE`` times the larger of the two. Parts that
-stand on one ground all rise from the horizon, so near it the far ones hide behind the near ones, which independence
-counts again. Measured on every scene of ``tools/failures.py`` (worst-frame mean error, 0 / 0.25 / 0.35 / 0.5):
-props 0.0070 / 0.0064 / 0.0061 / 0.0057, the crowd 0.0063 / 0.0063 / 0.0069 / 0.0085, open surfaces 0.0046 /
-0.0047 / 0.0047 / 0.0048, pass oscillation 0.0057 / 0.0057 / 0.0057 / 0.0058, the others within 0.0001 (P95 at 0 /
-0.25: props 0.0230 / 0.0211, the crowd 0.0167 / 0.0165). Every part nested (1, the larger alone) left the scenes
-light when it was tried at earlier settings (open surfaces 0.0057 against 0.0052)."""
 
 
 @wp.struct
@@ -323,7 +290,8 @@ def in_near_field(
 @wp.func
 def fold_layer(union: float, layer: float):
     """Cover of a cell once a part's footprints (``layer``, summed) join those of the parts before it (``union``):
-    occluders of different parts in one cell are counted as independent, with :data:`NEST_SHARE` of them nested."""
+    occluders of different parts in one cell are counted as independent, with
+    :data:`warp_ao.kernels.tuning.NEST_SHARE` of them nested."""
     c = wp.min(layer, 1.0)
     return (1.0 - NEST_SHARE) * (1.0 - (1.0 - union) * (1.0 - c)) + NEST_SHARE * wp.max(union, c)
 

@@ -657,7 +657,7 @@ def test_near_radii_hold_every_near_element():
     """A group's near radius is at least the distance to each element below it plus that element's near field
     (disk radii, or 1.5 reaches): a receiver in an element's near field is within it, so the walk opens every group
     above the element and reaches it (the triangles the element draws for its corners depend on that)."""
-    from warp_ao.occlusion import NEAR_REACH
+    from warp_ao.kernels.tuning import NEAR_REACH
 
     points, triangles, start = small_scene()
     settings = DiskSettings(near_field=4.0, near_field_other=7.0)

@@ -11,14 +11,11 @@ import math
 import numpy as np
 
 from warp_ao.kernels.microbuffer import MAX_CELL_SAMPLES
+from warp_ao.kernels.tuning import CELL_SUPERSAMPLE, MIN_CELL_RAYS
 
 # Rook placements (one per row and per column) of n points with the largest least distance between two of them, for
 # each n up to 6 (found by trying every permutation; tests/test_occlusion.py checks them).
 ROOK_COLUMNS = {1: (0,), 2: (0, 1), 3: (0, 1, 2), 4: (1, 3, 0, 2), 5: (0, 2, 4, 1, 3), 6: (0, 2, 4, 1, 3, 5)}
-
-MIN_CELL_RAYS = 6
-"""Fewest near-field rays in a microbuffer cell (with a finite ``elevation_step``): a cell whose one ray an edge
-crosses flips all its share of the hemisphere at once, from one frame to the next."""
 
 
 def _split_bounds(count: int, parts: int) -> list[int]:
@@ -39,7 +36,7 @@ def _rook_columns(n: int) -> tuple[int, ...]:
 
 @functools.lru_cache(maxsize=16)
 def cell_samples(
-    resolution: int, elevation_step: float, *, supersample: int = 16, min_rays: int = MIN_CELL_RAYS
+    resolution: int, elevation_step: float, *, supersample: int = CELL_SUPERSAMPLE, min_rays: int = MIN_CELL_RAYS
 ) -> tuple[np.ndarray, np.ndarray]:
     """Near-field ray directions of every microbuffer cell.
 
@@ -161,7 +158,7 @@ def _cell_supersamples(resolution: int, supersample: int) -> tuple[np.ndarray, n
     return x, y, x * x + y * y < 1.0
 
 
-def cell_table(resolution: int, *, supersample: int = 16) -> tuple[np.ndarray, np.ndarray]:
+def cell_table(resolution: int, *, supersample: int = CELL_SUPERSAMPLE) -> tuple[np.ndarray, np.ndarray]:
     """Cells of a microbuffer: a ``resolution x resolution`` grid over [-1, 1]^2 clipped to the unit disk.
 
     Args:

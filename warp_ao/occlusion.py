@@ -36,6 +36,14 @@ from warp_ao.kernels import hierarchy as hierarchy_kernels
 from warp_ao.kernels import microbuffer as microbuffer_kernels
 from warp_ao.kernels import shadow_sum as shadow_sum_kernels
 from warp_ao.kernels import surface_steps as surface_steps_kernels
+from warp_ao.kernels.tuning import (
+    BURIAL_NEAR_FIELD,
+    BURIAL_REFINE,
+    BURIED_WINDING,
+    LEAF_MOMENT_SHARE,
+    NEAR_REACH,
+    SELF_BURIAL_GATE,
+)
 from warp_ao.microbuffer_cells import cell_cones, cell_samples, cell_table
 from warp_ao.parallel import BalancedRanges, checked_device, default_workers, run_sharded
 from warp_ao.scene import InputError
@@ -47,46 +55,11 @@ SHADOW_TERMS = {
 }
 """Selectable shadow terms (see :mod:`warp_ao.kernels.form_factors`)."""
 
-BURIED_WINDING = (0.3, 0.6)
-"""Winding numbers of other closed parts over which a receiver fades from open to buried."""
-
-BURIAL_REFINE = 2.0
-"""The burial walk accepts a group's dipole beyond this many bounding radii (the occlusion walk's ``refine`` is 3)."""
-
-BURIAL_NEAR_FIELD = 2.0
-"""The burial walk sums exact triangle solid angles within this many disk radii (the occlusion walk's 4). A
-winding number only has to fall on the right side of the fade: with (2, 2) the failure scenes' errors are unchanged
-to 1e-4 against (3, 4), and the shells' burial pass takes half the time (12 against 24 ms a frame)."""
-
-SELF_BURIAL_GATE = 0.5
-"""Receivers whose walk finds less open than this are tested for lying inside their own part (see
-:func:`warp_ao.kernels.burial.self_burial_pass`): inside a fold the walk leaves at most 0.19 open on the scenes
-measured (0.40 once). From 4 (CesiumMan) to 30 (the demo) per cent of receivers take the walk."""
-
 COMBINES = ("last", "blend", "weighted-min")
 """How the last two passes are combined into the result."""
 
 VISIBILITIES = ("microbuffer", "sum")
 """How occluders combine: rasterised into a hemisphere buffer, or Bunnell's summed shadow terms with passes."""
-
-LEAF_MOMENT_SHARE = 0.5
-"""Far footprints of elements: the share of the gap between an element's net projected area ``|flux . v|`` and its
-bound ``sqrt(area * v . moment . v)`` that its two sides add. Its triangles that fold over a crease show little along
-the crease and most across it, where the isotropic quarter of the folded area (before) drew them the same from every
-direction: a stack of boxes' crease vertices read 0.633 against 0.666 at the frame the boxes close in on each other.
-Measured at ``near_field_other`` 7 (mean error over every frame / own temporal RMS): pass oscillation 0.00609 /
-0.00267 with the isotropic quarter, 0.00589 / 0.00253 at 0.5 and 0.00590 / 0.00250 at 0.66; CesiumMan 0.00192,
-0.00200 and 0.00213; near contact 0.00224, 0.00236 and 0.00244. (Groups take the fourth-order expansion of
-:func:`warp_ao.kernels.microbuffer.node_projected_area` instead; on the elements as well it raised the worst frame's
-mean error of CesiumMan from 0.0022 to 0.0024 and of RiggedFigure from 0.0029 to 0.0030, the others within
-0.0003.)"""
-
-NEAR_REACH = 1.5
-"""Microbuffer near field: an element also rasterises its exact triangles for receivers within this many times its
-reach (the radius that covers its triangles), besides ``DiskSettings.near_field`` disk radii. On a compact element
-the two agree (its reach is about 2.6 disk radii); an irregular one (a coarse mesh's long triangles, up to 5 disk
-radii and more) is a poor disk well beyond 4 of its radii. Measured: RiggedFigure's mean error 0.0052 -> 0.0044,
-coarse tessellation 0.0035 -> 0.0031, the other scenes within 0.0001."""
 
 MAX_RESOLUTION = math.isqrt(microbuffer_kernels.MAX_CELLS)
 """Largest microbuffer, cells per side: the kernels' fixed buffer of ``MAX_CELLS`` (24 x 24 cells over the unit
@@ -98,51 +71,47 @@ EMITTER_SIDES = ("auto", "back", "front", "both")
 
 @dataclass(frozen=True)
 class DiskSettings:
-    """Settings of the disk method.
+    """Settings of the disk method: the options a user may change. The method's fixed tuning constants are in
+    :mod:`warp_ao.kernels.tuning`; the measurements behind both are in ``docs/history.md``.
 
     Attributes:
         visibility: One of :data:`VISIBILITIES`.
         resolution: Cells per side of the microbuffer (``visibility="microbuffer"``), 2 to :data:`MAX_RESOLUTION`.
-            24 (16 before) gives occluders that lie one behind another near the horizon cells of their own: a rim
-            cell of 16 x 16 spans the horizon to 29 degrees, and it sums their footprints where the nearest hides
-            the rest (seen from a finger, the far sides of the fingers beside it lie 2.7 deep, on average, in the
-            directions they block; the finger read 0.884 against 0.918). Mean error over every frame falls by 7-20%
-            on every scene of ``tools/failures.py`` (open surfaces 0.0057 -> 0.0052, pass oscillation 0.0095 ->
-            0.0075, the shells 0.0040 -> 0.0034), for 14-26% more time a frame on one thread.
+            Finer cells near the horizon give occluders that lie one behind another there cells of their own. A
+            coarse rim cell spans many degrees of elevation and sums their footprints where the nearest hides the
+            rest (seen from a finger, the fingers beside it). Cost grows with the cell count.
         passes: Occlusion passes of ``visibility="sum"``; pass k > 1 weights each emitter by its own accessibility
             from pass k - 1. The microbuffer needs one pass.
         shadow_term: ``"form-factor"`` or ``"listing-14-1"`` (``visibility="sum"``).
         refine: Descend into a group when closer than ``refine`` bounding radii; ``math.inf`` is brute force.
         max_solid_angle: Also descend into a group whose area over squared distance (about the solid angle it
-            subtends, steradians) exceeds this: an error-driven criterion; ``math.inf`` turns it off. 0.05 (0.1
-            before far elements took their own shapes) lowers the mean error by 15-19% on the demo and open
-            surfaces and brings the demo's and CesiumMan's own temporal RMS under the reference's noise, for 4-19%
-            more time a frame on one thread (27-43% on a crowd, whose receivers open distant figures out to 1.4
-            times farther: 0.1 suits a crowd that can spare their accuracy).
+            subtends, steradians) exceeds this: an error-driven criterion; ``math.inf`` turns it off. The default
+            brings the demo's and CesiumMan's own temporal noise under the reference's. A crowd, whose receivers
+            open distant figures much farther out, pays most for it: 0.1 suits a crowd that can spare accuracy.
         emitter_side: One of :data:`EMITTER_SIDES`. For the microbuffer it picks which side of a group counts for
             its projected area (a closed part is seen once, through its back-facing side).
         leaf_size: Elements per lowest group.
         branching: Children per inner node.
-        buried: Fade receivers inside other closed parts (winding number 0.3 to 0.6) to accessibility 0, which is
-            what every ray from there finds (with the sum it also stops them shadowing others twice; with the
-            microbuffer it closes the few per cent of gaps its far footprints leave in an enclosure, and a receiver
-            buried in full is not walked), and fade the emitted area of elements there to 0 (the enclosing surface
-            already shadows every ray from outside that would meet them). With the microbuffer a receiver inside its
-            own part (a fold) fades as well (:data:`SELF_BURIAL_GATE`); its element keeps emitting.
+        buried: Fade receivers inside other closed parts (winding numbers
+            :data:`warp_ao.kernels.tuning.BURIED_WINDING`) to accessibility 0, which is what every ray from there
+            finds. With the sum it also stops them shadowing others twice; with the microbuffer it closes the few per
+            cent of gaps its far footprints leave in an enclosure, and a receiver buried in full is not walked. The
+            emitted area of elements there fades to 0 as well: the enclosing surface already shadows every ray from
+            outside that would meet them. With the microbuffer a receiver inside its own part (a fold) fades too
+            (:data:`warp_ao.kernels.tuning.SELF_BURIAL_GATE`); its element keeps emitting.
         near_field: Elements closer than this many disk radii shadow with their exact triangles: rasterised through
             each cell's rays (microbuffer, see ``elevation_step``), or as horizon-clipped form factors (sum;
             Hoberock & Jia's near field). With the sum, 0 keeps disks everywhere; the microbuffer rasterises an
-            element's triangles within :data:`NEAR_REACH` times its reach whatever this is.
+            element's triangles within :data:`warp_ao.kernels.tuning.NEAR_REACH` times its reach whatever this is.
         near_field_other: Microbuffer: the near field for elements of other parts than the receiver's (never less
-            than ``near_field``). Far footprints of different parts in one cell can only be combined as independent
-            occluders, and parts that lie one behind another near the horizon (fingers beside fingers, a stack of
-            plates) or tile a cell side by side are neither: their exact triangles make a union of the cell's rays.
-            7 (4 before) brings the own temporal RMS of near contact and pass oscillation under the references'
-            noise (0.00274 -> 0.00204 and 0.00349 -> 0.00253, noise 0.00244 and 0.00272), for 1.2-1.4x the time a
-            frame on those scenes and the shells, and about 1.0x on a character of one part.
+            than ``near_field``). Far footprints of different parts in one cell can only be combined by a fixed rule,
+            and parts that lie one behind another near the horizon (fingers beside fingers, a stack of plates) or
+            tile a cell side by side follow neither rule exactly: their exact triangles make a union of the cell's
+            rays. The default brings the own temporal noise of the contact scenes under the references'; a
+            character of one part pays nothing for it.
         elevation_step: Microbuffer near field: a cell whose directions span more than this in sine of elevation
             (towards the rim; the outermost reach from the horizon to 0.44 at 24 x 24) gets one ray per step of its
-            span, and every cell at least :data:`warp_ao.microbuffer_cells.MIN_CELL_RAYS` (6) at distinct heights and
+            span, and every cell at least :data:`warp_ao.kernels.tuning.MIN_CELL_RAYS` at distinct heights and
             azimuths, instead of one ray through its centroid, which misses occluders near the horizon and flips
             the whole cell when an edge crosses it; ``math.inf`` gives every cell one ray.
         combine: ``visibility="sum"``: how the last two passes make the result: ``"last"`` (the last pass), ``"blend"``

@@ -14,7 +14,7 @@ from warp_ao.kernels import elements as elements_kernels
 from warp_ao.kernels import form_factors as form_factor_kernels
 from warp_ao.kernels import microbuffer as microbuffer_kernels
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
-from warp_ao.scene import triangulate
+from warp_ao.scene import InputError, triangulate
 from warp_ao.scenes.failures import open_tube
 from warp_ao.topology import open_vertex_mask, weld_vertices
 
@@ -1491,3 +1491,61 @@ def test_walk_counts_need_the_microbuffer():
     disk = DiskOcclusion(triangles, points, start, settings=DiskSettings(visibility="sum"))
     with pytest.raises(ValueError, match="microbuffer"):
         disk.walk_counts()
+
+
+# A tetrahedron: four vertices, four triangles.
+TETRA_POINTS = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+TETRA_TRIANGLES = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+
+BAD_DISK_INPUTS = [
+    ("flat points", {"rest_points": TETRA_POINTS.reshape(-1)}, r"rest_points must have shape \[vertex_count, 3\]"),
+    ("2-d points", {"rest_points": TETRA_POINTS[:, :2]}, r"rest_points must have shape \[vertex_count, 3\]"),
+    ("NaN point", {"rest_points": np.where(np.eye(4, 3) > 0, np.nan, TETRA_POINTS)}, "NaN or infinite"),
+    ("infinite point", {"rest_points": TETRA_POINTS + [[np.inf, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]}, "infinite"),
+    ("text points", {"rest_points": [["a", "b", "c"]]}, "rest_points must be numbers"),
+    (
+        "fractional index",
+        {"triangles": TETRA_TRIANGLES + np.array([[0.5, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]])},
+        "triangles must be whole numbers",
+    ),
+    ("bool indices", {"triangles": TETRA_TRIANGLES > 1}, "triangles must be whole numbers"),
+    ("index past the end", {"triangles": np.vstack([TETRA_TRIANGLES, [[1, 2, 4]]])}, r"triangles must lie in \[0, 4\)"),
+    ("negative index", {"triangles": np.vstack([TETRA_TRIANGLES, [[-1, 2, 3]]])}, r"triangles must lie in \[0, 4\)"),
+    ("quads", {"triangles": np.array([[0, 1, 2, 3]])}, r"triangles must have shape \[triangle_count, 3\]"),
+    ("mesh starts short", {"mesh_vertex_start": [0, 3]}, "mesh_vertex_start must rise from 0 to the vertex count 4"),
+    ("mesh starts falling", {"mesh_vertex_start": [0, 3, 2, 4]}, "mesh_vertex_start must rise"),
+    ("receiver past the end", {"receivers": [0, 4]}, r"receivers must lie in \[0, 4\)"),
+    ("no workers", {"workers": 0}, "workers must be a whole number of at least 1"),
+]
+
+
+@pytest.mark.parametrize(("case", "change", "message"), BAD_DISK_INPUTS, ids=[c[0] for c in BAD_DISK_INPUTS])
+def test_disk_occlusion_rejects_bad_arrays(case, change, message):
+    """Each bad array is a one-line InputError at the constructor, before any launch reads it."""
+    arguments = {"triangles": TETRA_TRIANGLES, "rest_points": TETRA_POINTS, "mesh_vertex_start": None} | change
+    with pytest.raises(InputError, match=message) as caught:
+        DiskOcclusion(
+            arguments.pop("triangles"), arguments.pop("rest_points"), arguments.pop("mesh_vertex_start"), **arguments
+        )
+    assert "\n" not in str(caught.value), case
+
+
+BAD_FRAME_POINTS = [
+    ("too few points", TETRA_POINTS[:3], "points must hold 4 points, one per vertex, got 3"),
+    ("too many points", np.vstack([TETRA_POINTS, TETRA_POINTS]), "points must hold 4 points, one per vertex, got 8"),
+    ("NaN point", np.where(np.eye(4, 3) > 0, np.nan, TETRA_POINTS), "NaN or infinite"),
+    ("short wp.array", wp.array(TETRA_POINTS[:3].astype(np.float32), dtype=wp.vec3), "wp.array of 4 wp.vec3"),
+    ("float wp.array", wp.array(TETRA_POINTS.reshape(-1).astype(np.float32)), "wp.array of 4 wp.vec3"),
+]
+
+
+@pytest.mark.parametrize(("case", "points", "message"), BAD_FRAME_POINTS, ids=[c[0] for c in BAD_FRAME_POINTS])
+def test_disk_occlusion_rejects_bad_frame_points(case, points, message):
+    """A frame's points of the wrong length, dtype or values are a one-line InputError, not an out-of-bounds read;
+    the instance then still computes a good frame (the tetrahedron's outside sees no occluder: accessibility 1)."""
+    disk = DiskOcclusion(TETRA_TRIANGLES, TETRA_POINTS, workers=1)
+    with pytest.raises(InputError, match=message) as caught:
+        disk.compute(points)
+    assert "\n" not in str(caught.value), case
+    accessibility, _ = disk.compute(TETRA_POINTS)
+    np.testing.assert_allclose(accessibility, 1.0, atol=1e-6, err_msg="a convex solid occludes none of itself")

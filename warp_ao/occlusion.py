@@ -69,6 +69,46 @@ EMITTER_SIDES = ("auto", "back", "front", "both")
 """Which side of an emitter casts shadows; ``auto`` is back for closed parts and both sides for open parts."""
 
 
+def _checked_points(points, name: str, count: int | None = None) -> np.ndarray:
+    """``points`` as float32 [n, 3], finite, and ``count`` of them when given.
+
+    Raises:
+        InputError: Another shape or length, or a NaN or infinite coordinate.
+    """
+    try:
+        array = np.asarray(points, dtype=np.float32)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"{name} must be numbers of shape [vertex_count, 3]: {error}") from None
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise InputError(f"{name} must have shape [vertex_count, 3], got {array.shape}")
+    if count is not None and len(array) != count:
+        raise InputError(f"{name} must hold {count} points, one per vertex, got {len(array)}")
+    if not np.isfinite(array).all():
+        raise InputError(f"{name} contain NaN or infinite coordinates")
+    return array
+
+
+def _checked_indices(values, name: str, bound: int, *, shape: str) -> np.ndarray:
+    """``values`` as int64, each a whole number in [0, bound).
+
+    Raises:
+        InputError: Values that are not whole numbers, or that lie outside [0, bound).
+    """
+    try:
+        array = np.asarray(values)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"{name} must be whole numbers of shape {shape}: {error}") from None
+    if array.dtype == bool or not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
+        raise InputError(f"{name} must be whole numbers of shape {shape}, got dtype {array.dtype}")
+    if np.issubdtype(array.dtype, np.floating):
+        if not np.isfinite(array).all() or (array != np.round(array)).any():
+            raise InputError(f"{name} must be whole numbers, got a fractional or non-finite value")
+    array = array.astype(np.int64)
+    if array.size and (array.min() < 0 or array.max() >= bound):
+        raise InputError(f"{name} must lie in [0, {bound}), got values from {array.min()} to {array.max()}")
+    return array
+
+
 @dataclass(frozen=True)
 class DiskSettings:
     """Settings of the disk method: the options a user may change. The method's fixed tuning constants are in
@@ -188,6 +228,11 @@ class DiskOcclusion:
         template: Another instance over the same triangles, grouping points and settings whose host-side parts,
             hierarchy and triangle tables this one shares (read-only) instead of building them again: the second
             and later bakers of a multi-threaded bake.
+
+    Raises:
+        InputError: Points that are not [vertex_count, 3] or not finite; triangles that are not [triangle_count, 3]
+            whole numbers in [0, vertex_count); mesh starts that do not rise from 0 to vertex_count; receivers
+            outside [0, vertex_count); fewer than 1 worker; invalid settings.
     """
 
     def __init__(
@@ -206,11 +251,35 @@ class DiskOcclusion:
         self.settings.validate()
         self.device = checked_device(device)
         self.workers = workers or default_workers()
-        rest = np.asarray(rest_points, dtype=np.float32).reshape(-1, 3)
-        tris = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)
+        rest = _checked_points(rest_points, "rest_points")
         self.vertex_count = len(rest)
+        tris = _checked_indices(triangles, "triangles", self.vertex_count, shape="[triangle_count, 3]")
+        if not (tris.ndim == 2 and tris.shape[1] == 3) and not (tris.ndim == 1 and tris.size % 3 == 0):
+            raise InputError(f"triangles must have shape [triangle_count, 3], got {tris.shape}")
+        tris = tris.reshape(-1, 3).astype(np.int32)
         if mesh_vertex_start is None:
             mesh_vertex_start = np.array([0, self.vertex_count])
+        mesh_vertex_start = _checked_indices(
+            mesh_vertex_start, "mesh_vertex_start", self.vertex_count + 1, shape="[mesh_count + 1]"
+        )
+        if (
+            mesh_vertex_start.ndim != 1
+            or len(mesh_vertex_start) < 2
+            or mesh_vertex_start[0] != 0
+            or mesh_vertex_start[-1] != self.vertex_count
+            or (np.diff(mesh_vertex_start) < 0).any()
+        ):
+            raise InputError(
+                f"mesh_vertex_start must rise from 0 to the vertex count {self.vertex_count}, shape [mesh_count + 1]"
+            )
+        if receivers is not None:
+            receivers = _checked_indices(receivers, "receivers", self.vertex_count, shape="[receiver_count]")
+            if receivers.ndim != 1:
+                raise InputError(f"receivers must have shape [receiver_count], got {receivers.shape}")
+        if workers is not None and (
+            isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1
+        ):
+            raise InputError(f"workers must be a whole number of at least 1, got {workers!r}")
         if template is not None:
             if template.settings != self.settings or template.vertex_count != self.vertex_count:
                 raise ValueError("a template must have the same settings and vertex count")
@@ -441,11 +510,22 @@ class DiskOcclusion:
         """Recompute elements and refit the hierarchy for this frame's points.
 
         Args:
-            points: World-space vertex positions, shape [vertex_count, 3]: a numpy array or a vec3 ``wp.array``
-                on this device.
+            points: World-space vertex positions, shape [vertex_count, 3]: a numpy array (checked to be finite) or a
+                vec3 ``wp.array`` of vertex_count on this device (its values are the caller's to check: reading
+                them back would cost a copy every frame).
+
+        Raises:
+            InputError: Points of another shape, length, dtype or device, or (numpy) NaN or infinite coordinates.
         """
-        if not isinstance(points, wp.array):
-            points = wp.array(np.asarray(points, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=self.device)
+        if isinstance(points, wp.array):
+            if points.dtype != wp.vec3 or points.shape != (self.vertex_count,):
+                raise InputError(
+                    f"points must be a wp.array of {self.vertex_count} wp.vec3, got {points.shape} of {points.dtype}"
+                )
+            if points.device != wp.get_device(self.device):
+                raise InputError(f"points must be on device {self.device}, got {points.device}")
+        else:
+            points = wp.array(_checked_points(points, "points", self.vertex_count), dtype=wp.vec3, device=self.device)
         if self.vertex_count == 0:
             return
         # The same points array every frame (a baker's, refilled in place): replay the launches packed for it

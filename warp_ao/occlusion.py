@@ -27,35 +27,33 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from warp_ao.hierarchy import build_hierarchy
+from warp_ao.adjacency import vertex_triangle_table
+from warp_ao.hierarchy import build_hierarchy, burial_flags
+from warp_ao.kernels import burial as burial_kernels
 from warp_ao.kernels import elements as elements_kernels
+from warp_ao.kernels import form_factors as form_factor_kernels
 from warp_ao.kernels import hierarchy as hierarchy_kernels
-from warp_ao.kernels import occlusion as occlusion_kernels
+from warp_ao.kernels import microbuffer as microbuffer_kernels
+from warp_ao.kernels import shadow_sum as shadow_sum_kernels
+from warp_ao.kernels import surface_steps as surface_steps_kernels
+from warp_ao.kernels.tuning import (
+    BURIAL_NEAR_FIELD,
+    BURIAL_REFINE,
+    BURIED_WINDING,
+    LEAF_MOMENT_SHARE,
+    NEAR_REACH,
+    SELF_BURIAL_GATE,
+)
+from warp_ao.microbuffer_cells import cell_cones, cell_samples, cell_table
 from warp_ao.parallel import BalancedRanges, checked_device, default_workers, run_sharded
 from warp_ao.scene import InputError
 from warp_ao.topology import surface_parts
 
 SHADOW_TERMS = {
-    "form-factor": occlusion_kernels.SHADOW_FORM_FACTOR,
-    "listing-14-1": occlusion_kernels.SHADOW_LISTING_14_1,
+    "form-factor": form_factor_kernels.SHADOW_FORM_FACTOR,
+    "listing-14-1": form_factor_kernels.SHADOW_LISTING_14_1,
 }
-"""Selectable shadow terms (see :mod:`warp_ao.kernels.occlusion`)."""
-
-BURIED_WINDING = (0.3, 0.6)
-"""Winding numbers of other closed parts over which a receiver fades from open to buried."""
-
-BURIAL_REFINE = 2.0
-"""The burial walk accepts a group's dipole beyond this many bounding radii (the occlusion walk's ``refine`` is 3)."""
-
-BURIAL_NEAR_FIELD = 2.0
-"""The burial walk sums exact triangle solid angles within this many disk radii (the occlusion walk's 4). A
-winding number only has to fall on the right side of the fade: with (2, 2) the failure scenes' errors are unchanged
-to 1e-4 against (3, 4), and the shells' burial pass takes half the time (12 against 24 ms a frame)."""
-
-SELF_BURIAL_GATE = 0.5
-"""Receivers whose walk finds less open than this are tested for lying inside their own part (see
-:func:`warp_ao.kernels.occlusion.self_burial_pass`): inside a fold the walk leaves at most 0.19 open on the scenes
-measured (0.40 once). From 4 (CesiumMan) to 30 (the demo) per cent of receivers take the walk."""
+"""Selectable shadow terms (see :mod:`warp_ao.kernels.form_factors`)."""
 
 COMBINES = ("last", "blend", "weighted-min")
 """How the last two passes are combined into the result."""
@@ -63,26 +61,7 @@ COMBINES = ("last", "blend", "weighted-min")
 VISIBILITIES = ("microbuffer", "sum")
 """How occluders combine: rasterised into a hemisphere buffer, or Bunnell's summed shadow terms with passes."""
 
-LEAF_MOMENT_SHARE = 0.5
-"""Far footprints of elements: the share of the gap between an element's net projected area ``|flux . v|`` and its
-bound ``sqrt(area * v . moment . v)`` that its two sides add. Its triangles that fold over a crease show little along
-the crease and most across it, where the isotropic quarter of the folded area (before) drew them the same from every
-direction: a stack of boxes' crease vertices read 0.633 against 0.666 at the frame the boxes close in on each other.
-Measured at ``near_field_other`` 7 (mean error over every frame / own temporal RMS): pass oscillation 0.00609 /
-0.00267 with the isotropic quarter, 0.00589 / 0.00253 at 0.5 and 0.00590 / 0.00250 at 0.66; CesiumMan 0.00192,
-0.00200 and 0.00213; near contact 0.00224, 0.00236 and 0.00244. (Groups take the fourth-order expansion of
-:func:`warp_ao.kernels.occlusion.node_projected_area` instead; on the elements as well it raised the worst frame's
-mean error of CesiumMan from 0.0022 to 0.0024 and of RiggedFigure from 0.0029 to 0.0030, the others within
-0.0003.)"""
-
-NEAR_REACH = 1.5
-"""Microbuffer near field: an element also rasterises its exact triangles for receivers within this many times its
-reach (the radius that covers its triangles), besides ``DiskSettings.near_field`` disk radii. On a compact element
-the two agree (its reach is about 2.6 disk radii); an irregular one (a coarse mesh's long triangles, up to 5 disk
-radii and more) is a poor disk well beyond 4 of its radii. Measured: RiggedFigure's mean error 0.0052 -> 0.0044,
-coarse tessellation 0.0035 -> 0.0031, the other scenes within 0.0001."""
-
-MAX_RESOLUTION = math.isqrt(occlusion_kernels.MAX_CELLS)
+MAX_RESOLUTION = math.isqrt(microbuffer_kernels.MAX_CELLS)
 """Largest microbuffer, cells per side: the kernels' fixed buffer of ``MAX_CELLS`` (24 x 24 cells over the unit
 disk, 484 inside it)."""
 
@@ -90,53 +69,89 @@ EMITTER_SIDES = ("auto", "back", "front", "both")
 """Which side of an emitter casts shadows; ``auto`` is back for closed parts and both sides for open parts."""
 
 
+def _checked_points(points, name: str, count: int | None = None) -> np.ndarray:
+    """``points`` as float32 [n, 3], finite, and ``count`` of them when given.
+
+    Raises:
+        InputError: Another shape or length, or a NaN or infinite coordinate.
+    """
+    try:
+        array = np.asarray(points, dtype=np.float32)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"{name} must be numbers of shape [vertex_count, 3]: {error}") from None
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise InputError(f"{name} must have shape [vertex_count, 3], got {array.shape}")
+    if count is not None and len(array) != count:
+        raise InputError(f"{name} must hold {count} points, one per vertex, got {len(array)}")
+    if not np.isfinite(array).all():
+        raise InputError(f"{name} contain NaN or infinite coordinates")
+    return array
+
+
+def _checked_indices(values, name: str, bound: int, *, shape: str) -> np.ndarray:
+    """``values`` as int64, each a whole number in [0, bound).
+
+    Raises:
+        InputError: Values that are not whole numbers, or that lie outside [0, bound).
+    """
+    try:
+        array = np.asarray(values)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"{name} must be whole numbers of shape {shape}: {error}") from None
+    if array.dtype == bool or not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
+        raise InputError(f"{name} must be whole numbers of shape {shape}, got dtype {array.dtype}")
+    if np.issubdtype(array.dtype, np.floating):
+        if not np.isfinite(array).all() or (array != np.round(array)).any():
+            raise InputError(f"{name} must be whole numbers, got a fractional or non-finite value")
+    array = array.astype(np.int64)
+    if array.size and (array.min() < 0 or array.max() >= bound):
+        raise InputError(f"{name} must lie in [0, {bound}), got values from {array.min()} to {array.max()}")
+    return array
+
+
 @dataclass(frozen=True)
 class DiskSettings:
-    """Settings of the disk method.
+    """Settings of the disk method: the options a user may change. The method's fixed tuning constants are in
+    :mod:`warp_ao.kernels.tuning`; the measurements behind both are in ``docs/history.md``.
 
     Attributes:
         visibility: One of :data:`VISIBILITIES`.
         resolution: Cells per side of the microbuffer (``visibility="microbuffer"``), 2 to :data:`MAX_RESOLUTION`.
-            24 (16 before) gives occluders that lie one behind another near the horizon cells of their own: a rim
-            cell of 16 x 16 spans the horizon to 29 degrees, and it sums their footprints where the nearest hides
-            the rest (seen from a finger, the far sides of the fingers beside it lie 2.7 deep, on average, in the
-            directions they block; the finger read 0.884 against 0.918). Mean error over every frame falls by 7-20%
-            on every scene of ``tools/failures.py`` (open surfaces 0.0057 -> 0.0052, pass oscillation 0.0095 ->
-            0.0075, the shells 0.0040 -> 0.0034), for 14-26% more time a frame on one thread.
+            Finer cells near the horizon give occluders that lie one behind another there cells of their own. A
+            coarse rim cell spans many degrees of elevation and sums their footprints where the nearest hides the
+            rest (seen from a finger, the fingers beside it). Cost grows with the cell count.
         passes: Occlusion passes of ``visibility="sum"``; pass k > 1 weights each emitter by its own accessibility
             from pass k - 1. The microbuffer needs one pass.
         shadow_term: ``"form-factor"`` or ``"listing-14-1"`` (``visibility="sum"``).
         refine: Descend into a group when closer than ``refine`` bounding radii; ``math.inf`` is brute force.
         max_solid_angle: Also descend into a group whose area over squared distance (about the solid angle it
-            subtends, steradians) exceeds this: an error-driven criterion; ``math.inf`` turns it off. 0.05 (0.1
-            before far elements took their own shapes) lowers the mean error by 15-19% on the demo and open
-            surfaces and brings the demo's and CesiumMan's own temporal RMS under the reference's noise, for 4-19%
-            more time a frame on one thread (27-43% on a crowd, whose receivers open distant figures out to 1.4
-            times farther: 0.1 suits a crowd that can spare their accuracy).
+            subtends, steradians) exceeds this: an error-driven criterion; ``math.inf`` turns it off. The default
+            brings the demo's and CesiumMan's own temporal noise under the reference's. A crowd, whose receivers
+            open distant figures much farther out, pays most for it: 0.1 suits a crowd that can spare accuracy.
         emitter_side: One of :data:`EMITTER_SIDES`. For the microbuffer it picks which side of a group counts for
             its projected area (a closed part is seen once, through its back-facing side).
         leaf_size: Elements per lowest group.
         branching: Children per inner node.
-        buried: Fade receivers inside other closed parts (winding number 0.3 to 0.6) to accessibility 0, which is
-            what every ray from there finds (with the sum it also stops them shadowing others twice; with the
-            microbuffer it closes the few per cent of gaps its far footprints leave in an enclosure, and a receiver
-            buried in full is not walked), and fade the emitted area of elements there to 0 (the enclosing surface
-            already shadows every ray from outside that would meet them). With the microbuffer a receiver inside its
-            own part (a fold) fades as well (:data:`SELF_BURIAL_GATE`); its element keeps emitting.
+        buried: Fade receivers inside other closed parts (winding numbers
+            :data:`warp_ao.kernels.tuning.BURIED_WINDING`) to accessibility 0, which is what every ray from there
+            finds. With the sum it also stops them shadowing others twice; with the microbuffer it closes the few per
+            cent of gaps its far footprints leave in an enclosure, and a receiver buried in full is not walked. The
+            emitted area of elements there fades to 0 as well: the enclosing surface already shadows every ray from
+            outside that would meet them. With the microbuffer a receiver inside its own part (a fold) fades too
+            (:data:`warp_ao.kernels.tuning.SELF_BURIAL_GATE`); its element keeps emitting.
         near_field: Elements closer than this many disk radii shadow with their exact triangles: rasterised through
             each cell's rays (microbuffer, see ``elevation_step``), or as horizon-clipped form factors (sum;
             Hoberock & Jia's near field). With the sum, 0 keeps disks everywhere; the microbuffer rasterises an
-            element's triangles within :data:`NEAR_REACH` times its reach whatever this is.
+            element's triangles within :data:`warp_ao.kernels.tuning.NEAR_REACH` times its reach whatever this is.
         near_field_other: Microbuffer: the near field for elements of other parts than the receiver's (never less
-            than ``near_field``). Far footprints of different parts in one cell can only be combined as independent
-            occluders, and parts that lie one behind another near the horizon (fingers beside fingers, a stack of
-            plates) or tile a cell side by side are neither: their exact triangles make a union of the cell's rays.
-            7 (4 before) brings the own temporal RMS of near contact and pass oscillation under the references'
-            noise (0.00274 -> 0.00204 and 0.00349 -> 0.00253, noise 0.00244 and 0.00272), for 1.2-1.4x the time a
-            frame on those scenes and the shells, and about 1.0x on a character of one part.
+            than ``near_field``). Far footprints of different parts in one cell can only be combined by a fixed rule,
+            and parts that lie one behind another near the horizon (fingers beside fingers, a stack of plates) or
+            tile a cell side by side follow neither rule exactly: their exact triangles make a union of the cell's
+            rays. The default brings the own temporal noise of the contact scenes under the references'; a
+            character of one part pays nothing for it.
         elevation_step: Microbuffer near field: a cell whose directions span more than this in sine of elevation
             (towards the rim; the outermost reach from the horizon to 0.44 at 24 x 24) gets one ray per step of its
-            span, and every cell at least :data:`warp_ao.kernels.occlusion.MIN_CELL_RAYS` (6) at distinct heights and
+            span, and every cell at least :data:`warp_ao.kernels.tuning.MIN_CELL_RAYS` at distinct heights and
             azimuths, instead of one ray through its centroid, which misses occluders near the horizon and flips
             the whole cell when an edge crosses it; ``math.inf`` gives every cell one ray.
         combine: ``visibility="sum"``: how the last two passes make the result: ``"last"`` (the last pass), ``"blend"``
@@ -213,6 +228,11 @@ class DiskOcclusion:
         template: Another instance over the same triangles, grouping points and settings whose host-side parts,
             hierarchy and triangle tables this one shares (read-only) instead of building them again: the second
             and later bakers of a multi-threaded bake.
+
+    Raises:
+        InputError: Points that are not [vertex_count, 3] or not finite; triangles that are not [triangle_count, 3]
+            whole numbers in [0, vertex_count); mesh starts that do not rise from 0 to vertex_count; receivers
+            outside [0, vertex_count); fewer than 1 worker; invalid settings.
     """
 
     def __init__(
@@ -231,11 +251,35 @@ class DiskOcclusion:
         self.settings.validate()
         self.device = checked_device(device)
         self.workers = workers or default_workers()
-        rest = np.asarray(rest_points, dtype=np.float32).reshape(-1, 3)
-        tris = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)
+        rest = _checked_points(rest_points, "rest_points")
         self.vertex_count = len(rest)
+        tris = _checked_indices(triangles, "triangles", self.vertex_count, shape="[triangle_count, 3]")
+        if not (tris.ndim == 2 and tris.shape[1] == 3) and not (tris.ndim == 1 and tris.size % 3 == 0):
+            raise InputError(f"triangles must have shape [triangle_count, 3], got {tris.shape}")
+        tris = tris.reshape(-1, 3).astype(np.int32)
         if mesh_vertex_start is None:
             mesh_vertex_start = np.array([0, self.vertex_count])
+        mesh_vertex_start = _checked_indices(
+            mesh_vertex_start, "mesh_vertex_start", self.vertex_count + 1, shape="[mesh_count + 1]"
+        )
+        if (
+            mesh_vertex_start.ndim != 1
+            or len(mesh_vertex_start) < 2
+            or mesh_vertex_start[0] != 0
+            or mesh_vertex_start[-1] != self.vertex_count
+            or (np.diff(mesh_vertex_start) < 0).any()
+        ):
+            raise InputError(
+                f"mesh_vertex_start must rise from 0 to the vertex count {self.vertex_count}, shape [mesh_count + 1]"
+            )
+        if receivers is not None:
+            receivers = _checked_indices(receivers, "receivers", self.vertex_count, shape="[receiver_count]")
+            if receivers.ndim != 1:
+                raise InputError(f"receivers must have shape [receiver_count], got {receivers.shape}")
+        if workers is not None and (
+            isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1
+        ):
+            raise InputError(f"workers must be a whole number of at least 1, got {workers!r}")
         if template is not None:
             if template.settings != self.settings or template.vertex_count != self.vertex_count:
                 raise ValueError("a template must have the same settings and vertex count")
@@ -252,7 +296,7 @@ class DiskOcclusion:
                 leaf_size=self.settings.leaf_size,
                 branching=self.settings.branching,
             )
-            tri_start, tri_ids = elements_kernels.vertex_triangle_table(tris, self.vertex_count)
+            tri_start, tri_ids = vertex_triangle_table(tris, self.vertex_count)
             # Near-field rays start this far above the surface (the ray tracer's default for the same scene); the
             # baker's ray-traced methods take it too, so that both start from the same points every frame.
             extent = np.ptp(rest, axis=0) if len(rest) else np.zeros(3)
@@ -277,20 +321,18 @@ class DiskOcclusion:
             self.node_flux = wp.zeros(node_count, dtype=wp.vec3)
             self.node_moment = wp.zeros(node_count, dtype=elements_kernels.normal_moment_t)
             self.node_quartic = wp.zeros((node_count, elements_kernels.QUARTIC_ENTRIES), dtype=wp.float32)
-            cell_weight, cell_point = occlusion_kernels.cell_table(self.settings.resolution)
+            cell_weight, cell_point = cell_table(self.settings.resolution)
             self._cell_weight = wp.array(cell_weight, dtype=wp.float32)
             inverse = np.zeros_like(cell_weight, dtype=np.float32)
             inside = cell_weight > 0.0
             inverse[inside] = 1.0 / (np.pi * cell_weight[inside].astype(np.float32))
             self._cell_inverse_weight = wp.array(inverse, dtype=wp.float32)
             self._cell_point = wp.array(cell_point, dtype=wp.vec3)
-            sample_start, sample_point = occlusion_kernels.cell_samples(
-                self.settings.resolution, self.settings.elevation_step
-            )
+            sample_start, sample_point = cell_samples(self.settings.resolution, self.settings.elevation_step)
             self._cell_sample_start = wp.array(sample_start, dtype=wp.int32)
             self._cell_sample = wp.array(sample_point, dtype=wp.vec3)
             self._cell_cone = wp.array(
-                occlusion_kernels.cell_cones(self.settings.resolution, self.settings.elevation_step), dtype=wp.vec4
+                cell_cones(self.settings.resolution, self.settings.elevation_step), dtype=wp.vec4
             )
             self._disk_cells = int(np.count_nonzero(cell_weight > 0.0))
             self.node_position = wp.zeros(node_count, dtype=wp.vec3)
@@ -305,7 +347,7 @@ class DiskOcclusion:
             self._node_weight = wp.ones(node_count, dtype=wp.float32)
             self._node_weight_back = wp.ones(node_count, dtype=wp.float32)
             # Elements whose shadow can block light from their back side need that side's accessibility too.
-            back_sides = [int(occlusion_kernels.SIDE_BOTH), int(occlusion_kernels.SIDE_INVERTED)]
+            back_sides = [int(elements_kernels.SIDE_BOTH), int(elements_kernels.SIDE_INVERTED)]
             two_sided = np.nonzero(np.isin(side[h.vertex_node], back_sides))[0]
             self._two_sided_node = wp.array(h.vertex_node[two_sided], dtype=wp.int32)
             self._back_accessibility = wp.zeros(len(two_sided), dtype=wp.float32)
@@ -324,10 +366,10 @@ class DiskOcclusion:
             self._vertex_winding = wp.zeros(self.vertex_count, dtype=wp.float32)
             self._surface_step = wp.zeros(self.vertex_count, dtype=wp.vec3)
             if closed:
-                flags = occlusion_kernels.burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
+                flags = burial_flags(h.node_skip, h.node_vertex, h.node_part, self.vertex_orientation)
                 self._node_burial_flags = wp.array(flags, dtype=wp.int32)
                 # The burial walks' arrays, bundled once: the struct holds the arrays, so each frame's refit shows.
-                self._burial_tree = occlusion_kernels.burial_tree(
+                self._burial_tree = burial_kernels.burial_tree(
                     node_skip=self._node_skip,
                     node_position=self.node_position,
                     node_normal=self.node_normal,
@@ -355,8 +397,28 @@ class DiskOcclusion:
             self._bent = wp.zeros(len(self.receivers), dtype=wp.vec3)
             self._winding = wp.zeros(len(self.receivers), dtype=wp.float32)
             self._walk_count = wp.zeros(len(self.receivers), dtype=wp.vec3i)
+        self._microbuffer_arrays = self._bundle_microbuffer_arrays()
+        self._microbuffer_settings = microbuffer_kernels.microbuffer_settings(
+            resolution=self.settings.resolution,
+            refine=self.settings.refine,
+            max_solid_angle=min(self.settings.max_solid_angle, 1.0e30),
+            near_field=self.settings.near_field,
+            near_field_other=self.settings.near_field_other,
+            near_reach=NEAR_REACH,
+            leaf_share=LEAF_MOMENT_SHARE,
+            ray_offset=self.ray_offset,
+            buried=BURIED_WINDING if self.settings.buried else None,
+            disk_cells=self._disk_cells,
+        )
         # Load (compile or fetch from the kernel cache) before threads race to do it.
-        for module in (elements_kernels, hierarchy_kernels, occlusion_kernels):
+        for module in (
+            elements_kernels,
+            surface_steps_kernels,
+            hierarchy_kernels,
+            burial_kernels,
+            microbuffer_kernels,
+            shadow_sum_kernels,
+        ):
             wp.load_module(module, device=device)
         self._pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
         # The microbuffer's receivers, one contiguous range per thread, re-cut every frame to equal measured times;
@@ -367,10 +429,54 @@ class DiskOcclusion:
         self._recorded_update: tuple[wp.array, list[wp.Launch]] | None = None  # (points, launches)
         self._recorded_refit: list[wp.Launch] | None = None
 
+    def _bundle_microbuffer_arrays(self) -> tuple:
+        """The microbuffer walk's arrays in its structs, bundled once: they hold the arrays themselves, which every
+        frame refills in place. Returns ``(nodes, surface, cells, outputs)``."""
+        k = microbuffer_kernels
+        nodes = k.fill_struct(
+            k.HierarchyArrays,
+            skip=self._node_skip,
+            position=self.node_position,
+            normal=self.node_normal,
+            area=self.node_area,
+            radius=self.node_radius,
+            flux=self.node_flux,
+            moment=self.node_moment,
+            quartic=self.node_quartic,
+            reach=self.node_reach,
+            near=self.node_near,
+            centroid_offset=self.node_centroid_offset,
+            spread=self.node_spread,
+            side=self._node_side,
+            part=self._node_part,
+            vertex=self._node_vertex,
+        )
+        surface = k.fill_struct(
+            k.SurfaceArrays,
+            vertex_node=self._vertex_node,
+            vertex_orientation=self._vertex_orientation,
+            vertex_winding=self._vertex_winding,
+            vertex_step=self._surface_step,
+            triangles=self._triangles,
+            vertex_triangle_start=self._tri_start,
+            vertex_triangles=self._tri_ids,
+        )
+        cells = k.fill_struct(
+            k.CellArrays,
+            weight=self._cell_weight,
+            inverse_weight=self._cell_inverse_weight,
+            point=self._cell_point,
+            sample_start=self._cell_sample_start,
+            sample=self._cell_sample,
+            cone=self._cell_cone,
+        )
+        outputs = k.receiver_outputs(self._accessibility, self._bent, self._walk_count, device=self.device)
+        return nodes, surface, cells, outputs
+
     def _node_sides(self) -> np.ndarray:
         """Shadow-casting side of every node (``SIDE_*``), decided per welded connected part."""
         h = self.hierarchy
-        k = occlusion_kernels
+        k = elements_kernels
         mode = self.settings.emitter_side
         if mode != "auto":
             value = {"back": k.SIDE_BACK, "front": k.SIDE_FRONT, "both": k.SIDE_BOTH}[mode]
@@ -404,11 +510,22 @@ class DiskOcclusion:
         """Recompute elements and refit the hierarchy for this frame's points.
 
         Args:
-            points: World-space vertex positions, shape [vertex_count, 3]: a numpy array or a vec3 ``wp.array``
-                on this device.
+            points: World-space vertex positions, shape [vertex_count, 3]: a numpy array (checked to be finite) or a
+                vec3 ``wp.array`` of vertex_count on this device (its values are the caller's to check: reading
+                them back would cost a copy every frame).
+
+        Raises:
+            InputError: Points of another shape, length, dtype or device, or (numpy) NaN or infinite coordinates.
         """
-        if not isinstance(points, wp.array):
-            points = wp.array(np.asarray(points, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=self.device)
+        if isinstance(points, wp.array):
+            if points.dtype != wp.vec3 or points.shape != (self.vertex_count,):
+                raise InputError(
+                    f"points must be a wp.array of {self.vertex_count} wp.vec3, got {points.shape} of {points.dtype}"
+                )
+            if points.device != wp.get_device(self.device):
+                raise InputError(f"points must be on device {self.device}, got {points.device}")
+        else:
+            points = wp.array(_checked_points(points, "points", self.vertex_count), dtype=wp.vec3, device=self.device)
         if self.vertex_count == 0:
             return
         # The same points array every frame (a baker's, refilled in place): replay the launches packed for it
@@ -444,7 +561,7 @@ class DiskOcclusion:
             device=self.device,
             record_cmd=True,
         )
-        steps = occlusion_kernels.surface_steps(
+        steps = surface_steps_kernels.surface_steps(
             self._vertex_node,
             self.node_position,
             self.node_normal,
@@ -491,7 +608,7 @@ class DiskOcclusion:
         """Winding numbers of the other closed parts at every vertex; buried elements stop emitting."""
 
         def launch(first: int, n: int) -> None:
-            occlusion_kernels.burial_pass(
+            burial_kernels.burial_pass(
                 self._burial_tree,
                 self._vertex_winding,
                 refine=BURIAL_REFINE,
@@ -519,57 +636,18 @@ class DiskOcclusion:
 
     def _microbuffer(self) -> None:
         def record(first: int, n: int):
-            return occlusion_kernels.microbuffer_pass(
+            return microbuffer_kernels.microbuffer_pass(
                 self._receiver_node,
-                self._node_skip,
-                self.node_position,
-                self.node_normal,
-                self.node_area,
-                self.node_radius,
-                self.node_flux,
-                self.node_moment,
-                self.node_quartic,
-                self.node_reach,
-                self.node_near,
-                self.node_centroid_offset,
-                self.node_spread,
-                self._node_side,
-                self._node_part,
-                self._node_vertex,
-                self._vertex_node,
-                self._vertex_orientation,
-                self._vertex_winding,
-                self._surface_step,
-                self._triangles,
-                self._tri_start,
-                self._tri_ids,
-                self._cell_weight,
-                self._cell_inverse_weight,
-                self._cell_point,
-                self._cell_sample_start,
-                self._cell_sample,
-                self._cell_cone,
-                self._accessibility,
-                self._bent,
-                resolution=self.settings.resolution,
-                refine=self.settings.refine,
-                max_solid_angle=min(self.settings.max_solid_angle, 1.0e30),
-                near_field=self.settings.near_field,
-                near_field_other=self.settings.near_field_other,
-                ray_offset=self.ray_offset,
-                near_reach=NEAR_REACH,
-                leaf_share=LEAF_MOMENT_SHARE,
-                buried=BURIED_WINDING if self.settings.buried else None,
-                disk_cells=self._disk_cells,
+                *self._microbuffer_arrays,
+                settings=self._microbuffer_settings,
                 receiver_start=first,
                 receiver_count=n,
-                walk_count=self._walk_count,
                 device=self.device,
                 record_cmd=True,
             )
 
         def record_self_burial(first: int, n: int):
-            return occlusion_kernels.self_burial_pass(
+            return burial_kernels.self_burial_pass(
                 self._receiver_node,
                 self._burial_tree,
                 self._vertex_winding,
@@ -588,7 +666,7 @@ class DiskOcclusion:
         def launch(first: int, n: int) -> None:
             # Every other argument stays the same from frame to frame (the arrays are refilled in place), so each
             # range's launches are packed on the first frame and replayed with the range's first receiver and count:
-            # packing 40 arguments costs about 60 us of Python.
+            # packing the arguments again would cost Python time every frame.
             slot = first_to_slot[first]
             aimed = self._recorded_microbuffer.get(slot)
             if aimed is None:
@@ -615,7 +693,7 @@ class DiskOcclusion:
         shadow = int(SHADOW_TERMS[self.settings.shadow_term])
 
         def launch(first: int, n: int) -> None:
-            occlusion_kernels.occlusion_pass(
+            shadow_sum_kernels.occlusion_pass(
                 receiver_node,
                 self._node_skip,
                 self.node_position,
@@ -688,7 +766,7 @@ class DiskOcclusion:
             ):
                 if receivers.shape[0] == 0:
                     continue
-                occlusion_kernels.scatter_weights(receivers, values, target, device=self.device)
+                shadow_sum_kernels.scatter_weights(receivers, values, target, device=self.device)
                 hierarchy_kernels.refit_weights(
                     self._levels, self._node_skip, self.node_area, target, device=self.device
                 )
@@ -708,7 +786,7 @@ class DiskOcclusion:
     def surface_steps(self) -> np.ndarray:
         """This frame's step along the surface of every vertex, which ray origins take as well as ``ray_offset``
         along the normal (the near field's and a ray tracer's alike; see
-        :func:`warp_ao.kernels.occlusion.surface_steps`).
+        :func:`warp_ao.kernels.surface_steps.surface_steps`).
 
         Returns:
             Unit directions perpendicular to the element normals (0 where a vertex has no triangle), float32,

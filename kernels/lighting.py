@@ -20,6 +20,7 @@ import warp as wp
 
 from warp_ao.kernels.form_factors import clipped_triangle_form_factor
 from warp_ao.kernels.raytrace import concentric_disk, frame_tangent, wrap_unit
+from warp_ao.kernels.tuning import GATHER_STEP
 
 wp.set_module_options({"enable_backward": False})
 
@@ -40,14 +41,6 @@ GATHER_BLOCKED = wp.constant(1)
 """Shadow pass: sum the light that back-facing elements block."""
 
 DISK_POLYGON_SIDES = 32
-
-GATHER_STEP = wp.constant(1.0e-3)
-"""How far a receiver on another surface moves into its own triangles for the gather, in its element's radii.
-
-A floor vertex under a wall (and the wall's bottom vertex on the floor) would otherwise sit on a corner of the
-other surface's nearest triangles, which the near field must skip (their form factor from a corner is undefined),
-and it would lose the half of its hemisphere that the other surface fills. A thousandth of a radius gives the limit
-from inside the vertex's own triangles to well under a percent and keeps those corners clear of ``same_point``."""
 
 
 @wp.func

@@ -87,3 +87,13 @@ SELF_BURIAL_GATE = 0.5
 """Receivers whose microbuffer walk finds less open than this are tested for lying inside their own closed part,
 where it folds into itself (:func:`warp_ao.kernels.burial.self_burial_pass`). Inside a fold the walk leaves little
 open, so testing only these receivers finds the folds while walking few receivers twice."""
+
+# --- Lighting (compile time) -------------------------------------------------------------------------------------
+
+GATHER_STEP = wp.constant(1.0e-3)
+"""How far a receiver on another surface moves into its own triangles for the gather, in its element's radii.
+
+A floor vertex under a wall (and the wall's bottom vertex on the floor) would otherwise sit on a corner of the
+other surface's nearest triangles, which the near field must skip (their form factor from a corner is undefined),
+and it would lose the half of its hemisphere that the other surface fills. A thousandth of a radius gives the limit
+from inside the vertex's own triangles to well under a percent and keeps those corners clear of ``same_point``."""

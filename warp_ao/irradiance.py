@@ -25,8 +25,8 @@ import warp as wp
 
 from warp_ao.adjacency import vertex_triangle_table
 from warp_ao.kernels import lighting as lighting_kernels
-from warp_ao.kernels import occlusion as occlusion_kernels
 from warp_ao.kernels import pathtrace as pathtrace_kernels
+from warp_ao.kernels import surface_steps as surface_steps_kernels
 from warp_ao.lights import (  # noqa: F401 (re-exported: the lighting API in one module)
     DEFAULT_ALBEDO,
     Light,
@@ -365,7 +365,7 @@ def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 
 def surface_steps(points: np.ndarray, normals: np.ndarray, triangles: np.ndarray, device: str = "cpu") -> wp.array:
     """Every vertex's unit step along the surface into its own triangles, where ray origins also move
-    (:func:`warp_ao.kernels.occlusion.surface_step`, as :meth:`warp_ao.occlusion.DiskOcclusion.surface_steps`),
+    (:func:`warp_ao.kernels.surface_steps.surface_step`, as :meth:`warp_ao.occlusion.DiskOcclusion.surface_steps`),
     vec3 ``wp.array`` of shape [vertex_count].
 
     Args:
@@ -375,10 +375,10 @@ def surface_steps(points: np.ndarray, normals: np.ndarray, triangles: np.ndarray
         device: Warp device.
     """
     count = len(points)
-    start, ids = elements_kernels.vertex_triangle_table(triangles, count)
+    start, ids = vertex_triangle_table(triangles, count)
     with wp.ScopedDevice(device):
         step = wp.zeros(count, dtype=wp.vec3)
-        occlusion_kernels.surface_steps(
+        surface_steps_kernels.surface_steps(
             wp.array(np.arange(count, dtype=np.int32), dtype=wp.int32),
             wp.array(points, dtype=wp.vec3),
             wp.array(normals, dtype=wp.vec3),

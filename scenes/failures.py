@@ -23,7 +23,8 @@ reference takes seconds; ``detail`` scales the tessellation (vertex count about 
   where far footprints of crates stand behind the exact triangles of nearer ones.
 
 :data:`SCENES` maps a scene name to its generator, covering these, the shells figure of issue 8
-(:func:`warp_ao.scenes.shells.write_shells`), the demo, the crowd and the props, with one signature:
+(:func:`warp_ao.scenes.shells.write_shells`), the demo, the crowd, the props and the mechanical assembly of issue 33
+(:func:`warp_ao.scenes.assembly.write_assembly`, 35k vertices: the one large scene), with one signature:
 ``generator(path, *, frames=None, detail=1.0) -> Path``.
 """
 
@@ -715,6 +716,12 @@ def write_crowd_scene(path: str | Path, *, frames: int | None = None, detail: fl
     return write_crowd(path, characters=16, frames=frames or 24, detail=0.4 * detail)
 
 
+def _write_assembly(path: str | Path, *, frames: int | None = None, detail: float = 1.0) -> Path:
+    from warp_ao.scenes.assembly import write_assembly
+
+    return write_assembly(path, frames=frames, detail=detail)
+
+
 Generator = Callable[..., Path]
 
 FAILURE_SCENES: dict[str, Generator] = {
@@ -732,6 +739,7 @@ SCENES: dict[str, Generator] = {
     "demo": write_demo_scene,
     "crowd": write_crowd_scene,
     "props": write_props,
+    "assembly": _write_assembly,
 }
 """Every generated scene, by name: ``generator(path, *, frames=None, detail=1.0) -> Path``."""
 

@@ -27,6 +27,8 @@ DETAIL = 0.5
 FRAMES = 6
 SAMPLES = 256
 SEED = 5
+# Scenes too large for DETAIL / FRAMES in a fast suite: their own reduced size (detail, frames).
+REDUCED = {"assembly": (0.15, 4)}
 # Threads, not frame chunks in worker processes: these bakes are too small to pay for starting processes.
 THREADS = {"parallel": "threads"} if "parallel" in inspect.signature(bake).parameters else {}
 
@@ -94,7 +96,9 @@ def measured(tmp_path_factory):
 
     def get(name: str) -> Measured:
         if name not in cache:
-            cache[name] = measure(name, tmp_path_factory.mktemp(name))
+            detail, frames = REDUCED.get(name, (DETAIL, FRAMES))
+            folder = tmp_path_factory.mktemp(name)
+            cache[name] = measure(name, folder, detail=detail, frames=frames, spec=f"1:{frames}")
         return cache[name]
 
     return get
@@ -118,6 +122,8 @@ BOUNDS = {
     "crowd": (0.0155, 0.040, 0.012, 0.002),  # 0.0126, 0.0323, 0.0097
     # 2026-12-24, far footprints read where they lie behind exact triangles: the worst scene for its size.
     "props": (0.0145, 0.036, 0.002, 0.002),  # 0.0114, 0.0291, 0.0005
+    # 2026-12-25, at its reduced size (REDUCED): plates, bolts, hoses and cables, many small open parts.
+    "assembly": (0.0075, 0.0255, 0.0067, 0.002),  # 0.0060, 0.0204, 0.0053
 }
 
 
@@ -195,7 +201,7 @@ def test_scenes_are_small_skinned_and_animated(tmp_path):
         reader = StageReader(generate(tmp_path / f"{name}.usda"))
         scene = reader.scene
         frames = reader.frames()
-        most = 20000 if name == "crowd" else 6000
+        most = {"crowd": 20000, "assembly": 40000}.get(name, 6000)
         assert 1500 <= scene.vertex_count <= most, f"{name}: {scene.vertex_count} vertices"
         assert 12 <= len(frames) <= 48 and any(mesh.skin is not None for mesh in scene.meshes), name
         if name == "open_surfaces":
@@ -225,6 +231,7 @@ FULL_BOUNDS = {
     "demo": (0.02, 0.08),  # 0.0067, 0.0174
     "crowd": (0.02, 0.08),  # 2026-12-18: tools/failures.py below
     "props": (0.02, 0.08),  # 2026-12-24: 0.0070, 0.0230
+    "assembly": (0.02, 0.08),  # 2026-12-25: issue 33's scene (35k vertices: slow)
 }
 
 

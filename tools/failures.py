@@ -60,7 +60,7 @@ SECOND_SEED = 977
 TARGET_MAE = 0.02
 TARGET_P95 = 0.08
 MAX_CHARACTER_FRAMES = 24
-SCENE_SOURCES = ("failures.py", "shells.py", "demo.py", "primitives.py")
+SCENE_SOURCES = ("failures.py", "shells.py", "demo.py", "primitives.py", "assembly.py")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 

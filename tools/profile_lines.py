@@ -107,8 +107,12 @@ def _load_offset(samples: collections.Counter, instructions: dict[int, str]) -> 
     return best
 
 
-def _source_lines(obj: str, offsets: list[int]) -> dict[int, int | None]:
-    """Innermost ``kernels/occlusion.py`` line of each offset's inline chain (None where there is none)."""
+def _source_lines(
+    obj: str, offsets: list[int], *, outermost: bool = False, within: tuple[int, int] = (0, 0)
+) -> dict[int, int | None]:
+    """Innermost ``kernels/occlusion.py`` line of each offset's inline chain (None where there is none); with
+    ``outermost``, the chain's last line in ``within`` (first, end) lines: a kernel body's line that the inlined
+    calls hang from (the chain also names wrapper lines outside the kernel)."""
     out: dict[int, int | None] = {}
     for chunk in range(0, len(offsets), 2000):
         part = offsets[chunk : chunk + 2000]
@@ -125,9 +129,62 @@ def _source_lines(obj: str, offsets: list[int]) -> dict[int, int | None]:
                 out[current] = None
                 continue
             match = re.search(r"occlusion\.py:(\d+)", line)
-            if match and current is not None and out[current] is None:
-                out[current] = int(match.group(1))
+            if match and current is not None:
+                number = int(match.group(1))
+                if out[current] is None or (outermost and within[0] <= number < within[1]):
+                    out[current] = number
     return out
+
+
+PHASES = (
+    # (phase, first line's text in microbuffer_pass_kernel): each phase runs to the next one's first line.
+    ("setup (buffer frame, early returns)", "def microbuffer_pass_kernel("),
+    ("walk (node tests, descend or skip)", "while node < node_count and full < disk_cells:"),
+    ("near field: exact triangles", "if near:"),
+    ("far footprints", "elif node != me and r2 > 0.0:"),
+    ("walk (node tests, descend or skip)", "node = skip\n    visible = float(0.0)"),
+    ("resolve (fold layers, exact/far cells, sum)", "visible = float(0.0)"),
+    ("after the kernel", "@wp.struct\nclass BurialTree"),
+)
+"""Phases of the microbuffer kernel, by the source lines that start them (found by text, so edits keep them)."""
+
+
+def phase_ranges(text: str) -> list[tuple[int, str]]:
+    """``(first line, phase)`` of each :data:`PHASES` entry found in ``text``, in line order."""
+    kernel = text.index("def microbuffer_pass_kernel(")
+    out = []
+    for name, marker in PHASES:
+        at = text.find(marker, kernel) if name != "setup (buffer frame, early returns)" else kernel
+        if at < 0:
+            continue
+        out.append((text.count("\n", 0, at) + 1, name))
+    return sorted(out)
+
+
+def phases(samples: collections.Counter, obj: str) -> list[tuple[str, float]]:
+    """Share of the JIT samples per microbuffer phase (by each sample's outermost line in the kernel), per other
+    kernel function of the module (by compiled function), and in other modules' kernels."""
+    instructions, functions = _instructions(obj)
+    base = _load_offset(samples, instructions)
+    total = sum(samples.values())
+    inside = {address - base: count for address, count in samples.items() if (address - base) in instructions}
+    starts = [start for start, _ in functions]
+    ranges = phase_ranges(SOURCE.read_text())
+    firsts = [first for first, _ in ranges]
+    lines = _source_lines(obj, sorted(inside), outermost=True, within=(firsts[0], firsts[-1]))
+    shares = collections.Counter()
+    for offset, count in inside.items():
+        function = functions[bisect.bisect_right(starts, offset) - 1][1]
+        line = lines.get(offset)
+        if "microbuffer_pass_kernel" in function and line is not None and line >= firsts[0]:
+            name = ranges[bisect.bisect_right(firsts, line) - 1][1]
+            shares[name if name != "after the kernel" else "microbuffer: other lines"] += count
+        elif "microbuffer_pass_kernel" in function:
+            shares["microbuffer: other lines"] += count
+        else:
+            shares[re.sub(r"_[0-9a-f]{6,}.*$", "", function)] += count
+    shares["other JIT code (other kernel modules)"] += total - sum(inside.values())
+    return [(name, count / total) for name, count in shares.most_common()]
 
 
 def report(samples: collections.Counter, obj: str, top: int) -> None:
@@ -148,7 +205,7 @@ def report(samples: collections.Counter, obj: str, top: int) -> None:
         line_function[lines.get(offset)][function] += count
     source = SOURCE.read_text().splitlines()
     mapped = sum(inside.values())
-    print(f"{total} samples, {mapped} ({mapped / total:.0%}) in warp_ao.kernels.occlusion\n")
+    print(f"{total} JIT samples, {mapped} ({mapped / total:.0%}) in warp_ao.kernels.occlusion\n")
     print("share  function")
     for k, (name, count) in enumerate(by_function.most_common(8)):
         print(f"{count / total:5.1%}  f{k}  {name}")
@@ -166,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stage", choices=("occlusion", "update"), default="occlusion", help="what to loop over")
     parser.add_argument("--seconds", type=float, default=10.0, help="how long to loop under perf")
     parser.add_argument("--top", type=int, default=25, help="source lines to list")
+    parser.add_argument("--phases", action="store_true", help="also the share of each microbuffer kernel phase")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
@@ -201,10 +259,18 @@ def main(argv: list[str] | None = None) -> int:
         if not result["object"]:
             print("error: no object file of warp_ao.kernels.occlusion in Warp's kernel cache", file=sys.stderr)
             return 1
-        script = subprocess.run(["perf", "script", "-i", str(data), "-F", "ip"], capture_output=True, text=True)
-        samples = collections.Counter(int(line, 16) for line in script.stdout.split() if line)
+        script = subprocess.run(["perf", "script", "-i", str(data), "-F", "ip,dso"], capture_output=True, text=True)
+        # JIT code only (perf names its map /tmp/perf-<pid>.map): the loop's setup (reading the stage, grouping)
+        # runs in Python and would otherwise crowd the hottest addresses that locate the module.
+        every = [line.split() for line in script.stdout.splitlines() if line.strip()]
+        samples = collections.Counter(int(p[0], 16) for p in every if len(p) > 1 and ("perf-" in p[1] or "JIT" in p[1]))
+        print(f"{len(every)} samples in all, {sum(samples.values())} in JIT-compiled kernels")
         print(f"{args.stage} of {source}: {result['runs']} runs, {result['receivers']} receivers, one thread")
         report(samples, result["object"], args.top)
+        if args.phases:
+            print("\nshare  phase (microbuffer_pass_kernel by the kernel line a sample's inlined calls hang from)")
+            for name, share in phases(samples, result["object"]):
+                print(f"{share:5.1%}  {name}")
     return 0
 
 

@@ -1,11 +1,12 @@
-"""Where the occlusion kernels spend their time, line by line: perf samples of JIT code on ``kernels/occlusion.py``.
+"""Where a stage's kernels spend their time, line by line: perf samples of JIT code on one module of ``kernels/``.
 
 Warp compiles CPU kernels in process, so ``perf`` sees only anonymous JIT addresses. This tool runs one stage of a
-frame in a loop under ``perf record``, with ``warp_ao.kernels.occlusion`` compiled with line tables (module options
+frame in a loop under ``perf record``, with one kernel module (``--kernels``, default ``warp_ao.kernels.microbuffer``,
+the walk) compiled with line tables (module options
 ``cpu_compiler_flags`` ``-debug-info-kind=line-tables-only`` and ``lineinfo``; the code is otherwise the same
 optimised build). It then finds where the module's object file (from Warp's kernel cache) was loaded, by the offset
 that puts the most samples on its instruction boundaries, and maps each sample through ``addr2line`` to the innermost
-line of ``kernels/occlusion.py`` in its chain of inlined calls (a ``@wp.func``'s signature lines stand for the
+line of that module's source in its chain of inlined calls (a ``@wp.func``'s signature lines stand for the
 argument handling of its inlined calls). Samples outside the module (Python, other kernel modules) are counted but
 not mapped.
 
@@ -16,7 +17,7 @@ Needs Linux ``perf``, ``objdump`` and ``addr2line`` (binutils).
 
     python tools/profile_lines.py                                   # the demo, occlusion, 10 s
     python tools/profile_lines.py --input ../shared/assets/characters/CesiumMan.usdz --top 30
-    python tools/profile_lines.py --stage update --seconds 20
+    python tools/profile_lines.py --stage update --kernels occlusion --seconds 20
 """
 
 from __future__ import annotations
@@ -36,7 +37,6 @@ from pathlib import Path
 from warp_ao.cli import HelpFormatter
 
 REPO = Path(__file__).resolve().parents[1]
-SOURCE = REPO / "kernels" / "occlusion.py"
 LINE_TABLES = {"cpu_compiler_flags": "-debug-info-kind=line-tables-only -dwarf-version=4", "lineinfo": True}
 TOOLS = ("perf", "objdump", "addr2line")
 
@@ -46,10 +46,11 @@ def run_child(args) -> None:
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
-    import warp_ao.kernels.occlusion as occlusion_kernels
+    import importlib
 
+    kernels = importlib.import_module(f"warp_ao.kernels.{args.kernels}")
     # Before the first launch, so that the module compiles (or loads from the cache) with line tables.
-    wp.set_module_options(LINE_TABLES, module=occlusion_kernels)
+    wp.set_module_options(LINE_TABLES, module=kernels)
     from warp_ao.bake import FrameBaker
     from warp_ao.usd.reader import StageReader
 
@@ -66,7 +67,7 @@ def run_child(args) -> None:
     while time.perf_counter() - started < args.seconds:
         stage()
         count += 1
-    module = wp.get_module(occlusion_kernels.__name__)
+    module = wp.get_module(kernels.__name__)
     # The cache folder's hash depends on the block size the module was loaded with (the keys of its options).
     objects = [
         path
@@ -108,9 +109,9 @@ def _load_offset(samples: collections.Counter, instructions: dict[int, str]) -> 
 
 
 def _source_lines(
-    obj: str, offsets: list[int], *, outermost: bool = False, within: tuple[int, int] = (0, 0)
+    obj: str, offsets: list[int], name: str, *, outermost: bool = False, within: tuple[int, int] = (0, 0)
 ) -> dict[int, int | None]:
-    """Innermost ``kernels/occlusion.py`` line of each offset's inline chain (None where there is none); with
+    """Innermost line of ``kernels/<name>.py`` in each offset's inline chain (None where there is none); with
     ``outermost``, the chain's last line in ``within`` (first, end) lines: a kernel body's line that the inlined
     calls hang from (the chain also names wrapper lines outside the kernel)."""
     out: dict[int, int | None] = {}
@@ -128,7 +129,7 @@ def _source_lines(
                 current = int(line, 16)
                 out[current] = None
                 continue
-            match = re.search(r"occlusion\.py:(\d+)", line)
+            match = re.search(rf"\b{re.escape(name)}\.py:(\d+)", line)
             if match and current is not None:
                 number = int(match.group(1))
                 if out[current] is None or (outermost and within[0] <= number < within[1]):
@@ -139,12 +140,12 @@ def _source_lines(
 PHASES = (
     # (phase, first line's text in microbuffer_pass_kernel): each phase runs to the next one's first line.
     ("setup (buffer frame, early returns)", "def microbuffer_pass_kernel("),
-    ("walk (node tests, descend or skip)", "while node < node_count and full < disk_cells:"),
+    ("walk (node tests, descend or skip)", "while node < node_count and full <"),
     ("near field: exact triangles", "if near:"),
     ("far footprints", "elif node != me and r2 > 0.0:"),
     ("walk (node tests, descend or skip)", "node = skip\n    visible = float(0.0)"),
     ("resolve (fold layers, exact/far cells, sum)", "visible = float(0.0)"),
-    ("after the kernel", "@wp.struct\nclass BurialTree"),
+    ("after the kernel", "\ndef microbuffer_pass("),
 )
 """Phases of the microbuffer kernel, by the source lines that start them (found by text, so edits keep them)."""
 
@@ -169,9 +170,9 @@ def phases(samples: collections.Counter, obj: str) -> list[tuple[str, float]]:
     total = sum(samples.values())
     inside = {address - base: count for address, count in samples.items() if (address - base) in instructions}
     starts = [start for start, _ in functions]
-    ranges = phase_ranges(SOURCE.read_text())
+    ranges = phase_ranges((REPO / "kernels" / "microbuffer.py").read_text())
     firsts = [first for first, _ in ranges]
-    lines = _source_lines(obj, sorted(inside), outermost=True, within=(firsts[0], firsts[-1]))
+    lines = _source_lines(obj, sorted(inside), "microbuffer", outermost=True, within=(firsts[0], firsts[-1]))
     shares = collections.Counter()
     for offset, count in inside.items():
         function = functions[bisect.bisect_right(starts, offset) - 1][1]
@@ -187,12 +188,13 @@ def phases(samples: collections.Counter, obj: str) -> list[tuple[str, float]]:
     return [(name, count / total) for name, count in shares.most_common()]
 
 
-def report(samples: collections.Counter, obj: str, top: int) -> None:
+def report(samples: collections.Counter, obj: str, top: int, name: str) -> None:
+    source_path = REPO / "kernels" / f"{name}.py"
     instructions, functions = _instructions(obj)
     base = _load_offset(samples, instructions)
     total = sum(samples.values())
     inside = {address - base: count for address, count in samples.items() if (address - base) in instructions}
-    lines = _source_lines(obj, sorted(inside))
+    lines = _source_lines(obj, sorted(inside), name)
     starts = [start for start, _ in functions]
     by_function = collections.Counter()
     by_line = collections.Counter()
@@ -203,14 +205,14 @@ def report(samples: collections.Counter, obj: str, top: int) -> None:
         by_function[function] += count
         by_line[lines.get(offset)] += count
         line_function[lines.get(offset)][function] += count
-    source = SOURCE.read_text().splitlines()
+    source = source_path.read_text().splitlines()
     mapped = sum(inside.values())
-    print(f"{total} JIT samples, {mapped} ({mapped / total:.0%}) in warp_ao.kernels.occlusion\n")
+    print(f"{total} JIT samples, {mapped} ({mapped / total:.0%}) in warp_ao.kernels.{name}\n")
     print("share  function")
     for k, (name, count) in enumerate(by_function.most_common(8)):
         print(f"{count / total:5.1%}  f{k}  {name}")
     names = {name: f"f{k}" for k, (name, _) in enumerate(by_function.most_common())}
-    print(f"\nshare  line  fn  ({SOURCE.relative_to(REPO)}; fn: the function most of the line's samples fell in)")
+    print(f"\nshare  line  fn  ({source_path.relative_to(REPO)}; fn: the function most of the line's samples fell in)")
     for line, count in by_line.most_common(top):
         text = source[line - 1].strip() if line and 0 < line <= len(source) else "(no source line)"
         function = names[line_function[line].most_common(1)[0][0]]
@@ -221,9 +223,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--input", type=Path, help="USD file to profile (default: the generated demo)")
     parser.add_argument("--stage", choices=("occlusion", "update"), default="occlusion", help="what to loop over")
+    parser.add_argument(
+        "--kernels", default="microbuffer", help="module of kernels/ whose lines to map (microbuffer, occlusion, ...)"
+    )
     parser.add_argument("--seconds", type=float, default=10.0, help="how long to loop under perf")
     parser.add_argument("--top", type=int, default=25, help="source lines to list")
-    parser.add_argument("--phases", action="store_true", help="also the share of each microbuffer kernel phase")
+    parser.add_argument(
+        "--phases", action="store_true", help="also the share of each microbuffer kernel phase (--kernels microbuffer)"
+    )
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
@@ -245,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
             source = write_demo(folder / "demo.usdc")
         data = folder / "perf.data"
         command = [sys.executable, __file__, "--child", "--input", str(source), "--stage", args.stage]
+        command += ["--kernels", args.kernels]
         # A first run without perf compiles the line-table build into Warp's cache, so that compiling does not
         # crowd the samples (and the hottest addresses, which locate the module, are the kernels').
         child = subprocess.run([*command, "--seconds", "0"], capture_output=True, text=True)
@@ -257,17 +265,18 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         result = json.loads(child.stdout.strip().splitlines()[-1])
         if not result["object"]:
-            print("error: no object file of warp_ao.kernels.occlusion in Warp's kernel cache", file=sys.stderr)
+            print(f"error: no object file of warp_ao.kernels.{args.kernels} in Warp's kernel cache", file=sys.stderr)
             return 1
         script = subprocess.run(["perf", "script", "-i", str(data), "-F", "ip,dso"], capture_output=True, text=True)
         # JIT code only (perf names its map /tmp/perf-<pid>.map): the loop's setup (reading the stage, grouping)
         # runs in Python and would otherwise crowd the hottest addresses that locate the module.
         every = [line.split() for line in script.stdout.splitlines() if line.strip()]
-        samples = collections.Counter(int(p[0], 16) for p in every if len(p) > 1 and ("perf-" in p[1] or "JIT" in p[1]))
-        print(f"{len(every)} samples in all, {sum(samples.values())} in JIT-compiled kernels")
+        jit = [p for p in every if len(p) > 1 and ("perf-" in p[1] or "JIT" in p[1])]
+        samples = collections.Counter(int(p[0], 16) for p in jit)
+        print(f"{len(every)} samples in all, {len(jit)} in JIT-compiled kernels")
         print(f"{args.stage} of {source}: {result['runs']} runs, {result['receivers']} receivers, one thread")
-        report(samples, result["object"], args.top)
-        if args.phases:
+        report(samples, result["object"], args.top, args.kernels)
+        if args.phases and args.kernels == "microbuffer":
             print("\nshare  phase (microbuffer_pass_kernel by the kernel line a sample's inlined calls hang from)")
             for name, share in phases(samples, result["object"]):
                 print(f"{share:5.1%}  {name}")

@@ -115,6 +115,7 @@ def _source_lines(
     ``outermost``, the chain's last line in ``within`` (first, end) lines: a kernel body's line that the inlined
     calls hang from (the chain also names wrapper lines outside the kernel)."""
     out: dict[int, int | None] = {}
+    chains: dict[int, list[int]] = {}
     for chunk in range(0, len(offsets), 2000):
         part = offsets[chunk : chunk + 2000]
         text = subprocess.run(
@@ -132,8 +133,18 @@ def _source_lines(
             match = re.search(rf"\b{re.escape(name)}\.py:(\d+)", line)
             if match and current is not None:
                 number = int(match.group(1))
-                if out[current] is None or (outermost and within[0] <= number < within[1]):
+                chains.setdefault(current, []).append(number)
+                if out[current] is None:
                     out[current] = number
+    if outermost and chains:
+        # Every chain ends in the same few frames of the kernel's generated wrapper (lines Warp's codegen gives its
+        # epilogue): drop the lines nearly every chain holds, then take the last line left in the kernel.
+        tally = collections.Counter(number for chain in chains.values() for number in set(chain))
+        wrapper = {number for number, count in tally.items() if count >= 0.9 * len(chains)}
+        for address, chain in chains.items():
+            inner = [number for number in chain if number not in wrapper and within[0] <= number < within[1]]
+            if inner:
+                out[address] = inner[-1]
     return out
 
 
@@ -145,7 +156,7 @@ PHASES = (
     ("far footprints", "elif node != me and r2 > 0.0:"),
     ("walk (node tests, descend or skip)", "node = skip\n    visible = float(0.0)"),
     ("resolve (fold layers, exact/far cells, sum)", "visible = float(0.0)"),
-    ("after the kernel", "\ndef microbuffer_pass("),
+    ("after the kernel", None),  # the next top-level statement after the kernel
 )
 """Phases of the microbuffer kernel, by the source lines that start them (found by text, so edits keep them)."""
 
@@ -155,7 +166,11 @@ def phase_ranges(text: str) -> list[tuple[int, str]]:
     kernel = text.index("def microbuffer_pass_kernel(")
     out = []
     for name, marker in PHASES:
-        at = text.find(marker, kernel) if name != "setup (buffer frame, early returns)" else kernel
+        if marker is None:
+            end = re.compile(r"\n(@|def |class |[A-Z_]+ = )").search(text, text.index("\n", kernel))
+            at = end.start() + 1 if end else len(text)
+        else:
+            at = text.find(marker, kernel) if name != "setup (buffer frame, early returns)" else kernel
         if at < 0:
             continue
         out.append((text.count("\n", 0, at) + 1, name))

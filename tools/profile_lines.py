@@ -161,6 +161,15 @@ PHASES = (
 """Phases of the microbuffer kernel, by the source lines that start them (found by text, so edits keep them)."""
 
 
+FUNCTION_PHASES = {
+    "node_projected_area": "far footprints",
+    "arc_bounds": "near field: exact triangles",
+    "closed_winding": "fold pass (self-burial walk)",
+    "self_burial_kernel": "fold pass (self-burial walk)",
+}
+"""Phases of the functions the compiler keeps out of line (called from the kernel, not inlined)."""
+
+
 def phase_ranges(text: str) -> list[tuple[int, str]]:
     """``(first line, phase)`` of each :data:`PHASES` entry found in ``text``, in line order."""
     kernel = text.index("def microbuffer_pass_kernel(")
@@ -198,7 +207,8 @@ def phases(samples: collections.Counter, obj: str) -> list[tuple[str, float]]:
         elif "microbuffer_pass_kernel" in function:
             shares["microbuffer: other lines"] += count
         else:
-            shares[re.sub(r"_[0-9a-f]{6,}.*$", "", function)] += count
+            plain = re.sub(r"^_ZL\d+|_\d+N2wp.*$|_[0-9a-f]{6,}.*$", "", function)
+            shares[FUNCTION_PHASES.get(plain, plain)] += count
     shares["other JIT code (other kernel modules)"] += total - sum(inside.values())
     return [(name, count / total) for name, count in shares.most_common()]
 

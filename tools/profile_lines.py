@@ -108,9 +108,14 @@ def _load_offset(samples: collections.Counter, instructions: dict[int, str]) -> 
     return best
 
 
-def _source_lines(obj: str, offsets: list[int], name: str) -> dict[int, int | None]:
-    """Innermost line of ``kernels/<name>.py`` in each offset's inline chain (None where there is none)."""
+def _source_lines(
+    obj: str, offsets: list[int], name: str, *, outermost: bool = False, within: tuple[int, int] = (0, 0)
+) -> dict[int, int | None]:
+    """Innermost line of ``kernels/<name>.py`` in each offset's inline chain (None where there is none); with
+    ``outermost``, the chain's last line in ``within`` (first, end) lines: a kernel body's line that the inlined
+    calls hang from (the chain also names wrapper lines outside the kernel)."""
     out: dict[int, int | None] = {}
+    chains: dict[int, list[int]] = {}
     for chunk in range(0, len(offsets), 2000):
         part = offsets[chunk : chunk + 2000]
         text = subprocess.run(
@@ -126,9 +131,86 @@ def _source_lines(obj: str, offsets: list[int], name: str) -> dict[int, int | No
                 out[current] = None
                 continue
             match = re.search(rf"\b{re.escape(name)}\.py:(\d+)", line)
-            if match and current is not None and out[current] is None:
-                out[current] = int(match.group(1))
+            if match and current is not None:
+                number = int(match.group(1))
+                chains.setdefault(current, []).append(number)
+                if out[current] is None:
+                    out[current] = number
+    if outermost and chains:
+        # Every chain ends in the same few frames of the kernel's generated wrapper (lines Warp's codegen gives its
+        # epilogue): drop the lines nearly every chain holds, then take the last line left in the kernel.
+        tally = collections.Counter(number for chain in chains.values() for number in set(chain))
+        wrapper = {number for number, count in tally.items() if count >= 0.9 * len(chains)}
+        for address, chain in chains.items():
+            inner = [number for number in chain if number not in wrapper and within[0] <= number < within[1]]
+            if inner:
+                out[address] = inner[-1]
     return out
+
+
+PHASES = (
+    # (phase, first line's text in microbuffer_pass_kernel): each phase runs to the next one's first line.
+    ("setup (buffer frame, early returns)", "def microbuffer_pass_kernel("),
+    ("walk (node tests, descend or skip)", "while node < node_count and full <"),
+    ("near field: exact triangles", "if near:"),
+    ("far footprints", "elif node != me and r2 > 0.0:"),
+    ("walk (node tests, descend or skip)", "node = skip\n    visible = float(0.0)"),
+    ("resolve (fold layers, exact/far cells, sum)", "visible = float(0.0)"),
+    ("after the kernel", None),  # the next top-level statement after the kernel
+)
+"""Phases of the microbuffer kernel, by the source lines that start them (found by text, so edits keep them)."""
+
+
+FUNCTION_PHASES = {
+    "node_projected_area": "far footprints",
+    "arc_bounds": "near field: exact triangles",
+    "closed_winding": "fold pass (self-burial walk)",
+    "self_burial_kernel": "fold pass (self-burial walk)",
+}
+"""Phases of the functions the compiler keeps out of line (called from the kernel, not inlined)."""
+
+
+def phase_ranges(text: str) -> list[tuple[int, str]]:
+    """``(first line, phase)`` of each :data:`PHASES` entry found in ``text``, in line order."""
+    kernel = text.index("def microbuffer_pass_kernel(")
+    out = []
+    for name, marker in PHASES:
+        if marker is None:
+            end = re.compile(r"\n(@|def |class |[A-Z_]+ = )").search(text, text.index("\n", kernel))
+            at = end.start() + 1 if end else len(text)
+        else:
+            at = text.find(marker, kernel) if name != "setup (buffer frame, early returns)" else kernel
+        if at < 0:
+            continue
+        out.append((text.count("\n", 0, at) + 1, name))
+    return sorted(out)
+
+
+def phases(samples: collections.Counter, obj: str) -> list[tuple[str, float]]:
+    """Share of the JIT samples per microbuffer phase (by each sample's outermost line in the kernel), per other
+    kernel function of the module (by compiled function), and in other modules' kernels."""
+    instructions, functions = _instructions(obj)
+    base = _load_offset(samples, instructions)
+    total = sum(samples.values())
+    inside = {address - base: count for address, count in samples.items() if (address - base) in instructions}
+    starts = [start for start, _ in functions]
+    ranges = phase_ranges((REPO / "kernels" / "microbuffer.py").read_text())
+    firsts = [first for first, _ in ranges]
+    lines = _source_lines(obj, sorted(inside), "microbuffer", outermost=True, within=(firsts[0], firsts[-1]))
+    shares = collections.Counter()
+    for offset, count in inside.items():
+        function = functions[bisect.bisect_right(starts, offset) - 1][1]
+        line = lines.get(offset)
+        if "microbuffer_pass_kernel" in function and line is not None and line >= firsts[0]:
+            name = ranges[bisect.bisect_right(firsts, line) - 1][1]
+            shares[name if name != "after the kernel" else "microbuffer: other lines"] += count
+        elif "microbuffer_pass_kernel" in function:
+            shares["microbuffer: other lines"] += count
+        else:
+            plain = re.sub(r"^_ZL\d+|_\d+N2wp.*$|_[0-9a-f]{6,}.*$", "", function)
+            shares[FUNCTION_PHASES.get(plain, plain)] += count
+    shares["other JIT code (other kernel modules)"] += total - sum(inside.values())
+    return [(name, count / total) for name, count in shares.most_common()]
 
 
 def report(samples: collections.Counter, obj: str, top: int, name: str) -> None:
@@ -150,7 +232,7 @@ def report(samples: collections.Counter, obj: str, top: int, name: str) -> None:
         line_function[lines.get(offset)][function] += count
     source = source_path.read_text().splitlines()
     mapped = sum(inside.values())
-    print(f"{total} samples, {mapped} ({mapped / total:.0%}) in warp_ao.kernels.{name}\n")
+    print(f"{total} JIT samples, {mapped} ({mapped / total:.0%}) in warp_ao.kernels.{name}\n")
     print("share  function")
     for k, (name, count) in enumerate(by_function.most_common(8)):
         print(f"{count / total:5.1%}  f{k}  {name}")
@@ -171,6 +253,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--seconds", type=float, default=10.0, help="how long to loop under perf")
     parser.add_argument("--top", type=int, default=25, help="source lines to list")
+    parser.add_argument(
+        "--phases", action="store_true", help="also the share of each microbuffer kernel phase (--kernels microbuffer)"
+    )
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
@@ -207,10 +292,19 @@ def main(argv: list[str] | None = None) -> int:
         if not result["object"]:
             print(f"error: no object file of warp_ao.kernels.{args.kernels} in Warp's kernel cache", file=sys.stderr)
             return 1
-        script = subprocess.run(["perf", "script", "-i", str(data), "-F", "ip"], capture_output=True, text=True)
-        samples = collections.Counter(int(line, 16) for line in script.stdout.split() if line)
+        script = subprocess.run(["perf", "script", "-i", str(data), "-F", "ip,dso"], capture_output=True, text=True)
+        # JIT code only (perf names its map /tmp/perf-<pid>.map): the loop's setup (reading the stage, grouping)
+        # runs in Python and would otherwise crowd the hottest addresses that locate the module.
+        every = [line.split() for line in script.stdout.splitlines() if line.strip()]
+        jit = [p for p in every if len(p) > 1 and ("perf-" in p[1] or "JIT" in p[1])]
+        samples = collections.Counter(int(p[0], 16) for p in jit)
+        print(f"{len(every)} samples in all, {len(jit)} in JIT-compiled kernels")
         print(f"{args.stage} of {source}: {result['runs']} runs, {result['receivers']} receivers, one thread")
         report(samples, result["object"], args.top, args.kernels)
+        if args.phases and args.kernels == "microbuffer":
+            print("\nshare  phase (microbuffer_pass_kernel by the kernel line a sample's inlined calls hang from)")
+            for name, share in phases(samples, result["object"]):
+                print(f"{share:5.1%}  {name}")
     return 0
 
 

@@ -11,9 +11,15 @@ per stratum, mapped to the disk by Shirley-Chiu's concentric map and lifted to t
 Each receiver draws its own toroidal Cranley-Patterson shift of the pattern from a hash of ``(seed, receiver index)``,
 so neighbouring receivers' errors are independent noise rather than a shared structured bias, and the result of a
 receiver does not depend on how the receivers are split into launches.
+
+Radiance transfer (:mod:`warp_ao.kernels.sh`): ``T_j = (1/pi) * integral of V(w) max(0, n.w) Y_j(w) dw`` is the
+mean of ``Y_j(w)`` over the unoccluded cosine-weighted rays divided by all rays (the cosine over pi is their
+density), so the same rays give it.
 """
 
 import warp as wp
+
+from warp_ao.kernels.sh import sh_basis, sh_vector_t
 
 wp.set_module_options({"enable_backward": False})
 
@@ -60,6 +66,7 @@ def accessibility_kernel(
     max_distance: float,
     accessibility: wp.array(dtype=wp.float32),
     bent_normals: wp.array(dtype=wp.vec3),
+    transfer: wp.array2d(dtype=wp.float32),
 ):
     """Trace ``samples`` cosine-weighted any-hit rays per receiver ``first + tid``.
 
@@ -77,13 +84,19 @@ def accessibility_kernel(
         accessibility: Output, unoccluded fraction in [0, 1], shape [receiver_count].
         bent_normals: Output, unit mean unoccluded direction (``n`` when every ray is occluded), shape
             [receiver_count].
+        transfer: Output, SH radiance transfer in world axes (see the module docstring), shape [receiver_count,
+            coefficients] with 9 or 16 coefficients; shape [0, 0] computes none.
     """
     r = first + wp.tid()
+    coefficients = wp.where(transfer.shape[0] > r, transfer.shape[1], 0)
     n = normals[r]
     length = wp.length(n)
     if not (length > 0.0) or not wp.isfinite(length):
         accessibility[r] = 1.0
         bent_normals[r] = wp.vec3(0.0, 0.0, 0.0)
+        # No hemisphere: an open receiver's constant term alone, so that 2 sqrt(pi) T_0 is still the accessibility.
+        for j in range(coefficients):
+            transfer[r, j] = wp.where(j == 0, 0.282095, 0.0)
         return
     n = n / length
     t = frame_tangent(n)
@@ -97,6 +110,7 @@ def accessibility_kernel(
 
     unoccluded = wp.int32(0)  # typed: mutated in the loop
     bent = wp.vec3(0.0, 0.0, 0.0)
+    sh = sh_vector_t()
     for i in range(samples):
         # Row k holds samples [start, start + count); it spans v in [start, start + count) / samples, so every
         # stratum (row height x 1/count) has area 1/samples.
@@ -111,8 +125,12 @@ def accessibility_kernel(
         if not wp.mesh_query_ray_anyhit(mesh, origin, w, max_distance):
             unoccluded += 1
             bent += w
+            if coefficients > 0:
+                sh += sh_basis(w)
 
     accessibility[r] = float(unoccluded) * inv_samples
+    for j in range(coefficients):
+        transfer[r, j] = sh[j] * inv_samples
     bent_length = wp.length(bent)
     if bent_length > 0.0:
         bent_normals[r] = bent / bent_length

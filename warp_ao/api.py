@@ -128,6 +128,8 @@ class SkinnedMesh:
         skinning_method: ``"classicLinear"`` or ``"dualQuaternion"``.
         left_handed: The faces wind clockwise.
         method, settings, samples, seed, workers, device: As in :func:`ambient_occlusion`.
+        transfer: ``"sh2"`` or ``"sh3"``: :meth:`occlusion` also returns the per-vertex SH radiance transfer
+            (:mod:`warp_ao.transfer`: 9 or 16 coefficients, world axes); None (default) computes none.
 
     Joint transforms passed per pose are skinning transforms as ``UsdSkel.SkeletonQuery.ComputeSkinningTransforms``
     returns them (inverse bind transform times the joint's posed transform), shape [joint_count, 4, 4], row-vector
@@ -152,6 +154,7 @@ class SkinnedMesh:
         seed: int = 0,
         workers: int | None = None,
         device: str = "cpu",
+        transfer: str | None = None,
     ):
         points = _points(rest_points, "rest_points")
         counts, indices = _topology(face_vertex_counts, face_vertex_indices, len(points))
@@ -189,6 +192,7 @@ class SkinnedMesh:
             seed=seed,
             workers=workers,
             device=device,
+            transfer=transfer,
         )
 
     def _pose(self, joint_transforms) -> FramePose:
@@ -209,13 +213,17 @@ class SkinnedMesh:
         """Skinned points for a pose, float32, shape [point_count, 3]."""
         return self._baker.geometry.update(self._pose(joint_transforms)).numpy().copy()
 
-    def occlusion(self, joint_transforms) -> tuple[np.ndarray, np.ndarray]:
-        """Accessibility and bent normals for a pose.
+    def occlusion(self, joint_transforms) -> tuple[np.ndarray, ...]:
+        """Accessibility and bent normals for a pose, and the transfer when the mesh was made with one.
 
         Returns:
-            ``(accessibility, bent_normal)``: float32 shapes [point_count] in [0, 1] and [point_count, 3] unit.
+            ``(accessibility, bent_normal)``: float32 shapes [point_count] in [0, 1] and [point_count, 3] unit;
+            with ``transfer``, ``(accessibility, bent_normal, transfer)``, the transfer float32 of shape
+            [point_count, 9 or 16] (``2 sqrt(pi) * transfer[:, 0]`` is the accessibility).
         """
         [(_, accessibility, bent)] = self._baker.frame(self._pose(joint_transforms))
+        if self._baker.transfer_coefficients:
+            return accessibility, bent, self._baker.last_transfer
         return accessibility, bent
 
     def ambient_occlusion(self, joint_transforms) -> np.ndarray:

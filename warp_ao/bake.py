@@ -49,6 +49,7 @@ PRIMVARS = {
     "primvars:directIrradiance": ("color3f[]", "vertex"),
     "primvars:indirectIrradiance": ("color3f[]", "vertex"),
     "primvars:environmentIrradiance": ("color3f[]", "vertex"),
+    "primvars:shTransfer": ("float[]", "vertex"),
 }
 """Sdf value type name and interpolation of every primvar :meth:`FrameBaker.primvars` may return; a new output
 adds its entry here and its array in :meth:`FrameBaker.primvars`."""
@@ -142,6 +143,8 @@ class FrameBaker:
         device: Warp device.
         template: A baker of the same scene, method, settings and grouping pose whose host-side grouping this one
             shares instead of building it again (the further worker threads' bakers).
+        transfer: ``"sh2"`` or ``"sh3"`` also computes the SH radiance transfer (:mod:`warp_ao.transfer`) from the
+            microbuffer or the rays; None computes none.
     """
 
     def __init__(
@@ -157,6 +160,7 @@ class FrameBaker:
         workers: int | None = None,
         device: str = "cpu",
         template: FrameBaker | None = None,
+        transfer: str | None = None,
     ):
         if method not in METHODS:
             raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
@@ -164,6 +168,8 @@ class FrameBaker:
             raise InputError(f"samples must be at least 1, got {samples}")
         self.scene = scene
         self.method = method
+        self.transfer_coefficients = _transfer_coefficients(transfer, method, settings)
+        self.last_transfer = None
         self.samples = samples
         self.seed = seed
         self.device = device
@@ -232,6 +238,7 @@ class FrameBaker:
         t2 = time.perf_counter()
         if self.method == "disk":
             accessibility, bent = self.disk.compute()
+            self.last_transfer = self.disk.transfer() if self.transfer_coefficients else None
         else:
             accessibility, bent = self._raytrace(host_points)
         t3 = time.perf_counter()
@@ -273,6 +280,8 @@ class FrameBaker:
             mesh = self.scene.meshes[index]
             n = mesh.point_count
             values = {"primvars:ao": accessibility}
+            if self.last_transfer is not None:
+                values["primvars:shTransfer"] = self.last_transfer[offset : offset + n]
             if bent_normals:
                 values["primvars:bentNormal"] = bent
             total = None
@@ -323,6 +332,18 @@ class FrameBaker:
         position, normal, _ = self.disk.elements()
         receivers = self.disk.receivers
         steps = self.disk.surface_steps()
+        if self.transfer_coefficients:
+            accessibility, bent, self.last_transfer = self._tracer.transfer(
+                position[receivers],
+                normal[receivers],
+                coefficients=self.transfer_coefficients,
+                samples=self.samples,
+                seed=self.seed,
+                workers=self.workers,
+                ray_offset=self.disk.ray_offset,
+                receiver_steps=steps[receivers],
+            )
+            return accessibility, bent
         return self._tracer.accessibility(
             position[receivers],
             normal[receivers],
@@ -340,6 +361,19 @@ class FrameBaker:
         self.disk.close()
         if self.lighting is not None and hasattr(self.lighting, "close"):
             self.lighting.close()
+
+
+def _transfer_coefficients(transfer: str | None, method: str, settings: DiskSettings | None) -> int:
+    """Coefficients per vertex of the transfer a baker computes (0 for none), or an InputError where its method
+    cannot compute one (the Embree tracer, the disk method's sum of shadow terms)."""
+    if transfer is None:
+        return 0
+    from warp_ao.transfer import coefficient_count
+
+    count = coefficient_count(transfer)
+    if method != "raytrace":
+        raise InputError("--transfer needs --method raytrace")
+    return count
 
 
 def author(layer, primvars: dict[str, dict[str, np.ndarray]], time: float | None) -> None:
@@ -423,6 +457,7 @@ def bake(
     direct: bool = True,
     albedo: float | None = None,
     light_samples: int | None = None,
+    transfer: str | None = None,
     repair: bool = True,
     workers: int | None = None,
     parallel: str = "auto",
@@ -476,6 +511,9 @@ def bake(
         direct: Author ``primvars:directIrradiance``.
         albedo: Override every mesh's albedo with this grey level.
         light_samples: Shadow rays per vertex for each area light (default 16).
+        transfer: ``"sh2"`` (9 coefficients) or ``"sh3"`` (16) also authors ``primvars:shTransfer``, the
+            per-vertex SH radiance transfer that ``warp-ao relight`` lights under any environment
+            (:mod:`warp_ao.transfer`); None (default) does not.
         repair: Repair the asset's validation errors that a stronger layer can fix (a primvar reader's ``varname``
             authored as a token: the reader is replaced by a corrected sibling in the output layer).
         workers: Cores to use; default every core. With a Dask scheduler: the LocalCluster's worker count.
@@ -537,6 +575,7 @@ def bake(
     lighting_settings = LightingSettings().updated(
         bounces=bounces, direct=direct, albedo=albedo, light_samples=light_samples, samples=samples, seed=seed
     )
+    _transfer_coefficients(transfer, method, settings)
     workers = workers or default_workers()
     from warp_ao.distribute import BakeJob, LocalPool, input_stamp, load_kernels
 
@@ -552,6 +591,7 @@ def bake(
         display_color=display_color,
         device=device,
         threads=1,
+        transfer=transfer,
     )
     pool = None
     try:
@@ -584,6 +624,10 @@ def bake(
             )
         else:
             recorded.update(samples=samples, seed=seed)
+        if transfer is not None:
+            from warp_ao.transfer import CONVENTION, coefficient_count
+
+            recorded["transfer"] = dict(order=transfer, coefficients=coefficient_count(transfer), **CONVENTION)
         if lit:
             recorded["lighting"] = {
                 k: v for k, v in asdict(lighting_settings).items() if k not in ("samples", "seed", "ray_offset")
@@ -614,7 +658,8 @@ def bake(
             summary = _bake_serial(
                 reader, layer, times, scene, started=started, static=static, chunk_size=size, progress=progress,
                 baker_options=dict(method=method, settings=settings, samples=samples, seed=seed, workers=workers,
-                                   device=device, lighting=job.lighting, grouping_pose=job.grouping_pose),
+                                   device=device, lighting=job.lighting, grouping_pose=job.grouping_pose,
+                                   transfer=transfer),
                 primvar_options=dict(bent_normals=bent_normals, display_color=display_color), repair=repair,
             )  # fmt: skip
         else:

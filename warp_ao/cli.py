@@ -1,4 +1,5 @@
-"""The ``warp-ao`` command line: ``bake``, ``stitch``, ``info``, ``compare``, ``preview``, ``report`` and ``demo``.
+"""The ``warp-ao`` command line: ``bake``, ``stitch``, ``info``, ``compare``, ``preview``, ``report``, ``relight`` and
+``demo``.
 
 Every failure of the input is one line on stderr and exit status 1; no traceback, no output file.
 Set ``WARP_AO_TRACEBACK=1`` to see the traceback of an unexpected internal error.
@@ -180,6 +181,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--light-samples", type=_positive_int, default=16, help="shadow rays per vertex for each area light"
     )
     bake.add_argument(
+        "--transfer",
+        choices=("sh2", "sh3"),
+        default=None,
+        help="also author primvars:shTransfer, per-vertex SH radiance transfer (sh2: 9 coefficients, sh3: 16) "
+        "that 'warp-ao relight' lights under any environment (default: off)",
+    )
+    bake.add_argument(
         "--workers", type=_positive_int, default=None, help="cores to use, or Dask LocalCluster workers (default: all)"
     )
     bake.add_argument(
@@ -244,6 +252,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_report_arguments(report)
 
+    relight = commands.add_parser(
+        "relight",
+        help="environment irradiance of a bake made with --transfer, under any distant environment",
+        formatter_class=fmt,
+    )
+    relight.add_argument("baked", metavar="BAKED", help="baked output with primvars:shTransfer")
+    relight.add_argument("-o", "--output", required=True, metavar="OUTPUT", help="output layer over BAKED")
+    environment = relight.add_mutually_exclusive_group(required=True)
+    environment.add_argument(
+        "--dome", metavar="FILE", help="lat-long radiance image (top row up, longitude 0 along +Z, as OpenEXR's)"
+    )
+    environment.add_argument("--dome-color", metavar="R,G,B", help="constant radiance")
+    environment.add_argument("--dome-sh", metavar="L0,...,L8", help="SH radiance coefficients (9 or 16, grey)")
+    relight.add_argument("--rotate", type=float, default=0.0, metavar="DEG", help="turn the environment about up")
+    relight.add_argument("--quiet", action="store_true", help="no summary")
+
     demo = commands.add_parser("demo", help="write the demo scene (no download needed)", formatter_class=fmt)
     demo.add_argument("output", metavar="OUTPUT", help="output USD file for the demo scene")
     demo.add_argument("--frames", type=_positive_int, default=48, help="animation length")
@@ -300,6 +324,7 @@ def _run_bake(args) -> int:
             direct=not args.no_direct,
             albedo=args.albedo,
             light_samples=args.light_samples,
+            transfer=args.transfer,
             repair=not args.no_repair,
             workers=args.workers,
             parallel=args.parallel,
@@ -427,6 +452,23 @@ def _run_compare(args) -> int:
     return 0
 
 
+def _run_relight(args) -> int:
+    from warp_ao.relight import relight
+
+    color = None
+    if args.dome_color is not None:
+        try:
+            color = [float(v) for v in args.dome_color.split(",")]
+        except ValueError:
+            raise InputError(f"--dome-color must be R,G,B numbers, got {args.dome_color!r}") from None
+    summary = relight(
+        args.baked, args.output, dome=args.dome, dome_color=color, dome_sh=args.dome_sh, rotate=args.rotate
+    )
+    if not args.quiet:
+        print(summary.line())
+    return 0
+
+
 def _run_demo(args) -> int:
     from warp_ao.scenes.demo import write_demo
 
@@ -458,6 +500,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run_preview(args)
         if args.command == "report":
             return _run_report(args)
+        if args.command == "relight":
+            return _run_relight(args)
         return _run_demo(args)
     except InputError as error:
         print(f"warp-ao: error: {error}", file=sys.stderr)

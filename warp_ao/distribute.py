@@ -120,6 +120,7 @@ class BakeJob:
         deinstance: Also bake meshes inside native instances (see :func:`warp_ao.bake.bake`).
         method, settings, samples, seed, device, lighting, grouping_pose: As for :class:`warp_ao.bake.FrameBaker`.
         bent_normals, display_color: As for :func:`warp_ao.bake.bake`.
+        transfer: As for :class:`warp_ao.bake.FrameBaker`.
         threads: Threads per launch inside each worker.
         recorded: The recorded settings (without the frame range); their hash identifies the bake's chunks. Known
             only once the stage is read: a pool's warm-up job leaves it empty (the :attr:`key` ignores it).
@@ -145,13 +146,14 @@ class BakeJob:
     recorded: dict = field(default_factory=dict, compare=False)
     static: bool = False
     input_stamp: tuple[int, int] = (0, 0)
+    transfer: str | None = None
 
     @property
     def key(self) -> str:
         """Identifies the reader and baker a worker may reuse across chunks."""
         text = json.dumps(
             [self.input_path, self.input_stamp, self.meshes, self.deinstance, self.method, asdict(self.settings),
-             self.samples, self.seed, self.device, self.threads, str(self.lighting)],
+             self.samples, self.seed, self.device, self.threads, str(self.lighting), self.transfer],
             sort_keys=True,
             default=str,
         )  # fmt: skip
@@ -196,6 +198,7 @@ class _WorkerState:
                 grouping_pose=job.grouping_pose,
                 workers=job.threads,
                 device=job.device,
+                transfer=job.transfer,
             )
         load_kernels(job.method, device=job.device, lighting=job.lighting is not None)
         self.reader = reader
@@ -606,6 +609,7 @@ def run_chunked(
             baker = FrameBaker(
                 scene, method=job.method, settings=job.settings, samples=job.samples, seed=job.seed,
                 lighting=job.lighting, grouping_pose=job.grouping_pose, workers=job.threads, device=job.device,
+                transfer=job.transfer,
             )  # fmt: skip
             adopt_worker_state(job, reader, baker)
             try:

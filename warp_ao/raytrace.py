@@ -18,6 +18,7 @@ import warp as wp
 from warp_ao.kernels import raytrace as raytrace_kernels
 from warp_ao.parallel import default_workers, run_sharded
 from warp_ao.scene import InputError
+from warp_ao.transfer import open_transfer
 
 #: Default ray-origin offset along the receiver normal, as a fraction of the scene's bounding-box diagonal.
 DEFAULT_RELATIVE_RAY_OFFSET = 1.0e-4
@@ -190,6 +191,23 @@ class RayTracer:
         else:
             self._refit()
 
+    def transfer(self, receiver_positions, receiver_normals, *, coefficients: int = 9, **options):
+        """Ray-traced accessibility, bent normal and SH radiance transfer per receiver, from the same rays.
+
+        Args:
+            receiver_positions, receiver_normals: As in :meth:`accessibility`.
+            coefficients: SH coefficients per receiver, 9 (order 2) or 16 (order 3); see
+                :mod:`warp_ao.kernels.sh` for the basis and :mod:`warp_ao.transfer` for the definition.
+            options: The keyword options of :meth:`accessibility`.
+
+        Returns:
+            ``(accessibility, bent_normal, transfer)``: as :meth:`accessibility`, plus the transfer in world axes,
+            float32, shape [receiver_count, coefficients] (``2 sqrt(pi) T_0`` is the accessibility).
+        """
+        if coefficients not in (9, 16):
+            raise InputError(f"coefficients must be 9 or 16, got {coefficients}")
+        return self._trace(receiver_positions, receiver_normals, coefficients=coefficients, **options)
+
     def accessibility(
         self,
         receiver_positions,
@@ -226,6 +244,32 @@ class RayTracer:
             [receiver_count]; unit mean unoccluded direction (the normal when every ray is occluded), float32,
             shape [receiver_count, 3].
         """
+        accessibility, bent, _ = self._trace(
+            receiver_positions,
+            receiver_normals,
+            samples=samples,
+            seed=seed,
+            workers=workers,
+            ray_offset=ray_offset,
+            receiver_steps=receiver_steps,
+            max_distance=max_distance,
+        )
+        return accessibility, bent
+
+    def _trace(
+        self,
+        receiver_positions,
+        receiver_normals,
+        *,
+        samples: int = 256,
+        seed: int = 0,
+        workers: int | None = None,
+        ray_offset: float | None = None,
+        receiver_steps=None,
+        max_distance: float | None = None,
+        coefficients: int = 0,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`accessibility` plus ``coefficients`` SH transfer coefficients per receiver (0: shape [n, 0])."""
         positions = _as_points(receiver_positions, "receiver_positions")
         normals = np.asarray(receiver_normals)
         if normals.shape != positions.shape:
@@ -236,13 +280,14 @@ class RayTracer:
             raise InputError(f"samples must be >= 1, got {samples}")
         count = len(positions)
         if count == 0:
-            return np.zeros(0, dtype=np.float32), np.zeros((0, 3), dtype=np.float32)
+            return np.zeros(0, dtype=np.float32), np.zeros((0, 3), dtype=np.float32), open_transfer(0, coefficients)
 
         if self._mesh is None:
             # Nothing to hit: open everywhere, bent normal = normal.
             lengths = np.linalg.norm(normals, axis=1, keepdims=True)
             bent = np.divide(normals, lengths, out=np.zeros_like(normals), where=lengths > 0)
-            return np.ones(count, dtype=np.float32), bent.astype(np.float32)
+            transfer = open_transfer(count, coefficients, np.divide(normals, np.maximum(lengths, 1e-30)))
+            return np.ones(count, dtype=np.float32), bent.astype(np.float32), transfer
 
         if ray_offset is None:
             ray_offset = DEFAULT_RELATIVE_RAY_OFFSET * max(self.diagonal, _diagonal(positions))
@@ -258,6 +303,7 @@ class RayTracer:
         normals_wp = wp.array(normals, dtype=wp.vec3, device=device)
         access_wp = wp.empty(count, dtype=wp.float32, device=device)
         bent_wp = wp.empty(count, dtype=wp.vec3, device=device)
+        transfer_wp = wp.empty((count if coefficients else 0, coefficients), dtype=wp.float32, device=device)
         # Seeds are hashed into a 32-bit state in the kernel; wrap any Python int onto int32.
         seed32 = (int(seed) + 2**31) % 2**32 - 2**31
         rows = stratification_rows(samples)
@@ -278,7 +324,7 @@ class RayTracer:
                     float(ray_offset),
                     max_distance,
                 ],
-                outputs=[access_wp, bent_wp],
+                outputs=[access_wp, bent_wp, transfer_wp],
                 device=device,
             )
 
@@ -286,7 +332,8 @@ class RayTracer:
             launch, count, workers=workers, device=device, chunks_per_worker=_CHUNKS_PER_WORKER, min_chunk=_MIN_CHUNK
         )
 
-        return access_wp.numpy(), bent_wp.numpy()
+        transfer = transfer_wp.numpy() if coefficients else np.zeros((count, 0), dtype=np.float32)
+        return access_wp.numpy(), bent_wp.numpy(), transfer
 
 
 def raytrace_accessibility(

@@ -112,8 +112,13 @@ class OutputLayer:
             interpolation: Primvar interpolation (``"vertex"``, ``"constant"``, ...).
             time: USD time code.
             values: Numpy array (converted to the type's float32 element type, shape [n] or [n, k]) or a Vt array.
+                A 2-D array for a scalar array type (``float[]`` of shape [n, k]) is written flattened with
+                ``elementSize`` k: k values per vertex.
         """
         spec = self._attribute(prim_path, name, sdf_type, interpolation)
+        if isinstance(values, np.ndarray) and values.ndim == 2 and spec.typeName.type.pythonClass is Vt.FloatArray:
+            spec.SetInfo("elementSize", int(values.shape[1]))
+            values = values.reshape(-1)
         if isinstance(values, np.ndarray):
             vt_class = spec.typeName.type.pythonClass
             # Vt array classes name their element type: IntArray, DoubleArray, Vec3dArray, FloatArray, Vec3fArray...

@@ -28,6 +28,7 @@ from warp_ao.kernels.elements import (
 )
 from warp_ao.kernels.hierarchy import near_field_squared, near_field_squares
 from warp_ao.kernels.raytrace import frame_tangent
+from warp_ao.kernels.sh import sh_rotate, sh_vector_t
 
 wp.set_module_options({"enable_backward": False})
 
@@ -161,6 +162,11 @@ class CellArrays:
         cone: A cone about each cell's rays: unit axis and the sine of its half-angle, vec4. A near triangle whose
             three edge planes hold a cell's whole cone on one side blocks all or none of its rays without a test
             per ray.
+        sh: Mean of each SH basis function (:mod:`warp_ao.kernels.sh`) over the cell's part of the disk lifted to
+            the hemisphere, in the tangent frame (:func:`warp_ao.kernels.occlusion.cell_sh_table`), float32, shape
+            [cell_count, coefficients] (9 or 16), or [0, 0] for no radiance transfer.
+        sh_directions, sh_inverse: The rotation of SH coefficients from the tangent frame into world axes
+            (:func:`warp_ao.transfer.rotation_table`), shapes [coefficients] vec3 and [coefficients, coefficients].
     """
 
     weight: wp.array(dtype=wp.float32)
@@ -169,6 +175,9 @@ class CellArrays:
     sample_start: wp.array(dtype=wp.int32)
     sample: wp.array(dtype=wp.vec3)
     cone: wp.array(dtype=wp.vec4)
+    sh: wp.array2d(dtype=wp.float32)
+    sh_directions: wp.array(dtype=wp.vec3)
+    sh_inverse: wp.array2d(dtype=wp.float32)
 
 
 @wp.struct
@@ -212,11 +221,22 @@ class ReceiverOutputs:
         bent_normal: Unit bent normal (mean open direction, world space), vec3, shape [receiver_count].
         walk_count: Nodes the walk visited, far footprints it drew and near triangles it rasterised (0 for
             receivers that need no walk), vec3i, shape [receiver_count], or shape [0] to record nothing.
+        transfer: SH radiance transfer in world axes, ``(1/pi) * integral of V max(0, n.w) Y_j dw``
+            (:mod:`warp_ao.transfer`), float32, shape [receiver_count, coefficients], or [0, 0] for none.
     """
 
     accessibility: wp.array(dtype=wp.float32)
     bent_normal: wp.array(dtype=wp.vec3)
     walk_count: wp.array(dtype=wp.vec3i)
+    transfer: wp.array2d(dtype=wp.float32)
+
+
+@wp.func
+def write_uniform_transfer(outputs: ReceiverOutputs, i: int, t0: float):
+    """Receiver ``i``'s transfer where it needs no walk: ``t0`` in the constant term, 0 elsewhere (a degenerate
+    element has no direction; a buried or inward one sees nothing)."""
+    for j in range(wp.where(outputs.transfer.shape[0] > i, outputs.transfer.shape[1], 0)):
+        outputs.transfer[i, j] = wp.where(j == 0, t0, 0.0)
 
 
 @wp.func
@@ -349,6 +369,7 @@ def microbuffer_pass_kernel(
         # A degenerate element has no hemisphere: open, as the disk sum leaves it.
         outputs.accessibility[i] = 1.0
         outputs.bent_normal[i] = n
+        write_uniform_transfer(outputs, i, 0.282095)
         return
     my_vertex = nodes.vertex[me]
     if surface.vertex_orientation[my_vertex] < 0.0:
@@ -356,6 +377,7 @@ def microbuffer_pass_kernel(
         # the part again, so nothing is open (far footprints would leave their few per cent of gaps).
         outputs.accessibility[i] = 0.0
         outputs.bent_normal[i] = n
+        write_uniform_transfer(outputs, i, 0.0)
         return
     # A receiver buried inside another closed part sees only that part's inside: every ray is blocked. The smooth
     # step (over the winding number of the other closed parts, see burial_kernel) keeps receivers near the boundary
@@ -364,6 +386,7 @@ def microbuffer_pass_kernel(
     if buried >= 1.0:
         outputs.accessibility[i] = 0.0
         outputs.bent_normal[i] = n
+        write_uniform_transfer(outputs, i, 0.0)
         return
     # The buffer's orientation follows the surface (an edge of the receiver's first triangle), so a rigid motion of
     # the mesh moves the cells with it and gives the same result.
@@ -825,6 +848,9 @@ def microbuffer_pass_kernel(
     visible = float(0.0)
     weight_sum = float(0.0)
     local_bent = wp.vec3(0.0)
+    # Radiance transfer: each cell's open share times its SH means, in the disk's frame (rotated once, below).
+    coefficients = wp.where(outputs.transfer.shape[0] > i, cells.sh.shape[1], 0)
+    local_sh = sh_vector_t()
     for cell in range(settings.grid * settings.grid):
         cover[cell] = fold_layer(union[cell], cover[cell])
         open_share = cells.weight[cell] * (1.0 - cover[cell])
@@ -882,6 +908,8 @@ def microbuffer_pass_kernel(
         weight_sum += cells.weight[cell]
         # Summed in the disk's frame, turned into world space once.
         local_bent += open_share * cells.point[cell]
+        for j in range(coefficients):
+            local_sh[j] += open_share * cells.sh[cell, j]
     # (Inside another closed part the buffer's far footprints would leave a few per cent of gaps: the fade closes them.)
     outputs.accessibility[i] = wp.clamp(visible / weight_sum, 0.0, 1.0) * (1.0 - buried)
     bent = local_bent[0] * tx + local_bent[1] * ty + local_bent[2] * n
@@ -890,6 +918,11 @@ def microbuffer_pass_kernel(
         outputs.bent_normal[i] = bent / length
     else:
         outputs.bent_normal[i] = n
+    if coefficients > 0:
+        # Normalised and faded as the accessibility is, so that 2 sqrt(pi) T_0 stays equal to it.
+        world = sh_rotate(local_sh * ((1.0 - buried) / weight_sum), tx, ty, n, cells.sh_directions, cells.sh_inverse)
+        for j in range(coefficients):
+            outputs.transfer[i, j] = world[j]
     if outputs.walk_count.shape[0] > i:
         outputs.walk_count[i] = wp.vec3i(visited, footprints, near_triangles)
 
@@ -967,11 +1000,16 @@ def microbuffer_settings(
     )
 
 
-def receiver_outputs(accessibility, bent_normal, walk_count=None, *, device: str) -> ReceiverOutputs:
-    """The outputs of :func:`microbuffer_pass`: see :class:`ReceiverOutputs` (``walk_count`` None records nothing)."""
+def receiver_outputs(accessibility, bent_normal, walk_count=None, transfer=None, *, device: str) -> ReceiverOutputs:
+    """The outputs of :func:`microbuffer_pass`: see :class:`ReceiverOutputs` (``walk_count`` or ``transfer`` None
+    records none)."""
     if walk_count is None:
         walk_count = wp.empty(0, dtype=wp.vec3i, device=device)
-    return fill_struct(ReceiverOutputs, accessibility=accessibility, bent_normal=bent_normal, walk_count=walk_count)
+    if transfer is None:
+        transfer = wp.empty((0, 0), dtype=wp.float32, device=device)
+    return fill_struct(
+        ReceiverOutputs, accessibility=accessibility, bent_normal=bent_normal, walk_count=walk_count, transfer=transfer
+    )
 
 
 def microbuffer_pass(

@@ -13,6 +13,7 @@ import warp as wp
 
 from warp_ao.kernels.elements import SIDE_BACK, SIDE_BOTH, SIDE_FRONT, SIDE_INVERTED
 from warp_ao.kernels.microbuffer import MAX_CELL_SAMPLES
+from warp_ao.kernels.sh import basis_values
 
 wp.set_module_options({"enable_backward": False})
 
@@ -982,3 +983,24 @@ def cell_table(resolution: int, *, supersample: int = 16) -> tuple[np.ndarray, n
     point = np.stack([px, py, np.sqrt(np.maximum(0.0, 1.0 - px * px - py * py))], axis=1)
     weight /= weight.sum()
     return weight.astype(np.float32), point.astype(np.float32)
+
+
+def cell_sh_table(resolution: int, coefficients: int, *, supersample: int = 16) -> np.ndarray:
+    """Each cell's mean of the SH basis (:func:`warp_ao.kernels.sh.basis_values`) over its part of the unit disk
+    lifted to the hemisphere, in the tangent frame (x, y in the disk, z up): uniform in the disk is cosine-weighted
+    on the hemisphere (Nusselt), so a cell's open share times these is its part of the transfer
+    ``(1/pi) * integral of V max(0, n.w) Y_j dw``. Cells wholly outside the disk get 0.
+
+    Args:
+        resolution: Cells per side.
+        coefficients: 9 or 16.
+        supersample: Points per cell side averaged over (the cell table's).
+
+    Returns:
+        Float32, shape [resolution^2, coefficients].
+    """
+    x, y, inside = _cell_supersamples(resolution, supersample)
+    z = np.sqrt(np.maximum(0.0, 1.0 - x * x - y * y))
+    values = basis_values(np.stack([x, y, z], axis=-1), coefficients) * inside[..., None]
+    count = inside.sum(axis=1)
+    return (values.sum(axis=1) / np.maximum(count, 1)[:, None]).astype(np.float32)

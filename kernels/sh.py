@@ -17,6 +17,7 @@ world ones by evaluating the function at fixed world directions ``u_k`` (taken i
 inverse of the matrix ``A[k, j] = Y_j(u_k)`` (:func:`warp_ao.transfer.rotation_table`, computed on the host).
 """
 
+import numpy as np
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -26,6 +27,32 @@ MAX_COEFFICIENTS = 16
 
 sh_vector_t = wp.types.vector(length=MAX_COEFFICIENTS, dtype=wp.float32)
 """Up to 16 SH coefficients (unused ones 0)."""
+
+
+def basis_values(d: np.ndarray, count: int = 16) -> np.ndarray:
+    """The first ``count`` (9 or 16) basis functions at unit directions ``d`` [..., 3] on the host, float64
+    [..., count]: :func:`sh_basis` in numpy."""
+    d = np.asarray(d, dtype=np.float64)
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    values = [
+        np.full_like(x, 0.282095),
+        0.488603 * y,
+        0.488603 * z,
+        0.488603 * x,
+        1.092548 * x * y,
+        1.092548 * y * z,
+        0.315392 * (3.0 * z * z - 1.0),
+        1.092548 * x * z,
+        0.546274 * (x * x - y * y),
+        0.590044 * y * (3.0 * x * x - y * y),
+        2.890611 * x * y * z,
+        0.457046 * y * (5.0 * z * z - 1.0),
+        0.373176 * z * (5.0 * z * z - 3.0),
+        0.457046 * x * (5.0 * z * z - 1.0),
+        1.445306 * z * (x * x - y * y),
+        0.590044 * x * (x * x - 3.0 * y * y),
+    ]
+    return np.stack(values[:count], axis=-1)
 
 
 @wp.func

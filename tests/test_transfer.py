@@ -178,7 +178,7 @@ def ball_bakes(tmp_path_factory):
     folder = tmp_path_factory.mktemp("transfer")
     src = _write_ball_stage(folder / "ball.usda")
     traced = folder / "traced.usda"
-    argv = ["bake", str(src), "-o", str(traced), "--method", "raytrace", "--samples", "64", "--transfer", "sh2"]
+    argv = ["bake", str(src), "-o", str(traced), "--method", "raytrace", "--samples", "256", "--transfer", "sh2"]
     assert cli.main([*argv, "--workers", "1", "--quiet"]) == 0
     return src, traced
 
@@ -284,3 +284,116 @@ def test_bad_input_is_one_line(ball_bakes, tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1, (argv, err)
         assert not out.exists() and not list(tmp_path.glob(".out*"))
+
+
+def _under_cap(alpha: float, rotation=None):
+    """A small flat patch (the receiver at its centre, normal +z) under the cap of :func:`_cap`, as one scene."""
+    from warp_ao.scene import triangulate
+
+    gp, gc, gi = primitives.grid_plane(0.04, 2)
+    patch = gp[:, [0, 2, 1]] * np.float32([1, -1, 1])  # the XZ grid turned to face +z
+    cap, cap_triangles = _cap(alpha, segments=96, rings=24)
+    points = np.concatenate([patch, cap]).astype(np.float64)
+    triangles = np.concatenate([triangulate(gc, gi)[0].reshape(-1, 3), cap_triangles + len(patch)])
+    if rotation is not None:
+        points = points @ rotation.T
+    centre = int(np.argmin(np.linalg.norm(patch, axis=1)))
+    return points.astype(np.float32), triangles, np.array([0, len(patch), len(points)]), centre
+
+
+def _microbuffer_transfer(points, triangles, start, receiver, coefficients=16):
+    from warp_ao.occlusion import DiskOcclusion
+
+    disk = DiskOcclusion(triangles, points, start, receivers=[receiver], transfer_coefficients=coefficients)
+    accessibility, _ = disk.compute(points)
+    transfer = disk.transfer()
+    disk.close()
+    return accessibility, transfer
+
+
+@pytest.mark.parametrize("alpha_degrees", [30.0, 60.0])
+def test_microbuffer_under_a_cap(alpha_degrees):
+    """The microbuffer's transfer under a cap against the closed form (16 x 16 cells: 0.02) and its own accessibility
+    (2 sqrt(pi) T_0 = ao to Y_0's rounding)."""
+    alpha = math.radians(alpha_degrees)
+    points, triangles, start, centre = _under_cap(alpha)
+    accessibility, transfer = _microbuffer_transfer(points, triangles, start, centre)
+    np.testing.assert_allclose(transfer[0], _cap_transfer(alpha), atol=0.02)
+    np.testing.assert_allclose(2.0 * math.sqrt(math.pi) * transfer[:, 0], accessibility, rtol=3e-5)
+
+
+def test_microbuffer_transfer_turns_with_the_scene(rng):
+    """The buffer's cells follow the surface, so turning the scene by R turns its transfer by D(R). Measured within
+    5e-4: the hierarchy groups along world axes, so the turned scene's far footprints differ a little (its
+    accessibility by 4e-4)."""
+    rotation = _random_rotation(rng)
+    points, triangles, start, centre = _under_cap(math.radians(45.0))
+    turned_points, *_ = _under_cap(math.radians(45.0), rotation)
+    _, transfer = _microbuffer_transfer(points, triangles, start, centre)
+    _, turned = _microbuffer_transfer(turned_points, triangles, start, centre)
+    np.testing.assert_allclose(turned[0], rotation_matrix(rotation, 16) @ transfer[0], atol=1e-3)
+
+
+def test_microbuffer_open_plane_and_skinned_mesh_api():
+    """SkinnedMesh(transfer="sh2").occlusion returns the transfer: on a lone plane the clamped cosine."""
+    gp, gc, gi = primitives.grid_plane(2.0, 6)
+    mesh = warp_ao.SkinnedMesh(gp, gc, gi, np.zeros((len(gp), 1), int), np.ones((len(gp), 1)), transfer="sh2")
+    accessibility, _, transfer = mesh.occlusion(np.eye(4)[None])
+    mesh.close()
+    assert transfer.shape == (len(gp), 9)
+    np.testing.assert_allclose(transfer, open_transfer(len(gp), 9, np.tile([0.0, 1.0, 0.0], (len(gp), 1))), atol=2e-3)
+    np.testing.assert_allclose(accessibility, 1.0, atol=1e-4)
+
+
+def test_microbuffer_bake_matches_rays(ball_bakes, tmp_path):
+    """The default bake with --transfer on the ball stage: primvar as the rays', irradiance under random smooth
+    environments within 2.5% (normalised mean abs error against 256 rays, most of it their noise: measured 0.9-1.6%
+    against 256 rays and 0.4-0.7% against 1024), 2 sqrt(pi) T_0 = ao."""
+    src, traced = ball_bakes
+    out = tmp_path / "disk.usdc"
+    warp_ao.bake(src, out, transfer="sh2", workers=1)
+    disk, rays = Usd.Stage.Open(str(out)), Usd.Stage.Open(str(traced))
+    rng = np.random.default_rng(3)
+    for mesh in ("/World/Ground", "/World/Mover/Ball"):
+        primvar = _primvar(disk, mesh, "shTransfer")
+        assert primvar.GetElementSize() == 9 and primvar.GetAttr().GetTimeSamples() == [1.0, 2.0, 3.0]
+        for t in (1.0, 3.0):
+            ours = np.asarray(primvar.Get(t)).reshape(-1, 9)
+            reference = np.asarray(_primvar(rays, mesh, "shTransfer").Get(t)).reshape(-1, 9)
+            ao = np.asarray(_primvar(disk, mesh, "ao").Get(t))
+            np.testing.assert_allclose(2.0 * math.sqrt(math.pi) * ours[:, 0], ao, rtol=3e-5, atol=1e-6)
+            for _ in range(4):
+                env = rng.uniform(-0.35, 0.35, size=(9, 3))
+                env[0] = 1.0
+                e, e_ref = irradiance(ours, env), irradiance(reference, env)
+                assert np.abs(e - e_ref).mean() / np.abs(e_ref).mean() < 0.025
+
+
+def test_characters_against_a_ray_traced_projection():
+    """CesiumMan, one frame: the microbuffer's transfer against 512 rays on 300 sampled vertices, irradiance under
+    random smooth environments (the issue's target is 3% against 2048 rays: tools/transfer.py)."""
+    from tests.conftest import shared_path
+    from warp_ao.bake import FrameBaker
+    from warp_ao.usd.reader import StageReader
+
+    reader = StageReader(shared_path("assets", "characters", "CesiumMan.usdz"))
+    baker = FrameBaker(reader.scene, grouping_pose=reader.grouping_pose(), transfer="sh2")
+    [(_, ao, _)] = baker.frame(reader.pose(reader.frames()[10]))
+    transfer = baker.last_transfer
+    rng = np.random.default_rng(7)
+    pick = np.sort(rng.choice(len(ao), size=300, replace=False))
+    position, normal, _ = baker.disk.elements()
+    receivers = baker.disk.receivers[pick]
+    ray_ao, _, reference = RayTracer(baker.geometry.check_finite(), baker.geometry.triangles).transfer(
+        position[receivers], normal[receivers], coefficients=9, samples=512, seed=1, ray_offset=baker.disk.ray_offset,
+        receiver_steps=baker.disk.surface_steps()[receivers],
+    )  # fmt: skip
+    baker.close()
+    errors = []
+    for _ in range(8):
+        env = rng.uniform(-0.35, 0.35, size=(9, 3))
+        env[0] = 1.0
+        e, e_ref = irradiance(transfer[pick], env), irradiance(reference, env)
+        errors.append(np.abs(e - e_ref).mean() / np.abs(e_ref).mean())
+    assert np.mean(errors) < 0.04, errors
+    assert np.abs(2.0 * math.sqrt(math.pi) * transfer[pick, 0] - ray_ao).mean() < 0.02

@@ -196,6 +196,7 @@ class FrameBaker:
             workers=self.workers,
             device=device,
             template=template.disk if template is not None else None,
+            transfer_coefficients=self.transfer_coefficients if method == "disk" else 0,
         )
         self._tracer = None
         self.stage_seconds = {"points": 0.0, "elements": 0.0, "occlusion": 0.0}
@@ -371,8 +372,8 @@ def _transfer_coefficients(transfer: str | None, method: str, settings: DiskSett
     from warp_ao.transfer import coefficient_count
 
     count = coefficient_count(transfer)
-    if method != "raytrace":
-        raise InputError("--transfer needs --method raytrace")
+    if method == "embree" or (method == "disk" and (settings or DiskSettings()).visibility != "microbuffer"):
+        raise InputError("--transfer needs the microbuffer (the default) or --method raytrace")
     return count
 
 

@@ -35,6 +35,7 @@ from warp_ao.kernels import occlusion as occlusion_kernels
 from warp_ao.parallel import BalancedRanges, checked_device, default_workers, run_sharded
 from warp_ao.scene import InputError
 from warp_ao.topology import surface_parts
+from warp_ao.transfer import rotation_table
 
 SHADOW_TERMS = {
     "form-factor": occlusion_kernels.SHADOW_FORM_FACTOR,
@@ -227,6 +228,7 @@ class DiskOcclusion:
         workers: int | None = None,
         device: str = "cpu",
         template: DiskOcclusion | None = None,
+        transfer_coefficients: int = 0,
     ):
         self.settings = settings or DiskSettings()
         self.settings.validate()
@@ -294,6 +296,20 @@ class DiskOcclusion:
                 occlusion_kernels.cell_cones(self.settings.resolution, self.settings.elevation_step), dtype=wp.vec4
             )
             self._disk_cells = int(np.count_nonzero(cell_weight > 0.0))
+            # Radiance transfer (the microbuffer's): each cell's SH means, and the rotation into world axes.
+            self.transfer_coefficients = int(transfer_coefficients)
+            if self.transfer_coefficients not in (0, 9, 16):
+                raise ValueError(f"transfer_coefficients must be 0, 9 or 16, got {transfer_coefficients}")
+            if self.transfer_coefficients and self.settings.visibility != "microbuffer":
+                raise ValueError("the radiance transfer needs the microbuffer visibility")
+            count = self.transfer_coefficients
+            directions, rotation = rotation_table(count) if count else (np.zeros((0, 3)), np.zeros((0, 0)))
+            self._cell_sh = wp.array(
+                occlusion_kernels.cell_sh_table(self.settings.resolution, count) if count else np.zeros((0, 0)),
+                dtype=wp.float32,
+            )
+            self._sh_directions = wp.array(directions, dtype=wp.vec3)
+            self._sh_inverse = wp.array(rotation, dtype=wp.float32)
             self.node_position = wp.zeros(node_count, dtype=wp.vec3)
             self.node_normal = wp.zeros(node_count, dtype=wp.vec3)
             self.node_area = wp.zeros(node_count, dtype=wp.float32)
@@ -356,6 +372,7 @@ class DiskOcclusion:
             self._bent = wp.zeros(len(self.receivers), dtype=wp.vec3)
             self._winding = wp.zeros(len(self.receivers), dtype=wp.float32)
             self._walk_count = wp.zeros(len(self.receivers), dtype=wp.vec3i)
+            self._transfer = wp.zeros((len(self.receivers) if count else 0, count), dtype=wp.float32)
         self._microbuffer_arrays = self._bundle_microbuffer_arrays()
         self._microbuffer_settings = microbuffer_kernels.microbuffer_settings(
             resolution=self.settings.resolution,
@@ -421,8 +438,13 @@ class DiskOcclusion:
             sample_start=self._cell_sample_start,
             sample=self._cell_sample,
             cone=self._cell_cone,
+            sh=self._cell_sh,
+            sh_directions=self._sh_directions,
+            sh_inverse=self._sh_inverse,
         )
-        outputs = k.receiver_outputs(self._accessibility, self._bent, self._walk_count, device=self.device)
+        outputs = k.receiver_outputs(
+            self._accessibility, self._bent, self._walk_count, self._transfer, device=self.device
+        )
         return nodes, surface, cells, outputs
 
     def _node_sides(self) -> np.ndarray:
@@ -723,6 +745,29 @@ class DiskOcclusion:
                 low, high = np.minimum(accessibility, previous), np.maximum(accessibility, previous)
                 accessibility = 0.7 * low + 0.3 * high  # GPU Gems 3 weighted minimum
         return accessibility, self._bent.numpy().copy()
+
+    def transfer(self) -> np.ndarray:
+        """The receivers' SH radiance transfer from the last :meth:`compute` (``transfer_coefficients`` > 0).
+
+        The walk projects each cell's open share onto SH (:func:`warp_ao.kernels.occlusion.cell_sh_table`); the
+        self-burial fade that follows it scales the accessibility, and scales the transfer alike here, so that
+        ``2 sqrt(pi) T_0`` is the accessibility (to Y_0's six digits).
+
+        Returns:
+            World-axes coefficients (:mod:`warp_ao.transfer`), float32, shape [receiver_count, coefficients].
+
+        Raises:
+            ValueError: Made without a transfer.
+        """
+        if not self.transfer_coefficients:
+            raise ValueError("this DiskOcclusion computes no transfer (transfer_coefficients=0)")
+        transfer = self._transfer.numpy().copy()
+        if self._self_burial:
+            walked = transfer[:, 0] / np.float32(0.282095)
+            accessibility = self._accessibility.numpy()
+            faded = (accessibility < walked) & (walked > 0.0)
+            transfer[faded] *= (accessibility[faded] / walked[faded])[:, None]
+        return transfer
 
     def surface_steps(self) -> np.ndarray:
         """This frame's step along the surface of every vertex, which ray origins take as well as ``ray_offset``

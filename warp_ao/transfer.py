@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from warp_ao.kernels.sh import basis_values as sh_basis
 from warp_ao.scene import InputError
 
 ORDERS = {"sh2": 9, "sh3": 16}
@@ -60,32 +61,6 @@ def coefficient_count(order: str) -> int:
     if order not in ORDERS:
         raise InputError(f"unknown transfer {order!r}; choose from {', '.join(ORDERS)}")
     return ORDERS[order]
-
-
-def sh_basis(d: np.ndarray, count: int = 16) -> np.ndarray:
-    """The first ``count`` (9 or 16) real SH basis functions at unit directions ``d`` [..., 3], float64 [..., count];
-    the same as :func:`warp_ao.kernels.sh.sh_basis`."""
-    d = np.asarray(d, dtype=np.float64)
-    x, y, z = d[..., 0], d[..., 1], d[..., 2]
-    values = [
-        np.full_like(x, _Y0),
-        0.488603 * y,
-        0.488603 * z,
-        0.488603 * x,
-        1.092548 * x * y,
-        1.092548 * y * z,
-        0.315392 * (3.0 * z * z - 1.0),
-        1.092548 * x * z,
-        0.546274 * (x * x - y * y),
-        0.590044 * y * (3.0 * x * x - y * y),
-        2.890611 * x * y * z,
-        0.457046 * y * (5.0 * z * z - 1.0),
-        0.373176 * z * (5.0 * z * z - 3.0),
-        0.457046 * x * (5.0 * z * z - 1.0),
-        1.445306 * z * (x * x - y * y),
-        0.590044 * x * (x * x - 3.0 * y * y),
-    ]
-    return np.stack(values[:count], axis=-1)
 
 
 def open_transfer(receiver_count: int, coefficients: int, normals: np.ndarray | None = None) -> np.ndarray:

@@ -908,8 +908,13 @@ def microbuffer_pass_kernel(
         weight_sum += cells.weight[cell]
         # Summed in the disk's frame, turned into world space once.
         local_bent += open_share * cells.point[cell]
-        for j in range(coefficients):
-            local_sh[j] += open_share * cells.sh[cell, j]
+        # (Loops of constant length, which Warp unrolls: a loop to ``coefficients`` took twice the time.)
+        if coefficients == 9 and open_share > 0.0:
+            for j in range(9):
+                local_sh[j] += open_share * cells.sh[cell, j]
+        elif coefficients == 16 and open_share > 0.0:
+            for j in range(16):
+                local_sh[j] += open_share * cells.sh[cell, j]
     # (Inside another closed part the buffer's far footprints would leave a few per cent of gaps: the fade closes them.)
     outputs.accessibility[i] = wp.clamp(visible / weight_sum, 0.0, 1.0) * (1.0 - buried)
     bent = local_bent[0] * tx + local_bent[1] * ty + local_bent[2] * n

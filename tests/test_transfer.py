@@ -201,6 +201,9 @@ def test_bake_writes_the_transfer_primvar(ball_bakes):
             transfer = np.asarray(primvar.Get(t)).reshape(-1, 9)
             ao = np.asarray(_primvar(stage, mesh, "ao").Get(t))
             np.testing.assert_allclose(2.0 * math.sqrt(math.pi) * transfer[:, 0], ao, rtol=3e-5, atol=1e-6)
+    from warp_ao.usd.validate import check_primvar_lengths
+
+    assert check_primvar_lengths(str(traced)) == []
     recorded = warp_ao.usd.baked.bake_settings(stage)["transfer"]
     assert recorded["order"] == "sh2" and recorded["coefficients"] == 9
     assert "0.282095" in recorded["basis"] and "(1,-1)" in recorded["ordering"] and "E = pi" in recorded["formula"]
@@ -351,7 +354,8 @@ def test_microbuffer_bake_matches_rays(ball_bakes, tmp_path):
     against 256 rays and 0.4-0.7% against 1024), 2 sqrt(pi) T_0 = ao."""
     src, traced = ball_bakes
     out = tmp_path / "disk.usdc"
-    warp_ao.bake(src, out, transfer="sh2", workers=1)
+    # In chunks of two frames, merged into the output as a farm's are (elementSize is carried over).
+    warp_ao.bake(src, out, transfer="sh2", workers=1, chunk_output=tmp_path / "chunks", chunk_size=2)
     disk, rays = Usd.Stage.Open(str(out)), Usd.Stage.Open(str(traced))
     rng = np.random.default_rng(3)
     for mesh in ("/World/Ground", "/World/Mover/Ball"):

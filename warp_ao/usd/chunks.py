@@ -159,6 +159,8 @@ def merge_chunk(output: OutputLayer, manifest: dict) -> int:
         prim_path = str(attr_path.GetPrimPath())
         interpolation = spec.GetInfo("interpolation") if spec.HasInfo("interpolation") else ""
         target = output._attribute(prim_path, spec.name, spec.typeName, interpolation)
+        if spec.HasInfo("elementSize"):  # primvars:shTransfer's coefficients per vertex
+            target.SetInfo("elementSize", spec.GetInfo("elementSize"))
         if spec.HasDefaultValue():
             target.default = spec.default
             copied += 1

@@ -6,8 +6,6 @@ The public API:
 - :func:`ambient_occlusion`: accessibility of one mesh given as numpy arrays.
 - :class:`SkinnedMesh`: a skinned mesh from numpy arrays, evaluated per pose of joint transforms.
 - :class:`DiskOcclusion` / :class:`DiskSettings`: the disk method on concatenated triangle meshes.
-- :func:`relight`: environment irradiance of a bake made with ``transfer="sh2"`` (or ``"sh3"``), from its
-  per-vertex SH radiance transfer, under any distant environment.
 - :class:`InputError`: raised for bad input; its message is one line.
 
 Importing the package does not import ``pxr``; only the USD I/O in :mod:`warp_ao.usd` does.
@@ -17,7 +15,6 @@ from warp_ao._version import __version__
 from warp_ao.api import SkinnedMesh, ambient_occlusion
 from warp_ao.bake import BakeSummary, bake
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
-from warp_ao.relight import relight
 from warp_ao.scene import InputError
 
 __all__ = [
@@ -29,5 +26,4 @@ __all__ = [
     "__version__",
     "ambient_occlusion",
     "bake",
-    "relight",
 ]

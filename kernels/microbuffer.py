@@ -908,7 +908,7 @@ def microbuffer_pass_kernel(
         weight_sum += cells.weight[cell]
         # Summed in the disk's frame, turned into world space once.
         local_bent += open_share * cells.point[cell]
-        # (Loops of constant length, which Warp unrolls: a loop to ``coefficients`` took twice the time.)
+        # (Loops of constant length, which Warp unrolls: one to ``coefficients`` added a fifth to the frame.)
         if coefficients == 9 and open_share > 0.0:
             for j in range(9):
                 local_sh[j] += open_share * cells.sh[cell, j]

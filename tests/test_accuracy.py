@@ -84,7 +84,7 @@ CHARACTERS = [
 @pytest.mark.parametrize(("name", "frames", "mean_bound", "p95_bound"), CHARACTERS)
 def test_characters_against_1024_rays(name, frames, mean_bound, p95_bound):
     """The shared characters with default settings against a 1024-ray reference (issue 2 asks <= 0.03 for CesiumMan)."""
-    from warp_ao.bake import FrameBaker
+    from warp_ao.frames import FrameBaker
     from warp_ao.usd.reader import StageReader
 
     reader = StageReader(shared_path("assets", "characters", f"{name}.usdz"))

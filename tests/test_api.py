@@ -13,7 +13,7 @@ def test_skinned_mesh_matches_usdskel_and_baker():
     """A SkinnedMesh built from CesiumMan's arrays skins like UsdSkel and bakes like the USD path."""
     from pxr import Usd, UsdGeom, UsdSkel, Vt
 
-    from warp_ao.bake import FrameBaker
+    from warp_ao.frames import FrameBaker
     from warp_ao.usd.reader import StageReader
 
     path = shared_path("assets", "characters", "CesiumMan.usdz")

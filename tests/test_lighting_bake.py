@@ -5,8 +5,8 @@ import pytest
 from pxr import Usd
 
 import warp_ao
-from warp_ao.bake import FrameBaker
 from warp_ao.cli import main
+from warp_ao.frames import FrameBaker
 from warp_ao.lighting import LightingSettings, LightingSolver
 from warp_ao.scenes.room import write_room
 from warp_ao.usd.reader import StageReader, read_baked_primvar

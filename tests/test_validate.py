@@ -62,7 +62,7 @@ def test_character_output_validates(tmp_path, name):
 @pytest.mark.parametrize("name", CHARACTER_NAMES)
 def test_skinned_extents_hint_bounds_the_deformed_points(tmp_path, name):
     """Each SkelRoot gets an extentsHint sample per frame that bounds the skinned points we baked."""
-    from warp_ao.bake import FrameBaker
+    from warp_ao.frames import FrameBaker
     from warp_ao.usd.reader import StageReader
 
     source = _character(name)

@@ -50,7 +50,7 @@ def run_child(args) -> None:
 
     # Before the first launch, so that the module compiles (or loads from the cache) with line tables.
     wp.set_module_options(LINE_TABLES, module=occlusion_kernels)
-    from warp_ao.bake import FrameBaker
+    from warp_ao.frames import FrameBaker
     from warp_ao.usd.reader import StageReader
 
     reader = StageReader(args.input)

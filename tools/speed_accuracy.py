@@ -17,7 +17,7 @@ vertex (fixed seed), then sweeps
   embreex is importable;
 
 and measures for each configuration the warm seconds per frame of the per-frame compute (points, elements and
-hierarchy refit, then the method: :meth:`warp_ao.bake.FrameBaker.frame` for the disk method and Warp rays; the same
+hierarchy refit, then the method: :meth:`warp_ao.frames.FrameBaker.frame` for the disk method and Warp rays; the same
 steps with an :class:`warp_ao.embree.EmbreeTracer` on the same receivers for Embree), with every core, plus the mean
 absolute error, P95, RMSE and maximum against the reference, pooled over the frames. Each configuration first runs
 every frame once untimed (compiles kernels, builds trees; its results are the ones scored), then is timed
@@ -590,9 +590,9 @@ TIMINGS = {
     "frame": "one frame at a time, each launch shared out across the threads",
 }
 """How :func:`sweep` times a configuration with several threads. ``warp-ao bake`` runs an animation of at least two
-frames per thread as ``"bake"`` does (:func:`warp_ao.bake._bake_serial`): each thread bakes whole frames with a baker
+frames per thread as ``"bake"`` does (:func:`warp_ao.bake.bake`'s threads): each thread bakes whole frames with a baker
 of its own, so its serial steps (skinning, elements, refit, Python) overlap the other threads' work. ``"frame"`` is
-the latency of one frame, as the API's :meth:`~warp_ao.bake.FrameBaker.frame` and the preview see it."""
+the latency of one frame, as the API's :meth:`~warp_ao.frames.FrameBaker.frame` and the preview see it."""
 
 
 def _timing_used(timing: str, workers: int) -> str:
@@ -688,7 +688,7 @@ class _Runner:
 def _make_compute(scene, row: Row, seed: int, workers: int, grouping_pose=None) -> tuple[Callable, object]:
     """``(compute, baker)`` for the configuration of ``row``, grouped by ``grouping_pose`` as a bake groups (the
     stage's first frame); close the baker when done."""
-    from warp_ao.bake import FrameBaker
+    from warp_ao.frames import FrameBaker
 
     if row.family == "disk":
         baker = FrameBaker(scene, method="disk", settings=row.settings, workers=workers, grouping_pose=grouping_pose)
@@ -798,8 +798,8 @@ def sweep(
     Returns:
         A :class:`Sweep` whose rows have ``pareto`` and ``default`` set.
     """
-    from warp_ao.bake import FrameBaker
     from warp_ao.embree import embree_available
+    from warp_ao.frames import FrameBaker
     from warp_ao.occlusion import DiskSettings
     from warp_ao.usd.reader import StageReader
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from warp_ao.bake import FrameBaker
+from warp_ao.frames import FrameBaker
 from warp_ao.occlusion import DiskSettings
 from warp_ao.scene import FramePose, InputError, Mesh, Scene, Skeleton, SkinBinding
 

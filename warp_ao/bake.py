@@ -1,4 +1,5 @@
-"""The frame loop: read a stage, compute accessibility per frame, write the output layer.
+"""A bake: read a stage, run its frames (:mod:`warp_ao.frames`) here or in chunks (:mod:`warp_ao.distribute`), and
+write the output layer.
 
 ``read -> per frame: pose -> world points -> elements -> refit -> passes -> primvars -> commit``.
 """
@@ -11,23 +12,19 @@ import os
 import queue
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from warp_ao._version import __version__
-from warp_ao.geometry import SceneGeometry
-from warp_ao.occlusion import DiskOcclusion, DiskSettings
+from warp_ao.distribute import LocalPool, input_stamp, load_kernels, refuse_inside_worker, run_chunked
+from warp_ao.frames import METHODS, Baked, BakeJob, FrameBaker, author, finished, run_frames
+from warp_ao.occlusion import DiskSettings
 from warp_ao.parallel import checked_device, default_workers
-from warp_ao.scene import InputError, Scene
-
-METHODS = ("disk", "raytrace", "embree")
-"""Selectable methods: the disk hierarchy, ray tracing through a Warp BVH, or the same estimator through Embree
-(the optional ``embreex`` package, for comparisons)."""
+from warp_ao.scene import InputError
 
 DISPLAY_COLORS = ("ao", "lighting", "none")
 """What ``primvars:displayColor`` shows: the accessibility as grey, the baked lighting (albedo times irradiance over
@@ -40,24 +37,6 @@ PARALLEL_MODES = ("auto", "frames", "threads")
 """How ``workers`` are used: frame chunks in worker processes, or each launch sharded across threads; ``auto``
 picks frames for an animated scene on the CPU with at least two frames per worker and at least
 :data:`MIN_FRAME_PARALLEL_WORK` element-frames, threads otherwise."""
-
-PRIMVARS = {
-    "primvars:ao": ("float[]", "vertex"),
-    "primvars:bentNormal": ("normal3f[]", "vertex"),
-    "primvars:displayColor": ("color3f[]", "vertex"),
-    "primvars:displayColor:indices": ("int[]", ""),
-    "primvars:directIrradiance": ("color3f[]", "vertex"),
-    "primvars:indirectIrradiance": ("color3f[]", "vertex"),
-    "primvars:environmentIrradiance": ("color3f[]", "vertex"),
-}
-"""Sdf value type name and interpolation of every primvar :meth:`FrameBaker.primvars` may return; a new output
-adds its entry here and its array in :meth:`FrameBaker.primvars`."""
-
-GREY_LEVELS = 256
-"""The AO display colour is an indexed primvar: this many greys, authored once, and an index per vertex and frame
-(which crate files compress to a byte or two, against 12 bytes for a colour)."""
-
-GREY_PALETTE = np.repeat(np.linspace(0.0, 1.0, GREY_LEVELS, dtype=np.float32)[:, None], 3, axis=1)
 
 
 @dataclass
@@ -86,6 +65,8 @@ class BakeSummary:
         frames_outside: Frames of an animated bake outside the stage's authored time range (``stage_range``), where
             its animation holds the first or last pose: a frame spec that misses the shot.
         stage_range: The stage's start and end time codes.
+        held_frames: Frames whose pose equals the frame's before them bit for bit, which took that frame's values
+            instead of being baked again (:func:`warp_ao.frames.run_frames`); still written as samples of their own.
     """
 
     output_path: str
@@ -103,6 +84,7 @@ class BakeSummary:
     occluding_only: int = 0
     frames_outside: int = 0
     stage_range: tuple[float, float] = (0.0, 0.0)
+    held_frames: int = 0
 
     def line(self) -> str:
         """One-line summary for the CLI."""
@@ -112,6 +94,8 @@ class BakeSummary:
         )
         if self.occluding_only:
             text += f"; {self.occluding_only} meshes inside instances occluded only (--deinstance bakes them)"
+        if self.held_frames:
+            text += f"; {self.held_frames} held frames took the values of the frame before them"
         if self.resumed_frames:
             text += f"; {self.resumed_frames} of the {self.frame_count} frames from an earlier run's chunks"
         if self.frames_outside:
@@ -121,238 +105,6 @@ class BakeSummary:
                 "where its animation holds still"
             )
         return text
-
-
-class FrameBaker:
-    """Per-frame accessibility for all target meshes of a scene.
-
-    Args:
-        scene: The scene.
-        method: One of :data:`METHODS`.
-        settings: Disk-method settings (``method="disk"``).
-        samples: Rays per vertex (``method="raytrace"``).
-        seed: Random seed of the ray tracer.
-        lighting: Lighting settings; None bakes no lighting. Lighting needs lights in the scene
-            (:attr:`Scene.light_paths`): the disk transfer for ``method="disk"``, the path tracer otherwise.
-        grouping_pose: The :class:`warp_ao.scene.FramePose` whose world points the hierarchy groups and the
-            welded parts are found in (the stage's first frame: :meth:`warp_ao.usd.reader.StageReader.grouping_pose`);
-            None for the meshes' rest points. Posed points keep skinned copies of one character, which all rest in
-            one place, apart.
-        workers: Threads each launch is sharded across; default every core.
-        device: Warp device.
-        template: A baker of the same scene, method, settings and grouping pose whose host-side grouping this one
-            shares instead of building it again (the further worker threads' bakers).
-    """
-
-    def __init__(
-        self,
-        scene: Scene,
-        *,
-        method: str = "disk",
-        settings: DiskSettings | None = None,
-        samples: int = 256,
-        seed: int = 0,
-        lighting=None,
-        grouping_pose=None,
-        workers: int | None = None,
-        device: str = "cpu",
-        template: FrameBaker | None = None,
-    ):
-        if method not in METHODS:
-            raise InputError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-        if samples < 1:
-            raise InputError(f"samples must be at least 1, got {samples}")
-        self.scene = scene
-        self.method = method
-        self.samples = samples
-        self.seed = seed
-        self.device = device
-        self.workers = workers or default_workers()
-        self.geometry = SceneGeometry(scene, device=device)
-        g = self.geometry
-        target_ranges = [
-            np.arange(g.mesh_vertex_start[i], g.mesh_vertex_start[i + 1])
-            for i, m in enumerate(scene.meshes)
-            if m.target
-        ]
-        self.target_meshes = [i for i, m in enumerate(scene.meshes) if m.target]
-        receivers = np.concatenate(target_ranges) if target_ranges else np.zeros(0, dtype=np.int64)
-        grouping_points = g.rest_points
-        if grouping_pose is not None and template is None:
-            g.update(grouping_pose)
-            grouping_points = g.check_finite()
-        self.disk = DiskOcclusion(
-            g.triangles,
-            grouping_points,
-            g.mesh_vertex_start,
-            receivers=receivers,
-            settings=settings,
-            workers=self.workers,
-            device=device,
-            template=template.disk if template is not None else None,
-        )
-        self._tracer = None
-        self.stage_seconds = {"points": 0.0, "elements": 0.0, "occlusion": 0.0}
-        self.lighting = None
-        self._last = None
-        if lighting is not None and scene.light_paths:
-            from warp_ao.lighting import LightingSolver, PathTracedLighting
-
-            albedo = [m.albedo if m.albedo is not None else np.full((m.point_count, 3), 0.5) for m in scene.meshes]
-            if method == "disk":
-                self.lighting = LightingSolver(
-                    g.triangles, self.disk, albedo, settings=lighting, workers=self.workers, device=device
-                )
-            else:
-                self.lighting = PathTracedLighting(
-                    g.triangles,
-                    albedo,
-                    receivers=receivers,
-                    settings=lighting,
-                    vertex_count=scene.vertex_count,
-                    workers=self.workers,
-                    device=device,
-                )
-            self.stage_seconds["lighting"] = 0.0
-
-    def frame(self, pose) -> list[tuple[int, np.ndarray, np.ndarray]]:
-        """Bake one frame.
-
-        Args:
-            pose: The frame's :class:`warp_ao.scene.FramePose`.
-
-        Returns:
-            Per target mesh: ``(mesh index, accessibility [point_count] in [0, 1], bent normal [point_count, 3])``.
-        """
-        t0 = time.perf_counter()
-        points = self.geometry.update(pose)
-        host_points = self.geometry.check_finite()
-        t1 = time.perf_counter()
-        self.disk.update(points)
-        t2 = time.perf_counter()
-        if self.method == "disk":
-            accessibility, bent = self.disk.compute()
-        else:
-            accessibility, bent = self._raytrace(host_points)
-        t3 = time.perf_counter()
-        self.stage_seconds["points"] += t1 - t0
-        self.stage_seconds["elements"] += t2 - t1
-        self.stage_seconds["occlusion"] += t3 - t2
-        self._last = (host_points, accessibility, bent)
-        out = []
-        offset = 0
-        for index in self.target_meshes:
-            n = self.scene.meshes[index].point_count
-            out.append((index, accessibility[offset : offset + n], bent[offset : offset + n]))
-            offset += n
-        return out
-
-    def primvars(
-        self, pose, *, bent_normals: bool = True, display_color: str = "ao"
-    ) -> dict[str, dict[str, np.ndarray]]:
-        """Bake one frame into the primvars to author.
-
-        Args:
-            pose: The frame's :class:`warp_ao.scene.FramePose`.
-            bent_normals: Include ``primvars:bentNormal``.
-            display_color: ``"ao"`` includes ``primvars:displayColor`` (grey levels of the accessibility, [n, 3])
-                on meshes without one of their own; ``"lighting"`` the baked lighting (albedo times the summed
-                irradiance over pi, clamped to [0, 1]).
-
-        Returns:
-            Per target mesh prim path: {attribute name (a key of :data:`PRIMVARS`): float32 array, shape
-            [point_count] or [point_count, 3]}. With lighting: ``primvars:directIrradiance`` (unless
-            ``direct=False``), ``primvars:indirectIrradiance`` (with bounces) and ``primvars:environmentIrradiance``
-            (with a DomeLight), colour per vertex in the stage's units of light.
-        """
-        per_mesh = self.frame(pose)
-        lit = self._lighting(pose) if self.lighting is not None else None
-        out = {}
-        offset = 0
-        for index, accessibility, bent in per_mesh:
-            mesh = self.scene.meshes[index]
-            n = mesh.point_count
-            values = {"primvars:ao": accessibility}
-            if bent_normals:
-                values["primvars:bentNormal"] = bent
-            total = None
-            if lit is not None:
-                settings = self.lighting.settings
-                for name, array in lit.items():
-                    if name == "directIrradiance" and not settings.direct:
-                        continue
-                    if name == "indirectIrradiance" and settings.bounces == 0:
-                        continue
-                    part = np.ascontiguousarray(array[offset : offset + n], dtype=np.float32)
-                    total = part.copy() if total is None else total + part
-                    values[f"primvars:{name}"] = part
-            if not mesh.has_display_color:
-                if display_color == "ao":
-                    levels = np.rint(np.clip(accessibility, 0.0, 1.0) * (GREY_LEVELS - 1)).astype(np.int32)
-                    values["primvars:displayColor"] = GREY_PALETTE
-                    values["primvars:displayColor:indices"] = levels
-                elif display_color == "lighting" and total is not None:
-                    albedo = mesh.albedo if mesh.albedo is not None else np.full((n, 3), 0.5, dtype=np.float32)
-                    values["primvars:displayColor"] = np.clip(albedo * total / np.pi, 0.0, 1.0).astype(np.float32)
-            out[mesh.path] = values
-            offset += n
-        return out
-
-    def _lighting(self, pose) -> dict[str, np.ndarray]:
-        """This frame's lighting of the receivers (after :meth:`frame`), lights moved into the points' frame."""
-        t0 = time.perf_counter()
-        host_points, accessibility, bent = self._last
-        origin = self.geometry.origin
-        lights = [dataclasses.replace(light, position=light.position - origin) for light in pose.lights]
-        lit = self.lighting.solve(host_points, accessibility, bent, lights)
-        self.stage_seconds["lighting"] += time.perf_counter() - t0
-        return lit
-
-    def _raytrace(self, host_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if self._tracer is None:
-            if self.method == "embree":
-                from warp_ao.embree import EmbreeTracer
-
-                self._tracer = EmbreeTracer(host_points, self.geometry.triangles)
-            else:
-                from warp_ao.raytrace import RayTracer
-
-                self._tracer = RayTracer(host_points, self.geometry.triangles, device=self.device)
-        else:
-            self._tracer.update(host_points)
-        position, normal, _ = self.disk.elements()
-        receivers = self.disk.receivers
-        steps = self.disk.surface_steps()
-        return self._tracer.accessibility(
-            position[receivers],
-            normal[receivers],
-            samples=self.samples,
-            seed=self.seed,
-            workers=self.workers,
-            # The disk method's offset (from the grouping pose, the same every frame): both methods then start their
-            # rays from the same points, so a receiver that touches another part finds itself on the same side.
-            ray_offset=self.disk.ray_offset,
-            receiver_steps=steps[receivers],
-        )
-
-    def close(self) -> None:
-        """Release worker threads."""
-        self.disk.close()
-        if self.lighting is not None and hasattr(self.lighting, "close"):
-            self.lighting.close()
-
-
-def author(layer, primvars: dict[str, dict[str, np.ndarray]], time: float | None) -> None:
-    """Author one frame's :meth:`FrameBaker.primvars` into an output layer at ``time`` (None: default values)."""
-    for prim_path, values in primvars.items():
-        indexed = {name[: -len(":indices")] for name in values if name.endswith(":indices")}
-        for name, array in values.items():
-            sdf_type, interpolation = PRIMVARS[name]
-            # An indexed primvar's values (a fixed palette) are its default; its indices carry the frames (and a
-            # default too, so that the primvar is complete at the default time as well).
-            layer.set_primvar(prim_path, name, sdf_type, interpolation, None if name in indexed else time, array)
-            if name.endswith(":indices") and time is not None:
-                layer.set_primvar(prim_path, name, sdf_type, interpolation, None, array)
 
 
 def default_chunk_size(frame_count: int, workers: int) -> int:
@@ -498,8 +250,6 @@ def bake(
             processes that re-ran a script calling this outside ``if __name__ == "__main__":``; no output is left
             behind.
     """
-    from warp_ao.distribute import refuse_inside_worker
-
     refuse_inside_worker()  # a spawned worker re-running an unguarded script: stop before it reads anything
     from warp_ao.usd.reader import StageReader
     from warp_ao.usd.writer import OutputLayer, check_output_path
@@ -538,8 +288,6 @@ def bake(
         bounces=bounces, direct=direct, albedo=albedo, light_samples=light_samples, samples=samples, seed=seed
     )
     workers = workers or default_workers()
-    from warp_ao.distribute import BakeJob, LocalPool, input_stamp, load_kernels
-
     job = BakeJob(
         input_path=str(Path(input_path).resolve()),
         meshes=tuple(meshes) if meshes else None,
@@ -551,7 +299,8 @@ def bake(
         bent_normals=bent_normals,
         display_color=display_color,
         device=device,
-        threads=1,
+        threads=workers,
+        repair=repair,
     )
     pool = None
     try:
@@ -561,14 +310,6 @@ def bake(
         lit = lighting == "auto" and bool(scene.light_paths)
         if display_color == "lighting" and not lit:
             raise InputError("--display-color lighting needs UsdLux lights in the stage (and lighting not off)")
-        # Group by the stage's first frame, whatever frames this bake covers, so that farm chunks of one shot group
-        # alike and combine into exactly what one serial bake writes.
-        job = dataclasses.replace(
-            job,
-            lighting=lighting_settings if lit else None,
-            grouping_pose=reader.grouping_pose(),
-            repair=repair,
-        )
         recorded = {
             "warp_ao_version": __version__,
             "method": method,
@@ -594,6 +335,16 @@ def bake(
         recorded["static"] = static
         if static:
             times = times[:1]
+        # Group by the stage's first frame, whatever frames this bake covers, so that farm chunks of one shot group
+        # alike and combine into exactly what one serial bake writes.
+        job = dataclasses.replace(
+            job,
+            lighting=lighting_settings if lit else None,
+            grouping_pose=reader.grouping_pose(),
+            static=static,
+            input_stamp=input_stamp(input_path),
+            recorded={k: v for k, v in recorded.items() if k != "frames"},
+        )
         mode = choose_parallel(
             parallel,
             workers=workers,
@@ -603,32 +354,18 @@ def bake(
             elements=scene.vertex_count,
         )
         if mode == "frames" and scheduler is None and workers >= 2:
-            # Kernels are compiled (or loaded) here, once; then the worker processes start, each reading the stage
-            # and building its baker from the kernel cache while this process builds its own.
+            # Kernels are compiled (or loaded) here, once; then the worker processes start, each building its baker
+            # from the kernel cache while this process builds its own.
             load_kernels(method, device=device, lighting=job.lighting is not None)
-            pool = LocalPool(workers - 1, dataclasses.replace(job, input_stamp=input_stamp(input_path)), scene)
+            pool = LocalPool(workers - 1, dataclasses.replace(job, threads=1), scene)
         size = chunk_size or default_chunk_size(len(times), workers if mode == "frames" or scheduler else 1)
         chunked = mode == "frames" or chunk_output is not None or resume or scheduler is not None
         if not chunked:
             layer = OutputLayer(output_path, input_path, scene, settings=recorded)
-            summary = _bake_serial(
-                reader, layer, times, scene, started=started, static=static, chunk_size=size, progress=progress,
-                baker_options=dict(method=method, settings=settings, samples=samples, seed=seed, workers=workers,
-                                   device=device, lighting=job.lighting, grouping_pose=job.grouping_pose),
-                primvar_options=dict(bent_normals=bent_normals, display_color=display_color), repair=repair,
-            )  # fmt: skip
+            fields = _bake_serial(job, reader, layer, times, chunk_size=size, progress=progress)
         else:
-            from warp_ao.distribute import run_chunked
-
-            job = dataclasses.replace(
-                job,
-                input_stamp=input_stamp(input_path),
-                threads=1 if mode == "frames" or scheduler else workers,
-                recorded={k: v for k, v in recorded.items() if k != "frames"},
-                static=static,
-            )
-            summary = run_chunked(
-                job,
+            fields = run_chunked(
+                dataclasses.replace(job, threads=1) if mode == "frames" or scheduler else job,
                 reader,
                 times,
                 output_path=output_path,
@@ -642,92 +379,93 @@ def bake(
                 progress=progress,
             )
             pool = None  # run_chunked owns and stops it
-            summary.parallel = "dask" if scheduler else mode
+            fields["parallel"] = "dask" if scheduler else mode
     finally:
         if pool is not None:
             pool.shutdown(terminate=True)
-    summary.occluding_only = sum(1 for m in scene.meshes if m.instance is not None and not m.target)
-    summary.frames_outside = 0 if static else reader.frames_outside(times)
-    summary.stage_range = (scene.start_time_code, scene.end_time_code)
-    summary.seconds = time.perf_counter() - started
-    return summary
+    frame_count = len(times)
+    return BakeSummary(
+        frame_count=frame_count,
+        mesh_count=sum(1 for m in scene.meshes if m.target),
+        element_count=scene.vertex_count,
+        seconds=time.perf_counter() - started,
+        method=method,
+        occluding_only=sum(1 for m in scene.meshes if m.instance is not None and not m.target),
+        frames_outside=0 if static else reader.frames_outside(times),
+        stage_range=(scene.start_time_code, scene.end_time_code),
+        **fields,
+    )
 
 
-def _bake_serial(
-    reader, layer, times, scene, *, started, static, chunk_size, progress, baker_options, primvar_options, repair=True
-) -> BakeSummary:
-    """Every frame in this process; the layer is saved every ``chunk_size`` frames.
+def _bake_serial(job: BakeJob, reader, layer, times, *, chunk_size: int, progress) -> dict:
+    """Every frame in this process (:func:`warp_ao.frames.run_frames`); the layer is saved every ``chunk_size``
+    frames.
 
-    With several workers on the CPU and at least two frames per worker, each worker thread bakes whole frames with
-    a baker of its own (launches release the GIL), so skinning, elements and refit run in parallel too and no
-    thread waits at the end of each frame's last launch; the frames are authored in order here. Otherwise one
-    baker shards each launch across the threads.
+    With several threads (``job.threads``) on the CPU and at least two frames per thread, each thread bakes whole
+    frames with a baker of its own (launches release the GIL), so skinning, elements and refit run in parallel too
+    and no thread waits at the end of each frame's last launch; the frames are authored in order here. Otherwise
+    one baker shards each launch across the threads.
+
+    Returns:
+        The :class:`BakeSummary` fields of the frame loop: ``output_path``, ``seconds_per_frame``,
+        ``stage_seconds``, ``held_frames``.
     """
+    scene = reader.scene
     stage_seconds = {"pose": 0.0, "author": 0.0, "save": 0.0}
-    workers = baker_options.get("workers") or default_workers()
-    cpu = str(baker_options.get("device", "cpu")).startswith("cpu")
+    workers = job.threads
+    cpu = str(job.device).startswith("cpu")
     in_flight = workers if workers >= 2 and cpu and len(times) >= 2 * workers else 1
+    if in_flight > 1:
+        job = dataclasses.replace(job, threads=1)
     bakers: list[FrameBaker] = []
     try:
-        options = dict(baker_options, workers=1) if in_flight > 1 else baker_options
         # The first baker is built here; each further worker thread builds its own as it takes its first frame,
         # while the first thread's launches (which release the GIL) already run.
-        bakers.append(FrameBaker(scene, **options))
+        bakers.append(job.baker(scene))
         prebuilt: queue.SimpleQueue[FrameBaker] = queue.SimpleQueue()
         prebuilt.put(bakers[0])
         own = threading.local()
 
-        def bake_frame(pose) -> dict:
+        def bake_frame(pose) -> Baked:
             baker = getattr(own, "baker", None)
             if baker is None:
                 try:
                     baker = prebuilt.get_nowait()
                 except queue.Empty:
-                    baker = FrameBaker(scene, **options, template=bakers[0])
+                    baker = job.baker(scene, template=bakers[0])
                     bakers.append(baker)
                 own.baker = baker
-            return baker.primvars(pose, **primvar_options)
+            return job.bake(baker, pose)
+
+        done = 0
+
+        def write(t: float, baked: Baked, held: bool, pose_seconds: float) -> None:
+            nonlocal done
+            stage_seconds["pose"] += pose_seconds
+            t0 = time.perf_counter()
+            author(layer, baked.primvars, None if job.static else t)
+            done += 1
+            if done % chunk_size == 0 and done < len(times):
+                layer.save()  # saved samples are file-backed: memory stays flat
+            stage_seconds["author"] += time.perf_counter() - t0
+            if progress is not None:
+                progress(done, len(times))
 
         loop_start = time.perf_counter()
         pool = ThreadPoolExecutor(in_flight) if in_flight > 1 else None
         try:
-            pending: deque = deque()
-            done = 0
-
-            def write_oldest() -> None:
-                nonlocal done
-                t, future = pending.popleft()
-                primvars = future.result()
-                t2 = time.perf_counter()
-                author(layer, primvars, None if static else t)
-                done += 1
-                if done % chunk_size == 0 and done < len(times):
-                    layer.save()  # saved samples are file-backed: memory stays flat
-                stage_seconds["author"] += time.perf_counter() - t2
-                if progress is not None:
-                    progress(done, len(times))
-
-            for t in times:
-                t0 = time.perf_counter()
-                pose = reader.pose(t)
-                stage_seconds["pose"] += time.perf_counter() - t0
-                if pool is None:
-                    future = Future()
-                    future.set_result(bake_frame(pose))
-                else:
-                    future = pool.submit(bake_frame, pose)
-                pending.append((t, future))
-                # One frame queued per worker beyond those running bounds the poses and results held here.
-                while len(pending) > 2 * in_flight - 1:
-                    write_oldest()
-            while pending:
-                write_oldest()
+            if pool is None:
+                held_frames = run_frames(reader, times, lambda t, pose: finished(bake_frame(pose)), write)
+            else:
+                # One frame queued per thread beyond those running bounds the poses and results held here.
+                submit = lambda t, pose: pool.submit(bake_frame, pose)  # noqa: E731
+                held_frames = run_frames(reader, times, submit, write, window=2 * in_flight - 1)
         finally:
             if pool is not None:
                 pool.shutdown(cancel_futures=True)
         loop_seconds = time.perf_counter() - loop_start
         t4 = time.perf_counter()
-        layer.finalize(reader.path, repair=repair)
+        layer.finalize(reader.path, repair=job.repair)
         written = layer.commit()
         stage_seconds["save"] = time.perf_counter() - t4
     except BaseException:
@@ -736,17 +474,12 @@ def _bake_serial(
     finally:
         for baker in bakers:
             baker.close()
-    baker = bakers[0]
-    for other in bakers:
-        for key, seconds in other.stage_seconds.items():
+    for baker in bakers:
+        for key, seconds in baker.stage_seconds.items():
             stage_seconds[key] = stage_seconds.get(key, 0.0) + seconds
-    return BakeSummary(
-        output_path=str(written),
-        frame_count=len(times),
-        mesh_count=len(baker.target_meshes),
-        element_count=scene.vertex_count,
-        seconds=time.perf_counter() - started,
-        seconds_per_frame=loop_seconds / len(times),
-        method=baker.method,
-        stage_seconds=stage_seconds,
-    )
+    return {
+        "output_path": str(written),
+        "seconds_per_frame": loop_seconds / len(times),
+        "stage_seconds": stage_seconds,
+        "held_frames": held_frames,
+    }

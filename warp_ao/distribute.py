@@ -5,13 +5,13 @@ layer and manifest (:mod:`warp_ao.usd.chunks`) and returns the manifest; this pr
 and merges it into the output layer, which is saved after every chunk, so memory stays bounded by a chunk.
 
 * Local processes (:func:`run_chunked` without a scheduler): ``workers - 1`` spawned processes (Warp is not safe
-  to fork) plus this one. Each worker gets the scene once and builds its :class:`warp_ao.bake.FrameBaker` (one
-  thread); then it gets a chunk's poses, read here, and returns the chunk's arrays, from which this process writes
-  the chunk layer. Workers never import USD, which keeps their start short (Python, Warp, the baker: ~0.5 s).
-  This process loads (compiles, if the cache is cold) every kernel before any worker starts, so workers load them
-  from Warp's kernel cache instead of compiling again, and it bakes chunks itself between topping the workers up.
-  When a worker dies the pool breaks (``BrokenProcessPool``): the chunks that had not come back run again on a
-  fresh pool.
+  to fork) plus this one. Each worker gets the scene once and builds its :class:`warp_ao.frames.FrameBaker` (one
+  thread); then it gets poses, read here, one frame at a time, and returns their arrays, from which this process
+  writes the chunk layers in time order (the one frame loop, :func:`warp_ao.frames.run_frames`). Workers never
+  import USD, which keeps their start short (Python, Warp, the baker: ~0.5 s). This process loads (compiles, if the
+  cache is cold) every kernel before any worker starts, so workers load them from Warp's kernel cache instead of
+  compiling again, and it bakes frames itself whenever the workers have enough in flight. When a worker dies the
+  pool breaks (``BrokenProcessPool``): the frames that had not come back run again on a fresh pool.
 * Dask (``scheduler``): the chunks are tasks on a ``distributed`` cluster (an address, or a LocalCluster); Dask runs
   a task whose worker died again elsewhere. The input and the chunk folder must be on storage every worker sees.
 * Farm jobs: ``warp-ao bake IN --frames A:B --chunk-output DIR`` writes the chunks only; ``warp-ao stitch DIR -o OUT``
@@ -23,21 +23,18 @@ or duplicated. ``resume`` reuses the verified chunks of an earlier run with the 
 
 from __future__ import annotations
 
-import hashlib
-import json
+import contextlib
 import os
 import shutil
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from warp_ao.occlusion import DiskSettings
+from warp_ao.frames import Baked, BakeJob, author, finished, run_frames
 from warp_ao.scene import InputError
 
 MAX_POOL_RESTARTS = 3
@@ -110,54 +107,6 @@ class SpawnWatch:
         self.marker.unlink(missing_ok=True)
 
 
-@dataclass(frozen=True)
-class BakeJob:
-    """Everything a worker needs to bake chunks of one bake (picklable, sent with every task).
-
-    Attributes:
-        input_path: Absolute path of the input stage (every worker must see it).
-        meshes: Prim paths to bake, or None for all.
-        deinstance: Also bake meshes inside native instances (see :func:`warp_ao.bake.bake`).
-        method, settings, samples, seed, device, lighting, grouping_pose: As for :class:`warp_ao.bake.FrameBaker`.
-        bent_normals, display_color: As for :func:`warp_ao.bake.bake`.
-        threads: Threads per launch inside each worker.
-        recorded: The recorded settings (without the frame range); their hash identifies the bake's chunks. Known
-            only once the stage is read: a pool's warm-up job leaves it empty (the :attr:`key` ignores it).
-        static: True for a fully static scene (one chunk of default values).
-        input_stamp: The input's size and modification time (:func:`input_stamp`): a worker that kept a reader of
-            an older version of the file reads it again.
-    """
-
-    input_path: str
-    meshes: tuple[str, ...] | None
-    method: str
-    settings: DiskSettings
-    samples: int
-    seed: int
-    bent_normals: bool
-    display_color: str
-    device: str
-    threads: int
-    deinstance: bool = False
-    lighting: object = None
-    grouping_pose: object = field(default=None, compare=False)
-    repair: bool = True
-    recorded: dict = field(default_factory=dict, compare=False)
-    static: bool = False
-    input_stamp: tuple[int, int] = (0, 0)
-
-    @property
-    def key(self) -> str:
-        """Identifies the reader and baker a worker may reuse across chunks."""
-        text = json.dumps(
-            [self.input_path, self.input_stamp, self.meshes, self.deinstance, self.method, asdict(self.settings),
-             self.samples, self.seed, self.device, self.threads, str(self.lighting)],
-            sort_keys=True,
-            default=str,
-        )  # fmt: skip
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
 def input_stamp(path) -> tuple[int, int]:
     """Size in bytes and modification time in nanoseconds of the input file."""
     st = os.stat(path)
@@ -165,41 +114,27 @@ def input_stamp(path) -> tuple[int, int]:
 
 
 class _WorkerState:
-    """A worker's reader and baker, built once per process and job.
+    """A worker process's reader and baker for one job, with its start-up report.
 
     Args:
         job: The bake.
-        reader: A reader to reuse; default one of its own (a Dask worker, a farm job).
-        baker: A baker to reuse.
-        scene: Build only the baker, for this scene (a local pool worker: no USD in that process at all).
+        scene: Build only the baker, for this scene (a local pool worker: no USD in that process at all); default
+            read the stage (a Dask worker).
     """
 
-    def __init__(self, job: BakeJob, reader=None, baker=None, scene=None):
-        from warp_ao.bake import FrameBaker
-
+    def __init__(self, job: BakeJob, scene=None):
         t0 = time.perf_counter()
         cache = _kernel_cache_entries()
-        if reader is None and scene is None:
+        self.reader = None
+        if scene is None:
             from warp_ao.usd.reader import StageReader
 
-            reader = StageReader(
+            self.reader = StageReader(
                 job.input_path, mesh_paths=list(job.meshes) if job.meshes else None, deinstance=job.deinstance
             )
-        if baker is None:
-            baker = FrameBaker(
-                scene if scene is not None else reader.scene,
-                method=job.method,
-                settings=job.settings,
-                samples=job.samples,
-                seed=job.seed,
-                lighting=job.lighting,
-                grouping_pose=job.grouping_pose,
-                workers=job.threads,
-                device=job.device,
-            )
+            scene = self.reader.scene
+        self.baker = job.baker(scene)
         load_kernels(job.method, device=job.device, lighting=job.lighting is not None)
-        self.reader = reader
-        self.baker = baker
         # Kernel cache folders this process created: every kernel it compiled instead of loading from the cache.
         self.report = {
             "pid": os.getpid(),
@@ -208,7 +143,50 @@ class _WorkerState:
             "compiled_modules": sorted(_kernel_cache_entries() - cache),
             "usd_imported": "pxr" in sys.modules,
         }
-        self.reported = False
+        self._reported = False
+
+    def take_report(self) -> dict | None:
+        """The start-up report, the first time it is asked for; None after."""
+        if self._reported:
+            return None
+        self._reported = True
+        return self.report
+
+
+class _KeptStates:
+    """The readers and bakers a worker process keeps between the tasks it runs, per job.
+
+    A task takes a state for itself while it runs (a baker bakes one frame at a time) and gives it back after; a
+    task of the same job that finds none idle builds another. When a task of another job starts, the idle states
+    of older jobs are closed: those of a task still running never are, so two bakes served by one process (a Dask
+    worker with several threads) never close each other's bakers.
+    """
+
+    def __init__(self):
+        self._idle: dict[str, list[_WorkerState]] = {}
+        self._lock = threading.Lock()
+
+    @contextlib.contextmanager
+    def use(self, job: BakeJob, scene=None):
+        """The state of ``job`` for the calling task (built on first use; only the baker when ``scene`` is given)."""
+        with self._lock:
+            mine = self._idle.pop(job.key, [])
+            stale = [state for states in self._idle.values() for state in states]
+            self._idle = {job.key: mine} if mine else {}
+            state = mine.pop() if mine else None
+        for old in stale:
+            old.baker.close()
+        if state is None:
+            state = _WorkerState(job, scene=scene)
+        try:
+            yield state
+        finally:
+            with self._lock:
+                self._idle.setdefault(job.key, []).append(state)
+
+
+_KEPT = _KeptStates()
+"""This worker process's states (a local pool worker serves one bake; a Dask worker may serve several)."""
 
 
 def _process_age() -> float | None:
@@ -221,10 +199,6 @@ def _process_age() -> float | None:
         return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return None
-
-
-_STATES: dict[str, _WorkerState] = {}
-_STATE_LOCK = threading.Lock()
 
 
 def _kernel_cache_entries() -> set[str]:
@@ -258,49 +232,20 @@ def load_kernels(method: str, *, device: str = "cpu", lighting: bool = False) ->
         wp.load_module(module, device=device)
 
 
-def _state(job: BakeJob, scene=None) -> _WorkerState:
-    """This process's reader and baker for ``job``, built on first use (only the baker when ``scene`` is given)."""
-    with _STATE_LOCK:
-        state = _STATES.get(job.key)
-        if state is not None:
-            return state
-        for old in _STATES.values():
-            old.baker.close()
-        _STATES.clear()
-        state = _STATES[job.key] = _WorkerState(job, scene=scene)
-        return state
-
-
-def adopt_worker_state(job: BakeJob, reader, baker) -> None:
-    """Let this process bake chunks of ``job`` with a reader and baker it already has."""
-    with _STATE_LOCK:
-        _STATES[job.key] = _WorkerState(job, reader=reader, baker=baker)
-        _STATES[job.key].reported = True  # not a worker process: nothing to report
-
-
-def release_worker_state() -> None:
-    """Close the bakers this process keeps for chunks."""
-    with _STATE_LOCK:
-        for state in _STATES.values():
-            state.baker.close()
-        _STATES.clear()
-
-
-def bake_chunk(job: BakeJob, frames: list[float], chunk_dir: str, poll: Callable[[], None] | None = None) -> dict:
-    """Bake one chunk and write its layer and manifest; the task every kind of worker runs.
+def bake_chunk(job: BakeJob, frames: list[float], chunk_dir: str) -> dict:
+    """Bake one chunk and write its layer and manifest: the task of a Dask worker.
 
     Args:
         job: The bake.
         frames: Time codes of the chunk, ascending.
         chunk_dir: Folder of the chunks.
-        poll: Called after every frame (this process keeps its worker pool busy from there).
 
     Returns:
         The chunk's manifest (see :class:`warp_ao.usd.chunks.ChunkLayer`), plus ``"_dir"`` and, from the first
         chunk a process bakes, ``"worker"`` (its start-up cost and any kernel it compiled).
     """
     try:
-        return _bake_chunk(job, frames, chunk_dir, poll)
+        return _bake_chunk(job, frames, chunk_dir)
     except Exception as error:
         if type(error).__module__.startswith("pxr"):
             # USD's exceptions do not pickle: a Dask worker could not report it.
@@ -308,37 +253,18 @@ def bake_chunk(job: BakeJob, frames: list[float], chunk_dir: str, poll: Callable
         raise
 
 
-def _bake_chunk(job: BakeJob, frames: list[float], chunk_dir: str, poll) -> dict:
-    from warp_ao.bake import author
-    from warp_ao.usd.chunks import ChunkLayer
-
-    state = _state(job)
-    reader, baker = state.reader, state.baker
-    layer = ChunkLayer(chunk_dir, frames, job.input_path, reader.scene, settings=job.recorded, static=job.static)
-    seconds = {"pose": 0.0, "bake": 0.0, "author": 0.0}
-    try:
-        for t in frames:
-            t0 = time.perf_counter()
-            pose = reader.pose(t)
-            t1 = time.perf_counter()
-            primvars = baker.primvars(pose, bent_normals=job.bent_normals, display_color=job.display_color)
-            t2 = time.perf_counter()
-            author(layer, primvars, None if job.static else t)
-            seconds["pose"] += t1 - t0
-            seconds["bake"] += t2 - t1
-            seconds["author"] += time.perf_counter() - t2
-            if poll is not None:
-                poll()
-        t3 = time.perf_counter()
-        manifest = layer.finish(stage_seconds=seconds)
-        manifest["stage_seconds"]["save"] = time.perf_counter() - t3
-    except BaseException:
-        layer.discard()
-        raise
-    manifest["_dir"] = str(chunk_dir)
-    if not state.reported:
-        manifest["worker"] = state.report
-        state.reported = True
+def _bake_chunk(job: BakeJob, frames: list[float], chunk_dir: str) -> dict:
+    with _KEPT.use(job) as state:
+        writer = ChunkWriter(job, state.reader.scene, [frames], chunk_dir, on_done=lambda manifest: None)
+        try:
+            run_frames(state.reader, frames, lambda t, pose: finished(job.bake(state.baker, pose)), writer.write)
+        except BaseException:
+            writer.discard()
+            raise
+        manifest = writer.manifests[0]
+        report = state.take_report()
+    if report is not None:
+        manifest["worker"] = report
     return manifest
 
 
@@ -350,45 +276,88 @@ def _warm_up(job: BakeJob | None, scene) -> int:
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     if job is not None:
-        _state(job, scene)
+        with _KEPT.use(job, scene):
+            pass
     return os.getpid()
 
 
-def bake_frames(job: BakeJob, poses: list, pose_seconds: float = 0.0) -> dict:
-    """The task of a local pool worker: the primvars of the given poses (read by the main process).
+def bake_pose(job: BakeJob, pose) -> Baked:
+    """The task of a local pool worker: one pose (read by the main process) baked with this process's baker.
 
     Returns:
-        ``{"primvars": [per frame: FrameBaker.primvars(...)], "seconds": {"bake": s, "pose": pose_seconds}}`` and,
-        from a process's first task, ``"worker"`` (its start-up report).
+        The :class:`warp_ao.frames.Baked` frame, with the process's start-up report from its first frame.
     """
-    state = _state(job)
-    t0 = time.perf_counter()
-    primvars = [
-        state.baker.primvars(pose, bent_normals=job.bent_normals, display_color=job.display_color) for pose in poses
-    ]
-    result = {"primvars": primvars, "seconds": {"bake": time.perf_counter() - t0, "pose": pose_seconds}}
-    if not state.reported:
-        result["worker"] = state.report
-        state.reported = True
-    return result
+    with _KEPT.use(job) as state:
+        baked = job.bake(state.baker, pose)
+        baked.report = state.take_report()
+    return baked
 
 
-def write_chunk(job: BakeJob, scene, frames: list[float], primvars: list[dict], chunk_dir: str, seconds: dict) -> dict:
-    """Write a chunk layer and manifest from baked arrays (a local pool worker's result); returns the manifest."""
-    from warp_ao.bake import author
-    from warp_ao.usd.chunks import ChunkLayer
+class ChunkWriter:
+    """Writes frames, which arrive in time order, into the layers of their chunks (:class:`ChunkLayer`); a chunk's
+    layer is finished with its last frame: :func:`warp_ao.frames.run_frames`' ``write``.
 
-    t0 = time.perf_counter()
-    layer = ChunkLayer(chunk_dir, frames, job.input_path, scene, settings=job.recorded, static=job.static)
-    try:
-        for t, values in zip(frames, primvars, strict=True):
-            author(layer, values, None if job.static else t)
-        manifest = layer.finish(stage_seconds=dict(seconds, author=time.perf_counter() - t0))
-    except BaseException:
-        layer.discard()
-        raise
-    manifest["_dir"] = str(chunk_dir)
-    return manifest
+    Args:
+        job: The bake.
+        scene: Its scene (stage metadata for the layers).
+        chunks: The chunks' time codes, in the order their frames arrive.
+        chunk_dir: Folder of the chunks.
+        on_done: Called with each finished chunk's manifest (plus ``"_dir"``).
+    """
+
+    def __init__(self, job: BakeJob, scene, chunks: list[list[float]], chunk_dir: str, *, on_done):
+        self.job = job
+        self.scene = scene
+        self.chunks = chunks
+        self.chunk_dir = chunk_dir
+        self.on_done = on_done
+        self.manifests: list[dict] = []
+        self._next = 0
+        self._layer = None
+
+    def write(self, t: float, baked: Baked, held: bool, pose_seconds: float) -> None:
+        from warp_ao.usd.chunks import ChunkLayer
+
+        if self._layer is None:
+            frames = self.chunks[self._next]
+            self._layer = ChunkLayer(
+                self.chunk_dir, frames, self.job.input_path, self.scene, settings=self.job.recorded,
+                static=self.job.static,
+            )  # fmt: skip
+            self._written = 0
+            self._held = 0
+            self._seconds = {"pose": 0.0, "bake": 0.0, "author": 0.0}
+        frames = self.chunks[self._next]
+        if t != frames[self._written]:
+            raise RuntimeError(f"frame {t:g} arrived out of order (expected {frames[self._written]:g})")
+        t0 = time.perf_counter()
+        author(self._layer, baked.primvars, None if self.job.static else t)
+        self._seconds["pose"] += pose_seconds
+        if held:
+            self._held += 1
+        else:
+            self._seconds["bake"] += baked.seconds.get("bake", 0.0)
+        self._written += 1
+        self._seconds["author"] += time.perf_counter() - t0
+        if self._written == len(frames):
+            layer, self._layer = self._layer, None
+            self._next += 1
+            try:
+                t1 = time.perf_counter()
+                manifest = layer.finish(stage_seconds=self._seconds, held_frames=self._held)
+                manifest["stage_seconds"]["save"] = time.perf_counter() - t1
+            except BaseException:
+                layer.discard()
+                raise
+            manifest["_dir"] = str(self.chunk_dir)
+            self.manifests.append(manifest)
+            self.on_done(manifest)
+
+    def discard(self) -> None:
+        """Remove the layer of a chunk left unfinished."""
+        if self._layer is not None:
+            self._layer.discard()
+            self._layer = None
 
 
 def _quiet_warp() -> None:
@@ -422,7 +391,7 @@ class LocalPool:
     """Spawned worker processes that start at once (before any chunk is submitted).
 
     The workers never import USD: they get the :class:`warp_ao.scene.Scene` once and each chunk's poses, and
-    return the baked arrays (:func:`bake_frames`); this process writes the chunk layers. That keeps a worker's
+    return the baked arrays (:func:`bake_pose`); this process writes the chunk layers. That keeps a worker's
     start to Python, Warp and building its baker.
 
     Args:
@@ -527,12 +496,12 @@ def run_chunked(
     """Bake ``times`` as chunks and merge them into the output layer (see the module docstring).
 
     Returns:
-        A :class:`warp_ao.bake.BakeSummary` (its ``seconds`` is set by the caller).
+        The :class:`warp_ao.bake.BakeSummary` fields of the frames: ``output_path``, ``seconds_per_frame``,
+        ``stage_seconds``, ``workers``, ``resumed_frames``, ``worker_restarts``, ``held_frames``.
 
     Raises:
         InputError: A chunk folder of another bake with ``resume``, a bad scheduler, or any error of a chunk.
     """
-    from warp_ao.bake import BakeSummary, FrameBaker
     from warp_ao.usd import chunks as chunk_io
     from warp_ao.usd.writer import OutputLayer
 
@@ -570,7 +539,8 @@ def run_chunked(
     chunk_dir.mkdir(parents=True, exist_ok=True)
     output = OutputLayer(output_path, job.input_path, scene, settings=output_settings) if output_path else None
     merged: set[str] = set()
-    counts = {"frames": 0}
+    resumed = {m["name"] for m in done_manifests}
+    counts = {"frames": 0, "held": 0}
     stage_seconds = {"pose": 0.0, "bake": 0.0, "author": 0.0, "save": 0.0, "merge": 0.0}
     worker_reports = []
 
@@ -590,6 +560,8 @@ def run_chunked(
             worker_reports.append(manifest["worker"])
         merged.add(manifest["name"])
         counts["frames"] += len(manifest["frames"])
+        if manifest["name"] not in resumed:
+            counts["held"] += manifest.get("held_frames", 0)
         if progress is not None:
             progress(counts["frames"], len(times))
 
@@ -603,15 +575,14 @@ def run_chunked(
             load_kernels(job.method, device=job.device, lighting=job.lighting is not None)
             _run_dask(job, chunks, str(chunk_dir), scheduler=scheduler, workers=workers, on_done=on_done)
         else:
-            baker = FrameBaker(
-                scene, method=job.method, settings=job.settings, samples=job.samples, seed=job.seed,
-                lighting=job.lighting, grouping_pose=job.grouping_pose, workers=job.threads, device=job.device,
-            )  # fmt: skip
-            adopt_worker_state(job, reader, baker)
+            baker = job.baker(scene)  # this bake's own: no other bake in this process closes it
             try:
-                _run_local(job, reader, chunks, str(chunk_dir), pool=pool if chunks else None, on_done=on_done)
+                _run_local(
+                    job, reader, baker, chunks, str(chunk_dir), pool=pool if chunks else None, on_done=on_done,
+                    reports=worker_reports,
+                )  # fmt: skip
             finally:
-                release_worker_state()
+                baker.close()
         loop_seconds = time.perf_counter() - loop_start
         if output is not None:
             output.finalize(job.input_path, repair=job.repair)
@@ -633,20 +604,15 @@ def run_chunked(
             temp.unlink(missing_ok=True)
         if succeeded and default_dir:
             shutil.rmtree(chunk_dir, ignore_errors=True)
-    summary = BakeSummary(
-        output_path=str(written),
-        frame_count=len(times),
-        mesh_count=sum(1 for m in scene.meshes if m.target),
-        element_count=scene.vertex_count,
-        seconds=0.0,
-        seconds_per_frame=loop_seconds / len(times),
-        method=job.method,
-        stage_seconds=stage_seconds,
-        workers=worker_reports,
-        resumed_frames=sum(len(m["frames"]) for m in done_manifests),
-        worker_restarts=pool.restarts if pool is not None else 0,
-    )
-    return summary
+    return {
+        "output_path": str(written),
+        "seconds_per_frame": loop_seconds / len(times),
+        "stage_seconds": stage_seconds,
+        "workers": worker_reports,
+        "resumed_frames": sum(len(m["frames"]) for m in done_manifests),
+        "worker_restarts": pool.restarts if pool is not None else 0,
+        "held_frames": counts["held"],
+    }
 
 
 def _remove_chunk(chunk_dir: Path, name: str) -> None:
@@ -654,108 +620,118 @@ def _remove_chunk(chunk_dir: Path, name: str) -> None:
         (chunk_dir / f"{name}{suffix}").unlink(missing_ok=True)
 
 
-def _run_local(
-    job: BakeJob, reader, chunks: list[list[float]], chunk_dir: str, *, pool: LocalPool | None, on_done
-) -> None:
-    """This process and the pool's processes bake frames from one queue; each chunk is written once all its frames
-    are back.
+class _LocalFrames:
+    """Hands frames to the local pool's worker processes and to this process's baker: ``submit`` and ``wait`` of
+    :func:`warp_ao.frames.run_frames`.
 
-    Work is handed out a frame at a time (chunks only decide the files), so the processes finish together: each pool
-    process has up to :data:`QUEUED_PER_WORKER` frames in flight (it never waits for the next one), this process
-    takes frames from the other end of the queue and tops the workers up after each of its own frames, and at the
-    end takes back (cancels) frames that a worker has not started. Only the chunks being baked are held in memory.
+    A frame goes to a worker while one has room (up to :data:`QUEUED_PER_WORKER` frames in flight each, so it never
+    waits for the next), and is baked here otherwise, so every process stays busy. Waiting for a worker's frame,
+    this process takes back (cancels) the last frame a worker has not started and bakes it itself, so the processes
+    finish together. When a worker dies the pool breaks: its frames in flight go to a fresh pool.
+
+    Args:
+        job: The bake.
+        baker: This process's baker of the job.
+        pool: The worker processes, or None to bake every frame here.
     """
-    state = _state(job)  # this process's reader and baker (adopted by run_chunked)
-    queue = deque((index, t) for index, frames in enumerate(chunks) for t in frames)
-    results: dict[int, dict[float, dict]] = {}
-    seconds: dict[int, dict[str, float]] = {}
-    inflight: dict[Future, tuple[int, float]] = {}
-    reports: dict[int, dict] = {}
-    if pool is not None:
-        load_kernels(job.method, device=job.device)  # before any worker builds its baker: they load, not compile
 
-    def record(index: int, t: float, primvars: dict, bake_seconds: float, pose_seconds: float = 0.0) -> None:
-        results.setdefault(index, {})[t] = primvars
-        chunk_seconds = seconds.setdefault(index, {"pose": 0.0, "bake": 0.0})
-        chunk_seconds["pose"] += pose_seconds
-        chunk_seconds["bake"] += bake_seconds
-        if len(results[index]) == len(chunks[index]):
-            frames = chunks[index]
-            done = results.pop(index)
-            manifest = write_chunk(job, reader.scene, frames, [done[f] for f in frames], chunk_dir, seconds.pop(index))
-            if index in reports:
-                manifest["worker"] = reports.pop(index)
-            on_done(manifest)
+    def __init__(self, job: BakeJob, baker, pool: LocalPool | None, reports: list):
+        self.job = job
+        self.baker = baker
+        self.pool = pool
+        self.reports = reports
+        self.inflight: dict[Future, tuple[Future, float, object]] = {}  # pool future -> (handle, time, pose)
 
-    def replace_pool() -> None:
+    def submit(self, t: float, pose) -> Future:
+        self._harvest(block=False)
+        if self.pool is not None and len(self.inflight) < QUEUED_PER_WORKER * self.pool.processes:
+            handle: Future = Future()
+            self._send(handle, t, pose)
+            return handle
+        return finished(self.job.bake(self.baker, pose))
+
+    def wait(self, handle: Future) -> Baked:
+        while not handle.done():
+            if not self._take_back():
+                self._harvest(block=True)
+        return handle.result()
+
+    def cancel(self) -> None:
+        """Drop every frame in flight (after a failure)."""
+        for future in self.inflight:
+            future.cancel()
+        self.inflight.clear()
+
+    def _send(self, handle: Future, t: float, pose) -> None:
+        while True:
+            try:
+                future = self.pool.executor.submit(bake_pose, self.job, pose)
+                break
+            except BrokenProcessPool:  # a worker died while idle
+                self._replace_pool()
+        self.inflight[future] = (handle, t, pose)
+
+    def _replace_pool(self) -> None:
         # Every frame in flight is lost with a broken pool; they run again on a fresh one.
-        for item in inflight.values():
-            queue.appendleft(item)
-        inflight.clear()
-        if pool.restarts >= MAX_POOL_RESTARTS:
-            raise InputError(f"worker processes died {pool.restarts + 1} times; giving up") from None
-        pool.restart()
+        lost = list(self.inflight.values())
+        self.inflight.clear()
+        if self.pool.restarts >= MAX_POOL_RESTARTS:
+            raise InputError(f"worker processes died {self.pool.restarts + 1} times; giving up") from None
+        self.pool.restart()
+        for handle, t, pose in lost:
+            self._send(handle, t, pose)
 
-    def harvest(block: bool) -> None:
-        if not inflight:
+    def _harvest(self, *, block: bool) -> None:
+        if not self.inflight:
             return
         if block:
-            finished, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
+            finished_futures, _ = wait(list(self.inflight), return_when=FIRST_COMPLETED)
         else:
-            finished = [f for f in inflight if f.done()]
-        for future in finished:
-            if future not in inflight:
-                continue  # dropped with a broken pool
+            finished_futures = [f for f in self.inflight if f.done()]
+        for future in finished_futures:
+            if future not in self.inflight:
+                continue  # re-sent with a broken pool
             try:
-                result = future.result()
+                baked = future.result()
             except BrokenProcessPool:
-                replace_pool()
+                self._replace_pool()
                 return
-            index, t = inflight.pop(future)
-            if "worker" in result:
-                reports[index] = result["worker"]
-            record(index, t, result["primvars"][0], result["seconds"]["bake"], result["seconds"]["pose"])
-
-    def refill() -> None:
-        harvest(block=False)
-        while pool is not None and queue and len(inflight) < QUEUED_PER_WORKER * pool.processes:
-            index, t = queue.popleft()
-            t0 = time.perf_counter()
-            pose = reader.pose(t)
-            pose_seconds = time.perf_counter() - t0
-            try:
-                future = pool.executor.submit(bake_frames, job, [pose], pose_seconds)
-            except BrokenProcessPool:  # a worker died while idle
-                queue.appendleft((index, t))
-                replace_pool()
+            except BaseException as error:
+                handle, _, _ = self.inflight.pop(future)
+                handle.set_exception(error)
                 continue
-            inflight[future] = (index, t)
+            handle, _, _ = self.inflight.pop(future)
+            if baked.report is not None:
+                self.reports.append(baked.report)
+            handle.set_result(baked)
 
-    def take_back() -> bool:
-        """Cancel the last frame a worker has not started, for this process to bake; False if there is none."""
-        for future in reversed(list(inflight)):
+    def _take_back(self) -> bool:
+        """Bake here the last frame a worker has not started; False if there is none."""
+        for future in reversed(list(self.inflight)):
             if future.cancel():
-                queue.append(inflight.pop(future))
+                handle, _, pose = self.inflight.pop(future)
+                handle.set_result(self.job.bake(self.baker, pose))
                 return True
         return False
 
+
+def _run_local(
+    job: BakeJob, reader, baker, chunks: list[list[float]], chunk_dir: str, *, pool: LocalPool | None, on_done,
+    reports: list,
+) -> None:  # fmt: skip
+    """This process and the pool's processes bake the chunks' frames (:class:`_LocalFrames`), which are written
+    into their chunk layers in time order (:class:`ChunkWriter`); only the frames in flight are held in memory."""
+    if pool is not None:
+        load_kernels(job.method, device=job.device)  # before any worker builds its baker: they load, not compile
+    frames = _LocalFrames(job, baker, pool, reports)
+    writer = ChunkWriter(job, reader.scene, chunks, chunk_dir, on_done=on_done)
+    window = 2 * QUEUED_PER_WORKER * pool.processes + 2 if pool is not None else 1
     try:
-        refill()
-        while queue or inflight:
-            if queue or take_back():
-                index, t = queue.pop()  # this process takes from the back, the workers from the front
-                t0 = time.perf_counter()
-                pose = reader.pose(t)
-                t1 = time.perf_counter()
-                primvars = state.baker.primvars(pose, bent_normals=job.bent_normals, display_color=job.display_color)
-                record(index, t, primvars, time.perf_counter() - t1, t1 - t0)
-                refill()
-            else:
-                harvest(block=True)
-                refill()
+        run_frames(reader, [t for chunk in chunks for t in chunk], frames.submit, writer.write, window=window,
+                   wait=frames.wait)  # fmt: skip
     except BaseException:
-        for future in inflight:
-            future.cancel()
+        frames.cancel()
+        writer.discard()
         raise
 
 

@@ -84,8 +84,13 @@ class ChunkLayer(OutputLayer):
         self.input_path = input_path
         super().__init__(self.chunk_dir / f"{self.name}.usdc", input_path, scene, settings=settings)
 
-    def finish(self, *, stage_seconds: dict | None = None) -> dict:
-        """Commit the layer, write the manifest, and return it."""
+    def finish(self, *, stage_seconds: dict | None = None, held_frames: int = 0) -> dict:
+        """Commit the layer, write the manifest, and return it.
+
+        Args:
+            stage_seconds: Seconds by stage, recorded in the manifest.
+            held_frames: Frames of the chunk that held the pose of the frame before them (recorded).
+        """
         path = self.commit()
         manifest = {
             "version": MANIFEST_VERSION,
@@ -99,6 +104,7 @@ class ChunkLayer(OutputLayer):
             "bytes": path.stat().st_size,
             "sha256": file_sha256(path),
             "stage_seconds": stage_seconds or {},
+            "held_frames": held_frames,
         }
         _write_json_atomic(self.chunk_dir / f"{self.name}.json", manifest)
         return manifest

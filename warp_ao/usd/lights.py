@@ -94,7 +94,7 @@ class LightReader:
     def might_vary(self) -> bool:
         """True when any supported light's attributes or transform (its own or an ancestor's) may change over
         time."""
-        from warp_ao.usd.reader import transform_might_vary
+        from warp_ao.usd.transforms import transform_might_vary
 
         return any(
             transform_might_vary(prim) or any(attr.ValueMightBeTimeVarying() for attr in prim.GetAttributes())

@@ -20,6 +20,7 @@ from pxr import Sdf, Tf, Usd, UsdGeom, UsdUtils
 
 from warp_ao.scene import FramePose, InputError, Mesh, Scene
 from warp_ao.usd.implicit import implicit_type, shape_might_vary, tessellate
+from warp_ao.usd.transforms import transform_might_vary
 
 
 def open_stage(path: str | os.PathLike) -> Usd.Stage:
@@ -144,17 +145,6 @@ def _instances_might_vary(instancer: UsdGeom.PointInstancer) -> bool:
 def _mask_might_vary(instancer: UsdGeom.PointInstancer) -> bool:
     """True when the instances a PointInstancer hides (``invisibleIds``) may change over time."""
     return instancer.GetInvisibleIdsAttr().ValueMightBeTimeVarying()
-
-
-def transform_might_vary(prim: Usd.Prim, *, below: Usd.Prim | None = None) -> bool:
-    """True when the local-to-world transform of ``prim`` (its own or an ancestor's) may change over time; with
-    ``below``, only the transforms of ``prim`` and its ancestors below that one count."""
-    while prim and prim != below and not prim.IsPseudoRoot():
-        xformable = UsdGeom.Xformable(prim)
-        if xformable and xformable.TransformMightBeTimeVarying():
-            return True
-        prim = prim.GetParent()
-    return False
 
 
 def parse_frames(stage: Usd.Stage, spec: str | None = None) -> list[float]:

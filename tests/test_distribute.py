@@ -335,3 +335,156 @@ def test_bakes_in_processes_spawned_beside_a_pool_run(demo, serial, tmp_path):
     assert run.stdout.split("\n")[-3:] == [f"children [{FRAMES}, {FRAMES}]", f"main {FRAMES}", ""], run.stdout
     for name in ("child0.usdc", "child1.usdc", "main.usdc"):
         assert_identical(tmp_path / name, serial)
+
+
+@pytest.fixture(scope="module")
+def held_demo(tmp_path_factory) -> Path:
+    """The demo at 16 frames: its contacts hold still on frames 7 and 13 (each pose equals the one before it)."""
+    return write_demo(tmp_path_factory.mktemp("held") / "held.usda", frames=16, detail=0.4)
+
+
+HELD_SPEC = "-1:18"
+"""Frames -1 and 0 lie before the stage's range (they hold frame 1's pose), 17 and 18 after it (frame 16's)."""
+
+HELD = {0.0: -1.0, 1.0: -1.0, 7.0: 6.0, 13.0: 12.0, 17.0: 16.0, 18.0: 16.0}
+"""Held frame -> the frame whose values it takes (the first of its run)."""
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "same"),
+    [
+        (np.array([0.0, 1.0]), np.array([0.0, 1.0]), True),
+        (np.array([0.0, 1.0]), np.array([-0.0, 1.0]), False),  # the sign bit differs
+        (np.array([np.nan]), np.array([np.nan]), True),  # the same NaN
+        (np.array([1.0]), np.array([1.0], dtype=np.float32), False),
+        (np.zeros((2, 3)), np.zeros(6), False),
+        ([np.eye(4), None], [np.eye(4), None], True),
+        ([np.eye(4)], [np.eye(4), np.eye(4)], False),
+        (1.5, 1.5, True),
+        (0.0, -0.0, False),
+        (True, False, False),
+    ],
+)
+def test_same_pose_is_bit_for_bit(a, b, same):
+    from warp_ao.frames import same_pose
+    from warp_ao.lights import Light
+    from warp_ao.scene import FramePose
+
+    assert same_pose(a, b) is same
+    light = Light(kind="point", path="/L", color=np.ones(3))
+    moved = Light(kind="point", path="/L", color=np.ones(3), position=np.array([0.0, 0.0, 1e-12]))
+    assert same_pose(FramePose(points=[a], lights=[light]), FramePose(points=[b], lights=[light])) is same
+    assert not same_pose(FramePose(lights=[light]), FramePose(lights=[moved])), "a light that moved"
+    assert not same_pose(FramePose(hidden=[True]), FramePose(hidden=[False])), "visibility"
+
+
+def test_held_frames_take_the_values_of_the_frame_before(held_demo, tmp_path, monkeypatch):
+    """Frames whose pose equals the frame's before them (still contacts, frames outside the stage's range) are not
+    baked again: they are written as samples of their own with the values that frame got, which are the values a
+    baker computes for them from scratch. Serial and frame-chunked bakes write the same."""
+    from warp_ao.frames import FrameBaker
+    from warp_ao.usd.reader import StageReader
+
+    baked = []
+    real_frame = FrameBaker.frame
+
+    def counting_frame(self, pose):
+        baked.append(pose)
+        return real_frame(self, pose)
+
+    monkeypatch.setattr(FrameBaker, "frame", counting_frame)
+    out = tmp_path / "held.usdc"
+    summary = warp_ao.bake(held_demo, out, frames=HELD_SPEC, workers=1)
+    assert summary.frame_count == 20 and summary.held_frames == len(HELD)
+    assert len(baked) == 20 - len(HELD), "held frames are not baked again"
+    assert "6 held frames took the values of the frame before them" in summary.line()
+    monkeypatch.setattr(FrameBaker, "frame", real_frame)
+
+    times = [float(t) for t in range(-1, 19)]
+    for name in PRIMVARS:
+        values = read_baked_primvar(out, name)
+        for mesh, samples in values.items():
+            assert sorted(samples) == times, f"{name} {mesh}: every frame is a sample of its own"
+            for t, source in HELD.items():
+                np.testing.assert_array_equal(samples[t], samples[source], err_msg=f"{name} {mesh} at {t}")
+
+    # From scratch, a held frame's pose gives the values it was written with.
+    reader = StageReader(held_demo)
+    baker = FrameBaker(reader.scene, workers=1, grouping_pose=reader.grouping_pose())
+    try:
+        ao = read_baked_primvar(out, "ao")
+        bent = read_baked_primvar(out, "bentNormal")
+        for t in (0.0, 7.0, 18.0):
+            for mesh, fresh in baker.primvars(reader.pose(t)).items():
+                np.testing.assert_array_equal(ao[mesh][t], fresh["primvars:ao"], err_msg=f"ao {mesh} at {t}")
+                np.testing.assert_array_equal(bent[mesh][t], fresh["primvars:bentNormal"], err_msg=f"{mesh} {t}")
+    finally:
+        baker.close()
+
+    chunked = tmp_path / "held_chunked.usdc"
+    summary = warp_ao.bake(held_demo, chunked, frames=HELD_SPEC, workers=2, parallel="frames", chunk_size=3)
+    assert summary.parallel == "frames" and summary.held_frames == len(HELD)
+    assert_identical(chunked, out)
+    assert_one_clean_layer(chunked, held_demo)
+
+
+def test_two_chunked_bakes_in_one_process_keep_their_bakers(demo, serial, tmp_path, monkeypatch):
+    """A chunked bake run from another's progress callback (two chunked bakes in one process, with different
+    settings) closes only its own bakers: the outer bake never bakes with a baker the inner one closed."""
+    import weakref
+
+    from warp_ao.frames import FrameBaker
+
+    closed = weakref.WeakSet()
+    real_close, real_frame = FrameBaker.close, FrameBaker.frame
+
+    def close(self):
+        closed.add(self)
+        real_close(self)
+
+    def frame(self, pose):
+        assert self not in closed, "baked with a baker that was closed"
+        return real_frame(self, pose)
+
+    monkeypatch.setattr(FrameBaker, "close", close)
+    monkeypatch.setattr(FrameBaker, "frame", frame)
+    inner = tmp_path / "inner.usdc"
+
+    def run_inner(done, total):
+        if done == 2:
+            warp_ao.bake(demo, inner, frames="1:2", workers=1, resolution=4, chunk_output=tmp_path / "inner")
+
+    outer = tmp_path / "outer.usdc"
+    warp_ao.bake(demo, outer, workers=1, chunk_size=2, chunk_output=tmp_path / "outer", progress=run_inner)
+    assert inner.exists()
+    assert_identical(outer, serial)
+
+
+def test_worker_states_of_two_bakes_stay_open_while_in_use(demo, monkeypatch):
+    """A worker process serving two bakes (a Dask worker with two threads) keeps each task's baker open while the
+    task runs; a task of another bake closes only the idle ones."""
+    from warp_ao.distribute import _KeptStates
+    from warp_ao.frames import BakeJob, FrameBaker
+    from warp_ao.occlusion import DiskSettings
+
+    closed = []
+    monkeypatch.setattr(FrameBaker, "close", lambda self: closed.append(self))
+
+    def job(resolution):
+        return BakeJob(
+            input_path=str(demo), meshes=None, method="disk", settings=DiskSettings(resolution=resolution),
+            samples=1, seed=0, bent_normals=False, display_color="none", device="cpu", threads=1,
+        )  # fmt: skip
+
+    kept = _KeptStates()
+    with kept.use(job(4)) as first:
+        with kept.use(job(6)) as second:
+            pass
+        assert closed == [], "a task of another bake leaves the running task's baker open"
+        with kept.use(job(4)) as other:
+            assert other is not first, "a baker bakes one task at a time: a second task of the job builds its own"
+        assert closed == [second.baker], "the idle baker of the other bake is closed"
+    with kept.use(job(4)) as again:
+        assert again in (first, other), "an idle state of the job is reused"
+    with kept.use(job(6)):
+        assert sorted(map(id, closed)) == sorted(map(id, (second.baker, first.baker, other.baker)))

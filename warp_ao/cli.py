@@ -7,9 +7,12 @@ Set ``WARP_AO_TRACEBACK=1`` to see the traceback of an unexpected internal error
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import signal
 import sys
+import threading
 
 from warp_ao.scene import InputError
 
@@ -437,6 +440,48 @@ def _run_demo(args) -> int:
     return 0
 
 
+STOP_SIGNALS = ("SIGTERM", "SIGHUP")
+"""Signals that end a command the way Ctrl-C does (a farm scheduler stops a job with SIGTERM, a closed terminal
+sends SIGHUP): no partial output, a bake's finished chunks kept for ``--resume``, one line on stderr, and exit
+status 128 plus the signal's number (143, 129)."""
+
+
+class Stopped(KeyboardInterrupt):
+    """Raised in the main thread by a stop signal (:data:`STOP_SIGNALS`); a KeyboardInterrupt, so that every
+    clean-up that Ctrl-C runs runs for it too."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _stop_on_signals():
+    """While open, a stop signal raises :class:`Stopped` in the main thread; a second one during the clean-up that
+    follows is ignored, so that the clean-up finishes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def stop(signum, frame):
+        for sig in previous:
+            signal.signal(sig, signal.SIG_IGN)
+        raise Stopped(signum)
+
+    previous = {}
+    for name in STOP_SIGNALS:
+        sig = getattr(signal, name, None)  # Windows has no SIGHUP
+        if sig is not None:
+            previous[sig] = signal.getsignal(sig)
+    for sig in previous:
+        signal.signal(sig, stop)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
     parser = build_parser()
@@ -446,19 +491,8 @@ def main(argv: list[str] | None = None) -> int:
     # Warp's start-up banner and compile notes would interleave with the progress bar and summary.
     wp.config.log_level = wp.LOG_WARNING
     try:
-        if args.command == "bake":
-            return _run_bake(args)
-        if args.command == "stitch":
-            return _run_stitch(args)
-        if args.command == "info":
-            return _run_info(args)
-        if args.command == "compare":
-            return _run_compare(args)
-        if args.command == "preview":
-            return _run_preview(args)
-        if args.command == "report":
-            return _run_report(args)
-        return _run_demo(args)
+        with _stop_on_signals():
+            return _run_command(args)
     except InputError as error:
         print(f"warp-ao: error: {error}", file=sys.stderr)
         return 1
@@ -468,6 +502,9 @@ def main(argv: list[str] | None = None) -> int:
         if kept is not None:
             folder, done, total = kept
             note = f"; {done} of {total} frames are kept in {folder}: run the same command with --resume to go on"
+        if isinstance(interrupt, Stopped):
+            print(f"warp-ao: stopped by {interrupt}; no output written{note}", file=sys.stderr)
+            return 128 + interrupt.signum
         print(f"warp-ao: interrupted; no output written{note}", file=sys.stderr)
         return 130
     except Exception as error:  # an internal error: still one line unless asked for the traceback
@@ -476,6 +513,22 @@ def main(argv: list[str] | None = None) -> int:
         message = str(error).strip().splitlines()
         print(f"warp-ao: internal error: {type(error).__name__}: {message[0] if message else ''}", file=sys.stderr)
         return 2
+
+
+def _run_command(args) -> int:
+    if args.command == "bake":
+        return _run_bake(args)
+    if args.command == "stitch":
+        return _run_stitch(args)
+    if args.command == "info":
+        return _run_info(args)
+    if args.command == "compare":
+        return _run_compare(args)
+    if args.command == "preview":
+        return _run_preview(args)
+    if args.command == "report":
+        return _run_report(args)
+    return _run_demo(args)
 
 
 if __name__ == "__main__":

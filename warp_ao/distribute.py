@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import signal
 import sys
 import threading
 import time
@@ -360,7 +361,28 @@ class ChunkWriter:
             self._layer = None
 
 
-def _quiet_warp() -> None:
+PR_SET_PDEATHSIG = 1
+"""Linux ``prctl`` option: the signal a process gets when its parent ends (``<linux/prctl.h>``)."""
+
+
+def _start_worker(parent: int) -> None:
+    """Initializer of a local pool worker: end with the bake that started it, and keep Warp quiet.
+
+    On Linux the worker asks the kernel for SIGTERM when the thread that spawned it ends (``PR_SET_PDEATHSIG``),
+    so no worker outlives its bake, however the bake ended (even killed with SIGKILL); a worker whose bake had
+    already ended by then exits at once. Ctrl-C in a terminal reaches every process of the group: the workers
+    leave it to the bake, which ends them.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        except (OSError, AttributeError):
+            pass
+        if os.getppid() != parent:
+            os._exit(0)
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
@@ -415,7 +437,10 @@ class LocalPool:
         _quiet_cancelled_future_race()
 
         self.executor = ProcessPoolExecutor(
-            max_workers=self.processes, mp_context=multiprocessing.get_context("spawn"), initializer=_quiet_warp
+            max_workers=self.processes,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_start_worker,
+            initargs=(os.getpid(),),
         )
         # One warm-up task per process makes the executor spawn every process now.
         self.warm = [self.executor.submit(_warm_up, self.job, self.scene) for _ in range(self.processes)]

@@ -488,3 +488,19 @@ def test_worker_states_of_two_bakes_stay_open_while_in_use(demo, monkeypatch):
         assert again in (first, other), "an idle state of the job is reused"
     with kept.use(job(6)):
         assert sorted(map(id, closed)) == sorted(map(id, (second.baker, first.baker, other.baker)))
+
+
+@pytest.mark.parametrize("parallel", ["threads", "frames"])
+def test_a_long_hold_is_stored_once(held_demo, tmp_path, parallel):
+    """Held samples share the value of the frame they hold, so a hold of 144 frames after the 16 of the stage adds
+    little more than a sample index per frame and primvar to the file (saved every 16 frames it would hold a copy
+    per save: 5.8x the bytes)."""
+    short, long = tmp_path / "short.usdc", tmp_path / "long.usdc"
+    warp_ao.bake(held_demo, short, frames="1:16", workers=2, parallel="threads", chunk_size=4)
+    summary = warp_ao.bake(held_demo, long, frames="1:160", workers=2, parallel=parallel, chunk_size=4)
+    assert summary.held_frames == 2 + 144
+    assert long.stat().st_size < 1.5 * short.stat().st_size, (long.stat().st_size, short.stat().st_size)
+    values = read_baked_primvar(long, "ao")
+    for mesh, samples in values.items():
+        assert len(samples) == 160
+        np.testing.assert_array_equal(samples[160.0], samples[16.0], err_msg=mesh)

@@ -437,16 +437,20 @@ def _bake_serial(job: BakeJob, reader, layer, times, *, chunk_size: int, progres
                 own.baker = baker
             return job.bake(baker, pose)
 
-        done = 0
+        done = baked_since_save = 0
 
         def write(t: float, baked: Baked, held: bool, pose_seconds: float) -> None:
-            nonlocal done
+            nonlocal done, baked_since_save
             stage_seconds["pose"] += pose_seconds
             t0 = time.perf_counter()
             author(layer, baked.primvars, None if job.static else t)
             done += 1
-            if done % chunk_size == 0 and done < len(times):
-                layer.save()  # saved samples are file-backed: memory stays flat
+            # Saved samples are file-backed: memory stays flat. Held frames share the arrays of the frame they hold
+            # (no memory of their own) and do not count, so that a long hold is stored once, not once per save.
+            baked_since_save += not held
+            if baked_since_save == chunk_size and done < len(times):
+                layer.save()
+                baked_since_save = 0
             stage_seconds["author"] += time.perf_counter() - t0
             if progress is not None:
                 progress(done, len(times))

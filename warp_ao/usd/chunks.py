@@ -19,6 +19,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 from pxr import Sdf
 
 from warp_ao.scene import InputError, Scene
@@ -147,6 +148,10 @@ def verify_chunk(manifest: dict, *, expected_hash: str | None = None, input_path
 def merge_chunk(output: OutputLayer, manifest: dict) -> int:
     """Copy every authored value of a chunk layer into ``output`` (same prim paths), then save ``output``.
 
+    A time sample equal bit for bit to the one before it (a held frame) shares that sample's value, and a chunk
+    that adds only such samples is not saved on its own: the crate file stores a held value once per save, so a
+    long hold costs the output little more than a sample index per frame.
+
     Returns:
         The number of values (defaults and time samples) copied.
     """
@@ -158,6 +163,7 @@ def merge_chunk(output: OutputLayer, manifest: dict) -> int:
     attributes: list[Sdf.Path] = []
     layer.Traverse(Sdf.Path.absoluteRootPath, lambda p: attributes.append(p) if p.IsPropertyPath() else None)
     copied = 0
+    repeated = output._merged
     for attr_path in attributes:
         spec = layer.GetAttributeAtPath(attr_path)
         if spec is None:
@@ -165,13 +171,20 @@ def merge_chunk(output: OutputLayer, manifest: dict) -> int:
         prim_path = str(attr_path.GetPrimPath())
         interpolation = spec.GetInfo("interpolation") if spec.HasInfo("interpolation") else ""
         target = output._attribute(prim_path, spec.name, spec.typeName, interpolation)
-        if spec.HasDefaultValue():
-            target.default = spec.default
+        samples = [(None, spec.default)] if spec.HasDefaultValue() else []
+        samples += [(t, layer.QueryTimeSample(attr_path, t)) for t in layer.ListTimeSamplesForPath(attr_path)]
+        for t, value in samples:
+            key = (target.path, t is None)  # the default and the time samples each repeat their own last value
+            data = np.asarray(value).tobytes() if hasattr(value, "__len__") else None
+            last = repeated.get(key)
+            if data is not None and last is not None and last[0] == data:
+                output._set(target, t, last[1], repeat=True)
+            else:
+                repeated[key] = (data, value)
+                output._set(target, t, value)
             copied += 1
-        for t in layer.ListTimeSamplesForPath(attr_path):
-            output.layer.SetTimeSample(target.path, t, layer.QueryTimeSample(attr_path, t))
-            copied += 1
-    output.save()
+    if output.unsaved:
+        output.save()
     return copied
 
 

@@ -84,6 +84,14 @@ class OutputLayer:
         if settings is not None:
             layer.customLayerData = {"warp_ao": json.dumps(settings, sort_keys=True)}
         self._attributes: dict[tuple[str, str], Sdf.AttributeSpec] = {}
+        # Per attribute, the last array authored and its Vt value: a held frame authors the same array again, and
+        # sharing the Vt value keeps memory flat and lets the crate writer store it once per save.
+        self._last: dict[Sdf.Path, tuple[object, object]] = {}
+        # The same for the values merged in from chunk layers (:func:`warp_ao.usd.chunks.merge_chunk`), by their
+        # bytes, per attribute and default or time sample.
+        self._merged: dict[tuple[Sdf.Path, bool], tuple[bytes | None, object]] = {}
+        self.unsaved = 0
+        """Values authored since the last :meth:`save` that are not a held frame's repeat of the sample before."""
 
     def _attribute(self, prim_path: str, name: str, type_name, interpolation: str) -> Sdf.AttributeSpec:
         key = (prim_path, name)
@@ -114,6 +122,11 @@ class OutputLayer:
             values: Numpy array (converted to the type's float32 element type, shape [n] or [n, k]) or a Vt array.
         """
         spec = self._attribute(prim_path, name, sdf_type, interpolation)
+        last = self._last.get(spec.path)
+        if last is not None and last[0] is values:
+            self._set(spec, time, last[1], repeat=True)  # a held frame: the very arrays of the frame before
+            return
+        source = values
         if isinstance(values, np.ndarray):
             vt_class = spec.typeName.type.pythonClass
             # Vt array classes name their element type: IntArray, DoubleArray, Vec3dArray, FloatArray, Vec3fArray...
@@ -121,6 +134,7 @@ class OutputLayer:
             double = "Double" in kind or kind.endswith("dArray")
             dtype = np.int32 if "Int" in kind else np.float64 if double else np.float32
             values = vt_class.FromNumpy(np.ascontiguousarray(values, dtype=dtype))
+        self._last[spec.path] = (source, values)
         self._set(spec, time, values)
 
     def set_ao(self, prim_path: str, time: float | None, accessibility: np.ndarray) -> None:
@@ -158,7 +172,9 @@ class OutputLayer:
         grey = np.repeat(np.asarray(accessibility, dtype=np.float32)[:, None], 3, axis=1)
         self._set(spec, time, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(grey)))
 
-    def _set(self, spec: Sdf.AttributeSpec, time: float | None, value) -> None:
+    def _set(self, spec: Sdf.AttributeSpec, time: float | None, value, *, repeat: bool = False) -> None:
+        if not repeat:
+            self.unsaved += 1
         if time is None:
             spec.default = value
         else:
@@ -169,6 +185,7 @@ class OutputLayer:
         if not self.layer.Save():
             self.discard()
             raise InputError(f"could not save {self.output_path}")
+        self.unsaved = 0
 
     def finalize(self, input_path, *, repair: bool = True) -> dict:
         """What a complete output adds over its frames: ``extentsHint`` time samples for skinned models and repairs

@@ -4,11 +4,19 @@
 
 * :class:`FrameBaker`: one frame's pose to the primvars to author.
 * :class:`BakeJob`: what a bake computes (picklable, sent to worker processes and Dask tasks);
-  :meth:`BakeJob.baker` builds its :class:`FrameBaker` and :meth:`BakeJob.primvars` bakes one pose with it.
+  :meth:`BakeJob.baker` builds its :class:`FrameBaker` and :meth:`BakeJob.bake` bakes one pose with it.
 * :func:`run_frames`: the loop. It reads the poses in time order, hands each pose that moved to a bake function
   (this thread, worker threads, worker processes), gives a held frame (a pose equal bit for bit to the frame
   before it) that frame's values instead of baking it again, and writes the frames in time order. Serial bakes,
-  chunk tasks (Dask, farm jobs) and the local worker processes' bakes all run it.
+  farm jobs, Dask chunk tasks and the local worker processes' bakes all run it.
+
+Held frames are written as time samples of their own, repeating the value of the frame they hold, rather than left
+unauthored for USD to hold. Past the last sample USD holds the value either way, but within the animation (a contact
+that stays still, then moves on) USD interpolates linearly between the samples around an unauthored frame, and
+``(1 - a) * v + a * v`` is not always ``v`` in floating point. With every frame authored, a reader that asks USD for
+each frame's value (usdview, Hydra, Blender's importer) and one that copies the authored samples as keys see the same
+value at every frame: exactly what baking the frame again gives. Repeating costs little: the writer hands the crate
+file the same array again, which it stores once per save (:mod:`warp_ao.usd.writer`).
 
 Nothing here imports ``pxr``: the local worker processes bake without USD.
 """

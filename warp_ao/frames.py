@@ -11,12 +11,13 @@
   farm jobs, Dask chunk tasks and the local worker processes' bakes all run it.
 
 Held frames are written as time samples of their own, repeating the value of the frame they hold, rather than left
-unauthored for USD to hold. Past the last sample USD holds the value either way, but within the animation (a contact
-that stays still, then moves on) USD interpolates linearly between the samples around an unauthored frame, and
-``(1 - a) * v + a * v`` is not always ``v`` in floating point. With every frame authored, a reader that asks USD for
-each frame's value (usdview, Hydra, Blender's importer) and one that copies the authored samples as keys see the same
-value at every frame: exactly what baking the frame again gives. Repeating costs little: the writer hands the crate
-file the same array again, which it stores once per save (:mod:`warp_ao.usd.writer`).
+unauthored for USD to hold. A reader that asks USD for each frame's value (usdview, Hydra, Blender's importer) would
+see the held value either way: USD holds the last sample past the end and, measured, interpolates two equal samples
+to the same bits. But readers that take the authored samples as they are (``read_baked_primvar``, ``warp-ao info``,
+``compare`` and ``report`` here; a script or exporter listing ``GetTimeSamples()``) would miss the held frames, and a
+held bake would no longer have the samples of a bake without holding. Repeating keeps the output sample for sample
+what baking every frame gives, and costs little: the writer hands the crate file the same array again, which it
+stores once per save (:mod:`warp_ao.usd.writer`).
 
 Nothing here imports ``pxr``: the local worker processes bake without USD.
 """

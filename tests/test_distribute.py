@@ -378,6 +378,12 @@ def test_same_pose_is_bit_for_bit(a, b, same):
     assert not same_pose(FramePose(hidden=[True]), FramePose(hidden=[False])), "visibility"
 
 
+def _attribute_paths(layer) -> list:
+    found = []
+    layer.Traverse("/", lambda p: found.append(p) if p.IsPropertyPath() else None)
+    return found
+
+
 def test_held_frames_take_the_values_of_the_frame_before(held_demo, tmp_path, monkeypatch):
     """Frames whose pose equals the frame's before them (still contacts, frames outside the stage's range) are not
     baked again: they are written as samples of their own with the values that frame got, which are the values a
@@ -407,6 +413,15 @@ def test_held_frames_take_the_values_of_the_frame_before(held_demo, tmp_path, mo
             assert sorted(samples) == times, f"{name} {mesh}: every frame is a sample of its own"
             for t, source in HELD.items():
                 np.testing.assert_array_equal(samples[t], samples[source], err_msg=f"{name} {mesh} at {t}")
+
+    layer = Sdf.Layer.FindOrOpen(str(out))
+    hints = [path for path in _attribute_paths(layer) if path.name == "extentsHint"]
+    assert hints, "the demo's SkelRoot gets an extentsHint"
+    for path in hints:
+        assert sorted(layer.ListTimeSamplesForPath(path)) == times
+        for t, source in HELD.items():
+            held, first = layer.QueryTimeSample(path, t), layer.QueryTimeSample(path, source)
+            np.testing.assert_array_equal(np.asarray(held), np.asarray(first), err_msg=f"extentsHint at {t}")
 
     # From scratch, a held frame's pose gives the values it was written with.
     reader = StageReader(held_demo)

@@ -273,11 +273,25 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
         if not bindings:
             continue
         samples = {}
+        # A time whose skinning inputs equal the time's before it bit for bit (a held frame) gets its extents.
+        # Skinning reads the influences and the bind transform at each time too: only when they cannot vary.
+        reuse = not any(
+            attr.ValueMightBeTimeVarying()
+            for binding in bindings
+            for query in binding.GetSkinningTargets()
+            for attr in (
+                query.GetJointIndicesPrimvar().GetAttr(),
+                query.GetJointWeightsPrimvar().GetAttr(),
+                query.GetGeomBindTransformAttr(),
+            )
+            if attr
+        )
+        previous = None
         for t in times or [None]:
             code = Usd.TimeCode.Default() if t is None else Usd.TimeCode(t)
             xforms = UsdGeom.XformCache(code)
             to_root = np.linalg.inv(np.array(xforms.GetLocalToWorldTransform(prim), dtype=np.float64))
-            low, high = np.full(3, np.inf), np.full(3, -np.inf)
+            inputs = []  # per binding: (skinning transforms, skeleton to root, [(query, points)])
             for binding in bindings:
                 skel_query = cache.GetSkelQuery(binding.GetSkeleton())
                 transforms = skel_query.ComputeSkinningTransforms(code)
@@ -285,14 +299,32 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
                     np.array(xforms.GetLocalToWorldTransform(binding.GetSkeleton().GetPrim()), dtype=np.float64)
                     @ to_root
                 )
-                for query in binding.GetSkinningTargets():
-                    points = UsdGeom.PointBased(query.GetPrim()).GetPointsAttr().Get(code)
+                targets = [
+                    (query, UsdGeom.PointBased(query.GetPrim()).GetPointsAttr().Get(code))
+                    for query in binding.GetSkinningTargets()
+                ]
+                inputs.append((transforms, skel_to_root, targets))
+            key = b"".join(
+                np.asarray(transforms).tobytes() + skel_to_root.tobytes() + b"".join(
+                    np.asarray(points).tobytes() if points else b"-" for _, points in targets
+                )
+                for transforms, skel_to_root, targets in inputs
+            ) if reuse else None  # fmt: skip
+            if key is not None and previous is not None and previous[0] == key:
+                if previous[1] is not None:
+                    samples[t] = previous[1]
+                continue
+            low, high = np.full(3, np.inf), np.full(3, -np.inf)
+            for transforms, skel_to_root, targets in inputs:
+                for query, points in targets:
                     if not points or not query.ComputeSkinnedPoints(transforms, points, code):
                         continue
                     p = np.asarray(points, dtype=np.float64) @ skel_to_root[:3, :3] + skel_to_root[3, :3]
                     low, high = np.minimum(low, p.min(axis=0)), np.maximum(high, p.max(axis=0))
+            value = None
             if np.isfinite(low).all():
-                samples[t] = Vt.Vec3fArray([tuple(map(float, low)), tuple(map(float, high))])
+                value = samples[t] = Vt.Vec3fArray([tuple(map(float, low)), tuple(map(float, high))])
+            previous = (key, value)
         if not samples:
             continue
         spec_prim = Sdf.CreatePrimInLayer(layer, prim.GetPath())

@@ -377,7 +377,7 @@ def test_characters_against_a_ray_traced_projection():
     """CesiumMan, one frame: the microbuffer's transfer against 512 rays on 300 sampled vertices, irradiance under
     random smooth environments (the issue's target is 3% against 2048 rays: tools/transfer.py)."""
     from tests.conftest import shared_path
-    from warp_ao.bake import FrameBaker
+    from warp_ao.frames import FrameBaker
     from warp_ao.usd.reader import StageReader
 
     reader = StageReader(shared_path("assets", "characters", "CesiumMan.usdz"))

@@ -96,7 +96,7 @@ def warm_seconds(python: str, path: Path, folder: Path, frames: list[float], opt
 
 def sampled_errors(path: Path, baked: Path, times: list[float], args) -> tuple[int, float, dict[int, float]]:
     """``(vertices, bake's mean error, {Embree rays: mean error})`` on the sampled receivers of ``times``."""
-    from warp_ao.bake import FrameBaker
+    from warp_ao.frames import FrameBaker
     from warp_ao.embree import EmbreeTracer
     from warp_ao.raytrace import RayTracer
     from warp_ao.usd.reader import StageReader, read_baked_primvar

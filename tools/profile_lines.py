@@ -51,7 +51,7 @@ def run_child(args) -> None:
     kernels = importlib.import_module(f"warp_ao.kernels.{args.kernels}")
     # Before the first launch, so that the module compiles (or loads from the cache) with line tables.
     wp.set_module_options(LINE_TABLES, module=kernels)
-    from warp_ao.bake import FrameBaker
+    from warp_ao.frames import FrameBaker
     from warp_ao.usd.reader import StageReader
 
     reader = StageReader(args.input)

@@ -1,6 +1,6 @@
 """Where a default disk bake's time goes, stage by stage, on warm frames (issue 33).
 
-For each input: a :class:`warp_ao.bake.FrameBaker` with the default settings (grouped by the first frame, as a bake
+For each input: a :class:`warp_ao.frames.FrameBaker` with the default settings (grouped by the first frame, as a bake
 groups), one warm-up frame, then ``--frames`` frames each timed stage by stage on the same baker:
 
 * ``pose``: reading the frame's pose from USD (:meth:`StageReader.pose`);
@@ -11,7 +11,7 @@ groups), one warm-up frame, then ``--frames`` frames each timed stage by stage o
   several closed parts);
 * ``microbuffer``: :data:`microbuffer_pass_kernel` alone, and ``fold``: the self-burial pass after it (the
   difference of the pass with and without it, run back to back);
-* ``lighting`` (scenes with lights) and ``write`` (authoring the primvars into a layer: :func:`warp_ao.bake.author`).
+* ``lighting`` (scenes with lights) and ``write`` (authoring the primvars into a layer: :func:`warp_ao.frames.author`).
 
 It also prints the walk's mean counts per receiver (nodes visited, far footprints drawn, near-field triangles
 rasterised) and the microbuffer's CPU microseconds per walked receiver. Threads: ``--workers`` (default every core).
@@ -38,7 +38,7 @@ STAGES = ("pose", "skinning", "elements", "refit", "burial", "microbuffer", "fol
 
 def _primvars(baker, accessibility: np.ndarray, bent: np.ndarray) -> dict:
     """What a default bake authors per target mesh: accessibility, bent normals, grey display colours."""
-    from warp_ao.bake import GREY_LEVELS, GREY_PALETTE
+    from warp_ao.frames import GREY_LEVELS, GREY_PALETTE
 
     out, offset = {}, 0
     for index in baker.target_meshes:
@@ -58,7 +58,7 @@ def profile(path: Path, *, frames: int, workers: int | None, scratch: Path, say)
     """Seconds per warm frame of each of :data:`STAGES`, and the walk's counts, for one stage file."""
     import warp as wp
 
-    from warp_ao.bake import FrameBaker, author
+    from warp_ao.frames import FrameBaker, author
     from warp_ao.lights import LightingSettings
     from warp_ao.usd.reader import StageReader
     from warp_ao.usd.writer import OutputLayer

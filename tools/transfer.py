@@ -49,7 +49,7 @@ def _scene_path(name: str, folder: Path) -> Path:
 
 
 def accuracy(args) -> None:
-    from warp_ao.bake import FrameBaker
+    from warp_ao.frames import FrameBaker
     from warp_ao.raytrace import RayTracer
     from warp_ao.transfer import irradiance
     from warp_ao.usd.reader import StageReader

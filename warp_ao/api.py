@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 
-from warp_ao.bake import FrameBaker
+from warp_ao.frames import FrameBaker
 from warp_ao.occlusion import DiskSettings
 from warp_ao.scene import FramePose, InputError, Mesh, Scene, Skeleton, SkinBinding
 

@@ -19,6 +19,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 from pxr import Sdf
 
 from warp_ao.scene import InputError, Scene
@@ -84,8 +85,13 @@ class ChunkLayer(OutputLayer):
         self.input_path = input_path
         super().__init__(self.chunk_dir / f"{self.name}.usdc", input_path, scene, settings=settings)
 
-    def finish(self, *, stage_seconds: dict | None = None) -> dict:
-        """Commit the layer, write the manifest, and return it."""
+    def finish(self, *, stage_seconds: dict | None = None, held_frames: int = 0) -> dict:
+        """Commit the layer, write the manifest, and return it.
+
+        Args:
+            stage_seconds: Seconds by stage, recorded in the manifest.
+            held_frames: Frames of the chunk that held the pose of the frame before them (recorded).
+        """
         path = self.commit()
         manifest = {
             "version": MANIFEST_VERSION,
@@ -99,6 +105,7 @@ class ChunkLayer(OutputLayer):
             "bytes": path.stat().st_size,
             "sha256": file_sha256(path),
             "stage_seconds": stage_seconds or {},
+            "held_frames": held_frames,
         }
         _write_json_atomic(self.chunk_dir / f"{self.name}.json", manifest)
         return manifest
@@ -141,6 +148,10 @@ def verify_chunk(manifest: dict, *, expected_hash: str | None = None, input_path
 def merge_chunk(output: OutputLayer, manifest: dict) -> int:
     """Copy every authored value of a chunk layer into ``output`` (same prim paths), then save ``output``.
 
+    A time sample equal bit for bit to the one before it (a held frame) shares that sample's value, and a chunk
+    that adds only such samples is not saved on its own: the crate file stores a held value once per save, so a
+    long hold costs the output little more than a sample index per frame.
+
     Returns:
         The number of values (defaults and time samples) copied.
     """
@@ -152,6 +163,7 @@ def merge_chunk(output: OutputLayer, manifest: dict) -> int:
     attributes: list[Sdf.Path] = []
     layer.Traverse(Sdf.Path.absoluteRootPath, lambda p: attributes.append(p) if p.IsPropertyPath() else None)
     copied = 0
+    repeated = output._merged
     for attr_path in attributes:
         spec = layer.GetAttributeAtPath(attr_path)
         if spec is None:
@@ -161,13 +173,20 @@ def merge_chunk(output: OutputLayer, manifest: dict) -> int:
         target = output._attribute(prim_path, spec.name, spec.typeName, interpolation)
         if spec.HasInfo("elementSize"):  # primvars:shTransfer's coefficients per vertex
             target.SetInfo("elementSize", spec.GetInfo("elementSize"))
-        if spec.HasDefaultValue():
-            target.default = spec.default
+        samples = [(None, spec.default)] if spec.HasDefaultValue() else []
+        samples += [(t, layer.QueryTimeSample(attr_path, t)) for t in layer.ListTimeSamplesForPath(attr_path)]
+        for t, value in samples:
+            key = (target.path, t is None)  # the default and the time samples each repeat their own last value
+            data = np.asarray(value).tobytes() if hasattr(value, "__len__") else None
+            last = repeated.get(key)
+            if data is not None and last is not None and last[0] == data:
+                output._set(target, t, last[1], repeat=True)
+            else:
+                repeated[key] = (data, value)
+                output._set(target, t, value)
             copied += 1
-        for t in layer.ListTimeSamplesForPath(attr_path):
-            output.layer.SetTimeSample(target.path, t, layer.QueryTimeSample(attr_path, t))
-            copied += 1
-    output.save()
+    if output.unsaved:
+        output.save()
     return copied
 
 

@@ -84,6 +84,14 @@ class OutputLayer:
         if settings is not None:
             layer.customLayerData = {"warp_ao": json.dumps(settings, sort_keys=True)}
         self._attributes: dict[tuple[str, str], Sdf.AttributeSpec] = {}
+        # Per attribute, the last array authored and its Vt value: a held frame authors the same array again, and
+        # sharing the Vt value keeps memory flat and lets the crate writer store it once per save.
+        self._last: dict[Sdf.Path, tuple[object, object]] = {}
+        # The same for the values merged in from chunk layers (:func:`warp_ao.usd.chunks.merge_chunk`), by their
+        # bytes, per attribute and default or time sample.
+        self._merged: dict[tuple[Sdf.Path, bool], tuple[bytes | None, object]] = {}
+        self.unsaved = 0
+        """Values authored since the last :meth:`save` that are not a held frame's repeat of the sample before."""
 
     def _attribute(self, prim_path: str, name: str, type_name, interpolation: str) -> Sdf.AttributeSpec:
         key = (prim_path, name)
@@ -116,6 +124,11 @@ class OutputLayer:
                 ``elementSize`` k: k values per vertex.
         """
         spec = self._attribute(prim_path, name, sdf_type, interpolation)
+        last = self._last.get(spec.path)
+        if last is not None and last[0] is values:
+            self._set(spec, time, last[1], repeat=True)  # a held frame: the very arrays of the frame before
+            return
+        source = values
         if isinstance(values, np.ndarray) and values.ndim == 2 and spec.typeName.type.pythonClass is Vt.FloatArray:
             spec.SetInfo("elementSize", int(values.shape[1]))
             values = values.reshape(-1)
@@ -126,9 +139,12 @@ class OutputLayer:
             double = "Double" in kind or kind.endswith("dArray")
             dtype = np.int32 if "Int" in kind else np.float64 if double else np.float32
             values = vt_class.FromNumpy(np.ascontiguousarray(values, dtype=dtype))
+        self._last[spec.path] = (source, values)
         self._set(spec, time, values)
 
-    def _set(self, spec: Sdf.AttributeSpec, time: float | None, value) -> None:
+    def _set(self, spec: Sdf.AttributeSpec, time: float | None, value, *, repeat: bool = False) -> None:
+        if not repeat:
+            self.unsaved += 1
         if time is None:
             spec.default = value
         else:
@@ -139,6 +155,7 @@ class OutputLayer:
         if not self.layer.Save():
             self.discard()
             raise InputError(f"could not save {self.output_path}")
+        self.unsaved = 0
 
     def finalize(self, input_path, *, repair: bool = True) -> dict:
         """What a complete output adds over its frames: ``extentsHint`` time samples for skinned models and repairs
@@ -226,11 +243,25 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
         if not bindings:
             continue
         samples = {}
+        # A time whose skinning inputs equal the time's before it bit for bit (a held frame) gets its extents.
+        # Skinning reads the influences and the bind transform at each time too: only when they cannot vary.
+        reuse = not any(
+            attr.ValueMightBeTimeVarying()
+            for binding in bindings
+            for query in binding.GetSkinningTargets()
+            for attr in (
+                query.GetJointIndicesPrimvar().GetAttr(),
+                query.GetJointWeightsPrimvar().GetAttr(),
+                query.GetGeomBindTransformAttr(),
+            )
+            if attr
+        )
+        previous = None
         for t in times or [None]:
             code = Usd.TimeCode.Default() if t is None else Usd.TimeCode(t)
             xforms = UsdGeom.XformCache(code)
             to_root = np.linalg.inv(np.array(xforms.GetLocalToWorldTransform(prim), dtype=np.float64))
-            low, high = np.full(3, np.inf), np.full(3, -np.inf)
+            inputs = []  # per binding: (skinning transforms, skeleton to root, [(query, points)])
             for binding in bindings:
                 skel_query = cache.GetSkelQuery(binding.GetSkeleton())
                 transforms = skel_query.ComputeSkinningTransforms(code)
@@ -238,14 +269,32 @@ def finalize_output(layer: Sdf.Layer, input_path, *, repair: bool = True) -> dic
                     np.array(xforms.GetLocalToWorldTransform(binding.GetSkeleton().GetPrim()), dtype=np.float64)
                     @ to_root
                 )
-                for query in binding.GetSkinningTargets():
-                    points = UsdGeom.PointBased(query.GetPrim()).GetPointsAttr().Get(code)
+                targets = [
+                    (query, UsdGeom.PointBased(query.GetPrim()).GetPointsAttr().Get(code))
+                    for query in binding.GetSkinningTargets()
+                ]
+                inputs.append((transforms, skel_to_root, targets))
+            key = b"".join(
+                np.asarray(transforms).tobytes() + skel_to_root.tobytes() + b"".join(
+                    np.asarray(points).tobytes() if points else b"-" for _, points in targets
+                )
+                for transforms, skel_to_root, targets in inputs
+            ) if reuse else None  # fmt: skip
+            if key is not None and previous is not None and previous[0] == key:
+                if previous[1] is not None:
+                    samples[t] = previous[1]
+                continue
+            low, high = np.full(3, np.inf), np.full(3, -np.inf)
+            for transforms, skel_to_root, targets in inputs:
+                for query, points in targets:
                     if not points or not query.ComputeSkinnedPoints(transforms, points, code):
                         continue
                     p = np.asarray(points, dtype=np.float64) @ skel_to_root[:3, :3] + skel_to_root[3, :3]
                     low, high = np.minimum(low, p.min(axis=0)), np.maximum(high, p.max(axis=0))
+            value = None
             if np.isfinite(low).all():
-                samples[t] = Vt.Vec3fArray([tuple(map(float, low)), tuple(map(float, high))])
+                value = samples[t] = Vt.Vec3fArray([tuple(map(float, low)), tuple(map(float, high))])
+            previous = (key, value)
         if not samples:
             continue
         spec_prim = Sdf.CreatePrimInLayer(layer, prim.GetPath())

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from warp_ao._version import __version__
+from warp_ao.audit import AUDIT_VERTICES
 from warp_ao.geometry import SceneGeometry
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
 from warp_ao.parallel import checked_device, default_workers
@@ -86,6 +87,8 @@ class BakeSummary:
         frames_outside: Frames of an animated bake outside the stage's authored time range (``stage_range``), where
             its animation holds the first or last pose: a frame spec that misses the shot.
         stage_range: The stage's start and end time codes.
+        audit: The bake's audit of its own error (:mod:`warp_ao.audit`), as recorded; None when off.
+        target: What a ``target_error`` chose (:attr:`warp_ao.audit.Choice.record`); None without one.
     """
 
     output_path: str
@@ -103,6 +106,8 @@ class BakeSummary:
     occluding_only: int = 0
     frames_outside: int = 0
     stage_range: tuple[float, float] = (0.0, 0.0)
+    audit: dict | None = None
+    target: dict | None = None
 
     def line(self) -> str:
         """One-line summary for the CLI."""
@@ -120,6 +125,13 @@ class BakeSummary:
                 f"; {self.frames_outside} of the frames lie outside the stage's time range {start:g}..{end:g}, "
                 "where its animation holds still"
             )
+        if self.target is not None or self.audit is not None:
+            from warp_ao.audit import Choice, describe
+
+            if self.target is not None:
+                text += "; " + Choice(None, 0, self.target).line()
+            if self.audit is not None:
+                text += "; " + describe(self.audit)
         return text
 
 
@@ -432,6 +444,8 @@ def bake(
     scheduler: str | None = None,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
+    audit: int | str | None = AUDIT_VERTICES,
+    target_error: float | None = None,
 ) -> BakeSummary:
     """Bake accessibility (``primvars:ao``) and bent normals for an animated USD stage.
 
@@ -489,6 +503,13 @@ def bake(
             of ``workers`` processes on this machine (needs ``pip install warp-ao[distributed]``).
         device: Warp device (``"cpu"``, ``"cuda:0"``).
         progress: Called as ``progress(frames_done, frame_count)`` as frames are written.
+        audit: Vertices per audited frame of the bake's audit of its own error (:mod:`warp_ao.audit`: a ray-traced
+            sample at the first, middle and last frames, recorded in ``customLayerData["warp_ao"]["audit"]`` and
+            :attr:`BakeSummary.audit`); None or ``"off"`` for none. Needs an output layer (a chunk-only farm job is
+            not audited).
+        target_error: A mean abs error to meet: the cheapest preset of :data:`warp_ao.audit.PRESETS` (or, with
+            ``method="raytrace"``, ray count) that meets it on the first frame replaces the disk settings (or
+            ``samples``); recorded as ``customLayerData["warp_ao"]["target_error"]``. In (0, 1].
 
     Returns:
         A :class:`BakeSummary`.
@@ -514,6 +535,10 @@ def bake(
     if chunk_size is not None and chunk_size < 1:
         raise InputError(f"chunk size must be at least 1, got {chunk_size}")
     checked_device(device)
+    from warp_ao.audit import check_audit, check_target_error
+
+    audit = check_audit(audit)
+    target_error = check_target_error(target_error)
     settings = (settings or DiskSettings()).updated(
         visibility=visibility,
         resolution=resolution,
@@ -569,6 +594,19 @@ def bake(
             grouping_pose=reader.grouping_pose(),
             repair=repair,
         )
+        choice = None
+        if target_error is not None:
+            from warp_ao.audit import choose_settings
+
+            choice = choose_settings(
+                reader, times, target_error, method=method, settings=settings, seed=seed,
+                grouping_pose=job.grouping_pose, workers=workers, device=device, vertices=audit or AUDIT_VERTICES,
+            )  # fmt: skip
+            settings, samples = choice.settings, choice.samples or samples
+            lighting_settings = lighting_settings.updated(samples=samples)
+            job = dataclasses.replace(
+                job, settings=settings, samples=samples, lighting=lighting_settings if lit else None
+            )
         recorded = {
             "warp_ao_version": __version__,
             "method": method,
@@ -594,6 +632,16 @@ def bake(
         recorded["static"] = static
         if static:
             times = times[:1]
+        if choice is not None:
+            recorded["target_error"] = choice.record
+        auditor = None
+        if audit is not None and output_path is not None:
+            from warp_ao.audit import Audit
+
+            auditor = Audit(
+                reader, times, static=static, vertices=audit, grouping_pose=job.grouping_pose, workers=workers,
+                device=device, references=choice.references if choice is not None else {},
+            )  # fmt: skip
         mode = choose_parallel(
             parallel,
             workers=workers,
@@ -616,6 +664,7 @@ def bake(
                 baker_options=dict(method=method, settings=settings, samples=samples, seed=seed, workers=workers,
                                    device=device, lighting=job.lighting, grouping_pose=job.grouping_pose),
                 primvar_options=dict(bent_normals=bent_normals, display_color=display_color), repair=repair,
+                audit=auditor,
             )  # fmt: skip
         else:
             from warp_ao.distribute import run_chunked
@@ -624,7 +673,7 @@ def bake(
                 job,
                 input_stamp=input_stamp(input_path),
                 threads=1 if mode == "frames" or scheduler else workers,
-                recorded={k: v for k, v in recorded.items() if k != "frames"},
+                recorded={k: v for k, v in recorded.items() if k not in ("frames", "target_error")},
                 static=static,
             )
             summary = run_chunked(
@@ -640,6 +689,7 @@ def bake(
                 workers=workers,
                 pool=pool,
                 progress=progress,
+                audit=auditor,
             )
             pool = None  # run_chunked owns and stops it
             summary.parallel = "dask" if scheduler else mode
@@ -649,12 +699,26 @@ def bake(
     summary.occluding_only = sum(1 for m in scene.meshes if m.instance is not None and not m.target)
     summary.frames_outside = 0 if static else reader.frames_outside(times)
     summary.stage_range = (scene.start_time_code, scene.end_time_code)
+    summary.audit = auditor.result if auditor is not None else None
+    summary.target = choice.record if choice is not None else None
     summary.seconds = time.perf_counter() - started
     return summary
 
 
 def _bake_serial(
-    reader, layer, times, scene, *, started, static, chunk_size, progress, baker_options, primvar_options, repair=True
+    reader,
+    layer,
+    times,
+    scene,
+    *,
+    started,
+    static,
+    chunk_size,
+    progress,
+    baker_options,
+    primvar_options,
+    repair=True,
+    audit=None,
 ) -> BakeSummary:
     """Every frame in this process; the layer is saved every ``chunk_size`` frames.
 
@@ -726,6 +790,8 @@ def _bake_serial(
             if pool is not None:
                 pool.shutdown(cancel_futures=True)
         loop_seconds = time.perf_counter() - loop_start
+        if audit is not None:
+            audit(layer)  # judges what the layer holds; before finalize, so the record is saved with it
         t4 = time.perf_counter()
         layer.finalize(reader.path, repair=repair)
         written = layer.commit()

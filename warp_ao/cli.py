@@ -74,6 +74,7 @@ _elevation_step = _at_least(0.0, "sine of elevation per ray, or 'inf'", strict=T
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from warp_ao.audit import AUDIT_VERTICES
     from warp_ao.bake import DISPLAY_COLORS, LIGHTING_MODES, METHODS, PARALLEL_MODES
     from warp_ao.occlusion import EMITTER_SIDES, MAX_RESOLUTION, SHADOW_TERMS, VISIBILITIES, DiskSettings
 
@@ -146,6 +147,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bake.add_argument("--samples", type=_positive_int, default=256, help="rays per vertex for --method raytrace")
     bake.add_argument("--seed", type=int, default=0, help="random seed for --method raytrace")
+    bake.add_argument(
+        "--audit",
+        default=str(AUDIT_VERTICES),
+        metavar="N|off",
+        help="vertices per audited frame of the bake's estimate of its own error (ray-traced at the first, middle "
+        "and last frames; in the summary, 'warp-ao info' and the layer's customLayerData), or off",
+    )
+    bake.add_argument(
+        "--target-error",
+        metavar="E",
+        help="mean abs error to meet: the cheapest trade preset (with --method raytrace, ray count) that meets it "
+        "on the first frame replaces the disk settings; in (0, 1]",
+    )
     bake.add_argument("--mesh", action="append", metavar="PRIM_PATH", help="bake only these meshes (repeatable)")
     bake.add_argument(
         "--deinstance",
@@ -309,6 +323,8 @@ def _run_bake(args) -> int:
             scheduler=args.scheduler,
             device=args.device,
             progress=progress,
+            audit=args.audit,
+            target_error=args.target_error,
         )
     finally:
         close()
@@ -412,6 +428,10 @@ def _run_report(args) -> int:
 
     for path in report_command(args):
         print(f"wrote {path}")
+    from warp_ao.usd.baked import describe_audit
+
+    for line in describe_audit(args.baked):
+        print(line)
     return 0
 
 

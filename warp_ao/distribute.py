@@ -523,8 +523,10 @@ def run_chunked(
     workers: int,
     pool: LocalPool | None,
     progress: Callable[[int, int], None] | None,
+    audit=None,
 ):
-    """Bake ``times`` as chunks and merge them into the output layer (see the module docstring).
+    """Bake ``times`` as chunks and merge them into the output layer (see the module docstring); ``audit``
+    (a :class:`warp_ao.audit.Audit`) judges the merged output before it is finalized.
 
     Returns:
         A :class:`warp_ao.bake.BakeSummary` (its ``seconds`` is set by the caller).
@@ -613,6 +615,8 @@ def run_chunked(
             finally:
                 release_worker_state()
         loop_seconds = time.perf_counter() - loop_start
+        if output is not None and audit is not None:
+            audit(output)
         if output is not None:
             output.finalize(job.input_path, repair=job.repair)
         written = output.commit() if output is not None else chunk_dir

@@ -126,6 +126,7 @@ def describe_bake(path: str | os.PathLike) -> list[str] | None:
     method = settings.get("method", "?")
     lines.append(f"  baked by warp-ao {version}, method {method}, frames {settings.get('frames', '?')}")
     lines.append(f"  settings {json.dumps(settings, sort_keys=True)}")
+    lines.extend(describe_audit(settings))
     all_times = sorted({t for p in primvars for t in p.times})
     if all_times:
         lines.append(f"  time samples {all_times[0]:g}..{all_times[-1]:g} ({len(all_times)} frames)")
@@ -144,6 +145,29 @@ def describe_bake(path: str | os.PathLike) -> list[str] | None:
     size = Path(path).stat().st_size
     per_frame = f", {_bytes(size / len(all_times))} per frame" if all_times else ""
     lines.append(f"  layer {Path(path).name}: {_bytes(size)}{per_frame} (the input is sublayered, not copied)")
+    return lines
+
+
+def describe_audit(stage_or_settings) -> list[str]:
+    """Lines for a bake's recorded target error and audit of its own error (:mod:`warp_ao.audit`), indented.
+
+    Args:
+        stage_or_settings: A stage, a path, or the settings :func:`bake_settings` read; empty when none recorded.
+    """
+    from warp_ao.audit import Choice, describe
+
+    settings = stage_or_settings if isinstance(stage_or_settings, dict) else bake_settings(stage_or_settings)
+    lines = []
+    if settings and isinstance(settings.get("target_error"), dict):
+        lines.append(f"  {Choice(None, 0, settings['target_error']).line()}")
+    if settings and isinstance(settings.get("audit"), dict):
+        audit = settings["audit"]
+        lines.append(f"  {describe(audit)}")
+        for mesh, figures in (audit.get("meshes") or {}).items():
+            lines.append(
+                f"    {mesh}: mean error {figures['mae']:.4f}, P95 {figures['p95']:.4f}, bias {figures['bias']:+.4f} "
+                f"({figures['vertices']} vertices)"
+            )
     return lines
 
 

@@ -186,6 +186,30 @@ class OutputLayer:
             self.layer.customLayerData = data
         return done
 
+    def read_values(self, prim_path: str, name: str, time: float | None) -> np.ndarray:
+        """A value this layer holds so far (what the bake wrote), as numpy: the sample at ``time`` (None: the default
+        value). The audit (:mod:`warp_ao.audit`) judges these.
+
+        Raises:
+            InputError: Nothing authored there.
+        """
+        path = Sdf.Path(prim_path).AppendProperty(name)
+        spec = self.layer.GetAttributeAtPath(path)
+        value = None
+        if spec is not None:
+            value = spec.default if time is None else self.layer.QueryTimeSample(path, float(time))
+        if value is None:
+            raise InputError(f"the output holds no {name} on {prim_path} at time {time}")
+        return np.asarray(value)
+
+    def record(self, key: str, value) -> None:
+        """Add ``key: value`` (JSON-compatible) to the settings in ``customLayerData["warp_ao"]``."""
+        data = dict(self.layer.customLayerData)
+        recorded = json.loads(data.get("warp_ao", "{}"))
+        recorded[key] = value
+        data["warp_ao"] = json.dumps(recorded, sort_keys=True)
+        self.layer.customLayerData = data
+
     def commit(self) -> Path:
         """Save the layer and rename it over the output path."""
         self.save()

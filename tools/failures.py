@@ -32,6 +32,13 @@ fields, or ``default``:
     python tools/failures.py
     python tools/failures.py --scenes near_contact,shells --methods "default;p3=passes:3;bf=refine:inf"
     python tools/failures.py --no-characters --chart
+    python tools/failures.py --audit --targets 0.01,0.003      # the audit's honesty and the target errors
+
+``--audit`` writes a different table (``--out``/failures_audit.md and .json) instead: per scene, the default bake's
+audit (:mod:`warp_ao.audit`: mean error, its interval, reference noise, its own seconds against the bake's) next to
+the full comparison of every vertex and frame against the 1024-ray reference A, whether the full figure lies in the
+interval and within 30% (or 0.0015) of the estimate, and for each ``--targets`` error the preset it chose, the worst
+frame's mean error against reference A and the bake's wall seconds against the default's.
 
 Timings on a shared machine are noisy; the report states the load average and other processes' CPU share.
 """
@@ -454,6 +461,92 @@ def chart(scene: SceneInput, out: Path, *, samples: int, say) -> list[str]:
     return [f"{scene.name}, {how} timing: {s.line()}" for how, lines in by_timing.items() for s in lines]
 
 
+def audit_rows(scene: SceneInput, cache: Path, *, samples: int, targets: list[float], say) -> dict:
+    """The default bake's audit against the full comparison, and the target errors, for one scene."""
+    from warp_ao.bake import bake
+
+    ref = _flat(reference(scene, cache, samples, REFERENCE_SEED, say))
+    out = cache / "audit" / f"{scene.name}_default.usdc"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    common = dict(frames=scene.frames, bent_normals=False, display_color="none", **_bake_options())
+    summary = bake(scene.path, out, **common)
+    baked = _flat(out)
+    full = float(np.mean([np.mean(np.abs(baked[t] - ref[t])) for t in ref]))
+    audit = summary.audit
+    low, high = audit["mae_interval"]
+    row = {
+        "scene": scene.name,
+        "vertices": summary.element_count,
+        "frames": summary.frame_count,
+        "full_mae": full,
+        "audit": audit,
+        "inside": bool(low <= full <= high),
+        "within": bool(abs(audit["mae"] - full) <= max(0.3 * full, 0.0015)),
+        "audit_share": audit["seconds"] / max(1e-9, summary.seconds - audit["seconds"]),
+        "default_seconds": summary.seconds,
+        "targets": [],
+    }
+    say(
+        f"{scene.name}: full {full:.4f}, audit {audit['mae']:.4f} [{low:.4f}, {high:.4f}] noise "
+        f"{audit['reference_noise']:.4f}; audit {audit['seconds']:.2f} s of {summary.seconds:.1f} s"
+    )
+    for target in targets:
+        chosen = bake(scene.path, cache / "audit" / f"{scene.name}_{target:g}.usdc", target_error=target, **common)
+        values = _flat(cache / "audit" / f"{scene.name}_{target:g}.usdc")
+        worst = max(float(np.mean(np.abs(values[t] - ref[t]))) for t in ref)
+        row["targets"].append(
+            {
+                "target": target,
+                "chosen": chosen.target["chosen"],
+                "met_on_check": chosen.target["met"],
+                "worst_frame_mae": worst,
+                "meets": worst <= target,
+                "seconds": chosen.seconds,
+                "time_ratio": chosen.seconds / summary.seconds,
+            }
+        )
+        say(f"{scene.name} target {target:g}: {chosen.target['chosen']}, worst frame {worst:.4f}")
+    return row
+
+
+def audit_markdown(rows: list[dict], targets: list[float], *, samples: int, load: tuple) -> str:
+    """The ``--audit`` table."""
+    head = (
+        "| scene | vertices | frames | full MAE | audit MAE [interval] | ref. noise | in interval | within 30% "
+        "(0.0015) | audit cost |"
+    )
+    for target in targets:
+        head += f" target {target:g}: chosen, worst frame, time vs default |"
+    lines = [
+        "# The audit against the full comparison",
+        "",
+        f"Full MAE: every vertex and frame against a {samples}-ray reference (seed {REFERENCE_SEED}); audit: the "
+        "default bake's own estimate (warp_ao.audit). Audit cost: its seconds over the rest of the bake's wall time "
+        f"(threads, not processes; load average {load[0][0]:.1f} before, {load[1][0]:.1f} after). Target columns: "
+        "the preset --target-error chose, its worst frame's mean error against the same reference, and the bake's "
+        "wall time (check and audit included) over the default bake's.",
+        "",
+        head,
+        "|---|---:|---:|---:|---:|---:|---|---|---:|" + "---|" * len(targets),
+    ]
+    for r in rows:
+        a = r["audit"]
+        low, high = a["mae_interval"]
+        line = (
+            f"| {r['scene']} | {r['vertices']:,} | {r['frames']} | {r['full_mae']:.4f} | {a['mae']:.4f} "
+            f"[{low:.4f}, {high:.4f}] | {a['reference_noise']:.4f} | {'yes' if r['inside'] else '**no**'} | "
+            f"{'yes' if r['within'] else '**no**'} | {100 * r['audit_share']:.1f}% |"
+        )
+        for t in r["targets"]:
+            mark = "" if t["meets"] else " **(missed)**"
+            line += f" {t['chosen']}, {t['worst_frame_mae']:.4f}{mark}, {t['time_ratio']:.2f}x |"
+        lines.append(line)
+    inside = sum(r["inside"] for r in rows)
+    within = sum(r["within"] for r in rows)
+    lines += ["", f"In the interval: {inside} of {len(rows)}; within 30% (or 0.0015): {within} of {len(rows)}.", ""]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     from warp_ao.scenes.failures import SCENES
 
@@ -470,6 +563,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder of failures.md / failures.json")
     parser.add_argument("--chart", action="store_true", help="also the speed-accuracy chart per scene")
     parser.add_argument("--charts", type=Path, default=None, help="folder of the charts (default --out)")
+    parser.add_argument("--audit", action="store_true", help="the audit's honesty and the target errors instead")
+    parser.add_argument("--targets", default="0.01,0.003", help="target errors for --audit (comma list, or none)")
     args = parser.parse_args(argv)
 
     import warp as wp
@@ -496,6 +591,17 @@ def main(argv: list[str] | None = None) -> int:
         for path in sorted(CHARACTERS.glob("*.usd*")):
             if wanted is None or path.stem in wanted:
                 scenes.append(character_scene(path))
+    if args.audit:
+        targets = [float(t) for t in args.targets.split(",") if t.strip() and t.strip() != "none"]
+        found = [
+            audit_rows(scene, args.cache, samples=args.reference_samples, targets=targets, say=say) for scene in scenes
+        ]
+        text = audit_markdown(found, targets, samples=args.reference_samples, load=(load_before, os.getloadavg()))
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "failures_audit.md").write_text(text)
+        (args.out / "failures_audit.json").write_text(json.dumps(found, indent=2))
+        print(text)
+        return 0
     rows: list[Row] = []
     speedups: list[str] = []
     for scene in scenes:

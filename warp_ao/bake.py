@@ -115,6 +115,13 @@ class BakeSummary:
             f"baked {self.frame_count} frames of {self.mesh_count} meshes ({self.element_count:,} elements, "
             f"{self.method}) to {self.output_path} in {self.seconds:.1f} s: {self.seconds_per_frame:.3f} s per frame"
         )
+        if self.target is not None or self.audit is not None:
+            from warp_ao.audit import Choice, describe
+
+            if self.target is not None:
+                text += "; " + Choice(None, 0, self.target).line()
+            if self.audit is not None:
+                text += "; " + describe(self.audit)
         if self.occluding_only:
             text += f"; {self.occluding_only} meshes inside instances occluded only (--deinstance bakes them)"
         if self.resumed_frames:
@@ -125,13 +132,6 @@ class BakeSummary:
                 f"; {self.frames_outside} of the frames lie outside the stage's time range {start:g}..{end:g}, "
                 "where its animation holds still"
             )
-        if self.target is not None or self.audit is not None:
-            from warp_ao.audit import Choice, describe
-
-            if self.target is not None:
-                text += "; " + Choice(None, 0, self.target).line()
-            if self.audit is not None:
-                text += "; " + describe(self.audit)
         return text
 
 

@@ -36,7 +36,7 @@ from warp_ao.usd.reader import StageReader, read_baked_primvar
 THREADS = {"parallel": "threads"}
 FRAMES = 4
 DETAIL = 0.4
-AUDIT = 64  # vertices per audited frame in these tests: a harder sample than the default's 128
+AUDIT = 64  # vertices per audited frame in these tests: a harder sample than the default 96
 
 
 @pytest.mark.parametrize(

@@ -46,10 +46,11 @@ import numpy as np
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
 from warp_ao.scene import InputError
 
-AUDIT_VERTICES = 128
-"""Audited vertices per audited frame by default (``--audit N``). With :data:`AUDIT_FRAMES` and
-:data:`AUDIT_RAYS` this is 393k rays: measured at 2.5-4% of a default 48-frame bake of CesiumMan and the demo on two
-threads (``tools/audit_cost.py``, docs/audit.md), and a mean-error interval about +-10% wide."""
+AUDIT_VERTICES = 96
+"""Audited vertices per audited frame by default (``--audit N``). With :data:`AUDIT_FRAMES` and :data:`AUDIT_RAYS`
+that is 295k rays, which ``tools/audit_cost.py`` measured at 2-5% of a default 48-frame bake of CesiumMan and the
+demo on a heavily shared two-core host (docs/audit.md), with a mean-error sampling interval about +-12% wide; 128
+read up to 5.5% on CesiumMan."""
 
 AUDIT_FRAMES = 3
 """Frames audited: the first, middle and last of the bake (fewer when it has fewer)."""
@@ -198,12 +199,18 @@ class ReferenceTracer:
         grouping_pose: The pose the bake grouped by (its ray offset comes from it), or None.
         workers: Threads the rays are traced on.
         device: Warp device.
+        template: A :class:`warp_ao.bake.FrameBaker` of the bake (same scene and grouping pose) whose host-side
+            grouping this one shares instead of building it again, or None.
     """
 
-    def __init__(self, scene, *, grouping_pose=None, workers: int | None = None, device: str = "cpu"):
+    def __init__(self, scene, *, grouping_pose=None, workers: int | None = None, device: str = "cpu", template=None):
         from warp_ao.bake import FrameBaker
 
-        self.baker = FrameBaker(scene, method="raytrace", grouping_pose=grouping_pose, workers=workers, device=device)
+        # A bake's own baker as the template shares its grouping (the elements do not depend on the settings).
+        self.baker = FrameBaker(
+            scene, method="raytrace", settings=template.disk.settings if template is not None else None,
+            grouping_pose=grouping_pose, workers=workers, device=device, template=template,
+        )  # fmt: skip
         g = self.baker.geometry
         if grouping_pose is None:
             self.grouping_points = g.rest_points
@@ -295,9 +302,10 @@ class Audit:
     references: dict = field(default_factory=dict)
     result: dict | None = field(default=None, init=False)
 
-    def __call__(self, layer) -> dict:
+    def __call__(self, layer, template=None) -> dict:
         """Audit the values ``layer`` (a :class:`warp_ao.usd.writer.OutputLayer`) holds and record the result in its
-        ``customLayerData["warp_ao"]["audit"]``."""
+        ``customLayerData["warp_ao"]["audit"]``; ``template``: a baker of the bake, whose grouping the audit's
+        tracer shares (see :class:`ReferenceTracer`)."""
         started = time.perf_counter()
         tracer = None
         positions = audited_frames(self.times, 1 if self.static else self.frames)
@@ -310,7 +318,7 @@ class Audit:
                     if tracer is None:
                         tracer = ReferenceTracer(
                             self.reader.scene, grouping_pose=self.grouping_pose, workers=self.workers,
-                            device=self.device,
+                            device=self.device, template=template,
                         )  # fmt: skip
                     tracer.pose(self.reader.pose(t))
                     self.references[key] = trace_reference(tracer, position, self.vertices, self.rays)

@@ -791,7 +791,7 @@ def _bake_serial(
                 pool.shutdown(cancel_futures=True)
         loop_seconds = time.perf_counter() - loop_start
         if audit is not None:
-            audit(layer)  # judges what the layer holds; before finalize, so the record is saved with it
+            audit(layer, template=bakers[0])  # judges what the layer holds; recorded before finalize
         t4 = time.perf_counter()
         layer.finalize(reader.path, repair=repair)
         written = layer.commit()

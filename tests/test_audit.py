@@ -16,12 +16,15 @@ import pytest
 
 from tests.conftest import shared_path
 from warp_ao.audit import (
+    AUDIT_MIN_VERTICES,
     AUDIT_RAYS,
+    AUDIT_VERTICES,
     PRESETS,
     ReferenceTracer,
     audited_frames,
     check_audit,
     check_target_error,
+    default_vertices,
     sample_receivers,
     summarize,
 )
@@ -45,6 +48,14 @@ AUDIT = 64  # vertices per audited frame in these tests: a harder sample than th
 )
 def test_audited_frames_spread_over_the_whole_bake(count, length, expected):
     assert audited_frames(list(range(101, 101 + length)), count) == expected
+
+
+@pytest.mark.parametrize(
+    ("frames", "receivers", "expected"),
+    [(1, 49, AUDIT_MIN_VERTICES), (48, 3273, AUDIT_VERTICES), (48, 5133, AUDIT_VERTICES), (24, 2600, 48)],
+)
+def test_default_audit_scales_with_the_bake(frames, receivers, expected):
+    assert default_vertices(frames, receivers) == expected
 
 
 def test_sample_is_seeded_by_frame_position():
@@ -225,7 +236,7 @@ def test_static_scene_audits_its_one_evaluation(tmp_path):
 
     src = primitives.write_static_stage(tmp_path / "s.usda", {"Plane": primitives.grid_plane(1.0, 6)})
     audit = bake(src, tmp_path / "o.usdc", **THREADS).audit
-    assert audit["frames"] == [None] and audit["vertices"] == 49
+    assert audit["frames"] == [None] and audit["vertices"] == AUDIT_MIN_VERTICES  # one evaluation: the fewest
     np.testing.assert_allclose(audit["mae"], 0.0, atol=1e-6)  # an open plane: both read 1
 
 
@@ -279,7 +290,7 @@ def test_target_error_audit_repeats_the_check(small, tmp_path):
         ("--target-error", "lots", "target error must be a number"),
         ("--audit", "0", "audit must be at least 1"),
         ("--audit", "-5", "audit must be at least 1"),
-        ("--audit", "some", "audit must be a number of vertices or 'off'"),
+        ("--audit", "some", "audit must be a number of vertices, 'auto' or 'off'"),
     ],
 )
 def test_bad_audit_and_target_options_are_one_line(small, tmp_path, capsys, flag, value, message):
@@ -298,6 +309,7 @@ def test_api_audit_checks(value):
 
 def test_api_option_values():
     assert check_audit("off") is None and check_audit(None) is None and check_audit("12") == 12
+    assert check_audit("auto") == "auto"
     assert check_target_error(None) is None and check_target_error("0.004") == 0.004
     for bad in (0.0, -1.0, math.nan, math.inf, 1.01):
         with pytest.raises(InputError):

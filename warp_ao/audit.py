@@ -47,10 +47,26 @@ from warp_ao.occlusion import DiskOcclusion, DiskSettings
 from warp_ao.scene import InputError
 
 AUDIT_VERTICES = 96
-"""Audited vertices per audited frame by default (``--audit N``). With :data:`AUDIT_FRAMES` and :data:`AUDIT_RAYS`
-that is 295k rays, which ``tools/audit_cost.py`` measured at 2-5% of a default 48-frame bake of CesiumMan and the
-demo on a heavily shared two-core host (docs/audit.md), with a mean-error sampling interval about +-12% wide; 128
-read up to 5.5% on CesiumMan."""
+"""Most audited vertices per audited frame by default (``--audit auto``; ``--audit N`` sets it). With
+:data:`AUDIT_FRAMES` and :data:`AUDIT_RAYS` that is 295k rays, which ``tools/audit_cost.py`` measured at 2-5% of a
+default 48-frame bake of CesiumMan and the demo on a heavily shared two-core host (docs/audit.md), with a mean-error
+sampling interval about +-12% wide; 128 read up to 5.5% on CesiumMan."""
+
+AUDIT_MIN_VERTICES = 16
+"""Fewest audited vertices per audited frame by default, however short the bake (its interval widens to match)."""
+
+AUDIT_WORK = 1300
+"""Receiver-frames of a bake per audited vertex and frame by default: 3 x 1024 rays at one vertex cost about what
+the disk method spends on 63 receiver-frames (CesiumMan: 157k receiver-frames in 3.5 s on two threads, 295k rays in
+0.13 s), so one audited vertex per 1300 receiver-frames keeps the audit near 5% of the bake; CesiumMan's and the
+demo's 48 frames (157k and 246k) reach :data:`AUDIT_VERTICES`."""
+
+
+def default_vertices(frame_count: int, receiver_count: int) -> int:
+    """Audited vertices per audited frame for ``audit="auto"``: one per :data:`AUDIT_WORK` receiver-frames, within
+    :data:`AUDIT_MIN_VERTICES` and :data:`AUDIT_VERTICES`."""
+    return int(min(AUDIT_VERTICES, max(AUDIT_MIN_VERTICES, round(frame_count * receiver_count / AUDIT_WORK))))
+
 
 AUDIT_FRAMES = 3
 """Frames audited: the first, middle and last of the bake (fewer when it has fewer)."""
@@ -367,8 +383,9 @@ def describe(audit: dict) -> str:
     return text
 
 
-def check_audit(audit) -> int | None:
-    """Validate an ``audit`` option: a whole number of vertices (at least 1), or None / ``"off"`` / False for none.
+def check_audit(audit) -> int | str | None:
+    """Validate an ``audit`` option: a whole number of vertices (at least 1), ``"auto"`` (:func:`default_vertices`),
+    or None / ``"off"`` / False for none.
 
     Raises:
         InputError: Zero, negative or not a whole number.
@@ -379,12 +396,14 @@ def check_audit(audit) -> int | None:
         text = audit.strip().lower()
         if text == "off":
             return None
+        if text == "auto":
+            return "auto"
         try:
             audit = int(text)
         except ValueError:
-            raise InputError(f"audit must be a number of vertices or 'off', got {text!r}") from None
+            raise InputError(f"audit must be a number of vertices, 'auto' or 'off', got {text!r}") from None
     if isinstance(audit, bool) or not isinstance(audit, (int, np.integer)):
-        raise InputError(f"audit must be a whole number of vertices or 'off', got {audit!r}")
+        raise InputError(f"audit must be a whole number of vertices, 'auto' or 'off', got {audit!r}")
     if audit < 1:
         raise InputError(f"audit must be at least 1 vertex per audited frame (or 'off'), got {audit}")
     return int(audit)

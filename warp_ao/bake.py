@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 from warp_ao._version import __version__
-from warp_ao.audit import AUDIT_VERTICES
 from warp_ao.geometry import SceneGeometry
 from warp_ao.occlusion import DiskOcclusion, DiskSettings
 from warp_ao.parallel import checked_device, default_workers
@@ -444,7 +443,7 @@ def bake(
     scheduler: str | None = None,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
-    audit: int | str | None = AUDIT_VERTICES,
+    audit: int | str | None = "auto",
     target_error: float | None = None,
 ) -> BakeSummary:
     """Bake accessibility (``primvars:ao``) and bent normals for an animated USD stage.
@@ -505,7 +504,9 @@ def bake(
         progress: Called as ``progress(frames_done, frame_count)`` as frames are written.
         audit: Vertices per audited frame of the bake's audit of its own error (:mod:`warp_ao.audit`: a ray-traced
             sample at the first, middle and last frames, recorded in ``customLayerData["warp_ao"]["audit"]`` and
-            :attr:`BakeSummary.audit`); None or ``"off"`` for none. Needs an output layer (a chunk-only farm job is
+            :attr:`BakeSummary.audit`); ``"auto"``: :func:`warp_ao.audit.default_vertices` (96 for a bake of 125k
+            receiver-frames or more, fewer for shorter bakes, so the audit stays near 5% of the bake); None or
+            ``"off"`` for none. Needs an output layer (a chunk-only farm job is
             not audited).
         target_error: A mean abs error to meet: the cheapest preset of :data:`warp_ao.audit.PRESETS` (or, with
             ``method="raytrace"``, ray count) that meets it on the first frame replaces the disk settings (or
@@ -595,8 +596,14 @@ def bake(
             repair=repair,
         )
         choice = None
+        if audit == "auto":
+            from warp_ao.audit import default_vertices
+
+            receivers = sum(m.point_count for m in scene.meshes if m.target)
+            evaluations = 1 if all(m.is_static for m in scene.meshes) and not scene.lights_animated else len(times)
+            audit = default_vertices(evaluations, receivers)
         if target_error is not None:
-            from warp_ao.audit import choose_settings
+            from warp_ao.audit import AUDIT_VERTICES, choose_settings
 
             choice = choose_settings(
                 reader, times, target_error, method=method, settings=settings, seed=seed,

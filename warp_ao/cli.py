@@ -74,7 +74,6 @@ _elevation_step = _at_least(0.0, "sine of elevation per ray, or 'inf'", strict=T
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from warp_ao.audit import AUDIT_VERTICES
     from warp_ao.bake import DISPLAY_COLORS, LIGHTING_MODES, METHODS, PARALLEL_MODES
     from warp_ao.occlusion import EMITTER_SIDES, MAX_RESOLUTION, SHADOW_TERMS, VISIBILITIES, DiskSettings
 
@@ -149,10 +148,11 @@ def build_parser() -> argparse.ArgumentParser:
     bake.add_argument("--seed", type=int, default=0, help="random seed for --method raytrace")
     bake.add_argument(
         "--audit",
-        default=str(AUDIT_VERTICES),
-        metavar="N|off",
+        default="auto",
+        metavar="N|auto|off",
         help="vertices per audited frame of the bake's estimate of its own error (ray-traced at the first, middle "
-        "and last frames; in the summary, 'warp-ao info' and the layer's customLayerData), or off",
+        "and last frames; in the summary, 'warp-ao info' and the layer's customLayerData); auto: 96, fewer for "
+        "short bakes; off",
     )
     bake.add_argument(
         "--target-error",

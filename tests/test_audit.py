@@ -255,8 +255,11 @@ def test_target_error_picks_a_cheaper_preset_and_meets_it(small, tmp_path):
 
 def test_target_error_out_of_reach_uses_the_most_accurate(small, tmp_path):
     summary = bake(small, tmp_path / "o.usdc", target_error=1e-5, audit="off", **THREADS)
-    assert summary.target["chosen"] == PRESETS[-1][0] and not summary.target["met"]
-    assert "nothing tried meets it; using the most accurate, fine" in summary.line()
+    candidates = summary.target["candidates"]
+    assert [c["name"] for c in candidates] == [name for name, _ in PRESETS] and not summary.target["met"]
+    best = min(candidates, key=lambda c: c["mae"])["name"]
+    assert summary.target["chosen"] == best, candidates
+    assert f"nothing tried meets it; using the most accurate, {best}" in summary.line()
     json.dumps(bake_settings(tmp_path / "o.usdc"), allow_nan=False)  # recorded as strict JSON
 
 

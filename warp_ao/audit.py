@@ -29,7 +29,8 @@ The reference at each audited vertex is the mean of two independent traces of ``
 frames and vertices, and each preset of :data:`PRESETS`, cheapest first, is baked at those vertices only (a
 receiver's value does not depend on which others are baked, so these are the values the bake will write); the
 first that meets the target as the audit measures it (the upper end of its sampling interval and every checked
-frame's mean error at most the target) is chosen, else the most accurate. With ``method="raytrace"`` the ray count
+frame's mean error at most the target) is chosen, else the most accurate of them as measured there (on the crowd
+``fine`` reads worse than the default). With ``method="raytrace"`` the ray count
 is chosen the same way from :data:`RAY_COUNTS`. The audit of the result reuses the references, so it costs no
 more rays. The measure is the audit's, against a 1024-ray reference, whose own noise is part of it: targets under
 about twice ``reference_noise`` are out of reach of every candidate.
@@ -545,9 +546,9 @@ def choose_settings(
                 if judge(name, values, {"settings": shown}):
                     chosen = (name, preset, 0)
                     break
-            if chosen is None:
-                name, options = PRESETS[-1]
-                chosen = (name, base.updated(**options), 0)
+            if chosen is None:  # the most accurate as measured here, not by the list's order
+                name = min(candidates, key=lambda c: c["mae"])["name"]
+                chosen = (name, base.updated(**dict(PRESETS)[name]), 0)
         else:
             for rays in RAY_COUNTS:
                 values = []
@@ -558,11 +559,12 @@ def choose_settings(
                     chosen = (f"{rays} rays", base, rays)
                     break
             if chosen is None:
-                chosen = (f"{RAY_COUNTS[-1]} rays", base, RAY_COUNTS[-1])
+                best = min(candidates, key=lambda c: c["mae"])
+                chosen = (best["name"], base, best["samples"])
     finally:
         tracer.close()
     name, picked_settings, rays = chosen
-    met = candidates[-1]["name"] == name and _meets_record(candidates[-1], target)
+    met = any(c["name"] == name and _meets_record(c, target) for c in candidates)
     record = {
         "target": float(target),
         "chosen": name,

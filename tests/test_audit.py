@@ -124,7 +124,8 @@ def test_intervals_cover_the_true_mean_error():
 
 
 def test_sampled_receivers_bake_as_all_receivers(tmp_path):
-    """A target error bakes each preset at the sampled vertices only: their values match a bake of every vertex."""
+    """A target error bakes each preset at the sampled vertices only, sharing the tracer's grouping (whatever the
+    preset's other settings): their values are a bake of every vertex's, bit for bit."""
     src = SCENES["near_contact"](tmp_path / "s.usda", frames=2, detail=DETAIL)
     reader = StageReader(src)
     tracer = ReferenceTracer(reader.scene, grouping_pose=reader.grouping_pose(), workers=1)
@@ -133,15 +134,15 @@ def test_sampled_receivers_bake_as_all_receivers(tmp_path):
     g = tracer.baker.geometry
     for settings in (DiskSettings(), DiskSettings(visibility="sum", refine=2.0, max_solid_angle=math.inf)):
         values = []
-        for receivers in (None, tracer.baker.disk.receivers[sample]):
+        for receivers, template in ((None, None), (tracer.baker.disk.receivers[sample], tracer.baker.disk)):
             disk = DiskOcclusion(
                 g.triangles, tracer.grouping_points, g.mesh_vertex_start, receivers=receivers, settings=settings,
-                workers=1,
+                workers=1, template=template,
             )  # fmt: skip
             disk.update(points)
             values.append(disk.compute()[0])
             disk.close()
-        np.testing.assert_allclose(values[1], values[0][sample], atol=1e-6)
+        np.testing.assert_array_equal(values[1], values[0][sample])
     tracer.close()
 
 

@@ -528,11 +528,12 @@ def choose_settings(
             union = np.unique(np.concatenate([f[2] for f in frames]))
             for name, options in PRESETS:
                 preset = base.updated(**options)
-                # Receivers: the sampled vertices only, so each preset costs a build and a few hundred walks.
+                # Receivers: the sampled vertices only, and the tracer's grouping shared: each preset costs its
+                # device arrays and a few hundred walks.
                 disk = DiskOcclusion(
                     g.triangles, tracer.grouping_points, g.mesh_vertex_start,
                     receivers=tracer.baker.disk.receivers[union], settings=preset, workers=tracer.baker.workers,
-                    device=device,
+                    device=device, template=tracer.baker.disk,
                 )  # fmt: skip
                 values = []
                 try:

@@ -237,8 +237,11 @@ class DiskOcclusion:
         if mesh_vertex_start is None:
             mesh_vertex_start = np.array([0, self.vertex_count])
         if template is not None:
-            if template.settings != self.settings or template.vertex_count != self.vertex_count:
-                raise ValueError("a template must have the same settings and vertex count")
+            # Only the grouping's settings shape what a template shares (the target-error check's presets share one).
+            grouping = ("leaf_size", "branching")
+            same = all(getattr(template.settings, k) == getattr(self.settings, k) for k in grouping)
+            if not same or template.vertex_count != self.vertex_count:
+                raise ValueError("a template must have the same grouping settings and vertex count")
             self.vertex_orientation, self.hierarchy = template.vertex_orientation, template.hierarchy
             tri_start, tri_ids = template._tri_table
             self.ray_offset = template.ray_offset

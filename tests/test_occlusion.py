@@ -876,8 +876,12 @@ def test_template_shares_grouping_and_gives_the_same_values():
     moved = points.copy()
     moved[: start[1]] += np.array([0.1, -0.05, 0.0], dtype=np.float32)
     np.testing.assert_array_equal(first.compute(moved)[0], second.compute(moved)[0])
-    with pytest.raises(ValueError, match="same settings"):
-        DiskOcclusion(triangles, points, start, settings=DiskSettings(refine=2.0), template=first)
+    with pytest.raises(ValueError, match="same grouping settings"):
+        DiskOcclusion(triangles, points, start, settings=DiskSettings(leaf_size=2), template=first)
+    # Settings the grouping does not depend on may differ: the same values as an instance built afresh.
+    refined = DiskOcclusion(triangles, points, start, settings=DiskSettings(refine=2.0), workers=1, template=first)
+    fresh = DiskOcclusion(triangles, points, start, settings=DiskSettings(refine=2.0), workers=1)
+    np.testing.assert_array_equal(refined.compute(moved)[0], fresh.compute(moved)[0])
 
 
 def test_bent_normal_points_away_from_occluder():

@@ -509,7 +509,7 @@ def bake(
             ``"off"`` for none. Needs an output layer (a chunk-only farm job is
             not audited).
         target_error: A mean abs error to meet: the cheapest preset of :data:`warp_ao.audit.PRESETS` (or, with
-            ``method="raytrace"``, ray count) that meets it on the first frame replaces the disk settings (or
+            ``method="raytrace"``, ray count) that meets it at the audit's frames replaces the disk settings (or
             ``samples``); recorded as ``customLayerData["warp_ao"]["target_error"]``. In (0, 1].
 
     Returns:

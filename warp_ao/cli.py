@@ -158,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--target-error",
         metavar="E",
         help="mean abs error to meet: the cheapest trade preset (with --method raytrace, ray count) that meets it "
-        "on the first frame replaces the disk settings; in (0, 1]",
+        "at the audit's frames and vertices replaces the disk settings; in (0, 1]",
     )
     bake.add_argument("--mesh", action="append", metavar="PRIM_PATH", help="bake only these meshes (repeatable)")
     bake.add_argument(

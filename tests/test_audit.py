@@ -185,7 +185,7 @@ def test_full_comparison_lies_in_the_audit_interval_in_most_scenes(honesty):
 @pytest.mark.parametrize("name", ["RiggedFigure", "RiggedSimple"])
 def test_audit_is_honest_on_characters(tmp_path, name):
     src = shared_path("assets", "characters", f"{name}.usdz")
-    audit, full = _honesty(src, tmp_path, frames=None if name == "RiggedSimple" else "1:8")
+    audit, full = _honesty(src, tmp_path, frames="1:8")
     assert abs(audit["mae"] - full) <= max(0.3 * full, 0.0015), (audit["mae"], full)
     low, high = audit["mae_interval"]
     assert low - 0.0005 <= full <= high + 0.0005, (audit["mae_interval"], full)

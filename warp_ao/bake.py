@@ -67,6 +67,8 @@ class BakeSummary:
         stage_range: The stage's start and end time codes.
         held_frames: Frames whose pose equals the frame's before them bit for bit, which took that frame's values
             instead of being baked again (:func:`warp_ao.frames.run_frames`); still written as samples of their own.
+        audit: The bake's audit of its own error (:mod:`warp_ao.audit`), as recorded; None when off.
+        target: What a ``target_error`` chose (:attr:`warp_ao.audit.Choice.record`); None without one.
     """
 
     output_path: str
@@ -85,6 +87,8 @@ class BakeSummary:
     frames_outside: int = 0
     stage_range: tuple[float, float] = (0.0, 0.0)
     held_frames: int = 0
+    audit: dict | None = None
+    target: dict | None = None
 
     def line(self) -> str:
         """One-line summary for the CLI."""
@@ -92,6 +96,13 @@ class BakeSummary:
             f"baked {self.frame_count} frames of {self.mesh_count} meshes ({self.element_count:,} elements, "
             f"{self.method}) to {self.output_path} in {self.seconds:.1f} s: {self.seconds_per_frame:.3f} s per frame"
         )
+        if self.target is not None or self.audit is not None:
+            from warp_ao.audit import Choice, describe
+
+            if self.target is not None:
+                text += "; " + Choice(None, 0, self.target).line()
+            if self.audit is not None:
+                text += "; " + describe(self.audit)
         if self.occluding_only:
             text += f"; {self.occluding_only} meshes inside instances occluded only (--deinstance bakes them)"
         if self.held_frames:
@@ -185,6 +196,8 @@ def bake(
     scheduler: str | None = None,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
+    audit: int | str | None = "auto",
+    target_error: float | None = None,
 ) -> BakeSummary:
     """Bake accessibility (``primvars:ao``) and bent normals for an animated USD stage.
 
@@ -245,6 +258,15 @@ def bake(
             of ``workers`` processes on this machine (needs ``pip install warp-ao[distributed]``).
         device: Warp device (``"cpu"``, ``"cuda:0"``).
         progress: Called as ``progress(frames_done, frame_count)`` as frames are written.
+        audit: Vertices per audited frame of the bake's audit of its own error (:mod:`warp_ao.audit`: a ray-traced
+            sample at the first, middle and last frames, recorded in ``customLayerData["warp_ao"]["audit"]`` and
+            :attr:`BakeSummary.audit`); ``"auto"``: :func:`warp_ao.audit.default_vertices` (96 for a bake of 125k
+            receiver-frames or more, fewer for shorter bakes, so the audit stays near 5% of the bake); None or
+            ``"off"`` for none. Needs an output layer (a chunk-only farm job is
+            not audited).
+        target_error: A mean abs error to meet: the cheapest preset of :data:`warp_ao.audit.PRESETS` (or, with
+            ``method="raytrace"``, ray count) that meets it at the audit's frames replaces the disk settings (or
+            ``samples``); recorded as ``customLayerData["warp_ao"]["target_error"]``. In (0, 1].
 
     Returns:
         A :class:`BakeSummary`.
@@ -268,6 +290,10 @@ def bake(
     if chunk_size is not None and chunk_size < 1:
         raise InputError(f"chunk size must be at least 1, got {chunk_size}")
     checked_device(device)
+    from warp_ao.audit import check_audit, check_target_error
+
+    audit = check_audit(audit)
+    target_error = check_target_error(target_error)
     settings = (settings or DiskSettings()).updated(
         visibility=visibility,
         resolution=resolution,
@@ -316,6 +342,24 @@ def bake(
         lit = lighting == "auto" and bool(scene.light_paths)
         if display_color == "lighting" and not lit:
             raise InputError("--display-color lighting needs UsdLux lights in the stage (and lighting not off)")
+        grouping_pose = reader.grouping_pose()
+        choice = None
+        if audit == "auto":
+            from warp_ao.audit import default_vertices
+
+            receivers = sum(m.point_count for m in scene.meshes if m.target)
+            evaluations = 1 if all(m.is_static for m in scene.meshes) and not scene.lights_animated else len(times)
+            audit = default_vertices(evaluations, receivers)
+        if target_error is not None:
+            from warp_ao.audit import AUDIT_VERTICES, choose_settings
+
+            choice = choose_settings(
+                reader, times, target_error, method=method, settings=settings, seed=seed,
+                grouping_pose=grouping_pose, workers=workers, device=device, vertices=audit or AUDIT_VERTICES,
+            )  # fmt: skip
+            settings, samples = choice.settings, choice.samples or samples
+            lighting_settings = lighting_settings.updated(samples=samples)
+            job = dataclasses.replace(job, settings=settings, samples=samples)
         recorded = {
             "warp_ao_version": __version__,
             "method": method,
@@ -345,16 +389,26 @@ def bake(
         recorded["static"] = static
         if static:
             times = times[:1]
+        if choice is not None:
+            recorded["target_error"] = choice.record
         # Group by the stage's first frame, whatever frames this bake covers, so that farm chunks of one shot group
         # alike and combine into exactly what one serial bake writes.
         job = dataclasses.replace(
             job,
             lighting=lighting_settings if lit else None,
-            grouping_pose=reader.grouping_pose(),
+            grouping_pose=grouping_pose,
             static=static,
             input_stamp=input_stamp(input_path),
-            recorded={k: v for k, v in recorded.items() if k != "frames"},
+            recorded={k: v for k, v in recorded.items() if k not in ("frames", "target_error")},
         )
+        auditor = None
+        if audit is not None and output_path is not None:
+            from warp_ao.audit import Audit
+
+            auditor = Audit(
+                reader, times, static=static, vertices=audit, grouping_pose=job.grouping_pose, workers=workers,
+                device=device, references=choice.references if choice is not None else {},
+            )  # fmt: skip
         mode = choose_parallel(
             parallel,
             workers=workers,
@@ -372,7 +426,7 @@ def bake(
         chunked = mode == "frames" or chunk_output is not None or resume or scheduler is not None
         if not chunked:
             layer = OutputLayer(output_path, input_path, scene, settings=recorded)
-            fields = _bake_serial(job, reader, layer, times, chunk_size=size, progress=progress)
+            fields = _bake_serial(job, reader, layer, times, chunk_size=size, progress=progress, audit=auditor)
         else:
             fields = run_chunked(
                 dataclasses.replace(job, threads=1) if mode == "frames" or scheduler else job,
@@ -387,6 +441,7 @@ def bake(
                 workers=workers,
                 pool=pool,
                 progress=progress,
+                audit=auditor,
             )
             pool = None  # run_chunked owns and stops it
             fields["parallel"] = "dask" if scheduler else mode
@@ -403,18 +458,21 @@ def bake(
         occluding_only=sum(1 for m in scene.meshes if m.instance is not None and not m.target),
         frames_outside=0 if static else reader.frames_outside(times),
         stage_range=(scene.start_time_code, scene.end_time_code),
+        audit=auditor.result if auditor is not None else None,
+        target=choice.record if choice is not None else None,
         **fields,
     )
 
 
-def _bake_serial(job: BakeJob, reader, layer, times, *, chunk_size: int, progress) -> dict:
+def _bake_serial(job: BakeJob, reader, layer, times, *, chunk_size: int, progress, audit=None) -> dict:
     """Every frame in this process (:func:`warp_ao.frames.run_frames`); the layer is saved every ``chunk_size``
     frames.
 
     With several threads (``job.threads``) on the CPU and at least two frames per thread, each thread bakes whole
     frames with a baker of its own (launches release the GIL), so skinning, elements and refit run in parallel too
     and no thread waits at the end of each frame's last launch; the frames are authored in order here. Otherwise
-    one baker shards each launch across the threads.
+    one baker shards each launch across the threads. ``audit`` (a :class:`warp_ao.audit.Audit`) judges the written
+    frames before the layer is finalized.
 
     Returns:
         The :class:`BakeSummary` fields of the frame loop: ``output_path``, ``seconds_per_frame``,
@@ -478,6 +536,8 @@ def _bake_serial(job: BakeJob, reader, layer, times, *, chunk_size: int, progres
             if pool is not None:
                 pool.shutdown(cancel_futures=True)
         loop_seconds = time.perf_counter() - loop_start
+        if audit is not None:
+            audit(layer, template=bakers[0])  # judges what the layer holds; recorded before finalize
         t4 = time.perf_counter()
         layer.finalize(reader.path, repair=job.repair)
         written = layer.commit()

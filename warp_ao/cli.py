@@ -152,6 +152,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bake.add_argument("--samples", type=_positive_int, default=256, help="rays per vertex for --method raytrace")
     bake.add_argument("--seed", type=int, default=0, help="random seed for --method raytrace")
+    bake.add_argument(
+        "--audit",
+        default="auto",
+        metavar="N|auto|off",
+        help="vertices per audited frame of the bake's estimate of its own error (ray-traced at the first, middle "
+        "and last frames; in the summary, 'warp-ao info' and the layer's customLayerData); auto: 96, fewer for "
+        "short bakes; off",
+    )
+    bake.add_argument(
+        "--target-error",
+        metavar="E",
+        help="mean abs error to meet: the cheapest trade preset (with --method raytrace, ray count) that meets it "
+        "at the audit's frames and vertices replaces the disk settings; in (0, 1]",
+    )
     bake.add_argument("--mesh", action="append", metavar="PRIM_PATH", help="bake only these meshes (repeatable)")
     bake.add_argument(
         "--deinstance",
@@ -339,6 +353,8 @@ def _run_bake(args) -> int:
             scheduler=args.scheduler,
             device=args.device,
             progress=progress,
+            audit=args.audit,
+            target_error=args.target_error,
         )
     finally:
         close()
@@ -447,6 +463,10 @@ def _run_report(args) -> int:
 
     for path in report_command(args):
         print(f"wrote {path}")
+    from warp_ao.usd.baked import describe_audit
+
+    for line in describe_audit(args.baked):
+        print(line)
     return 0
 
 

@@ -517,8 +517,10 @@ def run_chunked(
     workers: int,
     pool: LocalPool | None,
     progress: Callable[[int, int], None] | None,
+    audit=None,
 ):
-    """Bake ``times`` as chunks and merge them into the output layer (see the module docstring).
+    """Bake ``times`` as chunks and merge them into the output layer (see the module docstring); ``audit``
+    (a :class:`warp_ao.audit.Audit`) judges the merged output before it is finalized.
 
     Returns:
         The :class:`warp_ao.bake.BakeSummary` fields of the frames: ``output_path``, ``seconds_per_frame``,
@@ -609,6 +611,8 @@ def run_chunked(
             finally:
                 baker.close()
         loop_seconds = time.perf_counter() - loop_start
+        if output is not None and audit is not None:
+            audit(output)
         if output is not None:
             output.finalize(job.input_path, repair=job.repair)
         written = output.commit() if output is not None else chunk_dir

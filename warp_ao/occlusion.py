@@ -283,8 +283,11 @@ class DiskOcclusion:
         ):
             raise InputError(f"workers must be a whole number of at least 1, got {workers!r}")
         if template is not None:
-            if template.settings != self.settings or template.vertex_count != self.vertex_count:
-                raise ValueError("a template must have the same settings and vertex count")
+            # Only the grouping's settings shape what a template shares (the target-error check's presets share one).
+            grouping = ("leaf_size", "branching")
+            same = all(getattr(template.settings, k) == getattr(self.settings, k) for k in grouping)
+            if not same or template.vertex_count != self.vertex_count:
+                raise ValueError("a template must have the same grouping settings and vertex count")
             self.vertex_orientation, self.hierarchy = template.vertex_orientation, template.hierarchy
             tri_start, tri_ids = template._tri_table
             self.ray_offset = template.ray_offset

@@ -78,6 +78,16 @@ def transform_mesh_points_kernel(
 
 
 @wp.kernel
+def first_non_finite_kernel(points: wp.array(dtype=wp.vec3), first: wp.array(dtype=wp.int32)):
+    """Lowers ``first[0]`` to the index of every point with a NaN or infinite coordinate: the frame's finite-value
+    check on the device, read back as one int instead of every point."""
+    i = wp.tid()
+    p = points[i]
+    if not (wp.isfinite(p[0]) and wp.isfinite(p[1]) and wp.isfinite(p[2])):
+        wp.atomic_min(first, 0, i)
+
+
+@wp.kernel
 def blend_shape_transform_kernel(
     rest_points: wp.array(dtype=wp.vec3),
     bs_point_start: wp.array(dtype=wp.int32),
@@ -272,7 +282,7 @@ def transform_points(points, matrix, *, out=None, device="cpu") -> wp.array:
     return dst
 
 
-def transform_mesh_points(points, point_mesh, point_target, matrices, *, out, device="cpu") -> None:
+def transform_mesh_points(points, point_mesh, point_target, matrices, *, out, matrix_buffer=None, device="cpu") -> None:
     """Transform the points of many meshes, each by its own affine 4x4, in one launch (rigid and time-sampled meshes).
 
     Args:
@@ -281,6 +291,8 @@ def transform_mesh_points(points, point_mesh, point_target, matrices, *, out, de
         point_target: Where each transformed point goes in ``out``, ``wp.array(dtype=wp.int32)`` of point_count.
         matrices: Affine transforms, float64, shape [mesh_count, 4, 4], row convention (``p' = p @ M``).
         out: Output ``wp.array(dtype=wp.vec3)``; only the targets are written.
+        matrix_buffer: ``wp.array(dtype=wp.mat44)`` of mesh_count on ``device`` that the matrices are uploaded into
+            (a baker's, reused every frame), or None to allocate one.
         device: Warp device.
     """
     m = as_matrices(matrices, "matrices")
@@ -288,10 +300,27 @@ def transform_mesh_points(points, point_mesh, point_target, matrices, *, out, de
         return
     # Float32 in Warp's column convention, as warp_mat44 gives one matrix.
     columns = np.ascontiguousarray(np.transpose(m, (0, 2, 1)).astype(np.float32))
+    if matrix_buffer is None:
+        matrix_buffer = wp.array(columns, dtype=wp.mat44, device=device)
+    else:
+        matrix_buffer.assign(columns)
     wp.launch(
         transform_mesh_points_kernel,
         dim=points.shape[0],
-        inputs=[points, point_mesh, point_target, wp.array(columns, dtype=wp.mat44, device=device)],
+        inputs=[points, point_mesh, point_target, matrix_buffer],
         outputs=[out],
         device=device,
     )
+
+
+def first_non_finite(points, first, *, device="cpu") -> None:
+    """Find a point with a NaN or infinite coordinate on the device.
+
+    Args:
+        points: Points, ``wp.array(dtype=wp.vec3)`` of point_count on ``device``.
+        first: ``wp.array(dtype=wp.int32)`` of 1 on ``device``; set to the lowest index of a non-finite point, or to
+            point_count when every point is finite.
+        device: Warp device.
+    """
+    first.fill_(points.shape[0])
+    wp.launch(first_non_finite_kernel, dim=points.shape[0], inputs=[points], outputs=[first], device=device)

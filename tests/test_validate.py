@@ -75,7 +75,7 @@ def test_skinned_extents_hint_bounds_the_deformed_points(tmp_path, name):
     baker = FrameBaker(reader.scene, workers=1)
     for t in (1.0, 2.0, 3.0):
         baker.frame(reader.pose(t))
-        world = baker._last[0].astype(np.float64) + baker.geometry.origin
+        world = baker.geometry.host_points().astype(np.float64) + baker.geometry.origin
         cache = UsdGeom.XformCache(Usd.TimeCode(t))
         for root in roots:
             hint = UsdGeom.ModelAPI(root).GetExtentsHintAttr()

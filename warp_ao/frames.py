@@ -174,7 +174,10 @@ class FrameBaker:
         """
         t0 = time.perf_counter()
         points = self.geometry.update(pose)
-        host_points = self.geometry.check_finite()
+        self.geometry.verify_finite()
+        # The points stay on the device from skinning to the primvars; the tracers and the lighting take a host copy.
+        needs_host = self.method != "disk" or self.lighting is not None
+        host_points = self.geometry.host_points() if needs_host else None
         t1 = time.perf_counter()
         self.disk.update(points)
         t2 = time.perf_counter()
@@ -187,6 +190,7 @@ class FrameBaker:
         self.stage_seconds["points"] += t1 - t0
         self.stage_seconds["elements"] += t2 - t1
         self.stage_seconds["occlusion"] += t3 - t2
+        # The host points are None where nothing needs them (the disk method without lighting).
         self._last = (host_points, accessibility, bent)
         out = []
         offset = 0

@@ -49,6 +49,8 @@ class SceneGeometry:
         self.vertex_count = int(self.mesh_vertex_start[-1])
         with wp.ScopedDevice(device):
             self.points = wp.zeros(self.vertex_count, dtype=wp.vec3)
+            # The finite-value check's answer: the first non-finite point's index, read back as one int per frame.
+            self._first_non_finite = wp.zeros(1, dtype=wp.int32)
             # PointInstancer copies of a skinned prototype share its binding: one upload of its influences serves
             # them all (each skin() call fills its own slice of the points).
             shared: dict[tuple[int, int], SkinningData] = {}
@@ -104,23 +106,34 @@ class SceneGeometry:
         self._done_static = True
         return self.points
 
-    def check_finite(self) -> np.ndarray:
-        """Copy this frame's points to the host and check them.
-
-        Returns:
-            A host copy of the points, float32, shape [vertex_count, 3]. A copy, not the view ``.numpy()`` gives on
-            the CPU: the next :meth:`update` overwrites that memory.
+    def verify_finite(self) -> None:
+        """Check this frame's points on the device: one int comes back, not the points.
 
         Raises:
             InputError: Naming the first mesh whose current points are not finite.
         """
-        host = self.points.numpy().copy()
-        bad = ~np.isfinite(host).all(axis=1)
-        if bad.any():
-            first = int(np.argmax(bad))
+        skinning_kernels.first_non_finite(self.points, self._first_non_finite, device=self.device)
+        first = int(self._first_non_finite.numpy()[0])
+        if first < self.vertex_count:
             mesh = int(np.searchsorted(self.mesh_vertex_start, first, side="right") - 1)
             raise InputError(f"mesh {self.scene.meshes[mesh].path} has NaN or inf in its deformed points")
-        return host
+
+    def host_points(self) -> np.ndarray:
+        """A host copy of this frame's points, float32, shape [vertex_count, 3]. A copy, not the view ``.numpy()``
+        gives on the CPU: the next :meth:`update` overwrites that memory."""
+        return self.points.numpy().copy()
+
+    def check_finite(self) -> np.ndarray:
+        """:meth:`verify_finite`, then :meth:`host_points`.
+
+        Returns:
+            A host copy of the points, float32, shape [vertex_count, 3].
+
+        Raises:
+            InputError: Naming the first mesh whose current points are not finite.
+        """
+        self.verify_finite()
+        return self.host_points()
 
 
 class _RigidBatch:
@@ -142,6 +155,8 @@ class _RigidBatch:
             self.point_target = wp.array(
                 np.concatenate(target).astype(np.int32) if meshes else np.zeros(0, np.int32), dtype=wp.int32
             )
+            # Each frame's matrices are uploaded into this one array.
+            self.matrices = wp.empty(len(meshes), dtype=wp.mat44)
 
     def update(self, pose: FramePose, shift: np.ndarray, out: wp.array) -> None:
         """Write this frame's world points (minus the scene origin: ``shift``) of the batch's meshes into ``out``."""
@@ -154,7 +169,13 @@ class _RigidBatch:
             self.points.assign(self.host)
         matrices = np.stack([_collapsed(pose.mesh_to_world[i] @ shift, _hidden(pose, i)) for i in self.meshes])
         skinning_kernels.transform_mesh_points(
-            self.points, self.point_mesh, self.point_target, matrices, out=out, device=self.device
+            self.points,
+            self.point_mesh,
+            self.point_target,
+            matrices,
+            out=out,
+            matrix_buffer=self.matrices,
+            device=self.device,
         )
 
 

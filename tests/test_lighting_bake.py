@@ -43,7 +43,8 @@ def test_room_bake_authors_lighting_like_the_solver(room, tmp_path):
     baker = FrameBaker(reader.scene, workers=1, grouping_pose=reader.grouping_pose())
     pose = reader.pose(2.0)
     baker.frame(pose)
-    host_points, accessibility, bent = baker._last
+    _, accessibility, bent = baker._last
+    host_points = baker.geometry.host_points()
     origin = baker.geometry.origin
     lights = [light for light in pose.lights]
     for light in lights:

@@ -58,10 +58,10 @@ class _Counter:
         monkeypatch.setattr(wp.array, "numpy", counted_numpy)
 
 
-@pytest.mark.parametrize("scene", ["skinned", "rigid"])
-def test_later_frames_allocate_nothing_and_read_back_the_primvars_only(scenes, scene, monkeypatch):
+@pytest.mark.parametrize(("scene", "method"), [("skinned", "disk"), ("rigid", "disk"), ("skinned", "raytrace")])
+def test_later_frames_allocate_nothing_and_read_back_the_primvars_only(scenes, scene, method, monkeypatch):
     reader = StageReader(scenes[scene])
-    baker = FrameBaker(reader.scene, workers=1, grouping_pose=reader.grouping_pose())
+    baker = FrameBaker(reader.scene, method=method, samples=4, workers=1, grouping_pose=reader.grouping_pose())
     baker.primvars(reader.pose(1.0))
     with monkeypatch.context() as patch:
         counter = _Counter(patch)
@@ -70,6 +70,11 @@ def test_later_frames_allocate_nothing_and_read_back_the_primvars_only(scenes, s
     baker.close()
     receivers = sum(m.point_count for m in reader.scene.meshes if m.target)
     assert counter.allocations == 0, (counter.allocations, counter.allocated_bytes)
+    if method == "raytrace":
+        # The ray tracer still takes its receivers from the host (docs/device.md): the finite check, the points,
+        # the elements' positions, normals and areas, the surface steps, then accessibility and bent normals.
+        assert counter.reads == 2 * 8
+        return
     # Per frame: the finite check's int32, then accessibility (float32) and bent normals (vec3) of every receiver.
     assert counter.reads == 2 * 3
     assert counter.read_bytes == 2 * (4 + 16 * receivers)

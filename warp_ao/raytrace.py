@@ -119,6 +119,9 @@ class RayTracer:
         self._build_points = None
         self._build_diagonal = 0.0
         self._points = points
+        # The trace's device arrays, (receiver count, coefficients) and the arrays, kept for the next frame's trace
+        # of as many receivers: a frame allocates nothing.
+        self._trace_arrays: tuple[tuple[int, int], tuple[wp.array, ...]] | None = None
         #: Counters and last timings (seconds) of BVH maintenance, for diagnostics and benchmarks.
         self.stats = {"builds": 0, "refits": 0, "last_build_s": 0.0, "last_refit_s": 0.0}
         self._build()
@@ -149,7 +152,11 @@ class RayTracer:
         if self.triangle_count == 0:
             self._mesh = None
             return
-        self._points_wp = wp.array(self._points, dtype=wp.vec3, device=self.device)
+        # A rebuild builds a new tree over the same device points, refilled in place.
+        if self._points_wp is None or self._points_wp.shape[0] != len(self._points):
+            self._points_wp = wp.array(self._points, dtype=wp.vec3, device=self.device)
+        else:
+            self._points_wp.assign(self._points)
         self._mesh = wp.Mesh(points=self._points_wp, indices=self._indices, bvh_constructor=self.bvh_constructor)
         wp.synchronize_device(self.device)
         self.stats["builds"] += 1
@@ -299,11 +306,21 @@ class RayTracer:
         workers = max(1, int(workers))
 
         device = self.device
-        positions_wp = wp.array(positions, dtype=wp.vec3, device=device)
-        normals_wp = wp.array(normals, dtype=wp.vec3, device=device)
-        access_wp = wp.empty(count, dtype=wp.float32, device=device)
-        bent_wp = wp.empty(count, dtype=wp.vec3, device=device)
-        transfer_wp = wp.empty((count if coefficients else 0, coefficients), dtype=wp.float32, device=device)
+        shape = (count, coefficients)
+        if self._trace_arrays is None or self._trace_arrays[0] != shape:
+            self._trace_arrays = (
+                shape,
+                (
+                    wp.empty(count, dtype=wp.vec3, device=device),
+                    wp.empty(count, dtype=wp.vec3, device=device),
+                    wp.empty(count, dtype=wp.float32, device=device),
+                    wp.empty(count, dtype=wp.vec3, device=device),
+                    wp.empty((count if coefficients else 0, coefficients), dtype=wp.float32, device=device),
+                ),
+            )
+        positions_wp, normals_wp, access_wp, bent_wp, transfer_wp = self._trace_arrays[1]
+        positions_wp.assign(positions)
+        normals_wp.assign(normals)
         # Seeds are hashed into a 32-bit state in the kernel; wrap any Python int onto int32.
         seed32 = (int(seed) + 2**31) % 2**32 - 2**31
         rows = stratification_rows(samples)
@@ -332,8 +349,9 @@ class RayTracer:
             launch, count, workers=workers, device=device, chunks_per_worker=_CHUNKS_PER_WORKER, min_chunk=_MIN_CHUNK
         )
 
-        transfer = transfer_wp.numpy() if coefficients else np.zeros((count, 0), dtype=np.float32)
-        return access_wp.numpy(), bent_wp.numpy(), transfer
+        # Copies: the next trace refills these arrays (on the CPU ``.numpy()`` is a view of them).
+        transfer = transfer_wp.numpy().copy() if coefficients else np.zeros((count, 0), dtype=np.float32)
+        return access_wp.numpy().copy(), bent_wp.numpy().copy(), transfer
 
 
 def raytrace_accessibility(

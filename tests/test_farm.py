@@ -394,3 +394,21 @@ def test_the_api_warns_of_references_that_cannot_be_opened(tmp_path):
     src = _write_layout(tmp_path, [("reference", "teapot.usda"), ("reference", "gone.usda")])
     with pytest.warns(warp_ao.InputWarning, match="1 reference could not be opened, the first gone.usda"):
         warp_ao.bake(src, tmp_path / "ao.usda", workers=1)
+
+
+@pytest.mark.parametrize(
+    ("argv", "option", "expected"),
+    [
+        (["relight", "in.usdc", "-o", "out.usdc", "--dome-sh", "-0.2,0.1,0,0,0,0,0,0,0"], "dome_sh",
+         "-0.2,0.1,0,0,0,0,0,0,0"),
+        (["relight", "in.usdc", "-o", "out.usdc", "--dome-color", "-1,0,0"], "dome_color", "-1,0,0"),
+        (["relight", "in.usdc", "-o", "out.usdc", "--dome-color", "1,1,1", "--rotate", "-90"], "rotate", -90.0),
+        (["bake", "in.usdc", "-o", "out.usdc", "--frames", "-5:-1x2", "--quiet"], "frames", "-5:-1x2"),
+    ],
+)  # fmt: skip
+def test_values_that_start_with_a_minus_sign_parse_as_typed(argv, option, expected):
+    """argparse would take ``-0.2,0.1,...`` after ``--dome-sh`` for an option; the CLI attaches it instead."""
+    from warp_ao import cli
+
+    args = cli.build_parser().parse_args(cli._attach_negative_values(argv))
+    assert getattr(args, option) == expected

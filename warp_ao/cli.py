@@ -509,12 +509,17 @@ def _run_demo(args) -> int:
     return 0
 
 
-def _attach_negative_frame_specs(argv: list[str]) -> list[str]:
-    """``--frames -5:-1`` as ``--frames=-5:-1``.
+NEGATIVE_VALUE_OPTIONS = ("--frames", "--dome-sh", "--dome-color", "--rotate")
+"""Options whose value may start with a minus sign: a frame spec (``-5:-1x2``), a list of SH coefficients
+(``-0.2,0.1,...``), a colour or an angle."""
+
+
+def _attach_negative_values(argv: list[str]) -> list[str]:
+    """``--frames -5:-1`` as ``--frames=-5:-1`` (and the same for each of :data:`NEGATIVE_VALUE_OPTIONS`).
 
     argparse takes a value after an option for an option of its own when it starts with "-" and is not a plain
-    negative number (``-3`` passes, ``-5:-1`` and ``-5:-1x2`` do not). No option starts with "-" and a digit or a
-    dot, so such a token after ``--frames`` can only be its frame spec.
+    negative number (``-3`` passes, ``-5:-1``, ``-5:-1x2`` and ``-0.2,0.1`` do not). No option starts with "-" and a
+    digit or a dot, so such a token after one of these options can only be its value.
     """
     out = []
     rest = iter(argv)
@@ -522,10 +527,10 @@ def _attach_negative_frame_specs(argv: list[str]) -> list[str]:
         if token == "--":
             out += [token, *rest]
             break
-        if token == "--frames":
+        if token in NEGATIVE_VALUE_OPTIONS:
             value = next(rest, None)
             if value is not None and re.match(r"-[\d.]", value):
-                out.append(f"--frames={value}")
+                out.append(f"{token}={value}")
                 continue
             out += [token] if value is None else [token, value]
             continue
@@ -578,7 +583,7 @@ def _stop_on_signals():
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
     parser = build_parser()
-    args = parser.parse_args(_attach_negative_frame_specs(sys.argv[1:] if argv is None else list(argv)))
+    args = parser.parse_args(_attach_negative_values(sys.argv[1:] if argv is None else list(argv)))
     import warp as wp
 
     # Warp's start-up banner and compile notes would interleave with the progress bar and summary.

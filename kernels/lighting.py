@@ -221,7 +221,7 @@ def direct_light(
 
 @wp.struct
 class Lights:
-    """The stage's non-dome lights (see :func:`warp_ao.lighting.pack_lights`), each field of shape [light_count]."""
+    """The stage's non-dome lights (see :func:`warp_ao.irradiance.pack_lights`), each field of shape [light_count]."""
 
     kind: wp.array(dtype=wp.int32)
     """``LIGHT_*`` kind."""

@@ -2,7 +2,7 @@
 
 A vertex that lies on another surface (the floor's edge under a wall, a wall's foot on the floor) takes the limit
 of its lighting and accessibility from inside its own triangles. Errors are normalised mean absolute errors
-``sum |disk - reference| / sum |reference|`` (:func:`warp_ao.lighting.relative_error`), per mesh or over a set of
+``sum |disk - reference| / sum |reference|`` (:func:`warp_ao.irradiance.relative_error`), per mesh or over a set of
 vertices; references are 512 paths per vertex with seed 0, the rooms 5 quads per unit (574 and 609 vertices).
 """
 

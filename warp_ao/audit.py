@@ -216,12 +216,12 @@ class ReferenceTracer:
         grouping_pose: The pose the bake grouped by (its ray offset comes from it), or None.
         workers: Threads the rays are traced on.
         device: Warp device.
-        template: A :class:`warp_ao.bake.FrameBaker` of the bake (same scene and grouping pose) whose host-side
+        template: A :class:`warp_ao.frames.FrameBaker` of the bake (same scene and grouping pose) whose host-side
             grouping this one shares instead of building it again, or None.
     """
 
     def __init__(self, scene, *, grouping_pose=None, workers: int | None = None, device: str = "cpu", template=None):
-        from warp_ao.bake import FrameBaker
+        from warp_ao.frames import FrameBaker
 
         # A bake's own baker as the template shares its grouping (the elements do not depend on the settings).
         self.baker = FrameBaker(

@@ -240,6 +240,8 @@ FULL_BOUNDS = {
 @pytest.mark.parametrize("name", list(SCENES))
 def test_full_size_against_1024_rays(tmp_path, name):
     spec = "1:24x7" if name in ("temporal_stability", "shells", "demo", "crowd") else "1:16x5"
+    if name == "assembly":
+        spec = "6"  # its middle frame only: 35k vertices at 1,024 rays take about 50 s a frame here
     m = measure(name, tmp_path, detail=1.0, frames=None, spec=spec, samples=1024)
     mae_bound, p95_bound = FULL_BOUNDS[name]
     for t, mae, p95 in zip(sorted(m.reference), m.mae(), m.p95(), strict=True):

@@ -426,7 +426,11 @@ def bake(
         chunked = mode == "frames" or chunk_output is not None or resume or scheduler is not None
         if not chunked:
             layer = OutputLayer(output_path, input_path, scene, settings=recorded)
-            fields = _bake_serial(job, reader, layer, times, chunk_size=size, progress=progress, audit=auditor)
+            try:
+                fields = _bake_serial(job, reader, layer, times, chunk_size=size, progress=progress, audit=auditor)
+            except BaseException:  # also a stop signal that lands before the frame loop's own clean-up is armed
+                layer.discard()
+                raise
         else:
             fields = run_chunked(
                 dataclasses.replace(job, threads=1) if mode == "frames" or scheduler else job,

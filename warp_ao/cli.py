@@ -295,13 +295,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _progress_bar(enabled: bool):
+    """``(progress callback, close)``. The callback also raises a stop signal that arrived where Python could not
+    raise it (:func:`_raise_pending_stop`), so every command that reports progress stops at its next frame."""
     if not enabled:
-        return None, lambda: None
+        return (lambda done, total: _raise_pending_stop()), lambda: None
     from tqdm import tqdm
 
     bar = tqdm(total=None, unit="frame", file=sys.stderr, dynamic_ncols=True, leave=False)
 
     def update(done: int, total: int) -> None:
+        _raise_pending_stop()
         if bar.total != total:
             bar.total = total
         bar.update(done - bar.n)
@@ -564,13 +567,22 @@ def _stop_on_signals():
     def stop(signum, frame):
         for sig in previous:
             signal.signal(sig, signal.SIG_IGN)
+        _PENDING_STOP.append(signum)
         raise Stopped(signum)
+
+    def unraisable(info) -> None:
+        # A signal that lands in a finalizer (``__del__``) raises where Python only reports and drops it; the
+        # next progress call raises it again (:func:`_raise_pending_stop`), so the report is noise.
+        if not isinstance(info.exc_value, Stopped):
+            hook(info)
 
     previous = {}
     for name in STOP_SIGNALS:
         sig = getattr(signal, name, None)  # Windows has no SIGHUP
         if sig is not None:
             previous[sig] = signal.getsignal(sig)
+    hook = sys.unraisablehook
+    sys.unraisablehook = unraisable
     for sig in previous:
         signal.signal(sig, stop)
     try:
@@ -578,6 +590,19 @@ def _stop_on_signals():
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        sys.unraisablehook = hook
+        _PENDING_STOP.clear()
+
+
+_PENDING_STOP: list[int] = []
+"""The stop signal this command received, if any (the command line's own state: one command runs at a time)."""
+
+
+def _raise_pending_stop() -> None:
+    """Raise :class:`Stopped` for a stop signal that arrived but did not end the command (it landed in a finalizer,
+    where Python drops exceptions)."""
+    if _PENDING_STOP:
+        raise Stopped(_PENDING_STOP[0])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,6 +24,7 @@ or duplicated. ``resume`` reuses the verified chunks of an earlier run with the 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import signal
@@ -564,7 +565,7 @@ def run_chunked(
                 _remove_chunk(chunk_dir, manifest["name"])  # incomplete or corrupt: baked again
     todo = [t for t in times if t in wanted]
     chunk_dir.mkdir(parents=True, exist_ok=True)
-    output = OutputLayer(output_path, job.input_path, scene, settings=output_settings) if output_path else None
+    output: OutputLayer | None = None  # made inside the try below, so that a stop signal never leaves its file
     merged: set[str] = set()
     resumed = {m["name"] for m in done_manifests}
     counts = {"frames": 0, "held": 0}
@@ -593,8 +594,10 @@ def run_chunked(
             progress(counts["frames"], len(times))
 
     succeeded = False
+    interrupted: KeyboardInterrupt | None = None
     loop_start = time.perf_counter()
     try:
+        output = OutputLayer(output_path, job.input_path, scene, settings=output_settings) if output_path else None
         for manifest in done_manifests:
             on_done(manifest)
         chunks = plan_chunks(todo, chunk_size)
@@ -622,15 +625,20 @@ def run_chunked(
             output.discard()
         if default_dir and created_dir and isinstance(error, InputError):
             shutil.rmtree(chunk_dir, ignore_errors=True)
-        elif isinstance(error, KeyboardInterrupt) and merged:
-            # The chunks finished so far stay for --resume; the command line says where they are.
-            error.resumable = (chunk_dir, counts["frames"], len(times))
+        elif isinstance(error, KeyboardInterrupt):
+            interrupted = error
         raise
     finally:
         if pool is not None:
             pool.shutdown(terminate=not succeeded)
         for temp in chunk_dir.glob(".chunk_*.tmp-*"):
             temp.unlink(missing_ok=True)
+        if interrupted is not None:
+            # The chunks finished so far stay for --resume; the command line says where they are. Counted once the
+            # workers have stopped: a worker may finish a chunk the main process had not taken in yet.
+            kept = _kept_frames(chunk_dir)
+            if kept:
+                interrupted.resumable = (chunk_dir, kept, len(times))
         if succeeded and default_dir:
             shutil.rmtree(chunk_dir, ignore_errors=True)
     return {
@@ -642,6 +650,17 @@ def run_chunked(
         "worker_restarts": pool.restarts if pool is not None else 0,
         "held_frames": counts["held"],
     }
+
+
+def _kept_frames(chunk_dir: Path) -> int:
+    """Frames held by the finished chunks (those with a manifest) in ``chunk_dir``."""
+    frames = 0
+    for path in chunk_dir.glob("chunk_*.json"):
+        try:
+            frames += len(json.loads(path.read_text())["frames"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return frames
 
 
 def _remove_chunk(chunk_dir: Path, name: str) -> None:

@@ -65,24 +65,28 @@ class OutputLayer:
         if layer is None:
             raise InputError(f"cannot create output layer {out}")
         self.layer = layer
-        input_abs = Path(input_path).resolve()
         try:
-            sublayer = os.path.relpath(input_abs, out.parent.resolve())
-        except ValueError:  # different drives on Windows
-            sublayer = str(input_abs)
-        layer.subLayerPaths.append(Path(sublayer).as_posix())
-        # Copy the stage metadata; timeCodesPerSecond must match, or the sublayer's samples would be rescaled.
-        layer.timeCodesPerSecond = scene.time_codes_per_second
-        layer.framesPerSecond = scene.time_codes_per_second
-        layer.startTimeCode = scene.start_time_code
-        layer.endTimeCode = scene.end_time_code
-        root = layer.pseudoRoot
-        root.SetInfo("upAxis", scene.up_axis)
-        root.SetInfo("metersPerUnit", float(scene.meters_per_unit))
-        if scene.default_prim:
-            layer.defaultPrim = scene.default_prim
-        if settings is not None:
-            layer.customLayerData = {"warp_ao": json.dumps(settings, sort_keys=True)}
+            input_abs = Path(input_path).resolve()
+            try:
+                sublayer = os.path.relpath(input_abs, out.parent.resolve())
+            except ValueError:  # different drives on Windows
+                sublayer = str(input_abs)
+            layer.subLayerPaths.append(Path(sublayer).as_posix())
+            # Copy the stage metadata; timeCodesPerSecond must match, or the sublayer's samples would be rescaled.
+            layer.timeCodesPerSecond = scene.time_codes_per_second
+            layer.framesPerSecond = scene.time_codes_per_second
+            layer.startTimeCode = scene.start_time_code
+            layer.endTimeCode = scene.end_time_code
+            root = layer.pseudoRoot
+            root.SetInfo("upAxis", scene.up_axis)
+            root.SetInfo("metersPerUnit", float(scene.meters_per_unit))
+            if scene.default_prim:
+                layer.defaultPrim = scene.default_prim
+            if settings is not None:
+                layer.customLayerData = {"warp_ao": json.dumps(settings, sort_keys=True)}
+        except BaseException:  # a stop signal too: CreateNew has already written the temporary file
+            self.discard()
+            raise
         self._attributes: dict[tuple[str, str], Sdf.AttributeSpec] = {}
         # Per attribute, the last array authored and its Vt value: a held frame authors the same array again, and
         # sharing the Vt value keeps memory flat and lets the crate writer store it once per save.

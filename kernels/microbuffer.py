@@ -33,10 +33,13 @@ from warp_ao.kernels.tuning import FAR_SPREAD, FOOTPRINT_EDGE, NEST_SHARE, SPLAT
 
 wp.set_module_options({"enable_backward": False})
 
-MAX_CELLS = 576
-"""Cells of the largest microbuffer (24 x 24)."""
+MAX_GRID = 24
+"""Cells per side of the largest microbuffer: each row's live cells fit one int32 of bits."""
+MAX_CELLS = MAX_GRID * MAX_GRID
+"""Cells of the largest microbuffer (576)."""
 _microbuffer_t = wp.types.vector(length=MAX_CELLS, dtype=wp.float32)
 _cell_mask_t = wp.types.vector(length=MAX_CELLS, dtype=wp.int32)
+_row_mask_t = wp.types.vector(length=MAX_GRID, dtype=wp.int32)
 MAX_CELL_SAMPLES = 16
 """Near-field rays per cell at most: one bit each of the cell's int32 mask of blocked rays."""
 
@@ -401,6 +404,17 @@ def microbuffer_pass_kernel(
     # (footprints of other parts that fall beside them in the same cell are then under-counted: measured, the
     # double count was the larger error).
     front_blocked = _cell_mask_t()
+    # Per row, one bit for each cell inside the disk that is not yet shut (covered in full: by exact triangles,
+    # by one part's footprints, or by the parts before it). A shut cell stays shut whatever is drawn later, so the
+    # near field and the far footprints visit only the set bits: on the assembly scene 57% of the cells that near
+    # triangles' bounds hold were shut already.
+    live = _row_mask_t()
+    for cy in range(settings.grid):
+        row = int(0)
+        for cx in range(settings.grid):
+            if cells.weight[cy * settings.grid + cx] > 0.0:
+                row = row | (1 << cx)
+        live[cy] = row
     my_part = nodes.part[me]
     # Cells covered in full: once every cell of the disk is, nothing further changes the result (0).
     full = int(0)
@@ -547,6 +561,13 @@ def microbuffer_pass_kernel(
                 x1 = wp.clamp(int(wp.floor((hi[0] + 1.0) / h + 0.01)), 0, settings.grid - 1)
                 y0 = wp.clamp(int(wp.floor((lo[1] + 1.0) / h - 0.01)), 0, settings.grid - 1)
                 y1 = wp.clamp(int(wp.floor((hi[1] + 1.0) / h + 0.01)), 0, settings.grid - 1)
+                span = ((1 << (x1 - x0 + 1)) - 1) << x0
+                any_live = int(0)
+                for cy in range(y0, y1 + 1):
+                    any_live = any_live | (live[cy] & span)
+                if any_live == 0:
+                    # Every cell it could hit is shut already.
+                    continue
                 # A cell's ray hits the triangle when its direction lies in the cone of the three corners: on the
                 # inner side of each edge's plane through the origin. The planes' normals, turned into the disk's
                 # frame once, make each cell's test three dot products.
@@ -572,49 +593,74 @@ def microbuffer_pass_kernel(
                         ubc = wp.normalize(lbc)
                         uca = wp.normalize(lca)
                     for cy in range(y0, y1 + 1):
-                        for cx in range(x0, x1 + 1):
+                        bits = live[cy] & span
+                        while bits != 0:
+                            lowest = bits & (-bits)
+                            bits = bits ^ lowest
+                            cx = wp.bit_count(lowest - 1)
                             cell = cy * settings.grid + cx
-                            if cells.weight[cell] > 0.0 and cover[cell] < 1.0 and union[cell] < 1.0:
-                                first_sample = cells.sample_start[cell]
-                                count = cells.sample_start[cell + 1] - first_sample
-                                mask = blocked[cell]
-                                skip_mask = mask & ~front_blocked[cell]
+                            first_sample = cells.sample_start[cell]
+                            count = cells.sample_start[cell + 1] - first_sample
+                            mask = blocked[cell]
+                            skip_mask = mask & ~front_blocked[cell]
+                            if front:
+                                skip_mask = mask
+                            hits = int(0)
+                            test = bool(True)
+                            # The one edge plane that crosses the cell's cone, where only one does (the other two
+                            # hold the cone on their inner side): its rays need only that plane's test.
+                            single = bool(False)
+                            crossing = lab
+                            if count > 1 and plane_scale > 0.0:
+                                cone = cells.cone[cell]
+                                axis = wp.vec3(cone[0], cone[1], cone[2])
+                                dab = wp.dot(axis, uab)
+                                dbc = wp.dot(axis, ubc)
+                                dca = wp.dot(axis, uca)
+                                least = wp.min(dab, wp.min(dbc, dca))
+                                if least < -cone[3]:
+                                    test = False
+                                elif least > cone[3]:
+                                    hits = ((1 << count) - 1) & ~skip_mask
+                                    test = False
+                                else:
+                                    inside_ab = dab > cone[3]
+                                    inside_bc = dbc > cone[3]
+                                    inside_ca = dca > cone[3]
+                                    if inside_bc and inside_ca:
+                                        single = True
+                                    elif inside_ab and inside_ca:
+                                        single = True
+                                        crossing = lbc
+                                    elif inside_ab and inside_bc:
+                                        single = True
+                                        crossing = lca
+                            if test and single:
+                                for k in range(count):
+                                    bit = 1 << k
+                                    if (skip_mask & bit) == 0:
+                                        if wp.dot(cells.sample[first_sample + k], crossing) >= 0.0:
+                                            hits = hits | bit
+                            elif test:
+                                for k in range(count):
+                                    bit = 1 << k
+                                    if (skip_mask & bit) == 0:
+                                        cp = cells.sample[first_sample + k]
+                                        if wp.dot(cp, lab) >= 0.0 and wp.dot(cp, lbc) >= 0.0 and wp.dot(cp, lca) >= 0.0:
+                                            hits = hits | bit
+                            if hits != 0:
                                 if front:
-                                    skip_mask = mask
-                                hits = int(0)
-                                test = bool(True)
-                                if count > 1 and plane_scale > 0.0:
-                                    cone = cells.cone[cell]
-                                    axis = wp.vec3(cone[0], cone[1], cone[2])
-                                    least = wp.min(wp.dot(axis, uab), wp.min(wp.dot(axis, ubc), wp.dot(axis, uca)))
-                                    if least < -cone[3]:
-                                        test = False
-                                    elif least > cone[3]:
-                                        hits = ((1 << count) - 1) & ~skip_mask
-                                        test = False
-                                if test:
-                                    for k in range(count):
-                                        bit = 1 << k
-                                        if (skip_mask & bit) == 0:
-                                            cp = cells.sample[first_sample + k]
-                                            if (
-                                                wp.dot(cp, lab) >= 0.0
-                                                and wp.dot(cp, lbc) >= 0.0
-                                                and wp.dot(cp, lca) >= 0.0
-                                            ):
-                                                hits = hits | bit
-                                if hits != 0:
-                                    if front:
-                                        front_blocked[cell] = front_blocked[cell] | hits
-                                    else:
-                                        front_blocked[cell] = front_blocked[cell] & ~hits
-                                    mask = mask | hits
-                                    blocked[cell] = mask
-                                    if mask == (1 << count) - 1:
-                                        # Every ray blocked, front faces or not: the cell is shut either way.
-                                        cover[cell] = 1.0
-                                        union[cell] = 1.0
-                                        full += 1
+                                    front_blocked[cell] = front_blocked[cell] | hits
+                                else:
+                                    front_blocked[cell] = front_blocked[cell] & ~hits
+                                mask = mask | hits
+                                blocked[cell] = mask
+                                if mask == (1 << count) - 1:
+                                    # Every ray blocked, front faces or not: the cell is shut either way.
+                                    cover[cell] = 1.0
+                                    union[cell] = 1.0
+                                    live[cy] = live[cy] & ~lowest
+                                    full += 1
         elif node != me and r2 > 0.0:
             if leaf:
                 # A disk sits at the centroid of the area it stands for (a boundary vertex's lies inside the sheet).
@@ -624,7 +670,21 @@ def microbuffer_pass_kernel(
             v = d * inverse_r
             cos_r = wp.dot(n, v)
             sin_max = wp.min(rad * inverse_r, 1.0)
-            if cos_r > -sin_max:
+            # A footprint that is surely a splat (its projected area is at most the node's area) whose four cells
+            # are all shut or outside the disk adds nothing: skip it before its projected area (on the assembly
+            # scene a sixth of the footprints).
+            shut_splat = bool(False)
+            if nodes.area[node] * wp.max(cos_r, 0.0) * (inverse_r * inverse_r) < 0.999 * splat_area:
+                splat_x = int(wp.floor((wp.dot(v, tx) + 1.0) / h - 0.5))
+                splat_y = int(wp.floor((wp.dot(v, ty) + 1.0) / h - 0.5))
+                splat_columns = (1 << wp.clamp(splat_x, 0, settings.grid - 1)) | (
+                    1 << wp.clamp(splat_x + 1, 0, settings.grid - 1)
+                )
+                splat_rows = (
+                    live[wp.clamp(splat_y, 0, settings.grid - 1)] | live[wp.clamp(splat_y + 1, 0, settings.grid - 1)]
+                )
+                shut_splat = (splat_rows & splat_columns) == 0
+            if cos_r > -sin_max and not shut_splat:
                 footprints += 1
                 layer_key = nodes.part[node] + 1
                 if layer_key <= 0:
@@ -660,9 +720,13 @@ def microbuffer_pass_kernel(
                     fy = gy - float(iy)
                     x0 = wp.clamp(ix, 0, settings.grid - 1)
                     x1 = wp.clamp(ix + 1, 0, settings.grid - 1)
-                    y0 = wp.clamp(iy, 0, settings.grid - 1) * settings.grid
-                    y1 = wp.clamp(iy + 1, 0, settings.grid - 1) * settings.grid
+                    row0 = wp.clamp(iy, 0, settings.grid - 1)
+                    row1 = wp.clamp(iy + 1, 0, settings.grid - 1)
+                    y0 = row0 * settings.grid
+                    y1 = row1 * settings.grid
                     corners = wp.vec4i(y0 + x0, y0 + x1, y1 + x0, y1 + x1)
+                    corner_rows = wp.vec2i(row0, row1)
+                    corner_columns = wp.vec2i(x0, x1)
                     shares = wp.vec4((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
                     # Each cell's share of the disk, inverted once per buffer (0 outside the disk).
                     inverse = wp.vec4(
@@ -678,7 +742,10 @@ def microbuffer_pass_kernel(
                     if share_sum > 0.0:
                         scale = footprint / share_sum
                         for corner in range(4):
-                            if inverse[corner] > 0.0:
+                            corner_row = corner_rows[corner // 2]
+                            corner_bit = 1 << corner_columns[corner % 2]
+                            # (A shut cell stays shut: what it would add there changes nothing.)
+                            if inverse[corner] > 0.0 and (live[corner_row] & corner_bit) != 0:
                                 # Over the cell's own share of the disk: rim cells are only partly inside.
                                 cell = corners[corner]
                                 if layer[cell] != layer_key:
@@ -694,6 +761,7 @@ def microbuffer_pass_kernel(
                                 far_y[cell] = far_y[cell] + deposit * cy_f
                                 far_squares[cell] = far_squares[cell] + deposit * (cx_f * cx_f + cy_f * cy_f)
                                 if before < 1.0 and after >= 1.0 and union[cell] < 1.0:
+                                    live[corner_row] = live[corner_row] & ~corner_bit
                                     full += 1
                 else:
                     # A small cap of directions maps to an ellipse in the disk: its radial axis shrinks by
@@ -762,16 +830,16 @@ def microbuffer_pass_kernel(
                     x1 = wp.clamp(int((cx_f + extent_x + 1.0) / h), 0, settings.grid - 1)
                     y0 = wp.clamp(int((cy_f - extent_y + 1.0) / h), 0, settings.grid - 1)
                     y1 = wp.clamp(int((cy_f + extent_y + 1.0) / h), 0, settings.grid - 1)
+                    span = ((1 << (x1 - x0 + 1)) - 1) << x0
                     for cy in range(y0, y1 + 1):
-                        for cx in range(x0, x1 + 1):
+                        # Cells outside the disk count for nothing, and a shut cell stays shut: only the live ones
+                        # are drawn (the same result without the edge's sqrts).
+                        bits = live[cy] & span
+                        while bits != 0:
+                            lowest = bits & (-bits)
+                            bits = bits ^ lowest
+                            cx = wp.bit_count(lowest - 1)
                             cell = cy * settings.grid + cx
-                            # Cells outside the disk count for nothing, and a cell shut by the parts before this
-                            # one's, or by this part already, stays shut: the same result without the edge's sqrts
-                            # (3.5-7% of a frame).
-                            if cells.weight[cell] == 0.0 or union[cell] >= 1.0:
-                                continue
-                            if layer[cell] == layer_key and cover[cell] >= 1.0:
-                                continue
                             cp = cells.point[cell]
                             dx = cp[0] - cx_f
                             dy = cp[1] - cy_f
@@ -811,6 +879,7 @@ def microbuffer_pass_kernel(
                                 far_y[cell] = far_y[cell] + coverage * py
                                 far_squares[cell] = far_squares[cell] + coverage * (px * px + py * py)
                             if before < 1.0 and cover[cell] >= 1.0 and union[cell] < 1.0:
+                                live[cy] = live[cy] & ~lowest
                                 full += 1
         node = skip
     visible = float(0.0)
@@ -827,14 +896,9 @@ def microbuffer_pass_kernel(
             # Far footprints cover the rays that no exact triangle blocks as they cover the cell; the rays that only
             # front faces block count as nested in the footprints (the larger share of the two).
             count = cells.sample_start[cell + 1] - cells.sample_start[cell]
-            hit = int(0)
-            front_hit = int(0)
             fmask = front_blocked[cell]
-            for k in range(count):
-                if (mask & (1 << k)) != 0:
-                    hit += 1
-                    if (fmask & (1 << k)) != 0:
-                        front_hit += 1
+            hit = wp.bit_count(mask)
+            front_hit = wp.bit_count(mask & fmask)
             exact_hit = hit - front_hit
             rest = float(count - exact_hit)
             far_share = wp.min(cover[cell], 1.0)

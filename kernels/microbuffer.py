@@ -125,6 +125,8 @@ class CellArrays:
         weight: Share of the cosine-weighted hemisphere per cell (sums to 1; 0 outside the disk), float32.
         inverse_weight: ``1 / (pi * weight)`` per cell, 0 outside the disk, float32: a footprint's area in the disk
             times it is the share of the cell it covers.
+        row_inside: Per row of the grid, bit ``x`` set where cell ``x`` of the row lies inside the disk
+            (:func:`warp_ao.microbuffer_cells.disk_row_masks`), int32, shape [resolution].
         point: Representative unit direction per cell in the tangent frame (x, y in the disk, z up), vec3.
         sample_start: First near-field ray of each cell plus the end, int32, shape [cell_count + 1].
         sample: Near-field ray directions in the tangent frame, vec3, shape [ray_count] (at most
@@ -141,6 +143,7 @@ class CellArrays:
 
     weight: wp.array(dtype=wp.float32)
     inverse_weight: wp.array(dtype=wp.float32)
+    row_inside: wp.array(dtype=wp.int32)
     point: wp.array(dtype=wp.vec3)
     sample_start: wp.array(dtype=wp.int32)
     sample: wp.array(dtype=wp.vec3)
@@ -319,6 +322,249 @@ def fold_layer(union: float, layer: float):
     return (1.0 - NEST_SHARE) * (1.0 - (1.0 - union) * (1.0 - c)) + NEST_SHARE * wp.max(union, c)
 
 
+@wp.func
+def ellipse_coverage(
+    cp: wp.vec3,
+    cx: float,
+    cy: float,
+    shaped: bool,
+    m1x: float,
+    m1y: float,
+    m2x: float,
+    m2y: float,
+    inverse_det: float,
+    ux: float,
+    uy: float,
+    a_r: float,
+    a_t: float,
+    edge_width: float,
+):
+    """Share of a cell (its direction ``cp``, disk coordinates in x and y) that a far footprint's ellipse centred at
+    ``(cx, cy)`` covers, with a soft edge ``edge_width`` wide.
+
+    A shaped ellipse has the axes ``(m1x, m1y)`` and ``(m2x, m2y)`` (``inverse_det`` the inverse of their
+    determinant); a round one the radial semi-axis ``a_r`` along ``(ux, uy)`` and ``a_t`` across it.
+    """
+    dx = cp[0] - cx
+    dy = cp[1] - cy
+    u1 = float(0.0)
+    u2 = float(0.0)
+    if shaped:
+        # In the ellipse's own units a point (dx, dy) from the centre lies at inverse(M) (dx, dy).
+        u1 = (m2y * dx - m2x * dy) * inverse_det
+        u2 = (m1x * dy - m1y * dx) * inverse_det
+    else:
+        u1 = (dx * ux + dy * uy) / a_r
+        u2 = (dy * ux - dx * uy) / a_t
+    sq = wp.sqrt(u1 * u1 + u2 * u2)
+    offset = wp.sqrt(dx * dx + dy * dy)
+    edge = 1.0e9
+    if sq > 1.0e-6:
+        edge = (1.0 - sq) * offset / sq
+    return wp.clamp(edge / edge_width + 0.5, 0.0, 1.0)
+
+
+@wp.func
+def covered_point(cp: wp.vec3, cx: float, cy: float, coverage: float, h: float):
+    """Where in a cell (direction ``cp``) the part an ellipse centred at ``(cx, cy)`` covers lies, in disk
+    coordinates: towards the centre, by up to half a cell (width ``h``) when only its soft edge reaches in."""
+    lx = cx - cp[0]
+    ly = cy - cp[1]
+    ll = wp.sqrt(lx * lx + ly * ly)
+    shift = float(0.0)
+    if ll > 1.0e-9:
+        shift = wp.min(ll, 0.5 * h) * (1.0 - wp.min(coverage, 1.0)) / ll
+    return wp.vec2(cp[0] + lx * shift, cp[1] + ly * shift)
+
+
+@wp.func
+def clipped_triangle_bounds(
+    qa: wp.vec3, qb: wp.vec3, qc: wp.vec3, ha: float, hb: float, hc: float, n: wp.vec3, tx: wp.vec3, ty: wp.vec3
+):
+    """Bounds (xmin, xmax, ymin, ymax) in disk coordinates of the directions of a triangle clipped to the upper
+    half-space: its edges are great-circle arcs between the clipped corners' directions.
+
+    ``qa, qb, qc`` are the corners from the ray origin and ``ha, hb, hc`` their heights along the normal ``n``;
+    ``tx, ty`` the disk's axes.
+    """
+    bounds = wp.vec4(1.0e9, -1.0e9, 1.0e9, -1.0e9)
+    first = wp.vec3(0.0)
+    previous = wp.vec3(0.0)
+    count = int(0)
+    for m in range(3):
+        q0 = qa
+        q1 = qb
+        h0 = ha
+        h1 = hb
+        if m == 1:
+            q0 = qb
+            q1 = qc
+            h0 = hb
+            h1 = hc
+        elif m == 2:
+            q0 = qc
+            q1 = qa
+            h0 = hc
+            h1 = ha
+        for j in range(2):
+            ok = h0 > 0.0
+            q = q0
+            if j == 1:
+                ok = (h0 > 0.0) != (h1 > 0.0)
+                if ok:
+                    q = q0 + (q1 - q0) * (h0 / (h0 - h1))
+                    q = q - wp.dot(q, n) * n
+            if ok:
+                length = wp.length(q)
+                if length > 0.0:
+                    u = q / length
+                    if count == 0:
+                        first = u
+                    else:
+                        bounds = arc_bounds(previous, u, tx, ty, bounds)
+                    previous = u
+                    count += 1
+    if count > 1:
+        bounds = arc_bounds(previous, first, tx, ty, bounds)
+    return bounds
+
+
+@wp.func
+def cell_ray_hits(
+    sample: wp.array(dtype=wp.vec3),
+    cone_table: wp.array(dtype=wp.vec4),
+    cell: int,
+    first_sample: int,
+    count: int,
+    skip_mask: int,
+    lab: wp.vec3,
+    lbc: wp.vec3,
+    lca: wp.vec3,
+    uab: wp.vec3,
+    ubc: wp.vec3,
+    uca: wp.vec3,
+    unit_planes: bool,
+):
+    """The bits of a cell's near-field rays (``count`` of them from ``first_sample`` of :attr:`CellArrays.sample`)
+    that a triangle's three edge planes (``lab, lbc, lca`` in the disk's frame, inner side positive; ``uab, ubc,
+    uca`` the same made unit, where ``unit_planes``) all hold on their inner side, leaving out those of
+    ``skip_mask``. The cell's cone decides all or none of its rays where it can."""
+    hits = int(0)
+    test = bool(True)
+    # The one edge plane that crosses the cell's cone, where only one does (the other two
+    # hold the cone on their inner side): its rays need only that plane's test.
+    single = bool(False)
+    crossing = lab
+    if count > 1 and unit_planes:
+        cone = cone_table[cell]
+        axis = wp.vec3(cone[0], cone[1], cone[2])
+        dab = wp.dot(axis, uab)
+        dbc = wp.dot(axis, ubc)
+        dca = wp.dot(axis, uca)
+        least = wp.min(dab, wp.min(dbc, dca))
+        if least < -cone[3]:
+            test = False
+        elif least > cone[3]:
+            hits = ((1 << count) - 1) & ~skip_mask
+            test = False
+        else:
+            inside_ab = dab > cone[3]
+            inside_bc = dbc > cone[3]
+            inside_ca = dca > cone[3]
+            if inside_bc and inside_ca:
+                single = True
+            elif inside_ab and inside_ca:
+                single = True
+                crossing = lbc
+            elif inside_ab and inside_bc:
+                single = True
+                crossing = lca
+    if test and single:
+        for k in range(count):
+            bit = 1 << k
+            if (skip_mask & bit) == 0:
+                if wp.dot(sample[first_sample + k], crossing) >= 0.0:
+                    hits = hits | bit
+    elif test:
+        for k in range(count):
+            bit = 1 << k
+            if (skip_mask & bit) == 0:
+                cp = sample[first_sample + k]
+                if wp.dot(cp, lab) >= 0.0 and wp.dot(cp, lbc) >= 0.0 and wp.dot(cp, lca) >= 0.0:
+                    hits = hits | bit
+    return hits
+
+
+@wp.func
+def part_blocked_open_share(
+    weight: float,
+    sample: wp.array(dtype=wp.vec3),
+    first_sample: int,
+    count: int,
+    cover: float,
+    mask: int,
+    fmask: int,
+    far_weight: float,
+    far_x: float,
+    far_y: float,
+    far_squares: float,
+    h: float,
+):
+    """Open share of the hemisphere in a cell whose near-field rays exact triangles block in part.
+
+    Args:
+        weight: The cell's share of the cosine-weighted hemisphere.
+        sample, first_sample, count: The cell's rays in :attr:`CellArrays.sample`.
+        cover: The cell's cover by far footprints, every part folded in (below 1).
+        mask: The rays some exact triangle blocks (a bit each); ``fmask`` those only front faces block.
+        far_weight, far_x, far_y, far_squares: What the far footprints added to the cell's cover, and its first
+            and second moments over their positions in the disk.
+        h: Cell width in disk units.
+    """
+    open_share = float(0.0)
+    # Far footprints cover the rays that no exact triangle blocks as they cover the cell; the rays that only
+    # front faces block count as nested in the footprints (the larger share of the two).
+    hit = wp.bit_count(mask)
+    front_hit = wp.bit_count(mask & fmask)
+    exact_hit = hit - front_hit
+    rest = float(count - exact_hit)
+    far_share = wp.min(cover, 1.0)
+    if rest > 0.0 and exact_hit > 0 and far_weight > 0.0:
+        # Far footprints lie behind the exact triangles (farther off), so the share of them that falls on
+        # rays those block shadows nothing more. That share is read from where in the cell they lie: rays
+        # near their centroid, within their spread (FAR_SPREAD at least), weigh more. Spread evenly it is
+        # the blocked rays' share, and their cover of the other rays is the cell's: independent occluders,
+        # the rule before, which over-darkened parts whose neighbours stand in front of more distant ones
+        # (a field of 400 cubes: 0.0200 -> 0.0161 mean error).
+        mx = far_x / far_weight
+        my = far_y / far_weight
+        variance = wp.max(far_squares / far_weight - mx * mx - my * my, 0.0)
+        sigma2 = 0.5 * variance + (FAR_SPREAD * h) * (FAR_SPREAD * h)
+        # Weights relative to the nearest ray's, so that none underflows to leave the cell's rule.
+        nearest = float(1.0e9)
+        for k in range(count):
+            sp = sample[first_sample + k]
+            nearest = wp.min(nearest, (sp[0] - mx) * (sp[0] - mx) + (sp[1] - my) * (sp[1] - my))
+        on_exact = float(0.0)
+        on_all = float(0.0)
+        for k in range(count):
+            sp = sample[first_sample + k]
+            gx = sp[0] - mx
+            gy = sp[1] - my
+            g = wp.exp(-(gx * gx + gy * gy - nearest) / (2.0 * sigma2))
+            on_all += g
+            if (mask & (1 << k)) != 0 and (fmask & (1 << k)) == 0:
+                on_exact += g
+        if on_all > 0.0:
+            far_share = wp.min(far_share * (1.0 - on_exact / on_all) * float(count) / rest, 1.0)
+    if rest > 0.0:
+        share = wp.max(far_share, float(front_hit) / rest)
+        open_share = weight * (rest / float(count)) * (1.0 - share)
+    else:
+        open_share = 0.0
+    return open_share
+
+
 @wp.kernel
 def microbuffer_pass_kernel(
     receiver_node: wp.array(dtype=wp.int32),
@@ -410,11 +656,7 @@ def microbuffer_pass_kernel(
     # triangles' bounds hold were shut already.
     live = _row_mask_t()
     for cy in range(settings.grid):
-        row = int(0)
-        for cx in range(settings.grid):
-            if cells.weight[cy * settings.grid + cx] > 0.0:
-                row = row | (1 << cx)
-        live[cy] = row
+        live[cy] = cells.row_inside[cy]
     my_part = nodes.part[me]
     # Cells covered in full: once every cell of the disk is, nothing further changes the result (0).
     full = int(0)
@@ -512,47 +754,7 @@ def microbuffer_pass_kernel(
                 if ha <= 0.0 and hb <= 0.0 and hc <= 0.0:
                     continue
                 near_triangles += 1
-                # Bounds in disk coordinates of the triangle clipped to the upper half-space: its edges are
-                # great-circle arcs between the clipped corners' directions.
-                bounds = wp.vec4(1.0e9, -1.0e9, 1.0e9, -1.0e9)
-                first = wp.vec3(0.0)
-                previous = wp.vec3(0.0)
-                count = int(0)
-                for m in range(3):
-                    q0 = qa
-                    q1 = qb
-                    h0 = ha
-                    h1 = hb
-                    if m == 1:
-                        q0 = qb
-                        q1 = qc
-                        h0 = hb
-                        h1 = hc
-                    elif m == 2:
-                        q0 = qc
-                        q1 = qa
-                        h0 = hc
-                        h1 = ha
-                    for j in range(2):
-                        ok = h0 > 0.0
-                        q = q0
-                        if j == 1:
-                            ok = (h0 > 0.0) != (h1 > 0.0)
-                            if ok:
-                                q = q0 + (q1 - q0) * (h0 / (h0 - h1))
-                                q = q - wp.dot(q, n) * n
-                        if ok:
-                            length = wp.length(q)
-                            if length > 0.0:
-                                u = q / length
-                                if count == 0:
-                                    first = u
-                                else:
-                                    bounds = arc_bounds(previous, u, tx, ty, bounds)
-                                previous = u
-                                count += 1
-                if count > 1:
-                    bounds = arc_bounds(previous, first, tx, ty, bounds)
+                bounds = clipped_triangle_bounds(qa, qb, qc, ha, hb, hc, n, tx, ty)
                 lo = wp.vec2(bounds[0], bounds[2])
                 hi = wp.vec2(bounds[1], bounds[3])
                 # Every ray of a cell lies inside its square, so only the cells the bounds overlap can be hit (a
@@ -605,49 +807,21 @@ def microbuffer_pass_kernel(
                             skip_mask = mask & ~front_blocked[cell]
                             if front:
                                 skip_mask = mask
-                            hits = int(0)
-                            test = bool(True)
-                            # The one edge plane that crosses the cell's cone, where only one does (the other two
-                            # hold the cone on their inner side): its rays need only that plane's test.
-                            single = bool(False)
-                            crossing = lab
-                            if count > 1 and plane_scale > 0.0:
-                                cone = cells.cone[cell]
-                                axis = wp.vec3(cone[0], cone[1], cone[2])
-                                dab = wp.dot(axis, uab)
-                                dbc = wp.dot(axis, ubc)
-                                dca = wp.dot(axis, uca)
-                                least = wp.min(dab, wp.min(dbc, dca))
-                                if least < -cone[3]:
-                                    test = False
-                                elif least > cone[3]:
-                                    hits = ((1 << count) - 1) & ~skip_mask
-                                    test = False
-                                else:
-                                    inside_ab = dab > cone[3]
-                                    inside_bc = dbc > cone[3]
-                                    inside_ca = dca > cone[3]
-                                    if inside_bc and inside_ca:
-                                        single = True
-                                    elif inside_ab and inside_ca:
-                                        single = True
-                                        crossing = lbc
-                                    elif inside_ab and inside_bc:
-                                        single = True
-                                        crossing = lca
-                            if test and single:
-                                for k in range(count):
-                                    bit = 1 << k
-                                    if (skip_mask & bit) == 0:
-                                        if wp.dot(cells.sample[first_sample + k], crossing) >= 0.0:
-                                            hits = hits | bit
-                            elif test:
-                                for k in range(count):
-                                    bit = 1 << k
-                                    if (skip_mask & bit) == 0:
-                                        cp = cells.sample[first_sample + k]
-                                        if wp.dot(cp, lab) >= 0.0 and wp.dot(cp, lbc) >= 0.0 and wp.dot(cp, lca) >= 0.0:
-                                            hits = hits | bit
+                            hits = cell_ray_hits(
+                                cells.sample,
+                                cells.cone,
+                                cell,
+                                first_sample,
+                                count,
+                                skip_mask,
+                                lab,
+                                lbc,
+                                lca,
+                                uab,
+                                ubc,
+                                uca,
+                                plane_scale > 0.0,
+                            )
                             if hits != 0:
                                 if front:
                                     front_blocked[cell] = front_blocked[cell] | hits
@@ -670,21 +844,7 @@ def microbuffer_pass_kernel(
             v = d * inverse_r
             cos_r = wp.dot(n, v)
             sin_max = wp.min(rad * inverse_r, 1.0)
-            # A footprint that is surely a splat (its projected area is at most the node's area) whose four cells
-            # are all shut or outside the disk adds nothing: skip it before its projected area (on the assembly
-            # scene a sixth of the footprints).
-            shut_splat = bool(False)
-            if nodes.area[node] * wp.max(cos_r, 0.0) * (inverse_r * inverse_r) < 0.999 * splat_area:
-                splat_x = int(wp.floor((wp.dot(v, tx) + 1.0) / h - 0.5))
-                splat_y = int(wp.floor((wp.dot(v, ty) + 1.0) / h - 0.5))
-                splat_columns = (1 << wp.clamp(splat_x, 0, settings.grid - 1)) | (
-                    1 << wp.clamp(splat_x + 1, 0, settings.grid - 1)
-                )
-                splat_rows = (
-                    live[wp.clamp(splat_y, 0, settings.grid - 1)] | live[wp.clamp(splat_y + 1, 0, settings.grid - 1)]
-                )
-                shut_splat = (splat_rows & splat_columns) == 0
-            if cos_r > -sin_max and not shut_splat:
+            if cos_r > -sin_max:
                 footprints += 1
                 layer_key = nodes.part[node] + 1
                 if layer_key <= 0:
@@ -841,22 +1001,9 @@ def microbuffer_pass_kernel(
                             cx = wp.bit_count(lowest - 1)
                             cell = cy * settings.grid + cx
                             cp = cells.point[cell]
-                            dx = cp[0] - cx_f
-                            dy = cp[1] - cy_f
-                            u1 = float(0.0)
-                            u2 = float(0.0)
-                            if shaped:
-                                u1 = (m2y * dx - m2x * dy) * inverse_det
-                                u2 = (m1x * dy - m1y * dx) * inverse_det
-                            else:
-                                u1 = (dx * ux + dy * uy) / a_r
-                                u2 = (dy * ux - dx * uy) / a_t
-                            sq = wp.sqrt(u1 * u1 + u2 * u2)
-                            offset = wp.sqrt(dx * dx + dy * dy)
-                            edge = 1.0e9
-                            if sq > 1.0e-6:
-                                edge = (1.0 - sq) * offset / sq
-                            coverage = wp.clamp(edge / edge_width + 0.5, 0.0, 1.0)
+                            coverage = ellipse_coverage(
+                                cp, cx_f, cy_f, shaped, m1x, m1y, m2x, m2y, inverse_det, ux, uy, a_r, a_t, edge_width
+                            )
                             if coverage > 0.0 and layer[cell] != layer_key:
                                 union[cell] = fold_layer(union[cell], cover[cell])
                                 cover[cell] = 0.0
@@ -864,16 +1011,9 @@ def microbuffer_pass_kernel(
                             before = cover[cell]
                             cover[cell] = before + coverage
                             if coverage > 0.0:
-                                # The covered part of a cell lies towards the ellipse's centre, by up to half a cell
-                                # when only its soft edge reaches in.
-                                lx = cx_f - cp[0]
-                                ly = cy_f - cp[1]
-                                ll = wp.sqrt(lx * lx + ly * ly)
-                                shift = float(0.0)
-                                if ll > 1.0e-9:
-                                    shift = wp.min(ll, 0.5 * h) * (1.0 - wp.min(coverage, 1.0)) / ll
-                                px = cp[0] + lx * shift
-                                py = cp[1] + ly * shift
+                                covered = covered_point(cp, cx_f, cy_f, coverage, h)
+                                px = covered[0]
+                                py = covered[1]
                                 far_weight[cell] = far_weight[cell] + coverage
                                 far_x[cell] = far_x[cell] + coverage * px
                                 far_y[cell] = far_y[cell] + coverage * py
@@ -893,49 +1033,20 @@ def microbuffer_pass_kernel(
         open_share = cells.weight[cell] * (1.0 - cover[cell])
         mask = blocked[cell]
         if mask != 0 and cover[cell] < 1.0:
-            # Far footprints cover the rays that no exact triangle blocks as they cover the cell; the rays that only
-            # front faces block count as nested in the footprints (the larger share of the two).
-            count = cells.sample_start[cell + 1] - cells.sample_start[cell]
-            fmask = front_blocked[cell]
-            hit = wp.bit_count(mask)
-            front_hit = wp.bit_count(mask & fmask)
-            exact_hit = hit - front_hit
-            rest = float(count - exact_hit)
-            far_share = wp.min(cover[cell], 1.0)
-            if rest > 0.0 and exact_hit > 0 and far_weight[cell] > 0.0:
-                # Far footprints lie behind the exact triangles (farther off), so the share of them that falls on
-                # rays those block shadows nothing more. That share is read from where in the cell they lie: rays
-                # near their centroid, within their spread (FAR_SPREAD at least), weigh more. Spread evenly it is
-                # the blocked rays' share, and their cover of the other rays is the cell's: independent occluders,
-                # the rule before, which over-darkened parts whose neighbours stand in front of more distant ones
-                # (a field of 400 cubes: 0.0200 -> 0.0161 mean error).
-                mx = far_x[cell] / far_weight[cell]
-                my = far_y[cell] / far_weight[cell]
-                variance = wp.max(far_squares[cell] / far_weight[cell] - mx * mx - my * my, 0.0)
-                sigma2 = 0.5 * variance + (FAR_SPREAD * h) * (FAR_SPREAD * h)
-                first_sample = cells.sample_start[cell]
-                # Weights relative to the nearest ray's, so that none underflows to leave the cell's rule.
-                nearest = float(1.0e9)
-                for k in range(count):
-                    sp = cells.sample[first_sample + k]
-                    nearest = wp.min(nearest, (sp[0] - mx) * (sp[0] - mx) + (sp[1] - my) * (sp[1] - my))
-                on_exact = float(0.0)
-                on_all = float(0.0)
-                for k in range(count):
-                    sp = cells.sample[first_sample + k]
-                    gx = sp[0] - mx
-                    gy = sp[1] - my
-                    g = wp.exp(-(gx * gx + gy * gy - nearest) / (2.0 * sigma2))
-                    on_all += g
-                    if (mask & (1 << k)) != 0 and (fmask & (1 << k)) == 0:
-                        on_exact += g
-                if on_all > 0.0:
-                    far_share = wp.min(far_share * (1.0 - on_exact / on_all) * float(count) / rest, 1.0)
-            if rest > 0.0:
-                share = wp.max(far_share, float(front_hit) / rest)
-                open_share = cells.weight[cell] * (rest / float(count)) * (1.0 - share)
-            else:
-                open_share = 0.0
+            open_share = part_blocked_open_share(
+                cells.weight[cell],
+                cells.sample,
+                cells.sample_start[cell],
+                cells.sample_start[cell + 1] - cells.sample_start[cell],
+                cover[cell],
+                mask,
+                front_blocked[cell],
+                far_weight[cell],
+                far_x[cell],
+                far_y[cell],
+                far_squares[cell],
+                h,
+            )
         visible += open_share
         weight_sum += cells.weight[cell]
         # Summed in the disk's frame, turned into world space once.

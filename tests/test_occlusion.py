@@ -1195,6 +1195,17 @@ def test_cell_cones_classify_planes_as_their_rays_do(elevation_step):
     assert decided > 0.8 * 2000 * np.count_nonzero(np.diff(start) > 0), "most planes miss most cones"
 
 
+@pytest.mark.parametrize("resolution", [1, 7, 16, 24])
+def test_disk_row_masks_mark_the_cells_inside_the_disk(resolution):
+    """Each row's bits are the cells with a share of the hemisphere: the live cells a receiver's buffer starts
+    from."""
+    weight, _ = microbuffer_cells.cell_table(resolution)
+    masks = microbuffer_cells.disk_row_masks(weight, resolution)
+    assert masks.dtype == np.int32 and masks.shape == (resolution,)
+    bits = (masks[:, None].astype(np.int64) >> np.arange(resolution)) & 1
+    np.testing.assert_array_equal(bits.ravel() == 1, weight > 0.0)
+
+
 def ring_wall(elevation, *, segments=64):
     """A receiver at the centre of a small ground patch inside an open ring wall of radius 1 whose top is seen at
     ``elevation`` (radians) above the horizon. Returns points, triangles, mesh starts and the receiver index."""

@@ -193,6 +193,24 @@ def cell_table(resolution: int, *, supersample: int = CELL_SUPERSAMPLE) -> tuple
     return weight.astype(np.float32), point.astype(np.float32)
 
 
+def disk_row_masks(cell_weight: np.ndarray, resolution: int) -> np.ndarray:
+    """One int32 per row of the grid with bit ``x`` set where cell ``(x, row)`` lies inside the disk.
+
+    The microbuffer starts each receiver's live cells from these (:class:`warp_ao.kernels.microbuffer.CellArrays`).
+
+    Args:
+        cell_weight: Each cell's share of the hemisphere (:func:`cell_table`), shape [resolution^2].
+        resolution: Cells per side, at most 31.
+
+    Returns:
+        int32, shape [resolution].
+    """
+    if resolution > 31:
+        raise ValueError(f"a row of {resolution} cells does not fit one int32 of bits")
+    inside = np.asarray(cell_weight).reshape(resolution, resolution) > 0.0
+    return (inside * (1 << np.arange(resolution, dtype=np.int64))).sum(axis=1).astype(np.int32)
+
+
 def cell_sh_table(resolution: int, coefficients: int, *, supersample: int = CELL_SUPERSAMPLE) -> np.ndarray:
     """Each cell's mean of the SH basis (:func:`warp_ao.kernels.sh.basis_values`) over its part of the unit disk
     lifted to the hemisphere, in the tangent frame (x, y in the disk, z up): uniform in the disk is cosine-weighted

@@ -44,7 +44,7 @@ from warp_ao.kernels.tuning import (
     NEAR_REACH,
     SELF_BURIAL_GATE,
 )
-from warp_ao.microbuffer_cells import cell_cones, cell_samples, cell_sh_table, cell_table
+from warp_ao.microbuffer_cells import cell_cones, cell_samples, cell_sh_table, cell_table, disk_row_masks
 from warp_ao.parallel import BalancedRanges, checked_device, default_workers, run_sharded
 from warp_ao.scene import InputError
 from warp_ao.topology import surface_parts
@@ -328,6 +328,7 @@ class DiskOcclusion:
             self.node_quartic = wp.zeros((node_count, elements_kernels.QUARTIC_ENTRIES), dtype=wp.float32)
             cell_weight, cell_point = cell_table(self.settings.resolution)
             self._cell_weight = wp.array(cell_weight, dtype=wp.float32)
+            self._cell_row_inside = wp.array(disk_row_masks(cell_weight, self.settings.resolution), dtype=wp.int32)
             inverse = np.zeros_like(cell_weight, dtype=np.float32)
             inside = cell_weight > 0.0
             inverse[inside] = 1.0 / (np.pi * cell_weight[inside].astype(np.float32))
@@ -484,6 +485,7 @@ class DiskOcclusion:
         cells = k.fill_struct(
             k.CellArrays,
             weight=self._cell_weight,
+            row_inside=self._cell_row_inside,
             inverse_weight=self._cell_inverse_weight,
             point=self._cell_point,
             sample_start=self._cell_sample_start,

@@ -84,6 +84,10 @@ def test_update_from_failures_takes_the_default_rows(tool):
     assert row["mae_worst"] == 0.004 and row["vertices"] == 5133 and row["seconds_per_frame"] == 0.19
     assert row["speedup_warp"] == 9.0  # columns a failures run does not measure are kept
     assert row["temporal_ratio"] == pytest.approx(0.0019 / 0.0029, rel=1e-12)
+    # A run without a second reference (--no-second-reference) leaves the ratio as it was.
+    failures[1].update(temporal_truth_rms=float("nan"), noise_temporal_rms=float("nan"), mae_worst=0.005)
+    assert tool.update_from_failures(results, failures, "default") == ["demo"]
+    assert row["mae_worst"] == 0.005 and row["temporal_ratio"] == pytest.approx(0.0019 / 0.0029, rel=1e-12)
 
 
 def _bash_commands() -> list[str]:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import textwrap
 from pathlib import Path
@@ -93,8 +94,10 @@ def update_from_failures(results: dict, failures: list[dict], method: str) -> li
         for field, key in FAILURES_FIELDS.items():
             if field in record:
                 row[key] = record[field]
-        if record.get("temporal_truth_rms") is not None and record.get("noise_temporal_rms"):
-            row["temporal_ratio"] = record["temporal_truth_rms"] / record["noise_temporal_rms"]
+        truth, noise = record.get("temporal_truth_rms"), record.get("noise_temporal_rms")
+        # A run without a second reference has no estimate (NaN): the row keeps the ratio it had.
+        if truth is not None and noise and math.isfinite(truth) and math.isfinite(noise):
+            row["temporal_ratio"] = truth / noise
         updated.append(record["scene"])
     return updated
 

@@ -85,6 +85,7 @@ BOOTSTRAP = 2000
 
 PRESETS: tuple[tuple[str, dict], ...] = (
     ("draft", dict(visibility="sum", refine=2.0, max_solid_angle=math.inf)),
+    ("coarse", dict(resolution=16, near_field_other=4.0, max_solid_angle=0.1)),
     ("resolution16", dict(resolution=16)),
     ("near-field-other4", dict(near_field_other=4.0)),
     ("max-solid-angle0.1", dict(max_solid_angle=0.1)),
@@ -92,10 +93,11 @@ PRESETS: tuple[tuple[str, dict], ...] = (
     ("fine", dict(near_field_other=10.0, max_solid_angle=0.025)),
 )
 """Disk-method presets for a target error, cheapest first: the README's trade table (time a frame against the
-default's, medians over the failure scenes: Bunnell's sum 0.2-0.44x, ``--resolution 16`` 0.74-1.0x,
-``--near-field-other 4`` 0.67-0.95x, ``--max-solid-angle 0.1`` 0.74-0.95x), the default, and ``fine``, a wider
-near field for other parts and a tighter solid angle (slower than the default; props 0.0070 -> 0.0062 at 10 radii).
-Each overrides fields of :class:`DiskSettings()`."""
+default's, medians over the failure scenes: Bunnell's sum 0.2-0.44x; ``coarse``, the next three together,
+0.52-0.74x for 1.1-1.5x the mean error; ``--resolution 16`` 0.74-1.0x, ``--near-field-other 4`` 0.67-0.95x,
+``--max-solid-angle 0.1`` 0.74-0.95x), the default, and ``fine``, a wider near field for other parts and a tighter
+solid angle (slower than the default; props 0.0070 -> 0.0062 at 10 radii). Each overrides fields of
+:class:`DiskSettings()`."""
 
 RAY_COUNTS = (16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
 """Ray counts :func:`choose_settings` tries for ``method="raytrace"``, fewest first."""

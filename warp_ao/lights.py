@@ -157,22 +157,12 @@ def latlong_directions(height: int, width: int) -> tuple[np.ndarray, np.ndarray]
 
 
 def sh_basis(d: np.ndarray) -> np.ndarray:
-    """The 9 real SH basis functions (order 2, Ramamoorthi & Hanrahan's order) at unit directions [..., 3]."""
-    x, y, z = d[..., 0], d[..., 1], d[..., 2]
-    return np.stack(
-        [
-            np.full_like(x, 0.282095),
-            0.488603 * y,
-            0.488603 * z,
-            0.488603 * x,
-            1.092548 * x * y,
-            1.092548 * y * z,
-            0.315392 * (3.0 * z * z - 1.0),
-            1.092548 * x * z,
-            0.546274 * (x * x - y * y),
-        ],
-        axis=-1,
-    )
+    """The 9 real SH basis functions (order 2, Ramamoorthi & Hanrahan's order) at unit directions [..., 3], float64:
+    :func:`warp_ao.kernels.sh.basis_values`, the one table of the basis."""
+    # Imported here: the kernel module parses its source on import, which a bake without lights need not pay.
+    from warp_ao.kernels.sh import basis_values
+
+    return basis_values(d, 9)
 
 
 def dome_sh(light: Light) -> np.ndarray:

@@ -29,7 +29,7 @@ from warp_ao.kernels.elements import (
 from warp_ao.kernels.hierarchy import near_field_squared, near_field_squares
 from warp_ao.kernels.raytrace import frame_tangent
 from warp_ao.kernels.sh import sh_rotate, sh_vector_t
-from warp_ao.kernels.tuning import FAR_SPREAD, FOOTPRINT_EDGE, NEST_SHARE, SPLAT_SIZE
+from warp_ao.kernels.tuning import CLOSED_FAR_SIDE_LIGHT, FAR_SPREAD, FOOTPRINT_EDGE, NEST_SHARE, SPLAT_SIZE
 
 wp.set_module_options({"enable_backward": False})
 
@@ -204,6 +204,22 @@ class ReceiverOutputs:
     transfer: wp.array2d(dtype=wp.float32)
 
 
+@wp.struct
+class RadianceArrays:
+    """The light that a gathering walk (:func:`microbuffer_gather`) reads and writes.
+
+    Attributes:
+        node_value: Radiosity of each node's front side, ``pi`` times its radiance (``albedo * irradiance`` at an
+            element, the area-weighted mean over a group's elements: :func:`warp_ao.kernels.lighting.refit_values`),
+            vec3, shape [node_count].
+        gathered: Irradiance that each receiver's covered cells bring, ``sum over cells of (covered share of the
+            cosine-weighted hemisphere) * (radiosity of what covers it)``, vec3, shape [receiver_count] (written).
+    """
+
+    node_value: wp.array(dtype=wp.vec3)
+    gathered: wp.array(dtype=wp.vec3)
+
+
 @wp.func
 def write_uniform_transfer(outputs: ReceiverOutputs, i: int, t0: float):
     """Receiver ``i``'s transfer where it needs no walk: ``t0`` in the constant term, 0 elsewhere (a degenerate
@@ -375,6 +391,49 @@ def covered_point(cp: wp.vec3, cx: float, cy: float, coverage: float, h: float):
     if ll > 1.0e-9:
         shift = wp.min(ll, 0.5 * h) * (1.0 - wp.min(coverage, 1.0)) / ll
     return wp.vec2(cp[0] + lx * shift, cp[1] + ly * shift)
+
+
+@wp.func
+def splat_corners(cx: float, cy: float, h: float, grid: int):
+    """The four cells nearest the disk point ``(cx, cy)`` (cell size ``h``) and its bilinear shares among them.
+
+    Returns:
+        ``(cells, rows, columns, shares)``: the cells as indices (low row's two, then the high row's), their two
+        rows and two columns, and the four weights (summing to 1).
+    """
+    gx = (cx + 1.0) / h - 0.5
+    gy = (cy + 1.0) / h - 0.5
+    ix = int(wp.floor(gx))
+    iy = int(wp.floor(gy))
+    fx = gx - float(ix)
+    fy = gy - float(iy)
+    x0 = wp.clamp(ix, 0, grid - 1)
+    x1 = wp.clamp(ix + 1, 0, grid - 1)
+    row0 = wp.clamp(iy, 0, grid - 1)
+    row1 = wp.clamp(iy + 1, 0, grid - 1)
+    y0 = row0 * grid
+    y1 = row1 * grid
+    corners = wp.vec4i(y0 + x0, y0 + x1, y1 + x0, y1 + x1)
+    shares = wp.vec4((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
+    return corners, wp.vec2i(row0, row1), wp.vec2i(x0, x1), shares
+
+
+@wp.func
+def corner_inverse_weights(inverse_weight: wp.array(dtype=wp.float32), corners: wp.vec4i):
+    """:attr:`CellArrays.inverse_weight` of four cells (0 outside the disk)."""
+    return wp.vec4(
+        inverse_weight[corners[0]], inverse_weight[corners[1]], inverse_weight[corners[2]], inverse_weight[corners[3]]
+    )
+
+
+@wp.func
+def inside_share(shares: wp.vec4, inverse: wp.vec4):
+    """The bilinear shares of the corners that lie inside the disk, summed."""
+    total = float(0.0)
+    for corner in range(4):
+        if inverse[corner] > 0.0:
+            total += shares[corner]
+    return total
 
 
 @wp.func
@@ -565,514 +624,756 @@ def part_blocked_open_share(
     return open_share
 
 
-@wp.kernel
-def microbuffer_pass_kernel(
-    receiver_node: wp.array(dtype=wp.int32),
-    nodes: HierarchyArrays,
-    surface: SurfaceArrays,
-    cells: CellArrays,
-    settings: MicrobufferSettings,
-    receiver_offset: wp.int32,
-    outputs: ReceiverOutputs,
-):
-    i = wp.tid() + receiver_offset
-    me = receiver_node[i]
-    p = nodes.position[me]
-    n = nodes.normal[me]
-    # What the walk did, for cost studies (an empty array records nothing): receivers that return before it none.
-    if outputs.walk_count.shape[0] > i:
-        outputs.walk_count[i] = wp.vec3i(0, 0, 0)
-    if wp.length(n) == 0.0:
-        # A degenerate element has no hemisphere: open, as the disk sum leaves it.
-        outputs.accessibility[i] = 1.0
-        outputs.bent_normal[i] = n
-        write_uniform_transfer(outputs, i, 0.282095)
-        return
-    my_vertex = nodes.vertex[me]
-    if surface.vertex_orientation[my_vertex] < 0.0:
-        # On a closed part that winds inward the hemisphere faces the enclosed volume: every ray from there meets
-        # the part again, so nothing is open (far footprints would leave their few per cent of gaps).
-        outputs.accessibility[i] = 0.0
-        outputs.bent_normal[i] = n
-        write_uniform_transfer(outputs, i, 0.0)
-        return
-    # A receiver buried inside another closed part sees only that part's inside: every ray is blocked. The smooth
-    # step (over the winding number of the other closed parts, see burial_kernel) keeps receivers near the boundary
-    # from popping between frames; a receiver buried in full needs no walk.
-    buried = wp.smoothstep(settings.buried_low, settings.buried_high, surface.vertex_winding[my_vertex])
-    if buried >= 1.0:
-        outputs.accessibility[i] = 0.0
-        outputs.bent_normal[i] = n
-        write_uniform_transfer(outputs, i, 0.0)
-        return
-    # The buffer's orientation follows the surface (an edge of the receiver's first triangle), so a rigid motion of
-    # the mesh moves the cells with it and gives the same result.
-    tx = frame_tangent(n)
-    ty = wp.cross(n, tx)
-    if surface.vertex_triangle_start[my_vertex] < surface.vertex_triangle_start[my_vertex + 1]:
-        first_triangle = surface.vertex_triangles[surface.vertex_triangle_start[my_vertex]]
-        neighbour = surface.triangles[3 * first_triangle]
-        if neighbour == my_vertex:
-            neighbour = surface.triangles[3 * first_triangle + 1]
-        to_neighbour = nodes.position[surface.vertex_node[neighbour]] - p
-        along = to_neighbour - wp.dot(to_neighbour, n) * n
-        if wp.length(along) > 1.0e-6 * wp.length(to_neighbour):
-            tx = wp.normalize(along)
-            ty = wp.cross(n, tx)
-    h = 2.0 / float(settings.grid)
-    edge_width = wp.max(h, FOOTPRINT_EDGE)
-    splat_width = wp.max(h, SPLAT_SIZE)
-    splat_area = 0.25 * wp.pi * splat_width * splat_width
-    # Near-field rays leave from just above the surface, as the ray tracer's do: the receiver's own triangles and
-    # those of vertices split at seams then block what they block a ray.
-    origin = p + settings.ray_offset * (n + surface.vertex_step[my_vertex])
-    # Covered share of each cell of the receiver's hemisphere by the far footprints of one part (the part of
-    # ``layer``), summed; and by those of the parts before it in the cell, as independent occluders. Footprints of
-    # one part tile its surface side by side, so they add (capped at 1); those of different parts lie one behind
-    # another as often as beside each other (seen from a finger, the next fingers' far sides lie 2.7 deep in the
-    # directions they block), so a cell's parts combine as 1 - prod(1 - cover).
-    cover = _microbuffer_t()
-    union = _microbuffer_t()
-    # Where in each cell the far footprints lie: the sum of what they added to the cell's cover, and its first and
-    # second moments over their positions in the disk (for the final sum's cells that exact triangles block in part).
-    far_weight = _microbuffer_t()
-    far_x = _microbuffer_t()
-    far_y = _microbuffer_t()
-    far_squares = _microbuffer_t()
-    # 0: no footprint yet; part + 1 for a node of one part; -(node + 1) for a group of several.
-    layer = _cell_mask_t()
-    # Near-field rays of each cell that some exact triangle blocks, one bit per ray: a union, so triangles that
-    # share an edge or overlap (a closed part's front and back) block each ray once.
-    blocked = _cell_mask_t()
-    # The rays of ``blocked`` that only front faces of closed parts block. Such a ray goes on into the part and
-    # leaves it through a back face, which far footprints may stand for as well: in a cell, those footprints and
-    # these rays cover the same directions (nested), so the final sum takes the larger share, not their union
-    # (footprints of other parts that fall beside them in the same cell are then under-counted: measured, the
-    # double count was the larger error).
-    front_blocked = _cell_mask_t()
-    # Per row, one bit for each cell inside the disk that is not yet shut (covered in full: by exact triangles,
-    # by one part's footprints, or by the parts before it). A shut cell stays shut whatever is drawn later, so the
-    # near field and the far footprints visit only the set bits: on the assembly scene 57% of the cells that near
-    # triangles' bounds hold were shut already.
-    live = _row_mask_t()
-    for cy in range(settings.grid):
-        live[cy] = cells.row_inside[cy]
-    my_part = nodes.part[me]
-    # Cells covered in full: once every cell of the disk is, nothing further changes the result (0).
-    full = int(0)
-    node_count = nodes.skip.shape[0]
-    node = int(0)
-    visited = int(0)
-    footprints = int(0)
-    near_triangles = int(0)
-    while node < node_count and full < settings.disk_cells:
-        visited += 1
-        d = nodes.position[node] - p
-        r2 = wp.dot(d, d)
-        skip = nodes.skip[node]
-        rad = nodes.radius[node]
-        leaf = skip == node + 1
-        # Within a group's reach, its elements' triangles (a sliver's far corners included) may pass close by.
-        reach = nodes.reach[node]
-        height = wp.dot(d, n)
-        below = height < -rad
-        same_part = nodes.part[node] == my_part
-        if below_horizon(height, rad, reach, same_part):
-            node = skip
-            continue
-        if not leaf:
-            # Within node_near an element below may be in the near field (see refit_nodes): the walk must reach it.
-            near_open = nodes.near[node][1]
-            if same_part:
-                near_open = nodes.near[node][0]
-            if (
-                r2 < settings.refine_squared * rad * rad
-                or r2 < reach * reach
-                or r2 < near_open * near_open
-                or (not below and nodes.area[node] > settings.max_solid_angle * r2)
-            ):
-                # Too close for the group's footprint: descend into its children (the next node in preorder).
-                node = node + 1
+def _pass_kernel(gather: bool) -> wp.Kernel:
+    """The microbuffer walk as a kernel: accessibility alone (``gather`` False), or also the light that the
+    covered cells see (``gather`` True; :func:`microbuffer_gather`). One body, so both walk alike; ``wp.static``
+    drops the gather's buffers and sums from the accessibility kernel at code generation."""
+
+    def microbuffer_pass_kernel(
+        receiver_node: wp.array(dtype=wp.int32),
+        nodes: HierarchyArrays,
+        surface: SurfaceArrays,
+        cells: CellArrays,
+        settings: MicrobufferSettings,
+        receiver_offset: wp.int32,
+        radiance: RadianceArrays,
+        outputs: ReceiverOutputs,
+    ):
+        i = wp.tid() + receiver_offset
+        me = receiver_node[i]
+        p = nodes.position[me]
+        n = nodes.normal[me]
+        # What the walk did, for cost studies (an empty array records nothing): receivers that return before it none.
+        if outputs.walk_count.shape[0] > i:
+            outputs.walk_count[i] = wp.vec3i(0, 0, 0)
+        if wp.length(n) == 0.0:
+            # A degenerate element has no hemisphere: open, as the disk sum leaves it.
+            outputs.accessibility[i] = 1.0
+            outputs.bent_normal[i] = n
+            write_uniform_transfer(outputs, i, 0.282095)
+            if wp.static(gather):
+                radiance.gathered[i] = wp.vec3(0.0)
+            return
+        my_vertex = nodes.vertex[me]
+        if surface.vertex_orientation[my_vertex] < 0.0:
+            # On a closed part that winds inward the hemisphere faces the enclosed volume: every ray from there meets
+            # the part again, so nothing is open (far footprints would leave their few per cent of gaps).
+            outputs.accessibility[i] = 0.0
+            outputs.bent_normal[i] = n
+            write_uniform_transfer(outputs, i, 0.0)
+            if wp.static(gather):
+                # (Inside a closed part every ray meets its inside: back faces, which reflect nothing here.)
+                radiance.gathered[i] = wp.vec3(0.0)
+            return
+        # A receiver buried inside another closed part sees only that part's inside: every ray is blocked. The smooth
+        # step (over the winding number of the other closed parts, see burial_kernel) keeps receivers near the boundary
+        # from popping between frames; a receiver buried in full needs no walk.
+        buried = wp.smoothstep(settings.buried_low, settings.buried_high, surface.vertex_winding[my_vertex])
+        if buried >= 1.0:
+            outputs.accessibility[i] = 0.0
+            outputs.bent_normal[i] = n
+            write_uniform_transfer(outputs, i, 0.0)
+            if wp.static(gather):
+                # (Inside a closed part every ray meets its inside: back faces, which reflect nothing here.)
+                radiance.gathered[i] = wp.vec3(0.0)
+            return
+        # The buffer's orientation follows the surface (an edge of the receiver's first triangle), so a rigid motion of
+        # the mesh moves the cells with it and gives the same result.
+        tx = frame_tangent(n)
+        ty = wp.cross(n, tx)
+        if surface.vertex_triangle_start[my_vertex] < surface.vertex_triangle_start[my_vertex + 1]:
+            first_triangle = surface.vertex_triangles[surface.vertex_triangle_start[my_vertex]]
+            neighbour = surface.triangles[3 * first_triangle]
+            if neighbour == my_vertex:
+                neighbour = surface.triangles[3 * first_triangle + 1]
+            to_neighbour = nodes.position[surface.vertex_node[neighbour]] - p
+            along = to_neighbour - wp.dot(to_neighbour, n) * n
+            if wp.length(along) > 1.0e-6 * wp.length(to_neighbour):
+                tx = wp.normalize(along)
+                ty = wp.cross(n, tx)
+        h = 2.0 / float(settings.grid)
+        edge_width = wp.max(h, FOOTPRINT_EDGE)
+        splat_width = wp.max(h, SPLAT_SIZE)
+        splat_area = 0.25 * wp.pi * splat_width * splat_width
+        # Near-field rays leave from just above the surface, as the ray tracer's do: the receiver's own triangles and
+        # those of vertices split at seams then block what they block a ray.
+        origin = p + settings.ray_offset * (n + surface.vertex_step[my_vertex])
+        # Covered share of each cell of the receiver's hemisphere by the far footprints of one part (the part of
+        # ``layer``), summed; and by those of the parts before it in the cell, as independent occluders. Footprints of
+        # one part tile its surface side by side, so they add (capped at 1); those of different parts lie one behind
+        # another as often as beside each other (seen from a finger, the next fingers' far sides lie 2.7 deep in the
+        # directions they block), so a cell's parts combine as 1 - prod(1 - cover).
+        cover = _microbuffer_t()
+        union = _microbuffer_t()
+        # Where in each cell the far footprints lie: the sum of what they added to the cell's cover, and its first and
+        # second moments over their positions in the disk (for the final sum's cells that exact triangles block in
+        # part).
+        far_weight = _microbuffer_t()
+        far_x = _microbuffer_t()
+        far_y = _microbuffer_t()
+        far_squares = _microbuffer_t()
+        # 0: no footprint yet; part + 1 for a node of one part; -(node + 1) for a group of several.
+        layer = _cell_mask_t()
+        # Near-field rays of each cell that some exact triangle blocks, one bit per ray: a union, so triangles that
+        # share an edge or overlap (a closed part's front and back) block each ray once.
+        blocked = _cell_mask_t()
+        # The rays of ``blocked`` that only front faces of closed parts block. Such a ray goes on into the part and
+        # leaves it through a back face, which far footprints may stand for as well: in a cell, those footprints and
+        # these rays cover the same directions (nested), so the final sum takes the larger share, not their union
+        # (footprints of other parts that fall beside them in the same cell are then under-counted: measured, the
+        # double count was the larger error).
+        front_blocked = _cell_mask_t()
+        # Per row, one bit for each cell inside the disk that is not yet shut (covered in full: by exact triangles,
+        # by one part's footprints, or by the parts before it). A shut cell stays shut whatever is drawn later, so the
+        # near field and the far footprints visit only the set bits: on the assembly scene 57% of the cells that near
+        # triangles' bounds hold were shut already.
+        live = _row_mask_t()
+        for cy in range(settings.grid):
+            live[cy] = cells.row_inside[cy]
+        if wp.static(gather):
+            # The light of what covers each cell, summed. Near field: per cell, the radiosity of the front face that
+            # claimed each blocked ray first, summed over its rays (``lit``: the rays a front face has claimed; a ray
+            # only back faces block sees nothing lit). Far field: the footprints' radiosity weighted by what they
+            # add to the cell; a closed part's far-side elements (drawn for its silhouette, seen from behind) go
+            # apart, as the fallback of a cell that no front-facing footprint reaches.
+            near_r = _microbuffer_t()
+            near_g = _microbuffer_t()
+            near_b = _microbuffer_t()
+            lit = _cell_mask_t()
+            front_key = _cell_mask_t()
+            front_depth = _microbuffer_t()
+            front_cover = _microbuffer_t()
+            front_r = _microbuffer_t()
+            front_g = _microbuffer_t()
+            front_b = _microbuffer_t()
+            front_w = _microbuffer_t()
+            rest_r = _microbuffer_t()
+            rest_g = _microbuffer_t()
+            rest_b = _microbuffer_t()
+            rest_w = _microbuffer_t()
+        my_part = nodes.part[me]
+        # Cells covered in full: once every cell of the disk is, nothing further changes the result (0).
+        full = int(0)
+        node_count = nodes.skip.shape[0]
+        node = int(0)
+        visited = int(0)
+        footprints = int(0)
+        near_triangles = int(0)
+        while node < node_count and full < settings.disk_cells:
+            visited += 1
+            d = nodes.position[node] - p
+            r2 = wp.dot(d, d)
+            skip = nodes.skip[node]
+            rad = nodes.radius[node]
+            leaf = skip == node + 1
+            # Within a group's reach, its elements' triangles (a sliver's far corners included) may pass close by.
+            reach = nodes.reach[node]
+            height = wp.dot(d, n)
+            below = height < -rad
+            same_part = nodes.part[node] == my_part
+            if below_horizon(height, rad, reach, same_part):
+                node = skip
                 continue
-        # Close in disk radii, or in reach: a long or bent element is a poor disk further out than a compact one.
-        near = (
-            leaf
-            and node != me
-            and in_near_field(
-                r2,
-                rad,
-                reach,
-                same_part,
-                settings.near_squared,
-                settings.near_other_squared,
-                settings.near_reach_squared,
-            )
-        )
-        if near:
-            # Near field: the exact triangles of a close element, through each cell's rays (see cell_samples).
-            emitter = nodes.vertex[node]
-            for k in range(surface.vertex_triangle_start[emitter], surface.vertex_triangle_start[emitter + 1]):
-                tri = surface.vertex_triangles[k]
-                ia = surface.triangles[3 * tri]
-                ib = surface.triangles[3 * tri + 1]
-                ic = surface.triangles[3 * tri + 2]
-                # Each triangle is met through each corner whose element is near: rasterise it once. Leave it to a
-                # lower-numbered corner (not the receiver's own) whose element the walk is sure to reach as near:
-                # it is in the near field, so every group above it holds the receiver within its node_near and is
-                # opened, and it is not below the horizon, so no group above it is skipped as below. (Deferring
-                # only to corners within their reach, as before, drew a third of the triangles twice or more.)
-                deferred = bool(False)
-                for c in range(3):
-                    corner = surface.triangles[3 * tri + c]
-                    if corner < emitter:
-                        corner_node = surface.vertex_node[corner]
-                        if corner_node != me:
-                            to_corner = nodes.position[corner_node] - p
-                            corner_radius = nodes.radius[corner_node]
-                            corner_reach = nodes.reach[corner_node]
-                            corner_same = nodes.part[corner_node] == my_part
-                            if not below_horizon(
-                                wp.dot(to_corner, n), corner_radius, corner_reach, corner_same
-                            ) and in_near_field(
-                                wp.dot(to_corner, to_corner),
-                                corner_radius,
-                                corner_reach,
-                                corner_same,
-                                settings.near_squared,
-                                settings.near_other_squared,
-                                settings.near_reach_squared,
-                            ):
-                                deferred = True
-                if deferred:
+            if not leaf:
+                # Within node_near an element below may be in the near field (see refit_nodes): the walk must reach it.
+                near_open = nodes.near[node][1]
+                if same_part:
+                    near_open = nodes.near[node][0]
+                if (
+                    r2 < settings.refine_squared * rad * rad
+                    or r2 < reach * reach
+                    or r2 < near_open * near_open
+                    or (not below and nodes.area[node] > settings.max_solid_angle * r2)
+                ):
+                    # Too close for the group's footprint: descend into its children (the next node in preorder).
+                    node = node + 1
                     continue
-                qa = nodes.position[surface.vertex_node[ia]] - origin
-                qb = nodes.position[surface.vertex_node[ib]] - origin
-                qc = nodes.position[surface.vertex_node[ic]] - origin
-                ha = wp.dot(qa, n)
-                hb = wp.dot(qb, n)
-                hc = wp.dot(qc, n)
-                if ha <= 0.0 and hb <= 0.0 and hc <= 0.0:
-                    continue
-                near_triangles += 1
-                bounds = clipped_triangle_bounds(qa, qb, qc, ha, hb, hc, n, tx, ty)
-                lo = wp.vec2(bounds[0], bounds[2])
-                hi = wp.vec2(bounds[1], bounds[3])
-                # Every ray of a cell lies inside its square, so only the cells the bounds overlap can be hit (a
-                # hundredth of a cell of slack keeps rounding from dropping a ray on a cell's edge).
-                x0 = wp.clamp(int(wp.floor((lo[0] + 1.0) / h - 0.01)), 0, settings.grid - 1)
-                x1 = wp.clamp(int(wp.floor((hi[0] + 1.0) / h + 0.01)), 0, settings.grid - 1)
-                y0 = wp.clamp(int(wp.floor((lo[1] + 1.0) / h - 0.01)), 0, settings.grid - 1)
-                y1 = wp.clamp(int(wp.floor((hi[1] + 1.0) / h + 0.01)), 0, settings.grid - 1)
-                span = ((1 << (x1 - x0 + 1)) - 1) << x0
-                any_live = int(0)
-                for cy in range(y0, y1 + 1):
-                    any_live = any_live | (live[cy] & span)
-                if any_live == 0:
-                    # Every cell it could hit is shut already.
-                    continue
-                # A cell's ray hits the triangle when its direction lies in the cone of the three corners: on the
-                # inner side of each edge's plane through the origin. The planes' normals, turned into the disk's
-                # frame once, make each cell's test three dot products.
-                det = wp.dot(qa, wp.cross(qb, qc))
-                # Front face of a closed outward part: the receiver's ray origin lies on its outer side.
-                front = surface.vertex_orientation[emitter] > 0.0 and det < 0.0
-                if det != 0.0:
-                    side_sign = wp.sign(det)
-                    nab = side_sign * wp.cross(qa, qb)
-                    nbc = side_sign * wp.cross(qb, qc)
-                    nca = side_sign * wp.cross(qc, qa)
-                    lab = wp.vec3(wp.dot(nab, tx), wp.dot(nab, ty), wp.dot(nab, n))
-                    lbc = wp.vec3(wp.dot(nbc, tx), wp.dot(nbc, ty), wp.dot(nbc, n))
-                    lca = wp.vec3(wp.dot(nca, tx), wp.dot(nca, ty), wp.dot(nca, n))
-                    # Unit plane normals for the cells' cones: a cell whose rays all lie on one side of a plane
-                    # needs no test per ray.
-                    plane_scale = wp.length(lab) * wp.length(lbc) * wp.length(lca)
-                    uab = lab
-                    ubc = lbc
-                    uca = lca
-                    if plane_scale > 0.0:
-                        uab = wp.normalize(lab)
-                        ubc = wp.normalize(lbc)
-                        uca = wp.normalize(lca)
-                    for cy in range(y0, y1 + 1):
-                        bits = live[cy] & span
-                        while bits != 0:
-                            lowest = bits & (-bits)
-                            bits = bits ^ lowest
-                            cx = wp.bit_count(lowest - 1)
-                            cell = cy * settings.grid + cx
-                            first_sample = cells.sample_start[cell]
-                            count = cells.sample_start[cell + 1] - first_sample
-                            mask = blocked[cell]
-                            skip_mask = mask & ~front_blocked[cell]
-                            if front:
-                                skip_mask = mask
-                            hits = cell_ray_hits(
-                                cells.sample,
-                                cells.cone,
-                                cell,
-                                first_sample,
-                                count,
-                                skip_mask,
-                                lab,
-                                lbc,
-                                lca,
-                                uab,
-                                ubc,
-                                uca,
-                                plane_scale > 0.0,
-                            )
-                            if hits != 0:
-                                if front:
-                                    front_blocked[cell] = front_blocked[cell] | hits
-                                else:
-                                    front_blocked[cell] = front_blocked[cell] & ~hits
-                                mask = mask | hits
-                                blocked[cell] = mask
-                                if mask == (1 << count) - 1:
-                                    # Every ray blocked, front faces or not: the cell is shut either way.
-                                    cover[cell] = 1.0
-                                    union[cell] = 1.0
-                                    live[cy] = live[cy] & ~lowest
-                                    full += 1
-        elif node != me and r2 > 0.0:
-            if leaf:
-                # A disk sits at the centroid of the area it stands for (a boundary vertex's lies inside the sheet).
-                d = d + nodes.centroid_offset[node]
-                r2 = wp.dot(d, d)
-            inverse_r = 1.0 / wp.sqrt(r2)
-            v = d * inverse_r
-            cos_r = wp.dot(n, v)
-            sin_max = wp.min(rad * inverse_r, 1.0)
-            if cos_r > -sin_max:
-                footprints += 1
-                layer_key = nodes.part[node] + 1
-                if layer_key <= 0:
-                    layer_key = -1 - node
-                # Projected area of the side that can be seen from here. A closed part is seen once, through the
-                # surface that shows the receiver its back (its front surface hides the same directions); an open
-                # sheet shows either side.
-                projected = node_projected_area(
-                    nodes.area,
-                    nodes.flux,
-                    nodes.moment,
-                    nodes.quartic,
-                    node,
-                    leaf,
-                    nodes.side[node],
-                    v,
-                    settings.leaf_share,
+            # Close in disk radii, or in reach: a long or bent element is a poor disk further out than a compact one.
+            near = (
+                leaf
+                and node != me
+                and in_near_field(
+                    r2,
+                    rad,
+                    reach,
+                    same_part,
+                    settings.near_squared,
+                    settings.near_other_squared,
+                    settings.near_reach_squared,
                 )
-                # Footprint in the unit disk of the tangent plane (Nusselt's analogue): solid angle times cos_r, so
-                # equal areas of the disk are equal shares of the cosine-weighted hemisphere.
-                footprint = wp.min(projected * wp.max(cos_r, 0.0) * (inverse_r * inverse_r), wp.pi)
-                cx_f = wp.dot(v, tx)
-                cy_f = wp.dot(v, ty)
-                if footprint < splat_area:
-                    # Narrower than splat_width (a cell, or SPLAT_SIZE on finer grids): share it bilinearly among
-                    # the four nearest cells (binning it into one would leave aliased holes between the cells that
-                    # many small footprints happen to miss).
-                    gx = (cx_f + 1.0) / h - 0.5
-                    gy = (cy_f + 1.0) / h - 0.5
-                    ix = int(wp.floor(gx))
-                    iy = int(wp.floor(gy))
-                    fx = gx - float(ix)
-                    fy = gy - float(iy)
-                    x0 = wp.clamp(ix, 0, settings.grid - 1)
-                    x1 = wp.clamp(ix + 1, 0, settings.grid - 1)
-                    row0 = wp.clamp(iy, 0, settings.grid - 1)
-                    row1 = wp.clamp(iy + 1, 0, settings.grid - 1)
-                    y0 = row0 * settings.grid
-                    y1 = row1 * settings.grid
-                    corners = wp.vec4i(y0 + x0, y0 + x1, y1 + x0, y1 + x1)
-                    corner_rows = wp.vec2i(row0, row1)
-                    corner_columns = wp.vec2i(x0, x1)
-                    shares = wp.vec4((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
-                    # Each cell's share of the disk, inverted once per buffer (0 outside the disk).
-                    inverse = wp.vec4(
-                        cells.inverse_weight[corners[0]],
-                        cells.inverse_weight[corners[1]],
-                        cells.inverse_weight[corners[2]],
-                        cells.inverse_weight[corners[3]],
+            )
+            if near:
+                # Near field: the exact triangles of a close element, through each cell's rays (see cell_samples).
+                emitter = nodes.vertex[node]
+                for k in range(surface.vertex_triangle_start[emitter], surface.vertex_triangle_start[emitter + 1]):
+                    tri = surface.vertex_triangles[k]
+                    ia = surface.triangles[3 * tri]
+                    ib = surface.triangles[3 * tri + 1]
+                    ic = surface.triangles[3 * tri + 2]
+                    # Each triangle is met through each corner whose element is near: rasterise it once. Leave it to a
+                    # lower-numbered corner (not the receiver's own) whose element the walk is sure to reach as near:
+                    # it is in the near field, so every group above it holds the receiver within its node_near and is
+                    # opened, and it is not below the horizon, so no group above it is skipped as below. (Deferring
+                    # only to corners within their reach, as before, drew a third of the triangles twice or more.)
+                    deferred = bool(False)
+                    for c in range(3):
+                        corner = surface.triangles[3 * tri + c]
+                        if corner < emitter:
+                            corner_node = surface.vertex_node[corner]
+                            if corner_node != me:
+                                to_corner = nodes.position[corner_node] - p
+                                corner_radius = nodes.radius[corner_node]
+                                corner_reach = nodes.reach[corner_node]
+                                corner_same = nodes.part[corner_node] == my_part
+                                if not below_horizon(
+                                    wp.dot(to_corner, n), corner_radius, corner_reach, corner_same
+                                ) and in_near_field(
+                                    wp.dot(to_corner, to_corner),
+                                    corner_radius,
+                                    corner_reach,
+                                    corner_same,
+                                    settings.near_squared,
+                                    settings.near_other_squared,
+                                    settings.near_reach_squared,
+                                ):
+                                    deferred = True
+                    if deferred:
+                        continue
+                    qa = nodes.position[surface.vertex_node[ia]] - origin
+                    qb = nodes.position[surface.vertex_node[ib]] - origin
+                    qc = nodes.position[surface.vertex_node[ic]] - origin
+                    ha = wp.dot(qa, n)
+                    hb = wp.dot(qb, n)
+                    hc = wp.dot(qc, n)
+                    if ha <= 0.0 and hb <= 0.0 and hc <= 0.0:
+                        continue
+                    near_triangles += 1
+                    bounds = clipped_triangle_bounds(qa, qb, qc, ha, hb, hc, n, tx, ty)
+                    lo = wp.vec2(bounds[0], bounds[2])
+                    hi = wp.vec2(bounds[1], bounds[3])
+                    # Every ray of a cell lies inside its square, so only the cells the bounds overlap can be hit (a
+                    # hundredth of a cell of slack keeps rounding from dropping a ray on a cell's edge).
+                    x0 = wp.clamp(int(wp.floor((lo[0] + 1.0) / h - 0.01)), 0, settings.grid - 1)
+                    x1 = wp.clamp(int(wp.floor((hi[0] + 1.0) / h + 0.01)), 0, settings.grid - 1)
+                    y0 = wp.clamp(int(wp.floor((lo[1] + 1.0) / h - 0.01)), 0, settings.grid - 1)
+                    y1 = wp.clamp(int(wp.floor((hi[1] + 1.0) / h + 0.01)), 0, settings.grid - 1)
+                    span = ((1 << (x1 - x0 + 1)) - 1) << x0
+                    any_live = int(0)
+                    for cy in range(y0, y1 + 1):
+                        any_live = any_live | (live[cy] & span)
+                    if any_live == 0:
+                        # Every cell it could hit is shut already.
+                        continue
+                    # A cell's ray hits the triangle when its direction lies in the cone of the three corners: on the
+                    # inner side of each edge's plane through the origin. The planes' normals, turned into the disk's
+                    # frame once, make each cell's test three dot products.
+                    det = wp.dot(qa, wp.cross(qb, qc))
+                    # Front face of a closed outward part: the receiver's ray origin lies on its outer side.
+                    front = surface.vertex_orientation[emitter] > 0.0 and det < 0.0
+                    if wp.static(gather):
+                        # What the triangle reflects towards the receiver: its corners' mean radiosity from its
+                        # front side (det < 0: the ray origin lies on the side its winding faces), nothing from behind.
+                        facing = det < 0.0
+                        tri_value = (
+                            radiance.node_value[surface.vertex_node[ia]]
+                            + radiance.node_value[surface.vertex_node[ib]]
+                            + radiance.node_value[surface.vertex_node[ic]]
+                        ) / 3.0
+                    if det != 0.0:
+                        side_sign = wp.sign(det)
+                        nab = side_sign * wp.cross(qa, qb)
+                        nbc = side_sign * wp.cross(qb, qc)
+                        nca = side_sign * wp.cross(qc, qa)
+                        lab = wp.vec3(wp.dot(nab, tx), wp.dot(nab, ty), wp.dot(nab, n))
+                        lbc = wp.vec3(wp.dot(nbc, tx), wp.dot(nbc, ty), wp.dot(nbc, n))
+                        lca = wp.vec3(wp.dot(nca, tx), wp.dot(nca, ty), wp.dot(nca, n))
+                        # Unit plane normals for the cells' cones: a cell whose rays all lie on one side of a plane
+                        # needs no test per ray.
+                        plane_scale = wp.length(lab) * wp.length(lbc) * wp.length(lca)
+                        uab = lab
+                        ubc = lbc
+                        uca = lca
+                        if plane_scale > 0.0:
+                            uab = wp.normalize(lab)
+                            ubc = wp.normalize(lbc)
+                            uca = wp.normalize(lca)
+                        for cy in range(y0, y1 + 1):
+                            bits = live[cy] & span
+                            while bits != 0:
+                                lowest = bits & (-bits)
+                                bits = bits ^ lowest
+                                cx = wp.bit_count(lowest - 1)
+                                cell = cy * settings.grid + cx
+                                first_sample = cells.sample_start[cell]
+                                count = cells.sample_start[cell + 1] - first_sample
+                                mask = blocked[cell]
+                                skip_mask = mask & ~front_blocked[cell]
+                                if front:
+                                    skip_mask = mask
+                                tested_mask = skip_mask
+                                if wp.static(gather):
+                                    # A front face claims the rays it hits that no front face has claimed yet, blocked
+                                    # already or not: the rays the occlusion skips are tested again for it.
+                                    if facing:
+                                        tested_mask = skip_mask & lit[cell]
+                                hits = cell_ray_hits(
+                                    cells.sample,
+                                    cells.cone,
+                                    cell,
+                                    first_sample,
+                                    count,
+                                    tested_mask,
+                                    lab,
+                                    lbc,
+                                    lca,
+                                    uab,
+                                    ubc,
+                                    uca,
+                                    plane_scale > 0.0,
+                                )
+                                if wp.static(gather):
+                                    if facing:
+                                        claimed = hits & ~lit[cell]
+                                        if claimed != 0:
+                                            lit[cell] = lit[cell] | claimed
+                                            rays = float(wp.bit_count(claimed))
+                                            near_r[cell] += rays * tri_value[0]
+                                            near_g[cell] += rays * tri_value[1]
+                                            near_b[cell] += rays * tri_value[2]
+                                            if lit[cell] == (1 << count) - 1:
+                                                # Every ray claimed by a front face: nothing drawn later changes
+                                                # what the cell sees (the first claim holds; the far field lies
+                                                # behind blocked rays), so it is shut for the gather too.
+                                                cover[cell] = 1.0
+                                                union[cell] = 1.0
+                                                blocked[cell] = lit[cell]
+                                                live[cy] = live[cy] & ~lowest
+                                                full += 1
+                                    # The occlusion's own hits: those of the rays it tests.
+                                    hits = hits & ~skip_mask
+                                if hits != 0:
+                                    if front:
+                                        front_blocked[cell] = front_blocked[cell] | hits
+                                    else:
+                                        front_blocked[cell] = front_blocked[cell] & ~hits
+                                    mask = mask | hits
+                                    blocked[cell] = mask
+                                    if mask == (1 << count) - 1:
+                                        # Every ray blocked, front faces or not: the cell is shut either way.
+                                        cover[cell] = 1.0
+                                        union[cell] = 1.0
+                                        if not wp.static(gather):
+                                            # (A gathering walk shuts no cell: a front face drawn later may still
+                                            # claim its rays.)
+                                            live[cy] = live[cy] & ~lowest
+                                            full += 1
+            elif node != me and r2 > 0.0:
+                if leaf:
+                    # A disk sits at the centroid of the area it stands for (a boundary vertex's lies inside the sheet).
+                    d = d + nodes.centroid_offset[node]
+                    r2 = wp.dot(d, d)
+                inverse_r = 1.0 / wp.sqrt(r2)
+                v = d * inverse_r
+                cos_r = wp.dot(n, v)
+                sin_max = wp.min(rad * inverse_r, 1.0)
+                if cos_r > -sin_max:
+                    footprints += 1
+                    layer_key = nodes.part[node] + 1
+                    if layer_key <= 0:
+                        layer_key = -1 - node
+                    # Projected area of the side that can be seen from here. A closed part is seen once, through the
+                    # surface that shows the receiver its back (its front surface hides the same directions); an open
+                    # sheet shows either side.
+                    projected = node_projected_area(
+                        nodes.area,
+                        nodes.flux,
+                        nodes.moment,
+                        nodes.quartic,
+                        node,
+                        leaf,
+                        nodes.side[node],
+                        v,
+                        settings.leaf_share,
                     )
-                    share_sum = float(0.0)
-                    for corner in range(4):
-                        if inverse[corner] > 0.0:
-                            share_sum += shares[corner]
-                    if share_sum > 0.0:
-                        scale = footprint / share_sum
-                        for corner in range(4):
-                            corner_row = corner_rows[corner // 2]
-                            corner_bit = 1 << corner_columns[corner % 2]
-                            # (A shut cell stays shut: what it would add there changes nothing.)
-                            if inverse[corner] > 0.0 and (live[corner_row] & corner_bit) != 0:
-                                # Over the cell's own share of the disk: rim cells are only partly inside.
-                                cell = corners[corner]
-                                if layer[cell] != layer_key:
+                    # Footprint in the unit disk of the tangent plane (Nusselt's analogue): solid angle times cos_r, so
+                    # equal areas of the disk are equal shares of the cosine-weighted hemisphere.
+                    footprint = wp.min(projected * wp.max(cos_r, 0.0) * (inverse_r * inverse_r), wp.pi)
+                    cx_f = wp.dot(v, tx)
+                    cy_f = wp.dot(v, ty)
+                    if wp.static(gather):
+                        # What the footprint reflects towards the receiver: the node's radiosity times the share of its
+                        # drawn area that faces the receiver (1 for a closed part, seen through its silhouette).
+                        seen_value = radiance.node_value[node]
+                        depth = r2 * inverse_r
+                        node_side = nodes.side[node]
+                        if node_side != SIDE_BACK and projected > 0.0:
+                            front_area = node_projected_area(
+                                nodes.area,
+                                nodes.flux,
+                                nodes.moment,
+                                nodes.quartic,
+                                node,
+                                leaf,
+                                SIDE_FRONT,
+                                v,
+                                settings.leaf_share,
+                            )
+                            seen_value = seen_value * wp.clamp(front_area / projected, 0.0, 1.0)
+                        # A closed part's element is drawn from behind, for the silhouette its far side closes: its
+                        # own light is that of the wrong side. Facing the receiver it is drawn for its light alone
+                        # (no cover), splatted like a small footprint.
+                        far_side = leaf and node_side == SIDE_BACK
+                        if far_side and wp.dot(nodes.flux[node], v) < 0.0:
+                            facing_area = node_projected_area(
+                                nodes.area,
+                                nodes.flux,
+                                nodes.moment,
+                                nodes.quartic,
+                                node,
+                                leaf,
+                                SIDE_FRONT,
+                                v,
+                                settings.leaf_share,
+                            )
+                            lit_footprint = wp.min(facing_area * wp.max(cos_r, 0.0) * (inverse_r * inverse_r), wp.pi)
+                            lit_corners, lit_rows, lit_columns, lit_shares = splat_corners(cx_f, cy_f, h, settings.grid)
+                            lit_inverse = corner_inverse_weights(cells.inverse_weight, lit_corners)
+                            lit_share_sum = inside_share(lit_shares, lit_inverse)
+                            if lit_share_sum > 0.0 and lit_footprint > 0.0:
+                                for corner in range(4):
+                                    if lit_inverse[corner] > 0.0:
+                                        cell = lit_corners[corner]
+                                        w = lit_shares[corner] * lit_footprint / lit_share_sum * lit_inverse[corner]
+                                        if layer_key == front_key[cell]:
+                                            front_cover[cell] += 0.0
+                                            front_r[cell] += w * seen_value[0]
+                                            front_g[cell] += w * seen_value[1]
+                                            front_b[cell] += w * seen_value[2]
+                                            front_w[cell] += w
+                                            front_depth[cell] = wp.min(front_depth[cell], depth)
+                                        elif front_key[cell] == 0 or depth < front_depth[cell]:
+                                            # A nearer part: the one in front so far joins the rest.
+                                            rest_r[cell] += front_r[cell]
+                                            rest_g[cell] += front_g[cell]
+                                            rest_b[cell] += front_b[cell]
+                                            rest_w[cell] += front_w[cell]
+                                            front_key[cell] = layer_key
+                                            front_depth[cell] = depth
+                                            front_cover[cell] = 0.0
+                                            front_r[cell] = w * seen_value[0]
+                                            front_g[cell] = w * seen_value[1]
+                                            front_b[cell] = w * seen_value[2]
+                                            front_w[cell] = w
+                                        else:
+                                            rest_r[cell] += w * seen_value[0]
+                                            rest_g[cell] += w * seen_value[1]
+                                            rest_b[cell] += w * seen_value[2]
+                                            rest_w[cell] += w
+                    if footprint < splat_area:
+                        # Narrower than splat_width (a cell, or SPLAT_SIZE on finer grids): share it bilinearly among
+                        # the four nearest cells (binning it into one would leave aliased holes between the cells that
+                        # many small footprints happen to miss).
+                        corners, corner_rows, corner_columns, shares = splat_corners(cx_f, cy_f, h, settings.grid)
+                        # Each cell's share of the disk, inverted once per buffer (0 outside the disk).
+                        inverse = corner_inverse_weights(cells.inverse_weight, corners)
+                        share_sum = inside_share(shares, inverse)
+                        if share_sum > 0.0:
+                            scale = footprint / share_sum
+                            for corner in range(4):
+                                corner_row = corner_rows[corner // 2]
+                                corner_bit = 1 << corner_columns[corner % 2]
+                                # (A shut cell stays shut: what it would add there changes nothing.)
+                                if inverse[corner] > 0.0 and (live[corner_row] & corner_bit) != 0:
+                                    # Over the cell's own share of the disk: rim cells are only partly inside.
+                                    cell = corners[corner]
+                                    if layer[cell] != layer_key:
+                                        union[cell] = fold_layer(union[cell], cover[cell])
+                                        cover[cell] = 0.0
+                                        layer[cell] = layer_key
+                                    before = cover[cell]
+                                    deposit = shares[corner] * scale * inverse[corner]
+                                    after = before + deposit
+                                    cover[cell] = after
+                                    far_weight[cell] = far_weight[cell] + deposit
+                                    far_x[cell] = far_x[cell] + deposit * cx_f
+                                    if wp.static(gather):
+                                        # (A closed part's far side lends its light only where nothing else
+                                        # reaches the slot.)
+                                        light = deposit
+                                        if far_side:
+                                            light = CLOSED_FAR_SIDE_LIGHT * deposit
+                                        if layer_key == front_key[cell]:
+                                            front_cover[cell] += deposit
+                                            front_r[cell] += light * seen_value[0]
+                                            front_g[cell] += light * seen_value[1]
+                                            front_b[cell] += light * seen_value[2]
+                                            front_w[cell] += light
+                                            front_depth[cell] = wp.min(front_depth[cell], depth)
+                                        elif front_key[cell] == 0 or depth < front_depth[cell]:
+                                            # A nearer part: the one in front so far joins the rest.
+                                            rest_r[cell] += front_r[cell]
+                                            rest_g[cell] += front_g[cell]
+                                            rest_b[cell] += front_b[cell]
+                                            rest_w[cell] += front_w[cell]
+                                            front_key[cell] = layer_key
+                                            front_depth[cell] = depth
+                                            front_cover[cell] = deposit
+                                            front_r[cell] = light * seen_value[0]
+                                            front_g[cell] = light * seen_value[1]
+                                            front_b[cell] = light * seen_value[2]
+                                            front_w[cell] = light
+                                        else:
+                                            rest_r[cell] += light * seen_value[0]
+                                            rest_g[cell] += light * seen_value[1]
+                                            rest_b[cell] += light * seen_value[2]
+                                            rest_w[cell] += light
+                                    far_y[cell] = far_y[cell] + deposit * cy_f
+                                    far_squares[cell] = far_squares[cell] + deposit * (cx_f * cx_f + cy_f * cy_f)
+                                    if before < 1.0 and after >= 1.0 and union[cell] < 1.0:
+                                        if not wp.static(gather):
+                                            live[corner_row] = live[corner_row] & ~corner_bit
+                                            full += 1
+                    else:
+                        # A small cap of directions maps to an ellipse in the disk: its radial axis shrinks by
+                        # cos(theta), which keeps footprints near the horizon inside the disk.
+                        radial_length = wp.sqrt(cx_f * cx_f + cy_f * cy_f)
+                        ux = float(1.0)
+                        uy = float(0.0)
+                        if radial_length > 1.0e-6:
+                            ux = cx_f / radial_length
+                            uy = cy_f / radial_length
+                        cos_t = wp.sqrt(wp.max(1.0 - radial_length * radial_length, 0.0))
+                        cos_t = wp.max(cos_t, 0.05)
+                        a_t = wp.sqrt(footprint / (wp.pi * cos_t))
+                        a_r = a_t * cos_t
+                        # The true footprint of a surface near the horizon lies inside the disk: move an ellipse that
+                        # crosses the rim inward instead of losing the part outside.
+                        if radial_length + a_r > 1.0:
+                            inward = wp.max(1.0 - a_r, 0.0)
+                            cx_f = ux * inward
+                            cy_f = uy * inward
+                        # An element's or a group's footprint takes its own shape: the ellipse with the second moments
+                        # of its area about its centre as seen from here, scaled to the footprint's area. Round disks of
+                        # long elements overlap along their short side and leave holes along the long one, which the
+                        # cap at 1 per cell turns into light gaps (a wall of 2:1 cells at 5 disk radii: 0.333 occluded
+                        # against 0.364 exact; 0.353 with their shapes).
+                        # In the unit disk a point (dx, dy) from the centre lies at (u1, u2) = inverse(M) (dx, dy) in
+                        # the ellipse's own units, M's columns the seen axes.
+                        m1x = float(0.0)
+                        m1y = float(0.0)
+                        m2x = float(0.0)
+                        m2y = float(0.0)
+                        shaped = bool(False)
+                        if nodes.area[node] > 0.0:
+                            # Across the view a displacement w moves the direction by (w - (w.v) v) / r, whose disk
+                            # coordinates are its components along tx and ty. (Seen edge-on there is no shape left to
+                            # draw: the round rule's soft edge stands.)
+                            jx = (tx - wp.dot(tx, v) * v) * inverse_r
+                            jy = (ty - wp.dot(ty, v) * v) * inverse_r
+                            per_area = 4.0 / nodes.area[node]
+                            spread = nodes.spread[node]
+                            qxx = per_area * moment_form(spread, jx, jx)
+                            qxy = per_area * moment_form(spread, jx, jy)
+                            qyy = per_area * moment_form(spread, jy, jy)
+                            seen_det = qxx * qyy - qxy * qxy
+                            if qxx > 0.0 and seen_det > 0.0:
+                                seen_area = wp.pi * wp.sqrt(seen_det)
+                                if seen_area > 0.05 * footprint:
+                                    # Scaled to the footprint's area; the columns of the Cholesky factor of the scaled
+                                    # matrix are axes with that second moment.
+                                    fit = footprint / seen_area
+                                    l00 = wp.sqrt(qxx * fit)
+                                    m1x = l00
+                                    m1y = qxy * fit / l00
+                                    m2x = 0.0
+                                    m2y = wp.sqrt(seen_det / qxx * fit)
+                                    shaped = True
+                        # (Round: radial semi-axis a_r along (ux, uy), tangential a_t across it, within a_t each way.)
+                        inverse_det = float(0.0)
+                        extent_x = a_t
+                        extent_y = a_t
+                        if shaped:
+                            inverse_det = 1.0 / (m1x * m2y - m2x * m1y)
+                            extent_x = wp.sqrt(m1x * m1x + m2x * m2x)
+                            extent_y = wp.sqrt(m1y * m1y + m2y * m2y)
+                        x0 = wp.clamp(int((cx_f - extent_x + 1.0) / h), 0, settings.grid - 1)
+                        x1 = wp.clamp(int((cx_f + extent_x + 1.0) / h), 0, settings.grid - 1)
+                        y0 = wp.clamp(int((cy_f - extent_y + 1.0) / h), 0, settings.grid - 1)
+                        y1 = wp.clamp(int((cy_f + extent_y + 1.0) / h), 0, settings.grid - 1)
+                        span = ((1 << (x1 - x0 + 1)) - 1) << x0
+                        for cy in range(y0, y1 + 1):
+                            # Cells outside the disk count for nothing, and a shut cell stays shut: only the live ones
+                            # are drawn (the same result without the edge's sqrts).
+                            bits = live[cy] & span
+                            while bits != 0:
+                                lowest = bits & (-bits)
+                                bits = bits ^ lowest
+                                cx = wp.bit_count(lowest - 1)
+                                cell = cy * settings.grid + cx
+                                cp = cells.point[cell]
+                                coverage = ellipse_coverage(
+                                    cp,
+                                    cx_f,
+                                    cy_f,
+                                    shaped,
+                                    m1x,
+                                    m1y,
+                                    m2x,
+                                    m2y,
+                                    inverse_det,
+                                    ux,
+                                    uy,
+                                    a_r,
+                                    a_t,
+                                    edge_width,
+                                )
+                                if coverage > 0.0 and layer[cell] != layer_key:
                                     union[cell] = fold_layer(union[cell], cover[cell])
                                     cover[cell] = 0.0
                                     layer[cell] = layer_key
                                 before = cover[cell]
-                                deposit = shares[corner] * scale * inverse[corner]
-                                after = before + deposit
-                                cover[cell] = after
-                                far_weight[cell] = far_weight[cell] + deposit
-                                far_x[cell] = far_x[cell] + deposit * cx_f
-                                far_y[cell] = far_y[cell] + deposit * cy_f
-                                far_squares[cell] = far_squares[cell] + deposit * (cx_f * cx_f + cy_f * cy_f)
-                                if before < 1.0 and after >= 1.0 and union[cell] < 1.0:
-                                    live[corner_row] = live[corner_row] & ~corner_bit
-                                    full += 1
-                else:
-                    # A small cap of directions maps to an ellipse in the disk: its radial axis shrinks by
-                    # cos(theta), which keeps footprints near the horizon inside the disk.
-                    radial_length = wp.sqrt(cx_f * cx_f + cy_f * cy_f)
-                    ux = float(1.0)
-                    uy = float(0.0)
-                    if radial_length > 1.0e-6:
-                        ux = cx_f / radial_length
-                        uy = cy_f / radial_length
-                    cos_t = wp.sqrt(wp.max(1.0 - radial_length * radial_length, 0.0))
-                    cos_t = wp.max(cos_t, 0.05)
-                    a_t = wp.sqrt(footprint / (wp.pi * cos_t))
-                    a_r = a_t * cos_t
-                    # The true footprint of a surface near the horizon lies inside the disk: move an ellipse that
-                    # crosses the rim inward instead of losing the part outside.
-                    if radial_length + a_r > 1.0:
-                        inward = wp.max(1.0 - a_r, 0.0)
-                        cx_f = ux * inward
-                        cy_f = uy * inward
-                    # An element's or a group's footprint takes its own shape: the ellipse with the second moments of
-                    # its area about its centre as seen from here, scaled to the footprint's area. Round disks of long
-                    # elements overlap along their short side and leave holes along the long one, which the cap at 1
-                    # per cell turns into light gaps (a wall of 2:1 cells at 5 disk radii: 0.333 occluded against
-                    # 0.364 exact; 0.353 with their shapes).
-                    # In the unit disk a point (dx, dy) from the centre lies at (u1, u2) = inverse(M) (dx, dy) in
-                    # the ellipse's own units, M's columns the seen axes.
-                    m1x = float(0.0)
-                    m1y = float(0.0)
-                    m2x = float(0.0)
-                    m2y = float(0.0)
-                    shaped = bool(False)
-                    if nodes.area[node] > 0.0:
-                        # Across the view a displacement w moves the direction by (w - (w.v) v) / r, whose disk
-                        # coordinates are its components along tx and ty. (Seen edge-on there is no shape left to
-                        # draw: the round rule's soft edge stands.)
-                        jx = (tx - wp.dot(tx, v) * v) * inverse_r
-                        jy = (ty - wp.dot(ty, v) * v) * inverse_r
-                        per_area = 4.0 / nodes.area[node]
-                        spread = nodes.spread[node]
-                        qxx = per_area * moment_form(spread, jx, jx)
-                        qxy = per_area * moment_form(spread, jx, jy)
-                        qyy = per_area * moment_form(spread, jy, jy)
-                        seen_det = qxx * qyy - qxy * qxy
-                        if qxx > 0.0 and seen_det > 0.0:
-                            seen_area = wp.pi * wp.sqrt(seen_det)
-                            if seen_area > 0.05 * footprint:
-                                # Scaled to the footprint's area; the columns of the Cholesky factor of the scaled
-                                # matrix are axes with that second moment.
-                                fit = footprint / seen_area
-                                l00 = wp.sqrt(qxx * fit)
-                                m1x = l00
-                                m1y = qxy * fit / l00
-                                m2x = 0.0
-                                m2y = wp.sqrt(seen_det / qxx * fit)
-                                shaped = True
-                    # (Round: radial semi-axis a_r along (ux, uy), tangential a_t across it, within a_t each way.)
-                    inverse_det = float(0.0)
-                    extent_x = a_t
-                    extent_y = a_t
-                    if shaped:
-                        inverse_det = 1.0 / (m1x * m2y - m2x * m1y)
-                        extent_x = wp.sqrt(m1x * m1x + m2x * m2x)
-                        extent_y = wp.sqrt(m1y * m1y + m2y * m2y)
-                    x0 = wp.clamp(int((cx_f - extent_x + 1.0) / h), 0, settings.grid - 1)
-                    x1 = wp.clamp(int((cx_f + extent_x + 1.0) / h), 0, settings.grid - 1)
-                    y0 = wp.clamp(int((cy_f - extent_y + 1.0) / h), 0, settings.grid - 1)
-                    y1 = wp.clamp(int((cy_f + extent_y + 1.0) / h), 0, settings.grid - 1)
-                    span = ((1 << (x1 - x0 + 1)) - 1) << x0
-                    for cy in range(y0, y1 + 1):
-                        # Cells outside the disk count for nothing, and a shut cell stays shut: only the live ones
-                        # are drawn (the same result without the edge's sqrts).
-                        bits = live[cy] & span
-                        while bits != 0:
-                            lowest = bits & (-bits)
-                            bits = bits ^ lowest
-                            cx = wp.bit_count(lowest - 1)
-                            cell = cy * settings.grid + cx
-                            cp = cells.point[cell]
-                            coverage = ellipse_coverage(
-                                cp, cx_f, cy_f, shaped, m1x, m1y, m2x, m2y, inverse_det, ux, uy, a_r, a_t, edge_width
-                            )
-                            if coverage > 0.0 and layer[cell] != layer_key:
-                                union[cell] = fold_layer(union[cell], cover[cell])
-                                cover[cell] = 0.0
-                                layer[cell] = layer_key
-                            before = cover[cell]
-                            cover[cell] = before + coverage
-                            if coverage > 0.0:
-                                covered = covered_point(cp, cx_f, cy_f, coverage, h)
-                                px = covered[0]
-                                py = covered[1]
-                                far_weight[cell] = far_weight[cell] + coverage
-                                far_x[cell] = far_x[cell] + coverage * px
-                                far_y[cell] = far_y[cell] + coverage * py
-                                far_squares[cell] = far_squares[cell] + coverage * (px * px + py * py)
-                            if before < 1.0 and cover[cell] >= 1.0 and union[cell] < 1.0:
-                                live[cy] = live[cy] & ~lowest
-                                full += 1
-        node = skip
-    visible = float(0.0)
-    weight_sum = float(0.0)
-    local_bent = wp.vec3(0.0)
-    # Radiance transfer: each cell's open share times its SH means, in the disk's frame (rotated once, below).
-    coefficients = wp.where(outputs.transfer.shape[0] > i, cells.sh.shape[1], 0)
-    local_sh = sh_vector_t()
-    for cell in range(settings.grid * settings.grid):
-        cover[cell] = fold_layer(union[cell], cover[cell])
-        open_share = cells.weight[cell] * (1.0 - cover[cell])
-        mask = blocked[cell]
-        if mask != 0 and cover[cell] < 1.0:
-            open_share = part_blocked_open_share(
-                cells.weight[cell],
-                cells.sample,
-                cells.sample_start[cell],
-                cells.sample_start[cell + 1] - cells.sample_start[cell],
-                cover[cell],
-                mask,
-                front_blocked[cell],
-                far_weight[cell],
-                far_x[cell],
-                far_y[cell],
-                far_squares[cell],
-                h,
+                                cover[cell] = before + coverage
+                                if coverage > 0.0:
+                                    covered = covered_point(cp, cx_f, cy_f, coverage, h)
+                                    px = covered[0]
+                                    py = covered[1]
+                                    far_weight[cell] = far_weight[cell] + coverage
+                                    far_x[cell] = far_x[cell] + coverage * px
+                                    if wp.static(gather):
+                                        # (A closed part's far side lends its light only where nothing else
+                                        # reaches the slot.)
+                                        light = coverage
+                                        if far_side:
+                                            light = CLOSED_FAR_SIDE_LIGHT * coverage
+                                        if layer_key == front_key[cell]:
+                                            front_cover[cell] += coverage
+                                            front_r[cell] += light * seen_value[0]
+                                            front_g[cell] += light * seen_value[1]
+                                            front_b[cell] += light * seen_value[2]
+                                            front_w[cell] += light
+                                            front_depth[cell] = wp.min(front_depth[cell], depth)
+                                        elif front_key[cell] == 0 or depth < front_depth[cell]:
+                                            # A nearer part: the one in front so far joins the rest.
+                                            rest_r[cell] += front_r[cell]
+                                            rest_g[cell] += front_g[cell]
+                                            rest_b[cell] += front_b[cell]
+                                            rest_w[cell] += front_w[cell]
+                                            front_key[cell] = layer_key
+                                            front_depth[cell] = depth
+                                            front_cover[cell] = coverage
+                                            front_r[cell] = light * seen_value[0]
+                                            front_g[cell] = light * seen_value[1]
+                                            front_b[cell] = light * seen_value[2]
+                                            front_w[cell] = light
+                                        else:
+                                            rest_r[cell] += light * seen_value[0]
+                                            rest_g[cell] += light * seen_value[1]
+                                            rest_b[cell] += light * seen_value[2]
+                                            rest_w[cell] += light
+                                    far_y[cell] = far_y[cell] + coverage * py
+                                    far_squares[cell] = far_squares[cell] + coverage * (px * px + py * py)
+                                if before < 1.0 and cover[cell] >= 1.0 and union[cell] < 1.0:
+                                    if not wp.static(gather):
+                                        live[cy] = live[cy] & ~lowest
+                                        full += 1
+            node = skip
+        visible = float(0.0)
+        weight_sum = float(0.0)
+        local_bent = wp.vec3(0.0)
+        # Radiance transfer: each cell's open share times its SH means, in the disk's frame (rotated once, below).
+        coefficients = wp.where(outputs.transfer.shape[0] > i, cells.sh.shape[1], 0)
+        local_sh = sh_vector_t()
+        if wp.static(gather):
+            gathered = wp.vec3(0.0)
+        for cell in range(settings.grid * settings.grid):
+            cover[cell] = fold_layer(union[cell], cover[cell])
+            open_share = cells.weight[cell] * (1.0 - cover[cell])
+            mask = blocked[cell]
+            if mask != 0 and cover[cell] < 1.0:
+                open_share = part_blocked_open_share(
+                    cells.weight[cell],
+                    cells.sample,
+                    cells.sample_start[cell],
+                    cells.sample_start[cell + 1] - cells.sample_start[cell],
+                    cover[cell],
+                    mask,
+                    front_blocked[cell],
+                    far_weight[cell],
+                    far_x[cell],
+                    far_y[cell],
+                    far_squares[cell],
+                    h,
+                )
+            visible += open_share
+            if wp.static(gather):
+                # The cell's covered share sees what covers it: its exactly blocked rays their front faces' light,
+                # the rest the far footprints' mean light (a closed part's far side where nothing else reached).
+                blocked_share = cells.weight[cell] - open_share
+                if blocked_share > 0.0:
+                    near_share = float(0.0)
+                    if mask != 0:
+                        rays = float(wp.bit_count(mask))
+                        samples = float(cells.sample_start[cell + 1] - cells.sample_start[cell])
+                        near_share = wp.min(cells.weight[cell] * rays / samples, blocked_share)
+                        gathered += (near_share / rays) * wp.vec3(near_r[cell], near_g[cell], near_b[cell])
+                    far_share = blocked_share - near_share
+                    if far_share > 0.0:
+                        # The nearest part in the cell shows as much as it covers; the rest of the far share sees
+                        # the parts behind it, mixed by what they drew.
+                        front_share = wp.min(wp.min(front_cover[cell], 1.0) * cells.weight[cell], far_share)
+                        front_light = wp.vec3(0.0)
+                        rest_light = wp.vec3(0.0)
+                        if front_w[cell] > 0.0:
+                            front_light = wp.vec3(front_r[cell], front_g[cell], front_b[cell]) / front_w[cell]
+                        if rest_w[cell] > 0.0:
+                            rest_light = wp.vec3(rest_r[cell], rest_g[cell], rest_b[cell]) / rest_w[cell]
+                        else:
+                            rest_light = front_light
+                        if front_w[cell] <= 0.0:
+                            front_light = rest_light
+                        gathered += front_share * front_light + (far_share - front_share) * rest_light
+            weight_sum += cells.weight[cell]
+            # Summed in the disk's frame, turned into world space once.
+            local_bent += open_share * cells.point[cell]
+            # (Loops of constant length, which Warp unrolls: one to ``coefficients`` added a fifth to the frame.)
+            if coefficients == 9 and open_share > 0.0:
+                for j in range(9):
+                    local_sh[j] += open_share * cells.sh[cell, j]
+            elif coefficients == 16 and open_share > 0.0:
+                for j in range(16):
+                    local_sh[j] += open_share * cells.sh[cell, j]
+        # (Inside another closed part the buffer's far footprints would leave a few per cent of gaps: the fade closes
+        # them.)
+        outputs.accessibility[i] = wp.clamp(visible / weight_sum, 0.0, 1.0) * (1.0 - buried)
+        bent = local_bent[0] * tx + local_bent[1] * ty + local_bent[2] * n
+        length = wp.length(bent)
+        if length > 0.0:
+            outputs.bent_normal[i] = bent / length
+        else:
+            outputs.bent_normal[i] = n
+        if coefficients > 0:
+            # Normalised and faded as the accessibility is, so that 2 sqrt(pi) T_0 stays equal to it.
+            world = sh_rotate(
+                local_sh * ((1.0 - buried) / weight_sum), tx, ty, n, cells.sh_directions, cells.sh_inverse
             )
-        visible += open_share
-        weight_sum += cells.weight[cell]
-        # Summed in the disk's frame, turned into world space once.
-        local_bent += open_share * cells.point[cell]
-        # (Loops of constant length, which Warp unrolls: one to ``coefficients`` added a fifth to the frame.)
-        if coefficients == 9 and open_share > 0.0:
-            for j in range(9):
-                local_sh[j] += open_share * cells.sh[cell, j]
-        elif coefficients == 16 and open_share > 0.0:
-            for j in range(16):
-                local_sh[j] += open_share * cells.sh[cell, j]
-    # (Inside another closed part the buffer's far footprints would leave a few per cent of gaps: the fade closes them.)
-    outputs.accessibility[i] = wp.clamp(visible / weight_sum, 0.0, 1.0) * (1.0 - buried)
-    bent = local_bent[0] * tx + local_bent[1] * ty + local_bent[2] * n
-    length = wp.length(bent)
-    if length > 0.0:
-        outputs.bent_normal[i] = bent / length
-    else:
-        outputs.bent_normal[i] = n
-    if coefficients > 0:
-        # Normalised and faded as the accessibility is, so that 2 sqrt(pi) T_0 stays equal to it.
-        world = sh_rotate(local_sh * ((1.0 - buried) / weight_sum), tx, ty, n, cells.sh_directions, cells.sh_inverse)
-        for j in range(coefficients):
-            outputs.transfer[i, j] = world[j]
-    if outputs.walk_count.shape[0] > i:
-        outputs.walk_count[i] = wp.vec3i(visited, footprints, near_triangles)
+            for j in range(coefficients):
+                outputs.transfer[i, j] = world[j]
+        if outputs.walk_count.shape[0] > i:
+            outputs.walk_count[i] = wp.vec3i(visited, footprints, near_triangles)
+        if wp.static(gather):
+            radiance.gathered[i] = gathered * ((1.0 - buried) / weight_sum)
+
+    return wp.Kernel(
+        microbuffer_pass_kernel,
+        key="microbuffer_gather_kernel" if gather else "microbuffer_pass_kernel",
+        module=wp.get_module(__name__),
+    )
+
+
+microbuffer_pass_kernel = _pass_kernel(False)
+"""Accessibility, bent normals and transfer per receiver (:func:`microbuffer_pass`)."""
+microbuffer_gather_kernel = _pass_kernel(True)
+"""The same walk, also gathering the light of what covers each cell (:func:`microbuffer_gather`)."""
 
 
 def fill_struct(struct_type, **fields):
@@ -1211,10 +1512,71 @@ def microbuffer_pass(
         receiver_count = receiver_node.shape[0] - receiver_start
     if receiver_count <= 0:
         return None
+    radiance = radiance_arrays(
+        wp.empty(0, dtype=wp.vec3, device=device), wp.empty(0, dtype=wp.vec3, device=device), device=device
+    )
     return wp.launch(
         microbuffer_pass_kernel,
         dim=receiver_count,
-        inputs=[receiver_node, nodes, surface, cells, settings, int(receiver_start)],
+        inputs=[receiver_node, nodes, surface, cells, settings, int(receiver_start), radiance],
+        outputs=[outputs],
+        device=device,
+        record_cmd=record_cmd,
+    )
+
+
+def radiance_arrays(node_value, gathered, *, device: str) -> RadianceArrays:
+    """The light of :func:`microbuffer_gather`: see :class:`RadianceArrays` (``device`` names where both live)."""
+    for name, array in (("node_value", node_value), ("gathered", gathered)):
+        if array.device != wp.get_device(device):
+            raise ValueError(f"{name} is on {array.device}, not {device}")
+    return fill_struct(RadianceArrays, node_value=node_value, gathered=gathered)
+
+
+def microbuffer_gather(
+    receiver_node,
+    nodes: HierarchyArrays,
+    surface: SurfaceArrays,
+    cells: CellArrays,
+    radiance: RadianceArrays,
+    outputs: ReceiverOutputs,
+    *,
+    settings: MicrobufferSettings,
+    receiver_start: int = 0,
+    receiver_count: int | None = None,
+    device: str,
+    record_cmd: bool = False,
+):
+    """One bounce of light through the microbuffer's visibility (Christensen's point-based colour bleeding).
+
+    The walk of :func:`microbuffer_pass`, which also writes ``outputs`` as it does, and in each covered cell takes
+    the light of what covers it: a near triangle's rays the corners' mean radiosity of the first front face that
+    blocks them (back faces reflect nothing), far footprints their nodes' radiosity times the share of their drawn
+    area that faces the receiver, a closed part's far-side elements standing in only where no front-facing
+    footprint reached the cell. The cell's covered share (what the accessibility leaves out of it) times that light,
+    summed over the cells, is the irradiance the receiver gathers, so overlapping occluders bring their light once,
+    as they shadow once. No cell is shut early: a front face drawn later may still claim a blocked ray.
+
+    Args:
+        receiver_node: Leaf node of each receiver, int32, shape [receiver_count].
+        nodes, surface, cells, outputs, settings: As for :func:`microbuffer_pass`.
+        radiance: The nodes' radiosity, and the gathered irradiance per receiver (written): :class:`RadianceArrays`.
+        receiver_start: First receiver of this launch.
+        receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
+        device: Warp device.
+        record_cmd: Pack the launch without running it and return it, as :func:`microbuffer_pass` does.
+
+    Returns:
+        The recorded launch with ``record_cmd``, else None.
+    """
+    if receiver_count is None:
+        receiver_count = receiver_node.shape[0] - receiver_start
+    if receiver_count <= 0:
+        return None
+    return wp.launch(
+        microbuffer_gather_kernel,
+        dim=receiver_count,
+        inputs=[receiver_node, nodes, surface, cells, settings, int(receiver_start), radiance],
         outputs=[outputs],
         device=device,
         record_cmd=record_cmd,

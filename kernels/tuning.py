@@ -97,3 +97,12 @@ A floor vertex under a wall (and the wall's bottom vertex on the floor) would ot
 other surface's nearest triangles, which the near field must skip (their form factor from a corner is undefined),
 and it would lose the half of its hemisphere that the other surface fills. A thousandth of a radius gives the limit
 from inside the vertex's own triangles to well under a percent and keeps those corners clear of ``same_point``."""
+
+CLOSED_FAR_SIDE_LIGHT = wp.constant(1.0e-3)
+"""Weight of a closed part's far-side element's own light in a microbuffer cell it covers, per unit of cover.
+
+The gathering walk (:func:`warp_ao.kernels.microbuffer.microbuffer_gather`) draws a closed part's silhouette from
+the elements that show the receiver their back, as the occlusion does; their own radiosity is that of the part's
+far side, not of the surface the receiver sees. The part's elements that face the receiver lend their light to the
+same cells instead (without cover). A far-side element's light counts only where no facing one reached the cell:
+a thousandth keeps it a fallback without a second set of sums."""

@@ -179,11 +179,18 @@ def test_point_light_shadow_and_back_faces():
     np.testing.assert_allclose(result["directIrradiance"], 0.0, atol=0.0, err_msg="light behind a receiver")
 
 
+# The microbuffer's gather sees what its accessibility sees: its error here is that of the covered share (1 - A),
+# +4.6% of the 0.20 at h = 1.2 (A 0.791 against 0.800), which the identity below pins to the accessibility.
+DISK_BOUNCE_RTOL = {"sum": 0.02, "microbuffer": 0.05}
+
+
+@pytest.mark.parametrize("indirect", ["sum", "microbuffer"])
 @pytest.mark.parametrize("height", [0.6, 1.2, 2.4])
-def test_one_bounce_from_lit_disk(height):
+def test_one_bounce_from_lit_disk(height, indirect):
     """A down-facing disk of albedo rho lit from below by a sun of irradiance I at 60 degrees (so that the receiver's
     shadow misses it) reflects radiance rho I cos / pi; at the centre of a receiver plane below it
-    E = rho I cos R^2 / (R^2 + h^2)."""
+    E = rho I cos R^2 / (R^2 + h^2). Through the microbuffer, where everything covered is the uniformly lit disk,
+    the gathered light is exactly the covered share times the disk's radiosity: ``rho I cos (1 - A)``."""
     radius = 0.6
     emitter, emitter_tris = _disk_mesh(radius, height, down=True)
     floor, floor_tris = _plane(0.5, 4, 0.0)
@@ -194,7 +201,7 @@ def test_one_bounce_from_lit_disk(height):
     albedo = np.full((len(points), 3), rho, dtype=np.float32)
     t = math.radians(60.0)
     sun = Light("distant", "/Sun", np.array([1.0, 1.0, 1.0]), direction=np.array([math.sin(t), math.cos(t), 0.0]))
-    result, _, _ = _solve(points, tris, [sun], starts=starts, albedo=albedo, bounces=1)
+    result, access, _ = _solve(points, tris, [sun], starts=starts, albedo=albedo, bounces=1, indirect=indirect)
     # The polygonal disk is a little smaller than the circle: use the radius of its actual area.
     p = emitter.astype(np.float64)
     area = (
@@ -208,8 +215,18 @@ def test_one_bounce_from_lit_disk(height):
     expected = rho * math.cos(t) * r2 / (r2 + height**2)
     i = _centre(floor)
     np.testing.assert_allclose(
-        result["indirectIrradiance"][i], np.full(3, expected), rtol=0.02, err_msg=f"disk emitter at h={height}"
+        result["indirectIrradiance"][i],
+        np.full(3, expected),
+        rtol=DISK_BOUNCE_RTOL[indirect],
+        err_msg=f"disk emitter at h={height}",
     )
+    if indirect == "microbuffer":
+        np.testing.assert_allclose(
+            result["indirectIrradiance"][i],
+            np.full(3, rho * math.cos(t) * (1.0 - access[i])),
+            rtol=1e-4,
+            err_msg="covered share times radiosity",
+        )
     # The path tracer agrees (its noise at 4096 paths is ~1%).
     tracer = PathTracedLighting(
         tris, albedo, receivers=np.array([i]), settings=LightingSettings(samples=4096, bounces=1)

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from pxr import Usd
+from pxr import Sdf, Usd
 
 import warp_ao
 from warp_ao.cli import main
@@ -110,3 +110,26 @@ def test_display_lighting_needs_lights(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) >= 1 and "needs UsdLux lights" in err[-1]
     assert not out.exists()
+
+
+def test_indirect_option_is_recorded_and_changes_the_first_bounce(room, tmp_path, capsys):
+    """``--indirect sum`` gathers the first bounce by Bunnell's passes: the direct light is the same bit for bit, the
+    indirect light differs, and the layer records which way it was gathered."""
+    import json
+
+    outs = {}
+    for indirect in ("microbuffer", "sum"):
+        out = outs[indirect] = tmp_path / f"{indirect}.usdc"
+        assert main(["bake", str(room), "-o", str(out), "--frames", "2", "--indirect", indirect, "--quiet"]) == 0
+        recorded = json.loads(Sdf.Layer.FindOrOpen(str(out)).customLayerData["warp_ao"])
+        assert recorded["lighting"]["indirect"] == indirect, recorded
+    for name, same in (("directIrradiance", True), ("indirectIrradiance", False)):
+        a, b = read_baked_primvar(outs["microbuffer"], name), read_baked_primvar(outs["sum"], name)
+        torso = "/World/Figure/Body/Torso"
+        assert np.array_equal(a[torso][2.0], b[torso][2.0]) == same, name
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        main(["bake", str(room), "-o", str(tmp_path / "bad.usdc"), "--indirect", "rays"])
+    assert exit_info.value.code == 2
+    assert "argument --indirect: invalid choice: 'rays'" in capsys.readouterr().err
+    assert not (tmp_path / "bad.usdc").exists()

@@ -58,10 +58,13 @@ def _junction_case(folder, *, standing_wall: bool):
     starts = np.asarray(geometry.mesh_vertex_start)
     out = {"host": host, "lights": lights, "names": names, "starts": starts, "accessibility": accessibility}
     out["junction"] = _on_other_mesh(host, starts, names)
-    for bounces in (1, 2):
-        solver = LightingSolver(geometry.triangles, disk, albedo, settings=LightingSettings(bounces=bounces))
-        out[f"disk{bounces}"] = solver.solve(host, accessibility, bent, lights)
-        solver.close()
+    for indirect in ("microbuffer", "sum"):
+        for bounces in (1, 2):
+            settings = LightingSettings(bounces=bounces, indirect=indirect)
+            solver = LightingSolver(geometry.triangles, disk, albedo, settings=settings)
+            out[indirect, bounces] = solver.solve(host, accessibility, bent, lights)
+            solver.close()
+    out["disk1"], out["disk2"] = out["microbuffer", 1], out["microbuffer", 2]
     position, normal, _ = disk.elements()
     steps = disk.surface_steps()
     tracer = RayTracer(host, geometry.triangles)
@@ -139,21 +142,29 @@ def test_accessibility_at_junctions_is_the_limit_from_inside(which, request):
     assert np.abs(case["ray_ao"] - case["inside_ao"])[j].mean() <= 0.005
 
 
-# Measured (5 quads per unit, 512-path reference): room 7.4% / 6.6%, standing wall 9.4% / 8.4% (its floor reads
-# 20% / 14%: light between the standing wall's back and the right wall is shadowed twice by Bunnell's passes).
-BOUNCE_BOUNDS = {"room": (0.08, 0.12), "standing": (0.10, 0.12)}
+# (one bounce, two bounces, one bounce at the junction vertices): the 8% and 12%. Measured (5 quads per unit,
+# 512-path reference): the first bounce through the microbuffer room 6.8% / 6.2% / 9.2%, standing wall 7.5% / 6.3% /
+# 11.1%; Bunnell's sum room 7.4% / 6.6% / 12.0%, standing wall 9.4% / 8.4% / 14.3% (its floor reads 20% / 14%: light
+# between the standing wall's back and the right wall is shadowed twice by Bunnell's passes).
+BOUNCE_BOUNDS = {
+    ("room", "microbuffer"): (0.08, 0.12, 0.12),
+    ("standing", "microbuffer"): (0.08, 0.12, 0.13),
+    ("room", "sum"): (0.08, 0.12, 0.14),
+    ("standing", "sum"): (0.10, 0.12, 0.16),
+}
 
 
+@pytest.mark.parametrize("indirect", ["microbuffer", "sum"])
 @pytest.mark.parametrize("which", ["room", "standing"])
-def test_bounces_match_path_tracer(which, request):
+def test_bounces_match_path_tracer(which, indirect, request):
     case = request.getfixturevalue(which)
-    one = relative_error(case["disk1"]["indirectIrradiance"], case["bounce1"])
-    two = relative_error(case["disk2"]["indirectIrradiance"], case["bounce1"] + case["bounce2"])
-    one_bound, two_bound = BOUNCE_BOUNDS[which]
+    one = relative_error(case[indirect, 1]["indirectIrradiance"], case["bounce1"])
+    two = relative_error(case[indirect, 2]["indirectIrradiance"], case["bounce1"] + case["bounce2"])
+    one_bound, two_bound, junction_bound = BOUNCE_BOUNDS[which, indirect]
     assert one <= one_bound, f"one-bounce error {one:.3f}"
     assert two <= two_bound, f"two-bounce error {two:.3f}"
-    junction = relative_error(case["disk1"]["indirectIrradiance"], case["bounce1"], case["junction"])
-    assert junction <= 0.16, f"one-bounce error at junction vertices {junction:.3f}"
+    junction = relative_error(case[indirect, 1]["indirectIrradiance"], case["bounce1"], case["junction"])
+    assert junction <= junction_bound, f"one-bounce error at junction vertices {junction:.3f}"
 
 
 def test_tubes_face_outward_and_clear_the_floor():

@@ -108,13 +108,14 @@ def test_colour_bleeding_on_figure(coarse_room):
 
 @pytest.mark.slow
 def test_room_acceptance(tmp_path):
-    """The acceptance case: 1024 paths, the room at 0.125-unit cells; one bounce <= 10%, two <= 15%."""
+    """The acceptance case: 1024 paths, the room at 0.125-unit cells; one bounce <= 8%, two <= 12% (measured against
+    2,048 paths: 4.6% and 5.9%; Bunnell's sum for the first bounce 6.4% and 7.1%)."""
     case = _room_case(tmp_path, detail=0.4, room_detail=1.6, samples=1024)
     one = relative_error(case["disk1"]["indirectIrradiance"], case["bounce1"])
     two = relative_error(case["disk2"]["indirectIrradiance"], case["bounce1"] + case["bounce2"])
     direct = relative_error(
         case["disk1"]["directIrradiance"], case["reference"]["directIrradiance"], case["away_from_edges"]
     )
-    assert one <= 0.10, f"one-bounce error {one:.3f}"
-    assert two <= 0.15, f"two-bounce error {two:.3f}"
+    assert one <= 0.08, f"one-bounce error {one:.3f}"
+    assert two <= 0.12, f"two-bounce error {two:.3f}"
     assert direct <= 0.01, f"direct error {direct:.4f} away from shadow edges"

@@ -29,10 +29,10 @@ def test_every_phase_is_found_in_kernel_order(profile_lines):
     firsts = [first for first, _ in ranges]
     assert firsts == sorted(set(firsts)), "phases overlap"
     lines = text.splitlines()
-    assert lines[firsts[0] - 1].startswith("def microbuffer_pass_kernel(")
+    assert lines[firsts[0] - 1].lstrip().startswith("def microbuffer_pass_kernel(")
     names = [name for _, name in ranges]
     assert names[1:4] == ["walk (node tests, descend or skip)", "near field: exact triangles", "far footprints"]
     assert names[-2:] == ["resolve (fold layers, exact/far cells, sum)", "after the kernel"]
-    # The kernel ends at the next top-level statement, and every line before it belongs to a phase.
+    # The kernel ends where its factory returns it, and every line before it belongs to a phase.
     end = lines[firsts[-1] - 1]
-    assert end and not end[0].isspace(), end
+    assert end.strip().startswith("return wp.Kernel("), end

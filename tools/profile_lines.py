@@ -154,9 +154,9 @@ PHASES = (
     ("walk (node tests, descend or skip)", "while node < node_count and full <"),
     ("near field: exact triangles", "if near:"),
     ("far footprints", "elif node != me and r2 > 0.0:"),
-    ("walk (node tests, descend or skip)", "node = skip\n    visible = float(0.0)"),
+    ("walk (node tests, descend or skip)", "node = skip\n        visible = float(0.0)"),
     ("resolve (fold layers, exact/far cells, sum)", "visible = float(0.0)"),
-    ("after the kernel", None),  # the next top-level statement after the kernel
+    ("after the kernel", None),  # the factory's return of the kernel, or the next top-level statement
 )
 """Phases of the microbuffer kernel, by the source lines that start them (found by text, so edits keep them)."""
 
@@ -176,7 +176,9 @@ def phase_ranges(text: str) -> list[tuple[int, str]]:
     out = []
     for name, marker in PHASES:
         if marker is None:
-            end = re.compile(r"\n(@|def |class |[A-Z_]+ = )").search(text, text.index("\n", kernel))
+            end = re.compile(r"\n(@|def |class |[A-Z_]+ = |    return wp\.Kernel\()").search(
+                text, text.index("\n", kernel)
+            )
             at = end.start() + 1 if end else len(text)
         else:
             at = text.find(marker, kernel) if name != "setup (buffer frame, early returns)" else kernel

@@ -183,6 +183,7 @@ def bake(
     display_color: str = "ao",
     lighting: str = "auto",
     bounces: int | None = None,
+    indirect: str | None = None,
     direct: bool = True,
     albedo: float | None = None,
     light_samples: int | None = None,
@@ -239,6 +240,10 @@ def bake(
         lighting: ``"auto"`` also bakes direct, indirect and environment irradiance when the stage has UsdLux lights
             (:mod:`warp_ao.irradiance`: the disk transfer, or the path tracer with ``method="raytrace"``); ``"off"``.
         bounces: Indirect bounces, 0, 1 or 2 (default 1).
+        indirect: How the disk method's first bounce sees what it gathers: ``"microbuffer"`` (default: through
+            each vertex's microbuffer, in the accessibility's own walk) or ``"sum"`` (Bunnell's gather and shadow
+            passes: faster, less accurate where surfaces meet); the second bounce is Bunnell's either way
+            (:attr:`warp_ao.lights.LightingSettings.indirect`).
         direct: Author ``primvars:directIrradiance``.
         albedo: Override every mesh's albedo with this grey level.
         light_samples: Shadow rays per vertex for each area light (default 16).
@@ -315,7 +320,13 @@ def bake(
     from warp_ao.lights import LightingSettings
 
     lighting_settings = LightingSettings().updated(
-        bounces=bounces, direct=direct, albedo=albedo, light_samples=light_samples, samples=samples, seed=seed
+        bounces=bounces,
+        indirect=indirect,
+        direct=direct,
+        albedo=albedo,
+        light_samples=light_samples,
+        samples=samples,
+        seed=seed,
     )
     transfer_coefficient_count(transfer, method, settings)
     workers = workers or default_workers()

@@ -81,6 +81,7 @@ _elevation_step = _at_least(0.0, "sine of elevation per ray, or 'inf'", strict=T
 
 def build_parser() -> argparse.ArgumentParser:
     from warp_ao.bake import DISPLAY_COLORS, LIGHTING_MODES, METHODS, PARALLEL_MODES
+    from warp_ao.lights import INDIRECT_METHODS
     from warp_ao.occlusion import EMITTER_SIDES, MAX_RESOLUTION, SHADOW_TERMS, VISIBILITIES, DiskSettings
 
     parser = argparse.ArgumentParser(
@@ -187,6 +188,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="bake direct, indirect and environment irradiance from the stage's UsdLux lights (auto: when it has any)",
     )
     bake.add_argument("--bounces", type=int, choices=(0, 1, 2), default=1, help="indirect bounces")
+    bake.add_argument(
+        "--indirect",
+        choices=INDIRECT_METHODS,
+        default="microbuffer",
+        help="how the first bounce sees what it gathers: through each vertex's microbuffer, in the accessibility's "
+        "own walk, or Bunnell's gather and shadow passes (sum: faster, less accurate where surfaces meet); the "
+        "second bounce is Bunnell's either way",
+    )
     bake.add_argument("--no-direct", action="store_true", help="do not author primvars:directIrradiance")
     bake.add_argument(
         "--albedo", type=_unit_interval, default=None, help="override every mesh's albedo (default: from the stage)"
@@ -343,6 +352,7 @@ def _run_bake(args) -> int:
             display_color=args.display_color,
             lighting=args.lighting,
             bounces=args.bounces,
+            indirect=args.indirect,
             direct=not args.no_direct,
             albedo=args.albedo,
             light_samples=args.light_samples,

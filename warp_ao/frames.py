@@ -162,6 +162,9 @@ class FrameBaker:
                     device=device,
                 )
             self.stage_seconds["lighting"] = 0.0
+        # The disk method's lighting shares the accessibility's walk where it can (gathers_with_occlusion).
+        self._lights_in_walk = method == "disk" and self.lighting is not None and self.lighting.gathers_with_occlusion
+        self._lit = None
 
     def frame(self, pose) -> list[tuple[int, np.ndarray, np.ndarray]]:
         """Bake one frame.
@@ -181,8 +184,16 @@ class FrameBaker:
         t1 = time.perf_counter()
         self.disk.update(points)
         t2 = time.perf_counter()
+        self._lit = None
         if self.method == "disk":
-            accessibility, bent = self.disk.compute()
+            if self._lights_in_walk:
+                # One walk for the accessibility and the first bounce (the same values as one after the other).
+                accessibility, bent, self._lit = self.lighting.solve_with_occlusion(host_points, self._lights(pose))
+                lighting_seconds = time.perf_counter() - t2 - self.lighting.stage_seconds["walk"]
+                self.stage_seconds["lighting"] += lighting_seconds
+                t2 += lighting_seconds  # the occlusion stage keeps the walk alone
+            else:
+                accessibility, bent = self.disk.compute()
             self.last_transfer = self.disk.transfer() if self.transfer_coefficients else None
         else:
             accessibility, bent = self._raytrace(host_points)
@@ -253,13 +264,19 @@ class FrameBaker:
             offset += n
         return out
 
+    def _lights(self, pose) -> list:
+        """The frame's lights, moved into the points' frame (world minus the origin)."""
+        origin = self.geometry.origin
+        return [dataclasses.replace(light, position=light.position - origin) for light in pose.lights]
+
     def _lighting(self, pose) -> dict[str, np.ndarray]:
-        """This frame's lighting of the receivers (after :meth:`frame`), lights moved into the points' frame."""
+        """This frame's lighting of the receivers (after :meth:`frame`)."""
+        if self._lit is not None:
+            lit, self._lit = self._lit, None
+            return lit
         t0 = time.perf_counter()
         host_points, accessibility, bent = self._last
-        origin = self.geometry.origin
-        lights = [dataclasses.replace(light, position=light.position - origin) for light in pose.lights]
-        lit = self.lighting.solve(host_points, accessibility, bent, lights)
+        lit = self.lighting.solve(host_points, accessibility, bent, self._lights(pose))
         self.stage_seconds["lighting"] += time.perf_counter() - t0
         return lit
 

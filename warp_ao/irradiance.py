@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -205,10 +206,18 @@ class LightingSolver:
         run_sharded(launch, count, workers=self.workers, device=self.device, pool=self._pool)
 
     def _bounce_from(self, albedo: wp.array, source: wp.array, out: wp.array) -> None:
-        """One bounce: ``out`` = light reflected once by every element lit by ``source`` (gather, then shadow)."""
+        """One bounce: ``out`` = light reflected once by every element lit by ``source``. The first bounce (``source``
+        the direct light) through the microbuffer's visibility with ``settings.indirect`` ``"microbuffer"``; with
+        ``"sum"``, and for the second bounce either way, Bunnell's gather, then shadow passes. (The second bounce is
+        a tenth of the light and smoother: through the microbuffer it measured no more accurate, at ten times the
+        time; docs/measurements.md.)"""
         d = self.disk
         s = self.settings
         k = lighting_kernels
+        if s.indirect == "microbuffer" and source is self._direct:
+            # What each vertex's microbuffer cells see of the direct light: visibility and light in one walk.
+            d.gather(source, out, albedo=albedo)
+            return
 
         def run(mode, value_source, multiplier, target):
             k.refit_values(
@@ -275,57 +284,101 @@ class LightingSolver:
             receiver, float32, shape [receiver_count, 3]. ``directIrradiance`` is absent when
             ``settings.direct`` is off; ``indirectIrradiance`` is zero for ``bounces=0``.
         """
-        import time
+        t0 = time.perf_counter()
+        self._direct_light(points, lights)
+        t1 = time.perf_counter()
+        if self.settings.bounces >= 1:
+            self._bounce_from(self._albedo, self._direct, self._bounce)
+        result = self._after_first_bounce(accessibility, bent_normal, lights, t0, t1)
+        return result
 
+    @property
+    def gathers_with_occlusion(self) -> bool:
+        """Whether :meth:`solve_with_occlusion` gathers the first bounce in the accessibility's own walk (the
+        microbuffer gather with a bounce, on a disk that walks every vertex); else it runs them one after another."""
+        return self.settings.indirect == "microbuffer" and self.settings.bounces >= 1 and self.disk.gathers_in_walk
+
+    def solve_with_occlusion(self, points, lights: list[Light]) -> tuple[np.ndarray, np.ndarray, dict]:
+        """The disk's accessibility and this frame's lighting together: direct light first, then one microbuffer
+        walk that yields the accessibility and the first bounce at once (:attr:`gathers_with_occlusion`), then the
+        rest. The values are those of ``disk.compute()`` followed by :meth:`solve`, bit for bit.
+
+        Args:
+            points: As for :meth:`solve`; the disk must already be updated to them.
+            lights: As for :meth:`solve`.
+
+        Returns:
+            ``(accessibility, bent_normal, lighting)``: :meth:`warp_ao.occlusion.DiskOcclusion.compute`'s two
+            arrays and :meth:`solve`'s dictionary. ``stage_seconds`` gains ``"walk"``, the shared walk's seconds.
+        """
+        if not self.gathers_with_occlusion:
+            t0 = time.perf_counter()
+            accessibility, bent = self.disk.compute()
+            walk = time.perf_counter() - t0
+            result = self.solve(points, accessibility, bent, lights)
+            self.stage_seconds["walk"] = walk
+            return accessibility, bent, result
+        t0 = time.perf_counter()
+        self._direct_light(points, lights)
+        t1 = time.perf_counter()
+        accessibility, bent = self.disk.compute(gather=(self._direct, self._bounce, self._albedo))
+        t2 = time.perf_counter()
+        result = self._after_first_bounce(accessibility, bent, lights, t0, t1)
+        self.stage_seconds["bounces"] -= t2 - t1
+        self.stage_seconds["walk"] = t2 - t1
+        return accessibility, bent, result
+
+    def _direct_light(self, points, lights: list[Light]) -> None:
+        """This frame's direct irradiance at every vertex, into ``self._direct`` (BVH refit, shadow rays)."""
         host = points.numpy() if isinstance(points, wp.array) else np.asarray(points, dtype=np.float32)
         host = np.ascontiguousarray(host.reshape(-1, 3), dtype=np.float32)
         s = self.settings
-        t0 = time.perf_counter()
         if self.tracer is None:
             self.tracer = RayTracer(host, self.triangles, device=self.device)
         elif self._own_tracer:
             self.tracer.update(host)
         d = self.disk
-        leaf = self._vertex_node
         # Element positions and normals in vertex order.
         self._positions.assign(d.node_position.numpy()[d.hierarchy.vertex_node])
         self._normals.assign(d.node_normal.numpy()[d.hierarchy.vertex_node])
-        del leaf
         offset = _ray_offset(s, host)
         self._steps = steps = wp.array(d.surface_steps(), dtype=wp.vec3, device=self.device)
         packed = pack_lights(lights, self.device)
         rows = stratification_rows(s.light_samples)
         if packed.kind.shape[0] == 0 or self.tracer.mesh is None:
             self._direct.zero_()
-        else:
-            mesh_id = self.tracer.mesh.id
+            return
+        mesh_id = self.tracer.mesh.id
 
-            def launch(first, count):
-                lighting_kernels.direct(
-                    mesh_id,
-                    self._positions,
-                    self._normals,
-                    packed,
-                    self._direct,
-                    samples=s.light_samples,
-                    rows=rows,
-                    seed=s.seed,
-                    ray_offset=offset,
-                    steps=steps,
-                    first=first,
-                    count=count,
-                    device=self.device,
-                )
+        def launch(first, count):
+            lighting_kernels.direct(
+                mesh_id,
+                self._positions,
+                self._normals,
+                packed,
+                self._direct,
+                samples=s.light_samples,
+                rows=rows,
+                seed=s.seed,
+                ray_offset=offset,
+                steps=steps,
+                first=first,
+                count=count,
+                device=self.device,
+            )
 
-            self._sharded(launch, self.vertex_count)
-        t1 = time.perf_counter()
+        self._sharded(launch, self.vertex_count)
+
+    def _after_first_bounce(self, accessibility, bent_normal, lights, t0: float, t1: float) -> dict[str, np.ndarray]:
+        """The result once ``self._direct`` and (with bounces) the first bounce in ``self._bounce`` are in: the
+        second bounce, the dome, ``stage_seconds`` from ``t0`` (start) and ``t1`` (direct light done)."""
+        s = self.settings
         receivers = self.receivers
         result: dict[str, np.ndarray] = {}
         if s.direct:
             result["directIrradiance"] = self._direct.numpy()[receivers].copy()
         indirect = np.zeros((len(receivers), 3), dtype=np.float32)
         if s.bounces >= 1:
-            self._bounce_from(self._albedo, self._direct, self._bounce)
             first = self._bounce.numpy().copy()
             indirect += first[receivers]
             if s.bounces >= 2:

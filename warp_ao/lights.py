@@ -183,6 +183,10 @@ def dome_sh(light: Light) -> np.ndarray:
     return sh.astype(np.float32)
 
 
+INDIRECT_METHODS = ("microbuffer", "sum")
+"""How the disk method's bounces see what they gather (:attr:`LightingSettings.indirect`)."""
+
+
 @dataclass(frozen=True)
 class LightingSettings:
     """Settings of the lighting solvers.
@@ -192,8 +196,13 @@ class LightingSettings:
         direct: Output ``directIrradiance`` (it is computed either way: it is what bounces).
         light_samples: Shadow rays per vertex for each area light and each DistantLight with an angle (point lights
             and sharp DistantLights take one).
-        shadow_passes: Disk method: shadow passes per bounce (0 ignores visibility; each further pass uses the
-            previous pass's result as the light that back-facing elements block).
+        indirect: Disk method: how the first bounce sees what it gathers. ``"microbuffer"``: through each vertex's
+            microbuffer, each covered cell bringing the light of what covers it (the accessibility's visibility,
+            exact triangles in the near field, in the accessibility's own walk where it can); ``"sum"``: Bunnell's
+            gather of every element's light, then shadow passes that subtract what back-facing elements block. The
+            second bounce is Bunnell's either way.
+        shadow_passes: Disk method, ``indirect="sum"``: shadow passes per bounce (0 ignores visibility; each
+            further pass uses the previous pass's result as the light that back-facing elements block).
         refine: Disk method: descend into a group closer than this many bounding radii.
         near_field: Disk method: elements closer than this many disk radii transfer light with the exact form
             factors of their triangles.
@@ -207,6 +216,7 @@ class LightingSettings:
     bounces: int = 1
     direct: bool = True
     light_samples: int = 16
+    indirect: str = "microbuffer"
     shadow_passes: int = 1
     refine: float = 3.0
     near_field: float = 3.0
@@ -229,6 +239,8 @@ class LightingSettings:
         for name in ("light_samples", "samples", "reference_light_samples"):
             if getattr(self, name) < 1:
                 raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.indirect not in INDIRECT_METHODS:
+            raise InputError(f"unknown indirect method {self.indirect!r}; choose from {', '.join(INDIRECT_METHODS)}")
         if self.shadow_passes < 0:
             raise InputError(f"shadow_passes must be >= 0, got {self.shadow_passes}")
         if not self.refine >= 1.0:

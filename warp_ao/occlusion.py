@@ -446,9 +446,14 @@ class DiskOcclusion:
         # and each range's packed launches (the walk, then the self-burial pass where there is one), re-aimed at the
         # range's receivers before each replay.
         self._microbuffer_ranges = BalancedRanges(self._receiver_node.shape[0], self.workers)
-        self._recorded_microbuffer: dict[int, list] = {}  # slot: [launches, (first receiver, count) aimed at]
+        # (slot, gathering): [launches, (first receiver, count) aimed at]
+        self._recorded_microbuffer: dict[tuple[int, bool], list] = {}
+        self._recorded_gather_target: wp.array | None = None  # what the packed gathering launches write
         self._recorded_update: tuple[wp.array, list[wp.Launch]] | None = None  # (points, launches)
         self._recorded_refit: list[wp.Launch] | None = None
+        # The gather's radiosity per node and an all-ones albedo, made on its first call.
+        self._node_value: wp.array | None = None
+        self._unit_albedo: wp.array | None = None
 
     def _bundle_microbuffer_arrays(self) -> tuple:
         """The microbuffer walk's arrays in its structs, bundled once: they hold the arrays themselves, which every
@@ -661,8 +666,25 @@ class DiskOcclusion:
         # Groups again, from the elements that still emit (the winding dipoles stay as the burial walk used them).
         self._refit()
 
-    def _microbuffer(self) -> None:
+    def _microbuffer(self, radiance=None) -> None:
+        """The microbuffer walk of every receiver, gathering ``radiance`` (a ``RadianceArrays``) as well if given."""
+
         def record(first: int, n: int):
+            if radiance is not None:
+                nodes, surface, cells, outputs = self._microbuffer_arrays
+                return microbuffer_kernels.microbuffer_gather(
+                    self._receiver_node,
+                    nodes,
+                    surface,
+                    cells,
+                    radiance,
+                    outputs,
+                    settings=self._microbuffer_settings,
+                    receiver_start=first,
+                    receiver_count=n,
+                    device=self.device,
+                    record_cmd=True,
+                )
             return microbuffer_kernels.microbuffer_pass(
                 self._receiver_node,
                 *self._microbuffer_arrays,
@@ -694,7 +716,7 @@ class DiskOcclusion:
             # Every other argument stays the same from frame to frame (the arrays are refilled in place), so each
             # range's launches are packed on the first frame and replayed with the range's first receiver and count:
             # packing the arguments again would cost Python time every frame.
-            slot = first_to_slot[first]
+            slot = (first_to_slot[first], radiance is not None)
             aimed = self._recorded_microbuffer.get(slot)
             if aimed is None:
                 commands = [record(first, n)]
@@ -712,8 +734,90 @@ class DiskOcclusion:
 
         if self._receiver_node.shape[0] == 0:
             return
+        if radiance is not None and self._recorded_gather_target is not radiance.gathered:
+            # The packed gathering launches hold the arrays they write: pack them again for another target.
+            self._recorded_microbuffer = {key: value for key, value in self._recorded_microbuffer.items() if not key[1]}
+            self._recorded_gather_target = radiance.gathered
         first_to_slot = {first: slot for slot, (first, _) in enumerate(self._microbuffer_ranges.ranges())}
         self._microbuffer_ranges.run(launch, self._pool, device=self.device)
+
+    def gather(self, irradiance: wp.array, out: wp.array, *, albedo: wp.array | None = None) -> None:
+        """One bounce of light through the microbuffer's visibility, at every vertex, for the last :meth:`update`.
+
+        Every vertex reflects ``albedo * irradiance`` from its front side (its radiosity, ``pi`` times its radiance);
+        groups take their elements' area-weighted mean. Each vertex's microbuffer then takes the radiosity of what
+        covers each of its cells (:func:`warp_ao.kernels.microbuffer.microbuffer_gather`), with this instance's
+        cells and near field whatever its ``visibility``. :meth:`compute` with ``gather=`` does the same in the
+        accessibility's own walk.
+
+        Args:
+            irradiance: Irradiance of every vertex, vec3 ``wp.array`` of shape [vertex_count] on this device.
+            out: The irradiance each vertex gathers (written), vec3 ``wp.array`` of shape [vertex_count].
+            albedo: Per-vertex albedo in [0, 1], vec3 ``wp.array`` of shape [vertex_count]; None for 1 (then
+                ``irradiance`` is the radiosity itself).
+
+        Raises:
+            InputError: Arrays of another shape, dtype or device.
+        """
+        radiance = self._radiance(irradiance, out, albedo)
+        if radiance is None:
+            return
+        k = microbuffer_kernels
+        nodes, surface, cells, _ = self._microbuffer_arrays
+        outputs = k.receiver_outputs(self._all_accessibility, self._all_bent, device=self.device)
+
+        def launch(first: int, n: int) -> None:
+            k.microbuffer_gather(
+                self._vertex_node,
+                nodes,
+                surface,
+                cells,
+                radiance,
+                outputs,
+                settings=self._microbuffer_settings,
+                receiver_start=first,
+                receiver_count=n,
+                device=self.device,
+            )
+
+        run_sharded(launch, self.vertex_count, workers=self.workers, device=self.device, pool=self._pool)
+
+    @property
+    def gathers_in_walk(self) -> bool:
+        """Whether :meth:`compute` can gather a bounce in its own walk: the microbuffer visibility, with every
+        vertex a receiver (the bounce after needs every vertex's light)."""
+        return self.settings.visibility == "microbuffer" and self._receiver_node is self._vertex_node
+
+    def _radiance(self, irradiance, out, albedo):
+        """The gather's :class:`~warp_ao.kernels.microbuffer.RadianceArrays`, every node's radiosity refit from
+        ``albedo * irradiance`` (None when there are no vertices)."""
+        if albedo is None:
+            if self._unit_albedo is None:
+                self._unit_albedo = wp.ones(self.vertex_count, dtype=wp.vec3, device=self.device)
+            albedo = self._unit_albedo
+        for name, array in (("irradiance", irradiance), ("out", out), ("albedo", albedo)):
+            if not isinstance(array, wp.array) or array.dtype != wp.vec3 or array.shape != (self.vertex_count,):
+                raise InputError(f"{name} must be a wp.array of {self.vertex_count} wp.vec3")
+            if array.device != wp.get_device(self.device):
+                raise InputError(f"{name} must be on device {self.device}, got {array.device}")
+        if self.vertex_count == 0:
+            return None
+        # (Imported here: parsing the lighting kernels costs an unlit bake's start-up about 0.05 s.)
+        from warp_ao.kernels import lighting as lighting_kernels
+
+        if self._node_value is None:
+            self._node_value = wp.zeros(self.hierarchy.node_count, dtype=wp.vec3, device=self.device)
+        lighting_kernels.refit_values(
+            self._levels,
+            self._node_skip,
+            self._vertex_node,
+            self.node_area,
+            albedo,
+            irradiance,
+            self._node_value,
+            device=self.device,
+        )
+        return microbuffer_kernels.radiance_arrays(self._node_value, out, device=self.device)
 
     def _pass(self, receiver_node, weight, weight_back, accessibility, bent, winding, normal_sign=1.0) -> None:
         count = receiver_node.shape[0]
@@ -754,11 +858,17 @@ class DiskOcclusion:
 
         run_sharded(launch, count, workers=self.workers, device=self.device, pool=self._pool)
 
-    def compute(self, points=None) -> tuple[np.ndarray, np.ndarray]:
+    def compute(self, points=None, *, gather=None) -> tuple[np.ndarray, np.ndarray]:
         """Accessibility and bent normals of the receivers for one frame.
 
         Args:
             points: World-space vertex positions, shape [vertex_count, 3]; None reuses the last :meth:`update`.
+            gather: ``(irradiance, out, albedo)`` to gather one bounce of that light in the same walk, as
+                :meth:`gather` does (the same values), where :attr:`gathers_in_walk` holds; the accessibility is the
+                same bit for bit.
+
+        Raises:
+            ValueError: ``gather`` where :attr:`gathers_in_walk` does not hold.
 
         Returns:
             ``(accessibility, bent_normal)``: per-receiver accessibility in [0, 1], float32, shape
@@ -766,6 +876,12 @@ class DiskOcclusion:
         """
         if points is not None:
             self.update(points)
+        if gather is not None:
+            if not self.gathers_in_walk:
+                raise ValueError("gathering in the walk needs the microbuffer visibility and every vertex a receiver")
+            irradiance, out, albedo = gather
+            self._microbuffer(self._radiance(irradiance, out, albedo))
+            return self._accessibility.numpy().copy(), self._bent.numpy().copy()
         if self.settings.visibility == "microbuffer":
             self._microbuffer()
             return self._accessibility.numpy().copy(), self._bent.numpy().copy()

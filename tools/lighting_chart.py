@@ -1,14 +1,19 @@
 """Speed and accuracy of the disk-method lighting against the path tracer on the generated room.
 
 Usage: ``python tools/lighting_chart.py [--detail 0.4] [--room-detail 1.6] [--truth 2048] [--frame 12]
-[--out docs/figures/lighting] [--scene room|junctions|standing-wall]``.
+[--out docs/figures/lighting] [--scene room|junctions|standing-wall] [--indirect microbuffer sum]``.
 
-A path-traced run with ``--truth`` paths per vertex (seed 1) is the reference. The disk method (bounces 1 and 2) and
-the path tracer at several path counts (seed 0, 16 shadow rays per area light like the disk method) are timed per
-frame (warm: kernels compiled, BVH built) and compared with it by mean relative error. The speed-up "at equal error" is
-the path tracer's time interpolated (log-log) at the disk method's error, over the disk method's time. Writes
-``speed_accuracy.png`` (with matplotlib) and ``speed_accuracy.json``. Timings are wall time on this machine: rerun
-on a quiet one.
+A path-traced run with ``--truth`` paths per vertex (seed 1) is the reference. The disk method (bounces 1 and 2, each
+``--indirect`` way of gathering the first bounce) and the path tracer at several path counts (seed 0, 16 shadow rays
+per area light like the disk method) are timed per frame (warm: kernels compiled, BVH built) and compared with it by
+mean relative error. The disk method's time is what the lighting adds to an AO bake's frame: a lit bake runs the
+accessibility and the lighting together (``LightingSolver.solve_with_occlusion``, one walk for both where the first
+bounce goes through the microbuffer), so its frame is timed against the accessibility alone, the two alternated
+``--repeats`` times (fastest minus fastest); ``solve_seconds`` is the lighting solved on its own after the
+accessibility (a walk of its own). The speed-up "at equal error" is the path tracer's time interpolated (log-log) at
+the disk method's error, over the disk method's time. Every time is CPU seconds of the process (every thread: both
+methods run on all cores), which this shared host's stolen time does not inflate as it does wall time. Writes
+``speed_accuracy.png`` (with matplotlib) and ``speed_accuracy.json``.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import warp as wp
 
 from warp_ao.geometry import SceneGeometry
 from warp_ao.irradiance import LightingSettings, LightingSolver, PathTracedLighting, relative_error
+from warp_ao.lights import INDIRECT_METHODS
 from warp_ao.occlusion import DiskOcclusion
 from warp_ao.scenes.junctions import write_junction_room
 from warp_ao.scenes.room import write_room
@@ -38,10 +44,32 @@ def _timed(function, repeats: int = 2):
     best = float("inf")
     result = None
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = time.process_time()
         result = function()
-        best = min(best, time.perf_counter() - start)
+        best = min(best, time.process_time() - start)
     return best, result
+
+
+def _added_seconds(together, accessibility, repeats: int):
+    """Seconds that ``together()`` (accessibility and lighting) takes over ``accessibility()`` alone: the two run
+    alternately ``repeats`` times after a warm-up, so that the host's drift falls on both alike, and the fastest of
+    each is taken (noise only ever adds time; wall-time medians of a 0.4 s frame moved by 0.1 s between runs).
+
+    Returns:
+        ``(added, together, accessibility)``: the difference of the fastest runs (at least 1 ms) and the two.
+    """
+    together()
+    accessibility()
+    both, alone = [], []
+    for _ in range(repeats):
+        start = time.process_time()
+        together()
+        both.append(time.process_time() - start)
+        start = time.process_time()
+        accessibility()
+        alone.append(time.process_time() - start)
+    a, b = min(both), min(alone)
+    return max(a - b, 1.0e-3), a, b
 
 
 def _equal_error_time(errors, seconds, target):
@@ -67,6 +95,16 @@ def main(argv=None) -> int:
         default="room",
         help="the figure's room (scenes/room.py), or a junction room of scenes/junctions.py at 5 x --room-detail "
         "quads per unit (static: --frame is ignored)",
+    )
+    parser.add_argument(
+        "--repeats", type=int, default=15, help="alternate runs of the lit and the unlit frame for the added time"
+    )
+    parser.add_argument(
+        "--indirect",
+        nargs="+",
+        choices=INDIRECT_METHODS,
+        default=list(INDIRECT_METHODS),
+        help="the disk method's ways of gathering a bounce to chart",
     )
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
@@ -103,27 +141,51 @@ def main(argv=None) -> int:
 
     disk = DiskOcclusion(geometry.triangles, grouping, geometry.mesh_vertex_start)
     records = {"vertices": scene.vertex_count, "truth_samples": args.truth, "disk": {}, "pathtrace": []}
-    for bounces, reference in ((1, b1), (2, b1 + b2)):
-        solver = LightingSolver(geometry.triangles, disk, albedo, settings=LightingSettings(bounces=bounces))
+    # Elements and refit are the AO bake's, done once per frame whatever the lighting. A lit bake runs the
+    # accessibility and the lighting together (LightingSolver.solve_with_occlusion: one walk for the accessibility
+    # and the microbuffer's first bounce); the time the lighting adds to an AO bake is that minus the accessibility
+    # alone, which is what is charted, like the path tracer's solve.
+    disk.update(points)
+    accessibility, bent = disk.compute()
+    for method in args.indirect:
+        records["disk"][method] = {}
+        for bounces, reference in ((1, b1), (2, b1 + b2)):
+            settings = LightingSettings(bounces=bounces, indirect=method)
+            solver = LightingSolver(geometry.triangles, disk, albedo, settings=settings)
 
-        # Elements, refit and accessibility are the AO bake's, done once per frame whatever the lighting; the timed
-        # frame is the lighting itself (BVH refit, direct shadow rays, bounces), like the path tracer's solve.
-        disk.update(points)
-        accessibility, bent = disk.compute()
+            def alone(solver=solver, accessibility=accessibility, bent=bent):
+                return solver.solve(host, accessibility, bent, lights)
 
-        def frame(solver=solver, accessibility=accessibility, bent=bent):
-            return solver.solve(host, accessibility, bent, lights)
+            def together(solver=solver):
+                return solver.solve_with_occlusion(host, lights)[2]
 
-        seconds, result = _timed(frame)
-        records["disk"][bounces] = {
-            "seconds": seconds,
-            "indirect_error": relative_error(result["indirectIrradiance"], reference),
-            "direct_error": relative_error(result["directIrradiance"], truth["directIrradiance"]),
-        }
-        solver.close()
-        print(
-            f"disk, {bounces} bounce(s): {seconds:.3f} s/frame, error {records['disk'][bounces]['indirect_error']:.4f}"
-        )
+            solve_seconds, result = _timed(alone)
+            seconds, with_accessibility, accessibility_seconds = _added_seconds(together, disk.compute, args.repeats)
+            names = [m.path.rsplit("/", 1)[-1] for m in scene.meshes]
+            starts = geometry.mesh_vertex_start
+            records["disk"][method][bounces] = {
+                "seconds": seconds,
+                "seconds_with_accessibility": with_accessibility,
+                "accessibility_seconds": accessibility_seconds,
+                "solve_seconds": solve_seconds,
+                "indirect_error": relative_error(result["indirectIrradiance"], reference),
+                "direct_error": relative_error(result["directIrradiance"], truth["directIrradiance"]),
+                "indirect_error_per_mesh": {
+                    name: relative_error(
+                        result["indirectIrradiance"][starts[k] : starts[k + 1]], reference[starts[k] : starts[k + 1]]
+                    )
+                    for k, name in enumerate(names)
+                },
+            }
+            solver.close()
+            record = records["disk"][method][bounces]
+            worst = max(record["indirect_error_per_mesh"].items(), key=lambda item: item[1])
+            print(
+                f"disk ({method}), {bounces} bounce(s): {seconds:.3f} s/frame over the accessibility's "
+                f"{accessibility_seconds:.3f} s ({solve_seconds:.3f} s solved alone), "
+                f"error {record['indirect_error']:.4f} "
+                f"(worst mesh {worst[0]} {worst[1]:.4f})"
+            )
     disk.close()
 
     for samples in args.samples:
@@ -144,16 +206,18 @@ def main(argv=None) -> int:
             f"{records['pathtrace'][-1]['error_2']:.4f}"
         )
     pt_seconds = [r["seconds"] for r in records["pathtrace"]]
-    for bounces in (1, 2):
-        target = records["disk"][bounces]["indirect_error"]
-        equal = _equal_error_time([r[f"error_{bounces}"] for r in records["pathtrace"]], pt_seconds, target)
-        records["disk"][bounces]["pathtrace_seconds_at_equal_error"] = equal
-        if equal is not None:
-            records["disk"][bounces]["speedup"] = equal / records["disk"][bounces]["seconds"]
-            print(
-                f"{bounces} bounce(s): path tracer at equal error {equal:.3f} s, "
-                f"{records['disk'][bounces]['speedup']:.1f}x"
+    for method in args.indirect:
+        for bounces in (1, 2):
+            record = records["disk"][method][bounces]
+            equal = _equal_error_time(
+                [r[f"error_{bounces}"] for r in records["pathtrace"]], pt_seconds, record["indirect_error"]
             )
+            record["pathtrace_seconds_at_equal_error"] = equal
+            if equal is not None:
+                record["speedup"] = equal / record["seconds"]
+                print(
+                    f"{method}, {bounces} bounce(s): path tracer at equal error {equal:.3f} s, {record['speedup']:.1f}x"
+                )
     records["load_average"] = os.getloadavg()[0]
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -174,15 +238,22 @@ def main(argv=None) -> int:
             marker + "-",
             label=f"path tracer, {bounces} bounce(s)",
         )
-        d = records["disk"][bounces]
-        ax.loglog(
-            [d["seconds"]], [d["indirect_error"]], marker, markersize=10, label=f"disk method, {bounces} bounce(s)"
-        )
+        for k, method in enumerate(args.indirect):
+            fill = ("full", "none")[k % 2]
+            d = records["disk"][method][bounces]
+            ax.loglog(
+                [d["seconds"]],
+                [d["indirect_error"]],
+                marker,
+                markersize=10,
+                fillstyle=fill,
+                label=f"disk method ({method}), {bounces} bounce(s)",
+            )
     for r in records["pathtrace"]:
         ax.annotate(
             str(r["samples"]), (r["seconds"], r["error_1"]), fontsize=7, textcoords="offset points", xytext=(3, 3)
         )
-    ax.set_xlabel("seconds per frame")
+    ax.set_xlabel("CPU seconds per frame added to an AO bake")
     ax.set_ylabel(f"mean relative error vs {args.truth}-path reference")
     ax.set_title(f"Indirect irradiance, {args.scene} ({scene.vertex_count} vertices)")
     ax.grid(True, which="both", alpha=0.3)

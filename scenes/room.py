@@ -67,15 +67,16 @@ def _sheet(corner, edge_u, edge_v, nu: int, nv: int, keep=None):
     return points[used].astype(np.float32), counts, remap[quads].ravel().astype(np.int32)
 
 
-def room_sheets(cells_per_unit: float = 5.0) -> dict:
-    """The room's six inward-facing sheets as ``{name: (points, counts, indices)}``."""
+def room_sheets(cells_per_unit: float = 5.0, *, opening: bool = True) -> dict:
+    """The room's six inward-facing sheets as ``{name: (points, counts, indices)}``; without the ceiling's
+    ``opening`` they close the room (every ray from inside meets a sheet)."""
     h, y = HALF, HEIGHT
     n = max(2, int(round(2 * h * cells_per_unit)))
     ny = max(2, int(round(y * cells_per_unit)))
     x0, x1, z0, z1 = OPENING
 
     def outside_opening(c):
-        return not (x0 < c[0] < x1 and z0 < c[2] < z1)
+        return not (opening and x0 < c[0] < x1 and z0 < c[2] < z1)
 
     # No vertex lies on another sheet: the floor and ceiling stop EPS short of the walls, the walls reach EPS past
     # the floor and ceiling, and the side walls stop EPS short of the back and front walls, which reach past them.

@@ -169,10 +169,10 @@ def burial_tree(
         node_skip, node_position, node_normal, node_area, node_radius, node_dipole, node_part, node_vertex,
             vertex_node, triangles, vertex_triangle_start, vertex_triangles: As in
             :func:`warp_ao.kernels.shadow_sum.occlusion_pass`.
-        node_reach: As in :class:`warp_ao.kernels.microbuffer.HierarchyArrays`.
-        vertex_orientation: As in :class:`warp_ao.kernels.microbuffer.SurfaceArrays`.
+        node_reach: As in :class:`warp_ao.kernels.hierarchy.HierarchyArrays`.
+        vertex_orientation: As in :class:`warp_ao.kernels.hierarchy.SurfaceArrays`.
         node_burial_flags: :func:`warp_ao.hierarchy.burial_flags`, int32, shape [node_count].
-        vertex_step: As in :class:`warp_ao.kernels.microbuffer.SurfaceArrays`: winding numbers are measured where
+        vertex_step: As in :class:`warp_ao.kernels.hierarchy.SurfaceArrays`: winding numbers are measured where
             the rays start.
 
     Returns:

@@ -7,8 +7,9 @@ independent occluders). Overlapping occluders thus shadow once, which is what re
 without extra passes.
 
 The kernel reads its arrays through four ``wp.struct``s, built once by the host (:class:`DiskOcclusion
-<warp_ao.occlusion.DiskOcclusion>` refills the arrays in place every frame): :class:`HierarchyArrays` (the nodes),
-:class:`SurfaceArrays` (per-vertex data and the triangles), :class:`CellArrays` (the buffer's cell tables) and
+<warp_ao.occlusion.DiskOcclusion>` refills the arrays in place every frame):
+:class:`~warp_ao.kernels.hierarchy.HierarchyArrays` (the nodes), :class:`~warp_ao.kernels.hierarchy.SurfaceArrays`
+(per-vertex data and the triangles, both shared with Bunnell's sum), :class:`CellArrays` (the buffer's cell tables) and
 :class:`ReceiverOutputs`, with the scalar settings in :class:`MicrobufferSettings`. Adding an array is one field
 and its use.
 """
@@ -26,7 +27,7 @@ from warp_ao.kernels.elements import (
     projected_moment,
     quartic_form,
 )
-from warp_ao.kernels.hierarchy import near_field_squared, near_field_squares
+from warp_ao.kernels.hierarchy import HierarchyArrays, SurfaceArrays, near_field_squared, near_field_squares
 from warp_ao.kernels.raytrace import frame_tangent
 from warp_ao.kernels.sh import sh_rotate, sh_vector_t
 from warp_ao.kernels.tuning import CLOSED_FAR_SIDE_LIGHT, FAR_SPREAD, FOOTPRINT_EDGE, NEST_SHARE, SPLAT_SIZE
@@ -42,79 +43,6 @@ _cell_mask_t = wp.types.vector(length=MAX_CELLS, dtype=wp.int32)
 _row_mask_t = wp.types.vector(length=MAX_GRID, dtype=wp.int32)
 MAX_CELL_SAMPLES = 16
 """Near-field rays per cell at most: one bit each of the cell's int32 mask of blocked rays."""
-
-
-@wp.struct
-class HierarchyArrays:
-    """The threaded hierarchy's nodes (elements, then groups in preorder), as
-    :func:`warp_ao.kernels.elements.compute_elements` and :func:`warp_ao.kernels.hierarchy.refit_nodes` fill them.
-
-    Attributes:
-        skip: Next node in preorder after a node's subtree (``node + 1`` for a leaf), int32, shape [node_count].
-        position: Element position or group centre (world units), vec3, shape [node_count].
-        normal: Unit normal (0 where degenerate), vec3, shape [node_count].
-        area: Area (world units squared), float32, shape [node_count].
-        radius: Disk or bounding radius (world units), float32, shape [node_count].
-        flux: Vector area, vec3, shape [node_count].
-        moment: Second moment of the normals, ``sum(a n n^T)`` over the node's triangle thirds, ``normal_moment_t``,
-            shape [node_count]: with ``area`` and ``flux`` it bounds the area a curved or folded node projects in
-            each direction.
-        quartic: Fourth moment of the normals (:data:`warp_ao.kernels.elements.QUARTIC_ENTRIES`), float32, shape
-            [node_count, 15]: a group's projected area between those bounds (:func:`node_projected_area`).
-        reach: Radius about ``position`` that covers the node's triangles (world units), float32, shape [node_count]:
-            a receiver within it opens the group, and rasterises a leaf's triangles exactly, however far its disk.
-        near: Radius about a group's position within which an element below it may be in the near field of a
-            receiver of the same part (x) or of another part (y), vec2, shape [node_count] (leaf entries unused).
-        centroid_offset: From an element's position to the centroid of the area it stands for, vec3,
-            shape [node_count]: a far element's footprint is that of a disk there.
-        spread: Second moment of the node's area about its centroid, ``normal_moment_t``, shape [node_count]: a far
-            footprint is the ellipse with those moments as seen from the receiver (seen edge-on it stays round).
-        side: Which side shadows (a ``SIDE_*`` of :mod:`warp_ao.kernels.elements`), int32, shape [node_count].
-        part: Connected part of the node's elements, or -1 for a group of several, int32, shape [node_count].
-        vertex: Vertex of each element (-1 for groups), int32, shape [node_count].
-    """
-
-    skip: wp.array(dtype=wp.int32)
-    position: wp.array(dtype=wp.vec3)
-    normal: wp.array(dtype=wp.vec3)
-    area: wp.array(dtype=wp.float32)
-    radius: wp.array(dtype=wp.float32)
-    flux: wp.array(dtype=wp.vec3)
-    moment: wp.array(dtype=normal_moment_t)
-    quartic: wp.array2d(dtype=wp.float32)
-    reach: wp.array(dtype=wp.float32)
-    near: wp.array(dtype=wp.vec2)
-    centroid_offset: wp.array(dtype=wp.vec3)
-    spread: wp.array(dtype=normal_moment_t)
-    side: wp.array(dtype=wp.int32)
-    part: wp.array(dtype=wp.int32)
-    vertex: wp.array(dtype=wp.int32)
-
-
-@wp.struct
-class SurfaceArrays:
-    """Per-vertex data and the triangles the near field rasterises.
-
-    Attributes:
-        vertex_node: Leaf node of each vertex, int32, shape [vertex_count].
-        vertex_orientation: +1 on closed outward parts, -1 on closed inward parts, 0 on open parts, float32,
-            shape [vertex_count].
-        vertex_winding: Winding number of the other closed parts at each vertex
-            (:func:`warp_ao.kernels.burial.burial_pass`), float32, shape [vertex_count].
-        vertex_step: Each vertex's step along the surface (:func:`warp_ao.kernels.surface_steps.surface_steps`):
-            near-field rays start at ``p + ray_offset * (n + step)``, vec3, shape [vertex_count].
-        triangles: Vertex indices, three per triangle, int32, shape [3 * triangle_count].
-        vertex_triangle_start: CSR row starts of each vertex's triangles, int32, shape [vertex_count + 1].
-        vertex_triangles: The triangles of each vertex, int32, shape [3 * triangle_count].
-    """
-
-    vertex_node: wp.array(dtype=wp.int32)
-    vertex_orientation: wp.array(dtype=wp.float32)
-    vertex_winding: wp.array(dtype=wp.float32)
-    vertex_step: wp.array(dtype=wp.vec3)
-    triangles: wp.array(dtype=wp.int32)
-    vertex_triangle_start: wp.array(dtype=wp.int32)
-    vertex_triangles: wp.array(dtype=wp.int32)
 
 
 @wp.struct

@@ -11,6 +11,7 @@ from warp_ao.kernels.form_factors import (
     shadow_term,
     winding_term,
 )
+from warp_ao.kernels.hierarchy import HierarchyArrays, SurfaceArrays
 
 wp.set_module_options({"enable_backward": False})
 
@@ -18,22 +19,10 @@ wp.set_module_options({"enable_backward": False})
 @wp.kernel
 def occlusion_pass_kernel(
     receiver_node: wp.array(dtype=wp.int32),
-    node_skip: wp.array(dtype=wp.int32),
-    node_position: wp.array(dtype=wp.vec3),
-    node_normal: wp.array(dtype=wp.vec3),
-    node_area: wp.array(dtype=wp.float32),
-    node_radius: wp.array(dtype=wp.float32),
-    node_centroid_offset: wp.array(dtype=wp.vec3),
-    node_side: wp.array(dtype=wp.int32),
+    nodes: HierarchyArrays,
+    surface: SurfaceArrays,
     node_weight: wp.array(dtype=wp.float32),
     node_weight_back: wp.array(dtype=wp.float32),
-    node_part: wp.array(dtype=wp.int32),
-    node_dipole: wp.array(dtype=wp.vec3),
-    node_vertex: wp.array(dtype=wp.int32),
-    vertex_node: wp.array(dtype=wp.int32),
-    triangles: wp.array(dtype=wp.int32),
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
     shadow: wp.int32,
     refine_squared: float,
     max_solid_angle: float,
@@ -48,44 +37,44 @@ def occlusion_pass_kernel(
 ):
     i = wp.tid() + receiver_offset
     me = receiver_node[i]
-    p = node_position[me]
-    n = normal_sign * node_normal[me]
-    my_part = node_part[me]
-    my_vertex = node_vertex[me]
+    p = nodes.position[me]
+    n = normal_sign * nodes.normal[me]
+    my_part = nodes.part[me]
+    my_vertex = nodes.vertex[me]
     # A corner closer than this is the receiver itself (split vertices at seams sit at the same place).
-    same_point = 1.0e-8 * node_radius[me] * node_radius[me]
-    node_count = node_skip.shape[0]
+    same_point = 1.0e-8 * nodes.radius[me] * nodes.radius[me]
+    node_count = nodes.skip.shape[0]
     total = float(0.0)
     inside = float(0.0)
     bent = n
     node = int(0)
     while node < node_count:
-        d = node_position[node] - p
+        d = nodes.position[node] - p
         r2 = wp.dot(d, d)
-        skip = node_skip[node]
-        rad = node_radius[node]
-        if skip > node + 1 and (r2 < refine_squared * rad * rad or node_area[node] > max_solid_angle * r2):
+        skip = nodes.skip[node]
+        rad = nodes.radius[node]
+        if skip > node + 1 and (r2 < refine_squared * rad * rad or nodes.area[node] > max_solid_angle * r2):
             # Too close for the group's single disk: descend into its children (the next node in preorder).
             node = node + 1
         else:
             # Winding number of the other closed parts: about 1 inside one of them, 0 outside. A group that
             # holds the receiver's own part always contains the receiver, so it is never accepted here.
-            if node_part[node] != my_part and r2 > 0.0:
-                inside += winding_term(node_dipole[node], d, r2, node_area[node], skip == node + 1)
+            if nodes.part[node] != my_part and r2 > 0.0:
+                inside += winding_term(nodes.dipole[node], d, r2, nodes.area[node], skip == node + 1)
             if skip == node + 1 and node != me and r2 < near_squared * rad * rad:
                 # Near field: a disk closer than a few of its radii is a poor stand-in for the surface it
                 # samples, so use the exact form factors of its third of each adjacent triangle.
-                side = node_side[node]
-                emitter = node_vertex[node]
-                for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
-                    t = vertex_triangles[k]
-                    ia = triangles[3 * t]
-                    ib = triangles[3 * t + 1]
-                    ic = triangles[3 * t + 2]
+                side = nodes.side[node]
+                emitter = nodes.vertex[node]
+                for k in range(surface.vertex_triangle_start[emitter], surface.vertex_triangle_start[emitter + 1]):
+                    t = surface.vertex_triangles[k]
+                    ia = surface.triangles[3 * t]
+                    ib = surface.triangles[3 * t + 1]
+                    ic = surface.triangles[3 * t + 2]
                     if ia != my_vertex and ib != my_vertex and ic != my_vertex:
-                        qa = node_position[vertex_node[ia]] - p
-                        qb = node_position[vertex_node[ib]] - p
-                        qc = node_position[vertex_node[ic]] - p
+                        qa = nodes.position[surface.vertex_node[ia]] - p
+                        qb = nodes.position[surface.vertex_node[ib]] - p
+                        qc = nodes.position[surface.vertex_node[ic]] - p
                         closest = wp.min(wp.dot(qa, qa), wp.min(wp.dot(qb, qb), wp.dot(qc, qc)))
                         centre = (qa + qb + qc) / 3.0
                         facing = wp.dot(wp.cross(qb - qa, qc - qa), centre)
@@ -99,11 +88,11 @@ def occlusion_pass_kernel(
             elif node != me and r2 > 0.0:
                 if skip == node + 1:
                     # An element's disk sits at the centroid of the area it stands for.
-                    d = d + node_centroid_offset[node]
+                    d = d + nodes.centroid_offset[node]
                     r2 = wp.dot(d, d)
                 v = d / wp.sqrt(r2)
-                side = node_side[node]
-                facing = wp.dot(node_normal[node], v)
+                side = nodes.side[node]
+                facing = wp.dot(nodes.normal[node], v)
                 cos_e = emitter_cosine(side, facing)
                 cos_r = wp.dot(n, v)
                 if cos_e > 0.0 and cos_r > 0.0:
@@ -113,7 +102,7 @@ def occlusion_pass_kernel(
                     weight = node_weight[node]
                     if (side == SIDE_BOTH or side == SIDE_INVERTED) and facing < 0.0:
                         weight = node_weight_back[node]
-                    s = shadow_term(shadow, r2, cos_e, cos_r, node_area[node]) * weight
+                    s = shadow_term(shadow, r2, cos_e, cos_r, nodes.area[node]) * weight
                     total += s
                     bent -= s * v
             node = skip
@@ -143,22 +132,10 @@ def scatter_weights_kernel(
 
 def occlusion_pass(
     receiver_node,
-    node_skip,
-    node_position,
-    node_normal,
-    node_area,
-    node_radius,
-    node_centroid_offset,
-    node_side,
+    nodes: HierarchyArrays,
+    surface: SurfaceArrays,
     node_weight,
     node_weight_back,
-    node_part,
-    node_dipole,
-    node_vertex,
-    vertex_node,
-    triangles,
-    vertex_triangle_start,
-    vertex_triangles,
     accessibility,
     bent_normal,
     winding,
@@ -177,24 +154,12 @@ def occlusion_pass(
 
     Args:
         receiver_node: Leaf node of each receiver, int32, shape [receiver_count].
-        node_skip: Preorder skip index per node, int32, shape [node_count].
-        node_position: Node positions (world units), vec3, shape [node_count].
-        node_normal: Node unit normals, vec3, shape [node_count].
-        node_area: Node areas (world units squared), float32, shape [node_count].
-        node_radius: Node bounding radii (world units), float32, shape [node_count].
-        node_centroid_offset: Offset from each leaf's vertex to its element's centroid, where the element's disk
-            sits (see :func:`warp_ao.kernels.elements.compute_elements`; world units), vec3, shape [node_count].
-        node_side: Which side of each node casts shadows (``SIDE_*``), int32, shape [node_count].
+        nodes: The hierarchy (:class:`~warp_ao.kernels.hierarchy.HierarchyArrays`: skip, position, normal, area,
+            radius, centroid offset, side, part, dipole and vertex are read).
+        surface: The triangles and the vertices' leaf nodes (:class:`~warp_ao.kernels.hierarchy.SurfaceArrays`).
         node_weight: Emitter weight per node (previous pass accessibility of its normal side; 1 in pass 1),
             shape [node_count].
         node_weight_back: The same for the back side, used for two-sided emitters seen from the front.
-        node_part: Connected part of each node's elements, -1 for several, int32, shape [node_count].
-        node_dipole: Oriented area vector of the closed parts below each node, vec3, shape [node_count].
-        node_vertex: Vertex of each leaf node (-1 for inner nodes), int32, shape [node_count].
-        vertex_node: Leaf node of each vertex, int32, shape [vertex_count].
-        triangles: Flattened triangle vertex indices, int32, shape [3 * triangle_count].
-        vertex_triangle_start: Vertex-to-triangle CSR row starts, int32, shape [vertex_count + 1].
-        vertex_triangles: Vertex-to-triangle CSR triangle ids, int32.
         accessibility: Output per-receiver accessibility in [0, 1], float32, shape [receiver_count].
         bent_normal: Output per-receiver unit bent normal (world space), vec3, shape [receiver_count].
         winding: Output winding number of the other closed parts at each receiver (about 1 inside, 0 outside),
@@ -224,22 +189,10 @@ def occlusion_pass(
         dim=receiver_count,
         inputs=[
             receiver_node,
-            node_skip,
-            node_position,
-            node_normal,
-            node_area,
-            node_radius,
-            node_centroid_offset,
-            node_side,
+            nodes,
+            surface,
             node_weight,
             node_weight_back,
-            node_part,
-            node_dipole,
-            node_vertex,
-            vertex_node,
-            triangles,
-            vertex_triangle_start,
-            vertex_triangles,
             int(shadow),
             refine_squared,
             float(max_solid_angle),

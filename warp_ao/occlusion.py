@@ -460,7 +460,7 @@ class DiskOcclusion:
         frame refills in place. Returns ``(nodes, surface, cells, outputs)``."""
         k = microbuffer_kernels
         nodes = k.fill_struct(
-            k.HierarchyArrays,
+            hierarchy_kernels.HierarchyArrays,
             skip=self._node_skip,
             position=self.node_position,
             normal=self.node_normal,
@@ -475,10 +475,11 @@ class DiskOcclusion:
             spread=self.node_spread,
             side=self._node_side,
             part=self._node_part,
+            dipole=self.node_dipole,
             vertex=self._node_vertex,
         )
         surface = k.fill_struct(
-            k.SurfaceArrays,
+            hierarchy_kernels.SurfaceArrays,
             vertex_node=self._vertex_node,
             vertex_orientation=self._vertex_orientation,
             vertex_winding=self._vertex_winding,
@@ -823,25 +824,15 @@ class DiskOcclusion:
         count = receiver_node.shape[0]
         shadow = int(SHADOW_TERMS[self.settings.shadow_term])
 
+        nodes, surface, _, _ = self._microbuffer_arrays
+
         def launch(first: int, n: int) -> None:
             shadow_sum_kernels.occlusion_pass(
                 receiver_node,
-                self._node_skip,
-                self.node_position,
-                self.node_normal,
-                self.node_area,
-                self.node_radius,
-                self.node_centroid_offset,
-                self._node_side,
+                nodes,
+                surface,
                 weight,
                 weight_back,
-                self._node_part,
-                self.node_dipole,
-                self._node_vertex,
-                self._vertex_node,
-                self._triangles,
-                self._tri_start,
-                self._tri_ids,
                 accessibility,
                 bent,
                 winding,

@@ -19,6 +19,7 @@ projected area from their summed area vectors.
 import warp as wp
 
 from warp_ao.kernels.form_factors import clipped_triangle_form_factor
+from warp_ao.kernels.hierarchy import HierarchyArrays, SurfaceArrays
 from warp_ao.kernels.raytrace import concentric_disk, frame_tangent, wrap_unit
 from warp_ao.kernels.tuning import GATHER_STEP
 
@@ -357,20 +358,9 @@ def refit_values_kernel(
 
 @wp.kernel
 def gather_kernel(
-    vertex_node: wp.array(dtype=wp.int32),
-    node_skip: wp.array(dtype=wp.int32),
-    node_position: wp.array(dtype=wp.vec3),
-    node_normal: wp.array(dtype=wp.vec3),
-    node_area: wp.array(dtype=wp.float32),
-    node_radius: wp.array(dtype=wp.float32),
-    node_centroid_offset: wp.array(dtype=wp.vec3),
-    node_projected: wp.array(dtype=wp.vec3),
+    nodes: HierarchyArrays,
+    surface: SurfaceArrays,
     node_value: wp.array(dtype=wp.vec3),
-    node_vertex: wp.array(dtype=wp.int32),
-    triangles: wp.array(dtype=wp.int32),
-    vertex_triangle_start: wp.array(dtype=wp.int32),
-    vertex_triangles: wp.array(dtype=wp.int32),
-    vertex_step: wp.array(dtype=wp.vec3),
     mode: int,
     refine_squared: float,
     near_squared: float,
@@ -378,37 +368,37 @@ def gather_kernel(
     out: wp.array(dtype=wp.vec3),
 ):
     i = first + wp.tid()
-    me = vertex_node[i]
-    n = node_normal[me]
+    me = surface.vertex_node[i]
+    n = nodes.normal[me]
     if wp.length(n) <= 0.0:
         out[i] = wp.vec3(0.0)
         return
     # The limit from inside the vertex's own triangles (0 step for an inner vertex: the vertex itself).
-    p = node_position[me] + vertex_step[i] * (GATHER_STEP * node_radius[me])
-    same_point = 1.0e-8 * node_radius[me] * node_radius[me]
-    node_count = node_skip.shape[0]
+    p = nodes.position[me] + surface.vertex_step[i] * (GATHER_STEP * nodes.radius[me])
+    same_point = 1.0e-8 * nodes.radius[me] * nodes.radius[me]
+    node_count = nodes.skip.shape[0]
     total = wp.vec3(0.0)
     node = int(0)
     while node < node_count:
-        d = node_position[node] - p
+        d = nodes.position[node] - p
         r2 = wp.dot(d, d)
-        skip = node_skip[node]
-        rad = node_radius[node]
+        skip = nodes.skip[node]
+        rad = nodes.radius[node]
         if skip > node + 1 and r2 < refine_squared * rad * rad:
             node = node + 1
         else:
             if skip == node + 1 and node != me and r2 < near_squared * rad * rad:
                 # Near field: the exact, horizon-clipped form factor of the element's third of each triangle.
-                emitter = node_vertex[node]
-                for k in range(vertex_triangle_start[emitter], vertex_triangle_start[emitter + 1]):
-                    t = vertex_triangles[k]
-                    ia = triangles[3 * t]
-                    ib = triangles[3 * t + 1]
-                    ic = triangles[3 * t + 2]
+                emitter = nodes.vertex[node]
+                for k in range(surface.vertex_triangle_start[emitter], surface.vertex_triangle_start[emitter + 1]):
+                    t = surface.vertex_triangles[k]
+                    ia = surface.triangles[3 * t]
+                    ib = surface.triangles[3 * t + 1]
+                    ic = surface.triangles[3 * t + 2]
                     if ia != i and ib != i and ic != i:
-                        qa = node_position[vertex_node[ia]] - p
-                        qb = node_position[vertex_node[ib]] - p
-                        qc = node_position[vertex_node[ic]] - p
+                        qa = nodes.position[surface.vertex_node[ia]] - p
+                        qb = nodes.position[surface.vertex_node[ib]] - p
+                        qc = nodes.position[surface.vertex_node[ic]] - p
                         closest = wp.min(wp.dot(qa, qa), wp.min(wp.dot(qb, qb), wp.dot(qc, qc)))
                         facing = wp.dot(wp.cross(qb - qa, qc - qa), (qa + qb + qc) / 3.0)
                         # facing < 0: the triangle's front faces the receiver (it reflects); > 0: its back does.
@@ -418,23 +408,23 @@ def gather_kernel(
             elif node != me and r2 > 0.0:
                 if skip == node + 1:
                     # An element's disk sits at the centroid of the area it stands for.
-                    d = d + node_centroid_offset[node]
+                    d = d + nodes.centroid_offset[node]
                     r2 = wp.dot(d, d)
                 r = wp.sqrt(r2)
                 v = d / r
                 cos_r = wp.dot(n, v)
                 if cos_r > 0.0:
-                    area = node_area[node]
+                    area = nodes.area[node]
                     projected = float(0.0)
                     if skip == node + 1:
-                        facing = -wp.dot(node_normal[node], v)
+                        facing = -wp.dot(nodes.normal[node], v)
                         if mode == GATHER_BLOCKED:
                             facing = -facing
                         projected = area * wp.max(facing, 0.0)
                     else:
                         # A group: its directed area plus a quarter of the area its normals cancel (a closed,
                         # sphere-like part shows a quarter of its area from any side).
-                        s = node_projected[node]
+                        s = nodes.flux[node]
                         facing = -wp.dot(s, v)
                         if mode == GATHER_BLOCKED:
                             facing = -facing
@@ -582,25 +572,14 @@ def refit_values(
 
 
 def gather(
-    vertex_node,
-    node_skip,
-    node_position,
-    node_normal,
-    node_area,
-    node_radius,
-    node_centroid_offset,
-    node_projected,
+    nodes: HierarchyArrays,
+    surface: SurfaceArrays,
     node_value,
-    node_vertex,
-    triangles,
-    vertex_triangle_start,
-    vertex_triangles,
     out,
     *,
     mode: int,
     refine: float,
     near_field: float,
-    vertex_step=None,
     first: int = 0,
     count: int | None = None,
     device: str = "cpu",
@@ -608,55 +587,30 @@ def gather(
     """One disk-transfer pass over a range of receivers (every vertex is a receiver).
 
     Args:
-        vertex_node: Leaf node of each vertex, int32, shape [vertex_count].
-        node_skip: Preorder skip index per node, int32, shape [node_count].
-        node_position: Node positions (stage units), vec3, shape [node_count].
-        node_normal: Node unit normals, vec3, shape [node_count].
-        node_area: Node areas (stage units squared), float32, shape [node_count].
-        node_radius: Node bounding radii (stage units), float32, shape [node_count].
-        node_centroid_offset: Offset from each leaf's vertex to its element's centroid, where its disk sits
-            (stage units), vec3, shape [node_count].
-        node_projected: Vector areas of elements and groups (the disk's ``node_flux``, refitted with the
-            hierarchy), vec3, shape [node_count].
+        nodes: The disk's hierarchy (:class:`~warp_ao.kernels.hierarchy.HierarchyArrays`: skip, position, normal,
+            area, radius, centroid offset, ``flux`` (the vector areas of elements and groups) and vertex are read).
+        surface: Its triangles and per-vertex data (:class:`~warp_ao.kernels.hierarchy.SurfaceArrays`): receivers
+            move :data:`GATHER_STEP` element radii along ``vertex_step``, into their own triangles.
         node_value: Reflected (``GATHER_EMITTED``) or blocked (``GATHER_BLOCKED``) light per node, ``pi`` times a
             radiance (irradiance units), vec3, shape [node_count].
-        node_vertex: Vertex of each leaf node (-1 inner), int32, shape [node_count].
-        triangles: Flattened triangle vertex indices, int32, shape [3 * triangle_count].
-        vertex_triangle_start: Vertex-to-triangle CSR starts, int32, shape [vertex_count + 1].
-        vertex_triangles: Vertex-to-triangle CSR triangle ids, int32.
         out: Output irradiance per vertex, vec3, shape [vertex_count].
         mode: ``GATHER_EMITTED`` or ``GATHER_BLOCKED``.
         refine: Descend into a group closer than this many bounding radii.
         near_field: Elements closer than this many disk radii use exact triangle form factors.
-        vertex_step: Unit steps along the surface into each vertex's own triangles (``surface_step``), vec3, shape
-            [vertex_count]: receivers move :data:`GATHER_STEP` element radii along them; None for none.
         first: First receiver of this launch.
         count: Receivers in this launch; default all from ``first``.
         device: Warp device.
     """
-    count = vertex_node.shape[0] - first if count is None else count
+    count = surface.vertex_node.shape[0] - first if count is None else count
     if count <= 0:
         return
-    if vertex_step is None:
-        vertex_step = wp.zeros(vertex_node.shape[0], dtype=wp.vec3, device=device)
     wp.launch(
         gather_kernel,
         dim=count,
         inputs=[
-            vertex_node,
-            node_skip,
-            node_position,
-            node_normal,
-            node_area,
-            node_radius,
-            node_centroid_offset,
-            node_projected,
+            nodes,
+            surface,
             node_value,
-            node_vertex,
-            triangles,
-            vertex_triangle_start,
-            vertex_triangles,
-            vertex_step,
             int(mode),
             float(min(refine * refine, 3.0e38)),
             float(near_field * near_field),

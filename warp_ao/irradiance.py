@@ -168,15 +168,10 @@ class LightingSolver:
         self.receivers = np.asarray(disk.receivers, dtype=np.int64)
         self._own_tracer = tracer is None
         self.tracer = tracer
-        tri_start, tri_ids = vertex_triangle_table(self.triangles, n)
         with wp.ScopedDevice(device):
             self._albedo = wp.array(_albedo_array(albedo, n, self.settings), dtype=wp.vec3)
             self._ones = wp.array(np.ones((n, 3), dtype=np.float32), dtype=wp.vec3)
-            self._triangles = wp.array(self.triangles.reshape(-1), dtype=wp.int32)
-            self._tri_start = wp.array(tri_start, dtype=wp.int32)
-            self._tri_ids = wp.array(tri_ids, dtype=wp.int32)
             self._vertex_node = wp.array(h.vertex_node, dtype=wp.int32)
-            self._node_vertex = wp.array(h.node_vertex, dtype=wp.int32)
             self._node_skip = wp.array(h.node_skip, dtype=wp.int32)
             self._levels = [wp.array(level, dtype=wp.int32) for level in h.levels]
             self._node_value = wp.zeros(h.node_count, dtype=wp.vec3)
@@ -231,26 +226,17 @@ class LightingSolver:
                 device=self.device,
             )
 
+            nodes, surface = d.walk_arrays()
+
             def launch(first, count):
                 k.gather(
-                    self._vertex_node,
-                    self._node_skip,
-                    d.node_position,
-                    d.node_normal,
-                    d.node_area,
-                    d.node_radius,
-                    d.node_centroid_offset,
-                    d.node_flux,
+                    nodes,
+                    surface,
                     self._node_value,
-                    self._node_vertex,
-                    self._triangles,
-                    self._tri_start,
-                    self._tri_ids,
                     target,
                     mode=mode,
                     refine=s.refine,
                     near_field=s.near_field,
-                    vertex_step=self._steps,
                     first=first,
                     count=count,
                     device=self.device,

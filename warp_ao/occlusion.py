@@ -783,6 +783,12 @@ class DiskOcclusion:
 
         run_sharded(launch, self.vertex_count, workers=self.workers, device=self.device, pool=self._pool)
 
+    def walk_arrays(self) -> tuple:
+        """The hierarchy's and the surface's arrays as the walks read them, refilled in place every frame:
+        ``(HierarchyArrays, SurfaceArrays)`` of :mod:`warp_ao.kernels.hierarchy` (for the lighting's own walks)."""
+        nodes, surface, _, _ = self._microbuffer_arrays
+        return nodes, surface
+
     @property
     def gathers_in_walk(self) -> bool:
         """Whether :meth:`compute` can gather a bounce in its own walk: the microbuffer visibility, with every

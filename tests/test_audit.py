@@ -318,3 +318,41 @@ def test_api_option_values():
     for bad in (0.0, -1.0, math.nan, math.inf, 1.01):
         with pytest.raises(InputError):
             check_target_error(bad)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"resolution": 16, "near_field_other": 4.0, "max_solid_angle": 0.1},
+        {"visibility": "sum"},
+        {"near_field_other": 10.0, "max_solid_angle": 0.025},
+    ],
+    ids=["default", "coarse", "sum", "fine"],
+)
+def test_a_preset_adopting_the_frame_walks_as_after_its_own_update(tmp_path, options):
+    """The target error's check shares one frame's elements, groups and burial among its presets
+    (``DiskOcclusion.adopt_frame``): each preset's accessibility is then what its own update gives, bit for bit (the
+    assembly at 0.3 detail: closed parts that bury each other, other walk settings and near radii)."""
+    from warp_ao.geometry import SceneGeometry
+
+    reader = StageReader(SCENES["assembly"](tmp_path / "a.usda", frames=3, detail=0.3))
+    geometry = SceneGeometry(reader.scene)
+    geometry.update(reader.grouping_pose())
+    grouping = geometry.check_finite()
+    geometry.update(reader.pose(2.0))
+    host = geometry.check_finite()
+    source = DiskOcclusion(geometry.triangles, grouping, geometry.mesh_vertex_start)
+    source.update(host)
+    settings = DiskSettings().updated(**options)
+    own = DiskOcclusion(geometry.triangles, grouping, geometry.mesh_vertex_start, settings=settings, template=source)
+    adopted = DiskOcclusion(
+        geometry.triangles, grouping, geometry.mesh_vertex_start, settings=settings, template=source
+    )
+    own.update(host)
+    adopted.adopt_frame(source.frame_state())
+    expected, _ = own.compute()
+    assert 0.05 < expected.mean() < 0.95 and (expected < 0.5).sum() > 10, "the parts occlude each other"
+    np.testing.assert_array_equal(adopted.compute()[0], expected)
+    for disk in (source, own, adopted):
+        disk.close()

@@ -500,7 +500,7 @@ def choose_settings(
     scene = reader.scene
     tracer = ReferenceTracer(scene, grouping_pose=grouping_pose, workers=workers, device=device)
     positions = audited_frames(times)
-    frames, references = [], {}
+    frames, references, states = [], {}, []
     candidates, chosen = [], None
 
     def judge(name: str, values: list[np.ndarray], extra: dict) -> bool:
@@ -525,6 +525,10 @@ def choose_settings(
             references[(position, t, vertices, AUDIT_RAYS)] = (chosen_receivers, a, b)
             host = points.numpy().copy()
             frames.append((t, host, chosen_receivers, a, b))
+            # The frame's elements, groups and burial, which every preset shares (they differ in the walks):
+            # each preset adopts them instead of its own update (on the assembly, elements and burial walks are
+            # most of a checked frame outside the walks).
+            states.append(tracer.baker.disk.frame_state() if method == "disk" else None)
         if method == "disk":
             g = tracer.baker.geometry
             union = np.unique(np.concatenate([f[2] for f in frames]))
@@ -539,8 +543,11 @@ def choose_settings(
                 )  # fmt: skip
                 values = []
                 try:
-                    for _, host, picked, _, _ in frames:
-                        disk.update(host)
+                    for (_, host, picked, _, _), state in zip(frames, states, strict=True):
+                        if preset.buried == tracer.baker.disk.settings.buried:
+                            disk.adopt_frame(state)
+                        else:  # burial is part of the frame: another setting of it needs its own update
+                            disk.update(host)
                         values.append(disk.compute()[0][np.searchsorted(union, picked)].astype(np.float64))
                 finally:
                     disk.close()

@@ -571,6 +571,38 @@ class DiskOcclusion:
         if self._burial:
             self._bury()
 
+    _FRAME_ARRAYS = (
+        "node_position",
+        "node_normal",
+        "node_area",
+        "node_radius",
+        "node_dipole",
+        "node_flux",
+        "node_moment",
+        "node_quartic",
+        "node_reach",
+        "node_centroid_offset",
+        "node_spread",
+        "_vertex_winding",
+        "_surface_step",
+    )
+    """What :meth:`update` computes for a frame before the walks (elements, surface steps, burial and the refit
+    groups), except the near radii (``node_near``), which the walk settings decide."""
+
+    def frame_state(self) -> dict[str, wp.array]:
+        """A copy of this frame's elements, groups and burial (after :meth:`update`), for :meth:`adopt_frame`."""
+        return {name: wp.clone(getattr(self, name)) for name in self._FRAME_ARRAYS}
+
+    def adopt_frame(self, state: dict[str, wp.array]) -> None:
+        """Take a frame from another instance's :meth:`frame_state` instead of :meth:`update`: the same triangles,
+        grouping and burial, other walk settings (the target error's presets). The groups are refit with this
+        instance's near field, so the result is :meth:`update`'s bit for bit (the refit after burial reads only
+        the elements), without its elements and burial walks."""
+        for name in self._FRAME_ARRAYS:
+            wp.copy(getattr(self, name), state[name])
+        if self.vertex_count:
+            self._refit()
+
     def _record_update(self, points) -> list[wp.Launch]:
         """The packed launches of :meth:`update` before the refit: elements, then surface steps."""
         elements = elements_kernels.compute_elements(

@@ -41,6 +41,9 @@ MAX_CELLS = MAX_GRID * MAX_GRID
 _microbuffer_t = wp.types.vector(length=MAX_CELLS, dtype=wp.float32)
 _cell_mask_t = wp.types.vector(length=MAX_CELLS, dtype=wp.int32)
 _row_mask_t = wp.types.vector(length=MAX_GRID, dtype=wp.int32)
+_cell_light_t = wp.types.matrix(shape=(MAX_CELLS, 4), dtype=wp.float32)
+"""Per cell a row of light: radiosity times weight (three channels), and the weight."""
+_cell_colour_t = wp.types.matrix(shape=(MAX_CELLS, 3), dtype=wp.float32)
 MAX_CELL_SAMPLES = 16
 """Near-field rays per cell at most: one bit each of the cell's int32 mask of blocked rays."""
 
@@ -365,6 +368,48 @@ def inside_share(shares: wp.vec4, inverse: wp.vec4):
 
 
 @wp.func
+def light_slot(
+    key: int,
+    depth: float,
+    cover: float,
+    weight: float,
+    far_side: bool,
+    value: wp.vec4,
+    front_key: int,
+    front_depth: float,
+    front_cover: float,
+    front: wp.vec4,
+    rest: wp.vec4,
+):
+    """One far footprint's light in a cell of the gathering walk. The cell keeps its nearest part (its key, nearest
+    depth, summed cover and light) apart from the parts behind it (their light); a light is a row of
+    :data:`_cell_light_t`, radiosity times weight and the weight.
+
+    Args:
+        key: The footprint's part (``layer_key``).
+        depth: Its distance from the receiver (world units).
+        cover: What it adds to the cell's cover (0 for a closed part's element that faces the receiver, drawn for
+            its light alone).
+        weight: Its light's weight: its cover, or the facing element's own footprint.
+        far_side: A closed part's element drawn from behind: its light counts
+            :data:`warp_ao.kernels.tuning.CLOSED_FAR_SIDE_LIGHT` of its weight, a fallback where nothing else lights
+            the slot.
+        value: Its radiosity, and 1.
+        front_key, front_depth, front_cover, front, rest: The cell's slots before it.
+
+    Returns:
+        The slots after it, in the same order.
+    """
+    light = value * wp.where(far_side, CLOSED_FAR_SIDE_LIGHT * weight, weight)
+    if key == front_key:
+        return front_key, wp.min(front_depth, depth), front_cover + cover, front + light, rest
+    if front_key == 0 or depth < front_depth:
+        # A nearer part: the one in front so far joins the rest.
+        return key, depth, cover, light, rest + front
+    return front_key, front_depth, front_cover, front, rest + light
+
+
+@wp.func
 def clipped_triangle_bounds(
     qa: wp.vec3, qb: wp.vec3, qc: wp.vec3, ha: float, hb: float, hc: float, n: wp.vec3, tx: wp.vec3, ty: wp.vec3
 ):
@@ -664,21 +709,13 @@ def _pass_kernel(gather: bool) -> wp.Kernel:
             # only back faces block sees nothing lit). Far field: the footprints' radiosity weighted by what they
             # add to the cell; a closed part's far-side elements (drawn for its silhouette, seen from behind) go
             # apart, as the fallback of a cell that no front-facing footprint reaches.
-            near_r = _microbuffer_t()
-            near_g = _microbuffer_t()
-            near_b = _microbuffer_t()
+            near_light = _cell_colour_t()
             lit = _cell_mask_t()
             front_key = _cell_mask_t()
             front_depth = _microbuffer_t()
             front_cover = _microbuffer_t()
-            front_r = _microbuffer_t()
-            front_g = _microbuffer_t()
-            front_b = _microbuffer_t()
-            front_w = _microbuffer_t()
-            rest_r = _microbuffer_t()
-            rest_g = _microbuffer_t()
-            rest_b = _microbuffer_t()
-            rest_w = _microbuffer_t()
+            front_light = _cell_light_t()
+            rest_light = _cell_light_t()
         my_part = nodes.part[me]
         # Cells covered in full: once every cell of the disk is, nothing further changes the result (0).
         full = int(0)
@@ -865,9 +902,7 @@ def _pass_kernel(gather: bool) -> wp.Kernel:
                                         if claimed != 0:
                                             lit[cell] = lit[cell] | claimed
                                             rays = float(wp.bit_count(claimed))
-                                            near_r[cell] += rays * tri_value[0]
-                                            near_g[cell] += rays * tri_value[1]
-                                            near_b[cell] += rays * tri_value[2]
+                                            near_light[cell] = near_light[cell] + rays * tri_value
                                             if lit[cell] == (1 << count) - 1:
                                                 # Every ray claimed by a front face: nothing drawn later changes
                                                 # what the cell sees (the first claim holds; the far field lies
@@ -947,6 +982,8 @@ def _pass_kernel(gather: bool) -> wp.Kernel:
                                 settings.leaf_share,
                             )
                             seen_value = seen_value * wp.clamp(front_area / projected, 0.0, 1.0)
+                        # The light a unit of weight brings, and the weight (the slots' fourth column).
+                        seen_light = wp.vec4(seen_value[0], seen_value[1], seen_value[2], 1.0)
                         # A closed part's element is drawn from behind, for the silhouette its far side closes: its
                         # own light is that of the wrong side. Facing the receiver it is drawn for its light alone
                         # (no cover), splatted like a small footprint.
@@ -972,31 +1009,24 @@ def _pass_kernel(gather: bool) -> wp.Kernel:
                                     if lit_inverse[corner] > 0.0:
                                         cell = lit_corners[corner]
                                         w = lit_shares[corner] * lit_footprint / lit_share_sum * lit_inverse[corner]
-                                        if layer_key == front_key[cell]:
-                                            front_cover[cell] += 0.0
-                                            front_r[cell] += w * seen_value[0]
-                                            front_g[cell] += w * seen_value[1]
-                                            front_b[cell] += w * seen_value[2]
-                                            front_w[cell] += w
-                                            front_depth[cell] = wp.min(front_depth[cell], depth)
-                                        elif front_key[cell] == 0 or depth < front_depth[cell]:
-                                            # A nearer part: the one in front so far joins the rest.
-                                            rest_r[cell] += front_r[cell]
-                                            rest_g[cell] += front_g[cell]
-                                            rest_b[cell] += front_b[cell]
-                                            rest_w[cell] += front_w[cell]
-                                            front_key[cell] = layer_key
-                                            front_depth[cell] = depth
-                                            front_cover[cell] = 0.0
-                                            front_r[cell] = w * seen_value[0]
-                                            front_g[cell] = w * seen_value[1]
-                                            front_b[cell] = w * seen_value[2]
-                                            front_w[cell] = w
-                                        else:
-                                            rest_r[cell] += w * seen_value[0]
-                                            rest_g[cell] += w * seen_value[1]
-                                            rest_b[cell] += w * seen_value[2]
-                                            rest_w[cell] += w
+                                        slot_key, slot_depth, slot_cover, slot_front, slot_rest = light_slot(
+                                            layer_key,
+                                            depth,
+                                            0.0,
+                                            w,
+                                            False,
+                                            seen_light,
+                                            front_key[cell],
+                                            front_depth[cell],
+                                            front_cover[cell],
+                                            front_light[cell],
+                                            rest_light[cell],
+                                        )
+                                        front_key[cell] = slot_key
+                                        front_depth[cell] = slot_depth
+                                        front_cover[cell] = slot_cover
+                                        front_light[cell] = slot_front
+                                        rest_light[cell] = slot_rest
                     if footprint < splat_area:
                         # Narrower than splat_width (a cell, or SPLAT_SIZE on finer grids): share it bilinearly among
                         # the four nearest cells (binning it into one would leave aliased holes between the cells that
@@ -1025,36 +1055,24 @@ def _pass_kernel(gather: bool) -> wp.Kernel:
                                     far_weight[cell] = far_weight[cell] + deposit
                                     far_x[cell] = far_x[cell] + deposit * cx_f
                                     if wp.static(gather):
-                                        # (A closed part's far side lends its light only where nothing else
-                                        # reaches the slot.)
-                                        light = deposit
-                                        if far_side:
-                                            light = CLOSED_FAR_SIDE_LIGHT * deposit
-                                        if layer_key == front_key[cell]:
-                                            front_cover[cell] += deposit
-                                            front_r[cell] += light * seen_value[0]
-                                            front_g[cell] += light * seen_value[1]
-                                            front_b[cell] += light * seen_value[2]
-                                            front_w[cell] += light
-                                            front_depth[cell] = wp.min(front_depth[cell], depth)
-                                        elif front_key[cell] == 0 or depth < front_depth[cell]:
-                                            # A nearer part: the one in front so far joins the rest.
-                                            rest_r[cell] += front_r[cell]
-                                            rest_g[cell] += front_g[cell]
-                                            rest_b[cell] += front_b[cell]
-                                            rest_w[cell] += front_w[cell]
-                                            front_key[cell] = layer_key
-                                            front_depth[cell] = depth
-                                            front_cover[cell] = deposit
-                                            front_r[cell] = light * seen_value[0]
-                                            front_g[cell] = light * seen_value[1]
-                                            front_b[cell] = light * seen_value[2]
-                                            front_w[cell] = light
-                                        else:
-                                            rest_r[cell] += light * seen_value[0]
-                                            rest_g[cell] += light * seen_value[1]
-                                            rest_b[cell] += light * seen_value[2]
-                                            rest_w[cell] += light
+                                        slot_key, slot_depth, slot_cover, slot_front, slot_rest = light_slot(
+                                            layer_key,
+                                            depth,
+                                            deposit,
+                                            deposit,
+                                            far_side,
+                                            seen_light,
+                                            front_key[cell],
+                                            front_depth[cell],
+                                            front_cover[cell],
+                                            front_light[cell],
+                                            rest_light[cell],
+                                        )
+                                        front_key[cell] = slot_key
+                                        front_depth[cell] = slot_depth
+                                        front_cover[cell] = slot_cover
+                                        front_light[cell] = slot_front
+                                        rest_light[cell] = slot_rest
                                     far_y[cell] = far_y[cell] + deposit * cy_f
                                     far_squares[cell] = far_squares[cell] + deposit * (cx_f * cx_f + cy_f * cy_f)
                                     if before < 1.0 and after >= 1.0 and union[cell] < 1.0:
@@ -1168,36 +1186,24 @@ def _pass_kernel(gather: bool) -> wp.Kernel:
                                     far_weight[cell] = far_weight[cell] + coverage
                                     far_x[cell] = far_x[cell] + coverage * px
                                     if wp.static(gather):
-                                        # (A closed part's far side lends its light only where nothing else
-                                        # reaches the slot.)
-                                        light = coverage
-                                        if far_side:
-                                            light = CLOSED_FAR_SIDE_LIGHT * coverage
-                                        if layer_key == front_key[cell]:
-                                            front_cover[cell] += coverage
-                                            front_r[cell] += light * seen_value[0]
-                                            front_g[cell] += light * seen_value[1]
-                                            front_b[cell] += light * seen_value[2]
-                                            front_w[cell] += light
-                                            front_depth[cell] = wp.min(front_depth[cell], depth)
-                                        elif front_key[cell] == 0 or depth < front_depth[cell]:
-                                            # A nearer part: the one in front so far joins the rest.
-                                            rest_r[cell] += front_r[cell]
-                                            rest_g[cell] += front_g[cell]
-                                            rest_b[cell] += front_b[cell]
-                                            rest_w[cell] += front_w[cell]
-                                            front_key[cell] = layer_key
-                                            front_depth[cell] = depth
-                                            front_cover[cell] = coverage
-                                            front_r[cell] = light * seen_value[0]
-                                            front_g[cell] = light * seen_value[1]
-                                            front_b[cell] = light * seen_value[2]
-                                            front_w[cell] = light
-                                        else:
-                                            rest_r[cell] += light * seen_value[0]
-                                            rest_g[cell] += light * seen_value[1]
-                                            rest_b[cell] += light * seen_value[2]
-                                            rest_w[cell] += light
+                                        slot_key, slot_depth, slot_cover, slot_front, slot_rest = light_slot(
+                                            layer_key,
+                                            depth,
+                                            coverage,
+                                            coverage,
+                                            far_side,
+                                            seen_light,
+                                            front_key[cell],
+                                            front_depth[cell],
+                                            front_cover[cell],
+                                            front_light[cell],
+                                            rest_light[cell],
+                                        )
+                                        front_key[cell] = slot_key
+                                        front_depth[cell] = slot_depth
+                                        front_cover[cell] = slot_cover
+                                        front_light[cell] = slot_front
+                                        rest_light[cell] = slot_rest
                                     far_y[cell] = far_y[cell] + coverage * py
                                     far_squares[cell] = far_squares[cell] + coverage * (px * px + py * py)
                                 if before < 1.0 and cover[cell] >= 1.0 and union[cell] < 1.0:
@@ -1243,23 +1249,25 @@ def _pass_kernel(gather: bool) -> wp.Kernel:
                         rays = float(wp.bit_count(mask))
                         samples = float(cells.sample_start[cell + 1] - cells.sample_start[cell])
                         near_share = wp.min(cells.weight[cell] * rays / samples, blocked_share)
-                        gathered += (near_share / rays) * wp.vec3(near_r[cell], near_g[cell], near_b[cell])
+                        gathered += (near_share / rays) * near_light[cell]
                     far_share = blocked_share - near_share
                     if far_share > 0.0:
                         # The nearest part in the cell shows as much as it covers; the rest of the far share sees
                         # the parts behind it, mixed by what they drew.
                         front_share = wp.min(wp.min(front_cover[cell], 1.0) * cells.weight[cell], far_share)
-                        front_light = wp.vec3(0.0)
-                        rest_light = wp.vec3(0.0)
-                        if front_w[cell] > 0.0:
-                            front_light = wp.vec3(front_r[cell], front_g[cell], front_b[cell]) / front_w[cell]
-                        if rest_w[cell] > 0.0:
-                            rest_light = wp.vec3(rest_r[cell], rest_g[cell], rest_b[cell]) / rest_w[cell]
+                        front_row = front_light[cell]
+                        rest_row = rest_light[cell]
+                        front_mean = wp.vec3(0.0)
+                        rest_mean = wp.vec3(0.0)
+                        if front_row[3] > 0.0:
+                            front_mean = wp.vec3(front_row[0], front_row[1], front_row[2]) / front_row[3]
+                        if rest_row[3] > 0.0:
+                            rest_mean = wp.vec3(rest_row[0], rest_row[1], rest_row[2]) / rest_row[3]
                         else:
-                            rest_light = front_light
-                        if front_w[cell] <= 0.0:
-                            front_light = rest_light
-                        gathered += front_share * front_light + (far_share - front_share) * rest_light
+                            rest_mean = front_mean
+                        if front_row[3] <= 0.0:
+                            front_mean = rest_mean
+                        gathered += front_share * front_mean + (far_share - front_share) * rest_mean
             weight_sum += cells.weight[cell]
             # Summed in the disk's frame, turned into world space once.
             local_bent += open_share * cells.point[cell]

@@ -20,6 +20,7 @@ import warp as wp
 
 from warp_ao.kernels.elements import (
     SIDE_BACK,
+    SIDE_BOTH,
     SIDE_FRONT,
     SIDE_INVERTED,
     moment_form,
@@ -965,41 +966,25 @@ def _pass_kernel(gather: bool) -> wp.Kernel:
                     cy_f = wp.dot(v, ty)
                     if wp.static(gather):
                         # What the footprint reflects towards the receiver: the node's radiosity times the share of its
-                        # drawn area that faces the receiver (1 for a closed part, seen through its silhouette).
+                        # drawn area that faces the receiver (1 for a closed part, seen through its silhouette, and for
+                        # a part drawn by its front side alone).
                         seen_value = radiance.node_value[node]
                         depth = r2 * inverse_r
                         node_side = nodes.side[node]
-                        if node_side != SIDE_BACK and projected > 0.0:
-                            front_area = node_projected_area(
-                                nodes.area,
-                                nodes.flux,
-                                nodes.moment,
-                                nodes.quartic,
-                                node,
-                                leaf,
-                                SIDE_FRONT,
-                                v,
-                                settings.leaf_share,
-                            )
-                            seen_value = seen_value * wp.clamp(front_area / projected, 0.0, 1.0)
+                        # One side projects half of both sides' area, plus or minus the directed part (as in
+                        # node_projected_area): the side facing the receiver is the minus one.
+                        flux_v = wp.dot(nodes.flux[node], v)
+                        if node_side == SIDE_BOTH and projected > 0.0:
+                            seen_value = seen_value * wp.clamp(0.5 - 0.5 * flux_v / projected, 0.0, 1.0)
                         # The light a unit of weight brings, and the weight (the slots' fourth column).
                         seen_light = wp.vec4(seen_value[0], seen_value[1], seen_value[2], 1.0)
                         # A closed part's element is drawn from behind, for the silhouette its far side closes: its
                         # own light is that of the wrong side. Facing the receiver it is drawn for its light alone
                         # (no cover), splatted like a small footprint.
                         far_side = leaf and node_side == SIDE_BACK
-                        if far_side and wp.dot(nodes.flux[node], v) < 0.0:
-                            facing_area = node_projected_area(
-                                nodes.area,
-                                nodes.flux,
-                                nodes.moment,
-                                nodes.quartic,
-                                node,
-                                leaf,
-                                SIDE_FRONT,
-                                v,
-                                settings.leaf_share,
-                            )
+                        if far_side and flux_v < 0.0:
+                            # Its facing side projects what its far side does less the directed part.
+                            facing_area = projected - flux_v
                             lit_footprint = wp.min(facing_area * wp.max(cos_r, 0.0) * (inverse_r * inverse_r), wp.pi)
                             lit_corners, lit_rows, lit_columns, lit_shares = splat_corners(cx_f, cy_f, h, settings.grid)
                             lit_inverse = corner_inverse_weights(cells.inverse_weight, lit_corners)

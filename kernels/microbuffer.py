@@ -138,7 +138,7 @@ class ReceiverOutputs:
 
 @wp.struct
 class RadianceArrays:
-    """The light that a gathering walk (:func:`microbuffer_gather`) reads and writes.
+    """The light that a gathering walk (:func:`microbuffer_pass` with ``radiance``) reads and writes.
 
     Attributes:
         node_value: Radiosity of each node's front side, ``pi`` times its radiance (``albedo * irradiance`` at an
@@ -600,8 +600,8 @@ def part_blocked_open_share(
 
 def _pass_kernel(gather: bool) -> wp.Kernel:
     """The microbuffer walk as a kernel: accessibility alone (``gather`` False), or also the light that the
-    covered cells see (``gather`` True; :func:`microbuffer_gather`). One body, so both walk alike; ``wp.static``
-    drops the gather's buffers and sums from the accessibility kernel at code generation."""
+    covered cells see (``gather`` True; :func:`microbuffer_pass` with ``radiance``). One body, so both walk alike;
+    ``wp.static`` drops the gather's buffers and sums from the accessibility kernel at code generation."""
 
     def microbuffer_pass_kernel(
         receiver_node: wp.array(dtype=wp.int32),
@@ -1294,7 +1294,7 @@ def _pass_kernel(gather: bool) -> wp.Kernel:
 microbuffer_pass_kernel = _pass_kernel(False)
 """Accessibility, bent normals and transfer per receiver (:func:`microbuffer_pass`)."""
 microbuffer_gather_kernel = _pass_kernel(True)
-"""The same walk, also gathering the light of what covers each cell (:func:`microbuffer_gather`)."""
+"""The same walk, also gathering the light of what covers each cell (:func:`microbuffer_pass` with ``radiance``)."""
 
 
 def fill_struct(struct_type, **fields):
@@ -1390,12 +1390,14 @@ def microbuffer_pass(
     outputs: ReceiverOutputs,
     *,
     settings: MicrobufferSettings,
+    radiance: RadianceArrays = None,
     receiver_start: int = 0,
     receiver_count: int | None = None,
     device: str,
     record_cmd: bool = False,
 ):
-    """Accessibility by rasterising occluders into a per-receiver hemisphere buffer (Christensen's microbuffer).
+    """Accessibility by rasterising occluders into a per-receiver hemisphere buffer (Christensen's microbuffer), and
+    with ``radiance`` one bounce of light through the same visibility (his point-based colour bleeding).
 
     Each receiver walks the hierarchy as in :func:`warp_ao.kernels.shadow_sum.occlusion_pass`, but instead of summing
     shadow terms it marks the cells of a ``resolution x resolution`` grid over the unit disk of its tangent plane
@@ -1412,6 +1414,15 @@ def microbuffer_pass(
     A receiver on a closed part that winds inward (``vertex_orientation`` -1) faces the volume it encloses, where
     every ray meets the part again: it is 0 without a walk.
 
+    With ``radiance`` the walk (:data:`microbuffer_gather_kernel`, whose ``outputs`` are the same bit for bit) also
+    takes, in each covered cell, the light of what covers it: a near triangle's rays the corners' mean radiosity of
+    the first front face that blocks them (back faces reflect nothing), far footprints their nodes' radiosity times
+    the share of their drawn area that faces the receiver, the cell's nearest part first (:func:`light_slot`), a
+    closed part's far-side elements standing in only where nothing else lights the cell. The cell's covered share
+    (what the accessibility leaves out of it) times that light, summed over the cells, is the irradiance the receiver
+    gathers, so overlapping occluders bring their light once, as they shadow once. A cell is shut early only once a
+    front face has claimed every ray: a front face drawn later may still claim a blocked one.
+
     Args:
         receiver_node: Leaf node of each receiver, int32, shape [receiver_count].
         nodes: The hierarchy (:class:`HierarchyArrays`).
@@ -1419,6 +1430,8 @@ def microbuffer_pass(
         cells: The cell tables of a ``resolution x resolution`` buffer (:class:`CellArrays`).
         outputs: Per-receiver results, written (:class:`ReceiverOutputs`).
         settings: From :func:`microbuffer_settings`.
+        radiance: The nodes' radiosity, and the gathered irradiance per receiver (written): :func:`radiance_arrays`;
+            None gathers none.
         receiver_start: First receiver of this launch.
         receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
         device: Warp device.
@@ -1433,11 +1446,12 @@ def microbuffer_pass(
         receiver_count = receiver_node.shape[0] - receiver_start
     if receiver_count <= 0:
         return None
-    radiance = radiance_arrays(
-        wp.empty(0, dtype=wp.vec3, device=device), wp.empty(0, dtype=wp.vec3, device=device), device=device
-    )
+    kernel = microbuffer_gather_kernel
+    if radiance is None:
+        kernel = microbuffer_pass_kernel
+        radiance = radiance_arrays(wp.empty(0, dtype=wp.vec3, device=device), wp.empty(0, dtype=wp.vec3, device=device))
     return wp.launch(
-        microbuffer_pass_kernel,
+        kernel,
         dim=receiver_count,
         inputs=[receiver_node, nodes, surface, cells, settings, int(receiver_start), radiance],
         outputs=[outputs],
@@ -1446,59 +1460,6 @@ def microbuffer_pass(
     )
 
 
-def radiance_arrays(node_value, gathered, *, device: str) -> RadianceArrays:
-    """The light of :func:`microbuffer_gather`: see :class:`RadianceArrays` (``device`` names where both live)."""
-    for name, array in (("node_value", node_value), ("gathered", gathered)):
-        if array.device != wp.get_device(device):
-            raise ValueError(f"{name} is on {array.device}, not {device}")
+def radiance_arrays(node_value, gathered) -> RadianceArrays:
+    """The light of a gathering :func:`microbuffer_pass`: see :class:`RadianceArrays` (both on the launch's device)."""
     return fill_struct(RadianceArrays, node_value=node_value, gathered=gathered)
-
-
-def microbuffer_gather(
-    receiver_node,
-    nodes: HierarchyArrays,
-    surface: SurfaceArrays,
-    cells: CellArrays,
-    radiance: RadianceArrays,
-    outputs: ReceiverOutputs,
-    *,
-    settings: MicrobufferSettings,
-    receiver_start: int = 0,
-    receiver_count: int | None = None,
-    device: str,
-    record_cmd: bool = False,
-):
-    """One bounce of light through the microbuffer's visibility (Christensen's point-based colour bleeding).
-
-    The walk of :func:`microbuffer_pass`, which also writes ``outputs`` as it does, and in each covered cell takes
-    the light of what covers it: a near triangle's rays the corners' mean radiosity of the first front face that
-    blocks them (back faces reflect nothing), far footprints their nodes' radiosity times the share of their drawn
-    area that faces the receiver, a closed part's far-side elements standing in only where no front-facing
-    footprint reached the cell. The cell's covered share (what the accessibility leaves out of it) times that light,
-    summed over the cells, is the irradiance the receiver gathers, so overlapping occluders bring their light once,
-    as they shadow once. No cell is shut early: a front face drawn later may still claim a blocked ray.
-
-    Args:
-        receiver_node: Leaf node of each receiver, int32, shape [receiver_count].
-        nodes, surface, cells, outputs, settings: As for :func:`microbuffer_pass`.
-        radiance: The nodes' radiosity, and the gathered irradiance per receiver (written): :class:`RadianceArrays`.
-        receiver_start: First receiver of this launch.
-        receiver_count: Receivers in this launch; defaults to all from ``receiver_start``.
-        device: Warp device.
-        record_cmd: Pack the launch without running it and return it, as :func:`microbuffer_pass` does.
-
-    Returns:
-        The recorded launch with ``record_cmd``, else None.
-    """
-    if receiver_count is None:
-        receiver_count = receiver_node.shape[0] - receiver_start
-    if receiver_count <= 0:
-        return None
-    return wp.launch(
-        microbuffer_gather_kernel,
-        dim=receiver_count,
-        inputs=[receiver_node, nodes, surface, cells, settings, int(receiver_start), radiance],
-        outputs=[outputs],
-        device=device,
-        record_cmd=record_cmd,
-    )

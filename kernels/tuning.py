@@ -101,8 +101,8 @@ from inside the vertex's own triangles to well under a percent and keeps those c
 CLOSED_FAR_SIDE_LIGHT = wp.constant(1.0e-3)
 """Weight of a closed part's far-side element's own light in a microbuffer cell it covers, per unit of cover.
 
-The gathering walk (:func:`warp_ao.kernels.microbuffer.microbuffer_gather`) draws a closed part's silhouette from
-the elements that show the receiver their back, as the occlusion does; their own radiosity is that of the part's
-far side, not of the surface the receiver sees. The part's elements that face the receiver lend their light to the
-same cells instead (without cover). A far-side element's light counts only where no facing one reached the cell:
-a thousandth keeps it a fallback without a second set of sums."""
+The gathering walk (:func:`warp_ao.kernels.microbuffer.microbuffer_pass` with ``radiance``) draws a closed part's
+silhouette from the elements that show the receiver their back, as the occlusion does; their own radiosity is that
+of the part's far side, not of the surface the receiver sees. The part's elements that face the receiver lend their
+light to the same cells instead (without cover). A far-side element's light counts only where no facing one reached
+the cell: a thousandth keeps it a fallback without a second set of sums."""

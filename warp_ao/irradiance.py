@@ -200,8 +200,8 @@ class LightingSolver:
     def _sharded(self, launch, count: int) -> None:
         run_sharded(launch, count, workers=self.workers, device=self.device, pool=self._pool)
 
-    def _bounce_from(self, albedo: wp.array, source: wp.array, out: wp.array) -> None:
-        """One bounce: ``out`` = light reflected once by every element lit by ``source``. The first bounce (``source``
+    def _bounce_from(self, albedo: wp.array, source: wp.array, out: wp.array, *, first: bool) -> None:
+        """One bounce: ``out`` = light reflected once by every element lit by ``source``. The ``first`` bounce (of
         the direct light) through the microbuffer's visibility with ``settings.indirect`` ``"microbuffer"``; with
         ``"sum"``, and for the second bounce either way, Bunnell's gather, then shadow passes. (The second bounce is
         a tenth of the light and smoother: through the microbuffer it measured no more accurate, at ten times the
@@ -209,7 +209,7 @@ class LightingSolver:
         d = self.disk
         s = self.settings
         k = lighting_kernels
-        if s.indirect == "microbuffer" and source is self._direct:
+        if s.indirect == "microbuffer" and first:
             # What each vertex's microbuffer cells see of the direct light: visibility and light in one walk.
             d.gather(source, out, albedo=albedo)
             return
@@ -274,9 +274,8 @@ class LightingSolver:
         self._direct_light(points, lights)
         t1 = time.perf_counter()
         if self.settings.bounces >= 1:
-            self._bounce_from(self._albedo, self._direct, self._bounce)
-        result = self._after_first_bounce(accessibility, bent_normal, lights, t0, t1)
-        return result
+            self._bounce_from(self._albedo, self._direct, self._bounce, first=True)
+        return self._after_first_bounce(accessibility, bent_normal, lights, t1 - t0, t1)
 
     @property
     def gathers_with_occlusion(self) -> bool:
@@ -309,8 +308,7 @@ class LightingSolver:
         t1 = time.perf_counter()
         accessibility, bent = self.disk.compute(gather=(self._direct, self._bounce, self._albedo))
         t2 = time.perf_counter()
-        result = self._after_first_bounce(accessibility, bent, lights, t0, t1)
-        self.stage_seconds["bounces"] -= t2 - t1
+        result = self._after_first_bounce(accessibility, bent, lights, t1 - t0, t2)
         self.stage_seconds["walk"] = t2 - t1
         return accessibility, bent, result
 
@@ -328,7 +326,8 @@ class LightingSolver:
         self._positions.assign(d.node_position.numpy()[d.hierarchy.vertex_node])
         self._normals.assign(d.node_normal.numpy()[d.hierarchy.vertex_node])
         offset = _ray_offset(s, host)
-        self._steps = steps = wp.array(d.surface_steps(), dtype=wp.vec3, device=self.device)
+        # The disk's own steps, on the device (this frame's update refilled them).
+        steps = d.walk_arrays()[1].vertex_step
         packed = pack_lights(lights, self.device)
         rows = stratification_rows(s.light_samples)
         if packed.kind.shape[0] == 0 or self.tracer.mesh is None:
@@ -355,9 +354,12 @@ class LightingSolver:
 
         self._sharded(launch, self.vertex_count)
 
-    def _after_first_bounce(self, accessibility, bent_normal, lights, t0: float, t1: float) -> dict[str, np.ndarray]:
+    def _after_first_bounce(
+        self, accessibility, bent_normal, lights, direct_seconds: float, bounce_start: float
+    ) -> dict[str, np.ndarray]:
         """The result once ``self._direct`` and (with bounces) the first bounce in ``self._bounce`` are in: the
-        second bounce, the dome, ``stage_seconds`` from ``t0`` (start) and ``t1`` (direct light done)."""
+        second bounce, the dome, and ``stage_seconds`` (``"bounces"`` counted from the ``perf_counter`` time
+        ``bounce_start``)."""
         s = self.settings
         receivers = self.receivers
         result: dict[str, np.ndarray] = {}
@@ -369,7 +371,7 @@ class LightingSolver:
             indirect += first[receivers]
             if s.bounces >= 2:
                 source = wp.array(first, dtype=wp.vec3, device=self.device)
-                self._bounce_from(self._albedo, source, self._bounce)
+                self._bounce_from(self._albedo, source, self._bounce, first=False)
                 indirect += self._bounce.numpy()[receivers]
         result["indirectIrradiance"] = indirect
         t2 = time.perf_counter()
@@ -386,7 +388,11 @@ class LightingSolver:
                 device=self.device,
             )
             result["environmentIrradiance"] = out.numpy().copy()
-        self.stage_seconds = {"direct": t1 - t0, "bounces": t2 - t1, "environment": time.perf_counter() - t2}
+        self.stage_seconds = {
+            "direct": direct_seconds,
+            "bounces": t2 - bounce_start,
+            "environment": time.perf_counter() - t2,
+        }
         return result
 
 

@@ -551,12 +551,7 @@ class DiskOcclusion:
             InputError: Points of another shape, length, dtype or device, or (numpy) NaN or infinite coordinates.
         """
         if isinstance(points, wp.array):
-            if points.dtype != wp.vec3 or points.shape != (self.vertex_count,):
-                raise InputError(
-                    f"points must be a wp.array of {self.vertex_count} wp.vec3, got {points.shape} of {points.dtype}"
-                )
-            if points.device != wp.get_device(self.device):
-                raise InputError(f"points must be on device {self.device}, got {points.device}")
+            self._check_vertex_array(points, "points")
         else:
             points = wp.array(_checked_points(points, "points", self.vertex_count), dtype=wp.vec3, device=self.device)
         if self.vertex_count == 0:
@@ -703,25 +698,11 @@ class DiskOcclusion:
         """The microbuffer walk of every receiver, gathering ``radiance`` (a ``RadianceArrays``) as well if given."""
 
         def record(first: int, n: int):
-            if radiance is not None:
-                nodes, surface, cells, outputs = self._microbuffer_arrays
-                return microbuffer_kernels.microbuffer_gather(
-                    self._receiver_node,
-                    nodes,
-                    surface,
-                    cells,
-                    radiance,
-                    outputs,
-                    settings=self._microbuffer_settings,
-                    receiver_start=first,
-                    receiver_count=n,
-                    device=self.device,
-                    record_cmd=True,
-                )
             return microbuffer_kernels.microbuffer_pass(
                 self._receiver_node,
                 *self._microbuffer_arrays,
                 settings=self._microbuffer_settings,
+                radiance=radiance,
                 receiver_start=first,
                 receiver_count=n,
                 device=self.device,
@@ -779,9 +760,9 @@ class DiskOcclusion:
 
         Every vertex reflects ``albedo * irradiance`` from its front side (its radiosity, ``pi`` times its radiance);
         groups take their elements' area-weighted mean. Each vertex's microbuffer then takes the radiosity of what
-        covers each of its cells (:func:`warp_ao.kernels.microbuffer.microbuffer_gather`), with this instance's
-        cells and near field whatever its ``visibility``. :meth:`compute` with ``gather=`` does the same in the
-        accessibility's own walk.
+        covers each of its cells (:func:`warp_ao.kernels.microbuffer.microbuffer_pass` with ``radiance``), with this
+        instance's cells and near field whatever its ``visibility``. :meth:`compute` with ``gather=`` does the same
+        in the accessibility's own walk.
 
         Args:
             irradiance: Irradiance of every vertex, vec3 ``wp.array`` of shape [vertex_count] on this device.
@@ -800,14 +781,14 @@ class DiskOcclusion:
         outputs = k.receiver_outputs(self._all_accessibility, self._all_bent, device=self.device)
 
         def launch(first: int, n: int) -> None:
-            k.microbuffer_gather(
+            k.microbuffer_pass(
                 self._vertex_node,
                 nodes,
                 surface,
                 cells,
-                radiance,
                 outputs,
                 settings=self._microbuffer_settings,
+                radiance=radiance,
                 receiver_start=first,
                 receiver_count=n,
                 device=self.device,
@@ -835,10 +816,7 @@ class DiskOcclusion:
                 self._unit_albedo = wp.ones(self.vertex_count, dtype=wp.vec3, device=self.device)
             albedo = self._unit_albedo
         for name, array in (("irradiance", irradiance), ("out", out), ("albedo", albedo)):
-            if not isinstance(array, wp.array) or array.dtype != wp.vec3 or array.shape != (self.vertex_count,):
-                raise InputError(f"{name} must be a wp.array of {self.vertex_count} wp.vec3")
-            if array.device != wp.get_device(self.device):
-                raise InputError(f"{name} must be on device {self.device}, got {array.device}")
+            self._check_vertex_array(array, name)
         if self.vertex_count == 0:
             return None
         # (Imported here: parsing the lighting kernels costs an unlit bake's start-up about 0.05 s.)
@@ -856,7 +834,15 @@ class DiskOcclusion:
             self._node_value,
             device=self.device,
         )
-        return microbuffer_kernels.radiance_arrays(self._node_value, out, device=self.device)
+        return microbuffer_kernels.radiance_arrays(self._node_value, out)
+
+    def _check_vertex_array(self, array, name: str) -> None:
+        """Raise :class:`InputError` unless ``array`` is a vec3 ``wp.array`` of one entry per vertex on this device."""
+        if not isinstance(array, wp.array) or array.dtype != wp.vec3 or array.shape != (self.vertex_count,):
+            got = f"{array.shape} of {array.dtype}" if isinstance(array, wp.array) else type(array).__name__
+            raise InputError(f"{name} must be a wp.array of {self.vertex_count} wp.vec3, got {got}")
+        if array.device != wp.get_device(self.device):
+            raise InputError(f"{name} must be on device {self.device}, got {array.device}")
 
     def _pass(self, receiver_node, weight, weight_back, accessibility, bent, winding, normal_sign=1.0) -> None:
         count = receiver_node.shape[0]
